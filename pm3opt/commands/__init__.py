@@ -1,0 +1,1 @@
+"""One module per ``pm3opt`` command; see :mod:`pm3opt.cli`."""

@@ -1,0 +1,83 @@
+"""Helpers shared by the commands: weight options, tables, paths."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
+
+#: Reading of the paper's weights used when none is given (see FORMULATION.md).
+DEFAULT_READING = "paper-rigid"
+
+
+def add_weight_options(parser: argparse.ArgumentParser) -> None:
+    """``--weights READING``, ``--temporal-weight``, ``--rigid-weight``, ``--tol``."""
+    group = parser.add_argument_group("objective")
+    group.add_argument(
+        "--weights",
+        choices=sorted(WEIGHT_READINGS),
+        default=DEFAULT_READING,
+        help=(
+            "reading of the paper's alpha=1, beta=1e-6: 'paper-rigid' puts 1 on the rigid term "
+            "and 1e-6 on the temporal term, 'paper-temporal' the other way round "
+            f"(default {DEFAULT_READING}); --temporal-weight/--rigid-weight override it"
+        ),
+    )
+    group.add_argument("--temporal-weight", type=float, metavar="W", help="weight w_t of the temporal term")
+    group.add_argument("--rigid-weight", type=float, metavar="W", help="weight w_r of the rigid term")
+    group.add_argument(
+        "--tol", type=float, default=DEFAULT_TOLERANCE, metavar="EPS",
+        help=f"stopping threshold epsilon on the relative change of Y (default {DEFAULT_TOLERANCE:g})",
+    )  # fmt: skip
+
+
+def weights_from_args(args: argparse.Namespace) -> dict[str, float]:
+    """The weights chosen by ``--weights`` and the explicit overrides."""
+    weights = dict(WEIGHT_READINGS[args.weights])
+    if args.temporal_weight is not None:
+        weights["temporal_weight"] = args.temporal_weight
+    if args.rigid_weight is not None:
+        weights["rigid_weight"] = args.rigid_weight
+    return weights
+
+
+def existing_file(text: str) -> Path:
+    """argparse type: a path that must exist (checked again on read, with the file named)."""
+    return Path(text)
+
+
+def metrics_table(rows: list[tuple[str, dict[str, Any]]], title: str = "errors") -> Any:
+    """A rich table of error metrics, one row per named result."""
+    from rich.table import Table
+
+    table = Table(title=title, caption="RMS errors in mm; angle errors mean±std in degrees")
+    columns = [
+        ("lr", "rms_lr_mm", "{:.3f}"), ("ap", "rms_ap_mm", "{:.3f}"),
+        ("si", "rms_si_mm", "{:.3f}"), ("3D", "rms_3d_mm", "{:.3f}"),
+        (">1mm%", "pct_over_1.0mm", "{:.1f}"), (">3mm%", "pct_over_3.0mm", "{:.1f}"),
+        ("pitch°", "rot_lr", "{}"), ("yaw°", "rot_ap", "{}"), ("roll°", "rot_si", "{}"),
+    ]  # fmt: skip
+    table.add_column("")
+    for label, _, _ in columns:
+        table.add_column(label, justify="right")
+    for name, m in rows:
+        cells = []
+        for _, key, fmt in columns:
+            if key.startswith("rot_"):
+                mean, std = m.get(f"{key}_mean_deg"), m.get(f"{key}_std_deg")
+                cells.append("" if mean is None else f"{mean:.2f}±{std:.2f}")
+            else:
+                cells.append(fmt.format(m[key]) if key in m else "")
+        table.add_row(name, *cells)
+    return table
+
+
+def check_out_dir(path: Path) -> Path:
+    """An output folder: created if missing; an existing file there is an error."""
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: exists and is not a folder")
+    path.mkdir(parents=True, exist_ok=True)
+    return path

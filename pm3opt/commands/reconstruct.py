@@ -1,0 +1,60 @@
+"""``pm3opt reconstruct``: 6-DoF reconstruction from contract files."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rich.console import Console
+
+from ..problem import Problem
+from ..solvers import get_solver, solver_names
+from ._common import add_weight_options, check_out_dir, weights_from_args
+
+HELP = "6-DoF reconstruction: trajectory.csv, poses.csv and summary.json from contract files"
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "reconstruct",
+        help=HELP,
+        description=(
+            HELP + ". Reads geometry.toml, reference.csv and detections.csv (CONTRACT.md), solves "
+            "the 6-DoF PM3 problem and writes the reconstructed points, the poses and a summary."
+        ),
+    )
+    p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
+    p.add_argument("--reference", type=Path, required=True, metavar="R", help="reference.csv")
+    p.add_argument("--detections", type=Path, required=True, metavar="D", help="detections.csv")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--solver", default="alternation", choices=solver_names(),
+        help="alternation: the paper's method (default); pm3: translation only",
+    )  # fmt: skip
+    p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
+    p.add_argument("--max-iterations", type=int, default=20000, metavar="K", help="iteration cap (default 20000)")
+    add_weight_options(p)
+    p.set_defaults(func=run)
+
+
+def solver_options(args: argparse.Namespace) -> dict[str, object]:
+    """Options that the chosen solver accepts."""
+    if args.solver == "pm3":
+        return {}
+    return {"tol": args.tol, "max_iterations": args.max_iterations, "initial": args.initial}
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    out = check_out_dir(args.out)
+    solve = get_solver(args.solver)
+    with console.status(f"solving {problem.n_frames} frames x {problem.n_points} points with {args.solver}"):
+        result = solve(problem, **solver_options(args))
+    result.write(out, problem, {"weights_reading": args.weights, "tol": args.tol})
+    console.print(
+        f"{args.solver}: {result.status} after {result.iterations} iterations, objective {result.objective:.6g}, "
+        f"{result.seconds:.3f} s; {problem.n_frames} frames ({problem.frames_without_detection} without "
+        f"detections), {int(problem.mask.sum())} detections -> {out}"
+    )
+    return 0

@@ -1,0 +1,49 @@
+"""``pm3opt simulate``: a synthetic arc of one of the paper's scenarios."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rich.console import Console
+
+from ..simulate import SCENARIOS, simulate
+from ._common import check_out_dir
+
+HELP = "synthetic arc of a paper scenario: geometry, reference, detections and truth"
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    names = ", ".join(f"{k} ({v.description})" for k, v in SCENARIOS.items())
+    p = sub.add_parser("simulate", help=HELP, description=f"{HELP}. Scenarios: {names}.")
+    p.add_argument("--scenario", required=True, metavar="NAME", help=f"one of {', '.join(SCENARIOS)}")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--noise-mm", type=float, default=0.0, metavar="SIGMA", help="2D Gaussian noise, mm on the detector")
+    p.add_argument("--seed", type=int, default=0, help="seed of noise and removed detections (default 0)")
+    p.add_argument("--trace", choices=["lujan", "liver"], default="lujan", help="breathing model or real liver trace")
+    p.add_argument("--frames", type=int, metavar="N", help="number of projections (scenario default)")
+    p.add_argument("--interval-s", type=float, metavar="S", help="time between projections (scenario default)")
+    p.add_argument(
+        "--missing-fraction", type=float, default=0.0, metavar="F",
+        help="fraction of detections removed at random (default 0)",
+    )  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    sim = simulate(
+        args.scenario,
+        noise_mm=args.noise_mm,
+        seed=args.seed,
+        trace=args.trace,
+        n_frames=args.frames,
+        interval_s=args.interval_s,
+        missing_fraction=args.missing_fraction,
+    )
+    out = check_out_dir(args.out)
+    sim.write(out)
+    Console(stderr=True).print(
+        f"{sim.scenario.name}: {sim.problem.n_frames} projections, {int(sim.problem.mask.sum())} detections "
+        f"-> {out} (geometry.toml, reference.csv, detections.csv, truth.csv)"
+    )
+    return 0

@@ -1,0 +1,79 @@
+"""Translation-only PM3: the initial pose of the alternation (FORMULATION.md, step 1).
+
+With ``R_k = I`` and ``y_ki = x_i + T_k``, the data and temporal terms of F become a
+linear least-squares problem in T:
+
+    min_T  sum_k sum_i m_ki |P_ki (x_i + T_k - s_k)|^2 + w_t n sum_{k<N} |T_{k+1} - T_k|^2,
+
+whose normal equations are one 3N x 3N block-tridiagonal system
+``(sum_i M_i + n w_t L) T = sum_i M_i (s - x_i)``, solved by one banded Cholesky.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import cho_solve_banded
+
+from .problem import Problem, objective_terms
+from .result import Result
+from .ystep import banded_block_tridiagonal, factor_banded, path_degree, ray_projectors
+
+__all__ = ["PM3_TEMPORAL_WEIGHT", "pm3_translations", "solve_pm3"]
+
+FloatArray = NDArray[np.float64]
+
+#: Temporal weight of translation-only PM3 when it starts the 6-DoF alternation. PM3 is a
+#: method of its own with its own weight; tying it to the 6-DoF problem's temporal weight
+#: (1e-6 in one reading of the paper) leaves the depth of each frame nearly free and the
+#: start far from the optimum.
+PM3_TEMPORAL_WEIGHT = 1.0
+
+
+def pm3_translations(problem: Problem, temporal_weight: float | None = None) -> FloatArray:
+    """Translations ``T_k`` of translation-only PM3, shape (N, 3).
+
+    Parameters
+    ----------
+    problem : Problem
+    temporal_weight : float, optional
+        Weight of the temporal term per point; the problem's ``temporal_weight`` by
+        default.
+    """
+    w_t = problem.temporal_weight if temporal_weight is None else float(temporal_weight)
+    projectors = ray_projectors(problem)  # (N, n, 3, 3)
+    n = problem.n_points
+    blocks = projectors.sum(axis=1) + (n * w_t * path_degree(problem.n_frames))[:, None, None] * np.eye(3)
+    factor = factor_banded(banded_block_tridiagonal(blocks[None], n * w_t), "translation-only PM3")
+    rel = problem.sources_mm[:, None, :] - problem.reference_mm[None, :, :]
+    rhs = np.einsum("kiab,kib->ka", projectors, rel)
+    return cho_solve_banded((factor, False), rhs.reshape(-1), check_finite=False).reshape(-1, 3)
+
+
+def solve_pm3(problem: Problem, *, temporal_weight: float = PM3_TEMPORAL_WEIGHT) -> Result:
+    """Translation-only PM3 as a solver: ``R_k = I``, ``y_ki = x_i + T_k``.
+
+    ``temporal_weight`` is PM3's own (default :data:`PM3_TEMPORAL_WEIGHT`), not the
+    6-DoF problem's.
+    The returned objective is the full F (with the rigid term, which is zero here).
+    """
+    start = time.perf_counter()
+    translations = pm3_translations(problem, temporal_weight)
+    rotations = np.broadcast_to(np.eye(3), (problem.n_frames, 3, 3)).copy()
+    points = problem.reference_mm[None, :, :] + translations[:, None, :]
+    value = objective_terms(problem, points, rotations, translations)["objective"]
+    return Result(
+        solver="pm3",
+        points_mm=points,
+        rotations=rotations,
+        translations_mm=translations,
+        objective=value,
+        objective_history=np.array([value]),
+        iterations=0,
+        status="converged",
+        converged=True,
+        seconds=time.perf_counter() - start,
+        log=("translation-only PM3 (one banded solve)",),
+    )

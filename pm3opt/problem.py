@@ -1,0 +1,371 @@
+"""The validated 6-DoF PM3 problem (FORMULATION.md, "Data" and "Objective").
+
+A :class:`Problem` holds the data and weights of
+
+    F(Y, R, T) =   sum_k sum_i m_ki |P_ki (y_ki - s_k)|^2          (data)
+                 + w_t sum_{k<N} sum_i |y_{k+1,i} - y_ki|^2          (temporal)
+                 + w_r sum_k sum_i |y_ki - (R_k x_i + T_k)|^2        (rigid)
+
+with ``P_ki = I - e_ki e_ki^T``. It is validated once at construction; every solver
+trusts it. Build one with :meth:`Problem.from_arrays` (rays given) or
+:meth:`Problem.from_detections` / :meth:`Problem.from_files` (pixels and geometry).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import InputError
+from .geometry import Geometry, kv_source_angle_deg
+
+__all__ = [
+    "DEFAULT_TOLERANCE",
+    "WEIGHT_READINGS",
+    "Problem",
+    "check_reference_points",
+    "objective",
+    "objective_terms",
+]
+
+FloatArray = NDArray[np.float64]
+
+#: The paper reports alpha = 1, beta = 1e-6 as its best setting without fixing which
+#: weight multiplies which term. Both readings, by meaning:
+#:
+#: - ``"paper-temporal"``: alpha = 1 on the temporal term, beta = 1e-6 on the rigid term
+#:   (the order in which the paper introduces the terms);
+#: - ``"paper-rigid"``: alpha = 1 on the rigid term, beta = 1e-6 on the temporal term.
+WEIGHT_READINGS: dict[str, dict[str, float]] = {
+    "paper-temporal": {"temporal_weight": 1.0, "rigid_weight": 1e-6},
+    "paper-rigid": {"temporal_weight": 1e-6, "rigid_weight": 1.0},
+}
+
+#: The paper's stopping threshold epsilon.
+DEFAULT_TOLERANCE = 5e-7
+
+
+def check_reference_points(points_mm: ArrayLike) -> FloatArray:
+    """Validate reference points: shape (n, 3), n >= 3, finite, not collinear.
+
+    Collinear means every point lies within 1e-6 of the spread of the points from the
+    line through them (relative to that spread), which leaves the rotation about that line
+    undetermined.
+    """
+    x = np.asarray(points_mm, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise InputError(f"Expected reference points of shape (n, 3), got {x.shape}")
+    if x.shape[0] < 3:
+        raise InputError(f"need at least 3 reference points, got {x.shape[0]}")
+    if not np.all(np.isfinite(x)):
+        raise InputError("reference points must be finite")
+    centred = x - x.mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    if singular[0] == 0 or singular[1] <= 1e-6 * singular[0]:
+        raise InputError("reference points are collinear: the rotation about their line is undetermined")
+    return x
+
+
+def _frozen(array: NDArray[Any]) -> NDArray[Any]:
+    array = np.ascontiguousarray(array)
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """One 6-DoF PM3 problem: rays, detection mask, reference, times and weights.
+
+    Attributes
+    ----------
+    reference_mm : ndarray, shape (n, 3)
+        Reference points ``x_i`` (planning CT, relative to the isocentre).
+    sources_mm : ndarray, shape (N, 3)
+        Source position ``s_k`` of each projection.
+    directions : ndarray, shape (N, n, 3)
+        Unit ray direction ``e_ki`` from the source through the detection; zero where
+        the point was not detected.
+    mask : ndarray of bool, shape (N, n)
+        ``m_ki``: whether point i was detected in frame k.
+    time_s : ndarray, shape (N,)
+        Acquisition times, strictly increasing.
+    temporal_weight, rigid_weight : float
+        ``w_t >= 0`` and ``w_r > 0`` (named by meaning; see :data:`WEIGHT_READINGS`).
+    frame : ndarray of int, shape (N,)
+        Frame numbers (for output files).
+    gantry_deg, kv_source_deg : ndarray, shape (N,)
+        Gantry angle and kV source angle ``phi_k`` of each projection.
+    geometry : Geometry or None
+        The imager geometry the rays came from, if known.
+    pixels : ndarray, shape (N, n, 2) or None
+        The detections in pixels (NaN where missing), if known.
+    """
+
+    reference_mm: FloatArray
+    sources_mm: FloatArray
+    directions: FloatArray
+    mask: NDArray[np.bool_]
+    time_s: FloatArray
+    temporal_weight: float = 1.0
+    rigid_weight: float = 1e-6
+    frame: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
+    gantry_deg: FloatArray = field(default=None)  # type: ignore[assignment]
+    kv_source_deg: FloatArray = field(default=None)  # type: ignore[assignment]
+    geometry: Geometry | None = None
+    pixels: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        x = check_reference_points(self.reference_mm)
+        n = x.shape[0]
+        s = np.asarray(self.sources_mm, dtype=float)
+        if s.ndim != 2 or s.shape[1] != 3:
+            raise InputError(f"Expected sources_mm of shape (N, 3), got {s.shape}")
+        N = s.shape[0]
+        if N < 1:
+            raise InputError("need at least one frame")
+        e = np.asarray(self.directions, dtype=float)
+        if e.shape != (N, n, 3):
+            raise InputError(f"Expected directions of shape ({N}, {n}, 3), got {e.shape}")
+        m = np.asarray(self.mask)
+        if m.shape != (N, n):
+            raise InputError(f"Expected mask of shape ({N}, {n}), got {m.shape}")
+        m = m.astype(bool)
+        if not np.all(np.isfinite(s)):
+            raise InputError("sources_mm must be finite")
+        e = np.where(m[..., None], e, 0.0)
+        if not np.all(np.isfinite(e)):
+            raise InputError("directions must be finite where detected")
+        norms = np.linalg.norm(e[m], axis=-1)
+        if norms.size and np.max(np.abs(norms - 1.0)) > 1e-9:
+            raise InputError(
+                f"directions must be unit vectors where detected; largest | |e| - 1 | is "
+                f"{np.max(np.abs(norms - 1.0)):.3g}"
+            )
+        if not m.any():
+            raise InputError("no point is detected in any frame")
+        t = np.asarray(self.time_s, dtype=float)
+        if t.shape != (N,):
+            raise InputError(f"Expected time_s of shape ({N},), got {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise InputError("time_s must be finite")
+        if N > 1 and np.any(np.diff(t) <= 0):
+            k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+            raise InputError(f"time_s must increase strictly; frame index {k + 1} is not after {k}")
+        w_t, w_r = float(self.temporal_weight), float(self.rigid_weight)
+        if not (np.isfinite(w_t) and w_t >= 0):
+            raise InputError(f"temporal_weight must be finite and >= 0, got {self.temporal_weight!r}")
+        if not (np.isfinite(w_r) and w_r > 0):
+            raise InputError(f"rigid_weight must be finite and > 0, got {self.rigid_weight!r}")
+        frame = np.arange(N) if self.frame is None else np.asarray(self.frame)
+        if frame.shape != (N,) or (N > 1 and np.any(np.diff(frame) <= 0)):
+            raise InputError(f"frame must be {N} increasing integers")
+        gantry = np.full(N, np.nan) if self.gantry_deg is None else np.asarray(self.gantry_deg, float)
+        kv = np.full(N, np.nan) if self.kv_source_deg is None else np.asarray(self.kv_source_deg, float)
+        if gantry.shape != (N,) or kv.shape != (N,):
+            raise InputError(f"gantry_deg and kv_source_deg must have shape ({N},)")
+        if self.pixels is not None:
+            px = np.asarray(self.pixels, dtype=float)
+            if px.shape != (N, n, 2):
+                raise InputError(f"Expected pixels of shape ({N}, {n}, 2), got {px.shape}")
+            set_(self, "pixels", _frozen(px))
+        set_(self, "reference_mm", _frozen(x))
+        set_(self, "sources_mm", _frozen(s))
+        set_(self, "directions", _frozen(e))
+        set_(self, "mask", _frozen(m))
+        set_(self, "time_s", _frozen(t))
+        set_(self, "temporal_weight", w_t)
+        set_(self, "rigid_weight", w_r)
+        set_(self, "frame", _frozen(frame.astype(np.int64)))
+        set_(self, "gantry_deg", _frozen(gantry))
+        set_(self, "kv_source_deg", _frozen(kv))
+
+    # ------------------------------------------------------------------ shape
+    @property
+    def n_frames(self) -> int:
+        """N, the number of projections."""
+        return int(self.sources_mm.shape[0])
+
+    @property
+    def n_points(self) -> int:
+        """n, the number of reference points."""
+        return int(self.reference_mm.shape[0])
+
+    @property
+    def frames_without_detection(self) -> int:
+        """How many frames have no detected point (they keep only temporal and rigid terms)."""
+        return int(np.sum(~self.mask.any(axis=1)))
+
+    def with_weights(
+        self, temporal_weight: float | None = None, rigid_weight: float | None = None
+    ) -> Problem:
+        """A copy with other weights (the data are shared, not copied)."""
+        return replace(
+            self,
+            temporal_weight=self.temporal_weight if temporal_weight is None else temporal_weight,
+            rigid_weight=self.rigid_weight if rigid_weight is None else rigid_weight,
+        )
+
+    def with_mask(self, mask: ArrayLike) -> Problem:
+        """A copy in which only the detections where ``mask`` is true are kept."""
+        keep = np.asarray(mask, dtype=bool) & self.mask
+        pixels = None if self.pixels is None else np.where(keep[..., None], self.pixels, np.nan)
+        return replace(self, mask=keep, pixels=pixels)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_arrays(
+        cls,
+        reference_mm: ArrayLike,
+        sources_mm: ArrayLike,
+        directions: ArrayLike,
+        time_s: ArrayLike,
+        mask: ArrayLike | None = None,
+        *,
+        temporal_weight: float = 1.0,
+        rigid_weight: float = 1e-6,
+        **metadata: Any,
+    ) -> Problem:
+        """Build from rays directly.
+
+        ``mask`` defaults to "detected wherever the direction is finite and non-zero".
+        """
+        e = np.asarray(directions, dtype=float)
+        if mask is None:
+            mask = np.all(np.isfinite(e), axis=-1) & (np.nan_to_num(np.abs(e)).sum(axis=-1) > 0)
+        return cls(
+            reference_mm=np.asarray(reference_mm, float),
+            sources_mm=np.asarray(sources_mm, float),
+            directions=np.nan_to_num(e),
+            mask=np.asarray(mask, bool),
+            time_s=np.asarray(time_s, float),
+            temporal_weight=temporal_weight,
+            rigid_weight=rigid_weight,
+            **metadata,
+        )
+
+    @classmethod
+    def from_detections(
+        cls,
+        geometry: Geometry,
+        reference_mm: ArrayLike,
+        pixels: ArrayLike,
+        time_s: ArrayLike,
+        gantry_deg: ArrayLike,
+        kv_source_deg: ArrayLike | None = None,
+        *,
+        frame: ArrayLike | None = None,
+        temporal_weight: float = 1.0,
+        rigid_weight: float = 1e-6,
+    ) -> Problem:
+        """Build from pixel detections (NaN where missing) and the imager geometry.
+
+        Parameters
+        ----------
+        geometry : Geometry
+        reference_mm : array_like, shape (n, 3)
+        pixels : array_like, shape (N, n, 2)
+            ``(col, row)`` of each point in each frame, NaN where not detected.
+        time_s, gantry_deg : array_like, shape (N,)
+        kv_source_deg : array_like, shape (N,), optional
+            Wins over ``gantry_deg + kv_offset_deg`` where finite.
+        """
+        px = np.asarray(pixels, dtype=float)
+        gantry = np.asarray(gantry_deg, dtype=float)
+        phi = kv_source_angle_deg(gantry, geometry.kv_offset_deg, kv_source_deg)
+        if px.ndim != 3 or px.shape[-1] != 2 or px.shape[0] != phi.shape[0]:
+            raise InputError(f"Expected pixels of shape ({phi.shape[0]}, n, 2), got {px.shape}")
+        mask = np.all(np.isfinite(px), axis=-1)
+        sources, directions = geometry.backproject(np.nan_to_num(px), phi[:, None])
+        return cls(
+            reference_mm=np.asarray(reference_mm, float),
+            sources_mm=sources[:, 0, :],
+            directions=np.where(mask[..., None], directions, 0.0),
+            mask=mask,
+            time_s=np.asarray(time_s, float),
+            temporal_weight=temporal_weight,
+            rigid_weight=rigid_weight,
+            frame=None if frame is None else np.asarray(frame),
+            gantry_deg=gantry,
+            kv_source_deg=phi,
+            geometry=geometry,
+            pixels=px,
+        )
+
+    @classmethod
+    def from_files(
+        cls,
+        geometry: str | Path,
+        reference: str | Path,
+        detections: str | Path,
+        *,
+        temporal_weight: float = 1.0,
+        rigid_weight: float = 1e-6,
+    ) -> Problem:
+        """Build from the contract files ``geometry.toml``, ``reference.csv``, ``detections.csv``."""
+        from .io import read_detections, read_reference
+
+        geo = Geometry.from_toml(geometry)
+        ref = read_reference(reference)
+        det = read_detections(detections, ref.points_mm.shape[0])
+        if not det.mask.any():
+            raise InputError(f"{detections}: no point is detected in any frame")
+        return cls.from_detections(
+            geo,
+            ref.points_mm,
+            det.pixels,
+            det.time_s,
+            det.gantry_deg,
+            det.kv_source_deg,
+            frame=det.frame,
+            temporal_weight=temporal_weight,
+            rigid_weight=rigid_weight,
+        )
+
+
+# ---------------------------------------------------------------------------- objective
+def objective_terms(
+    problem: Problem, points_mm: ArrayLike, rotations: ArrayLike, translations_mm: ArrayLike
+) -> dict[str, float]:
+    """The three terms of F, unweighted and weighted.
+
+    Parameters
+    ----------
+    problem : Problem
+    points_mm : array_like, shape (N, n, 3)
+        ``Y``.
+    rotations : array_like, shape (N, 3, 3)
+        ``R_k``.
+    translations_mm : array_like, shape (N, 3)
+        ``T_k``.
+
+    Returns
+    -------
+    dict
+        ``data``, ``temporal``, ``rigid`` (unweighted sums of squares) and ``objective``
+        ``= data + w_t temporal + w_r rigid``.
+    """
+    y = np.asarray(points_mm, dtype=float)
+    r = np.asarray(rotations, dtype=float)
+    t = np.asarray(translations_mm, dtype=float)
+    rel = y - problem.sources_mm[:, None, :]
+    along = np.einsum("kij,kij->ki", rel, problem.directions)
+    perp = rel - along[..., None] * problem.directions  # P_ki (y_ki - s_k), no cancellation
+    perp2 = np.einsum("kij,kij->ki", perp, perp)
+    data = float(np.sum(np.where(problem.mask, perp2, 0.0)))
+    temporal = float(np.sum(np.diff(y, axis=0) ** 2))
+    fitted = np.einsum("kab,ib->kia", r, problem.reference_mm) + t[:, None, :]
+    rigid = float(np.sum((y - fitted) ** 2))
+    total = data + problem.temporal_weight * temporal + problem.rigid_weight * rigid
+    return {"data": data, "temporal": temporal, "rigid": rigid, "objective": total}
+
+
+def objective(
+    problem: Problem, points_mm: ArrayLike, rotations: ArrayLike, translations_mm: ArrayLike
+) -> float:
+    """F(Y, R, T) for the problem's weights (see :func:`objective_terms`)."""
+    return objective_terms(problem, points_mm, rotations, translations_mm)["objective"]
