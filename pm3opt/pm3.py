@@ -19,7 +19,7 @@ from scipy.linalg import cho_solve_banded
 
 from .problem import Problem, objective_terms
 from .result import Result
-from .ystep import banded_block_tridiagonal, factor_banded, path_degree, ray_projectors
+from .ystep import banded_block_tridiagonal, factor_banded, ray_projectors, temporal_diagonal
 
 __all__ = ["PM3_TEMPORAL_WEIGHT", "pm3_translations", "solve_pm3"]
 
@@ -45,8 +45,9 @@ def pm3_translations(problem: Problem, temporal_weight: float | None = None) -> 
     w_t = problem.temporal_weight if temporal_weight is None else float(temporal_weight)
     projectors = ray_projectors(problem)  # (N, n, 3, 3)
     n = problem.n_points
-    blocks = projectors.sum(axis=1) + (n * w_t * path_degree(problem.n_frames))[:, None, None] * np.eye(3)
-    factor = factor_banded(banded_block_tridiagonal(blocks[None], n * w_t), "translation-only PM3")
+    coupling = n * problem.with_weights(temporal_weight=w_t).temporal_coupling()  # (N-1, 3)
+    blocks = projectors.sum(axis=1) + temporal_diagonal(coupling, problem.n_frames)[:, :, None] * np.eye(3)
+    factor = factor_banded(banded_block_tridiagonal(blocks[None], coupling), "translation-only PM3")
     rel = problem.sources_mm[:, None, :] - problem.reference_mm[None, :, :]
     rhs = np.einsum("kiab,kib->ka", projectors, rel)
     return cho_solve_banded((factor, False), rhs.reshape(-1), check_finite=False).reshape(-1, 3)

@@ -6,7 +6,15 @@ A :class:`Problem` holds the data and weights of
                  + w_t sum_{k<N} sum_i |y_{k+1,i} - y_ki|^2          (temporal)
                  + w_r sum_k sum_i |y_ki - (R_k x_i + T_k)|^2        (rigid)
 
-with ``P_ki = I - e_ki e_ki^T``. It is validated once at construction; every solver
+with ``P_ki = I - e_ki e_ki^T``. This is the paper's objective. Three optional weight
+arrays generalise it without changing it at their defaults (all ones):
+
+- ``data_weights`` ``d_ki >= 0`` multiply each data residual: ``sum d_ki m_ki |P_ki (y_ki - s_k)|^2``
+  (for example a robust loss by reweighting);
+- ``interval_weights`` ``c_k >= 0`` multiply the temporal term of the interval k -> k+1
+  (time-aware weights for uneven frame spacing);
+- ``temporal_axis_weights`` ``a = (a_lr, a_ap, a_si) >= 0`` weigh the temporal term per axis:
+  ``w_t sum_k c_k sum_i sum_j a_j (y_{k+1,ij} - y_kij)^2``. It is validated once at construction; every solver
 trusts it. Build one with :meth:`Problem.from_arrays` (rays given) or
 :meth:`Problem.from_detections` / :meth:`Problem.from_files` (pixels and geometry).
 """
@@ -103,6 +111,12 @@ class Problem:
         The imager geometry the rays came from, if known.
     pixels : ndarray, shape (N, n, 2) or None
         The detections in pixels (NaN where missing), if known.
+    data_weights : ndarray, shape (N, n)
+        ``d_ki >= 0`` on the data residuals (default ones; zero where not detected).
+    interval_weights : ndarray, shape (N - 1,)
+        ``c_k >= 0`` on the temporal term of each interval (default ones).
+    temporal_axis_weights : ndarray, shape (3,)
+        ``(a_lr, a_ap, a_si) >= 0`` on the temporal term per axis (default ones).
     """
 
     reference_mm: FloatArray
@@ -117,6 +131,9 @@ class Problem:
     kv_source_deg: FloatArray = field(default=None)  # type: ignore[assignment]
     geometry: Geometry | None = None
     pixels: FloatArray | None = None
+    data_weights: FloatArray = field(default=None)  # type: ignore[assignment]
+    interval_weights: FloatArray = field(default=None)  # type: ignore[assignment]
+    temporal_axis_weights: FloatArray = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -173,6 +190,20 @@ class Problem:
             if px.shape != (N, n, 2):
                 raise InputError(f"Expected pixels of shape ({N}, {n}, 2), got {px.shape}")
             set_(self, "pixels", _frozen(px))
+        d = np.ones((N, n)) if self.data_weights is None else np.asarray(self.data_weights, float)
+        c = np.ones(max(N - 1, 0)) if self.interval_weights is None else np.asarray(self.interval_weights, float)
+        a = np.ones(3) if self.temporal_axis_weights is None else np.asarray(self.temporal_axis_weights, float)
+        for name, value, shape in (
+            ("data_weights", d, (N, n)), ("interval_weights", c, (max(N - 1, 0),)),
+            ("temporal_axis_weights", a, (3,)),
+        ):  # fmt: skip
+            if value.shape != shape:
+                raise InputError(f"Expected {name} of shape {shape}, got {value.shape}")
+            if not np.all(np.isfinite(value)) or np.any(value < 0):
+                raise InputError(f"{name} must be finite and >= 0")
+        set_(self, "data_weights", _frozen(np.where(m, d, 0.0)))
+        set_(self, "interval_weights", _frozen(c))
+        set_(self, "temporal_axis_weights", _frozen(a))
         set_(self, "reference_mm", _frozen(x))
         set_(self, "sources_mm", _frozen(s))
         set_(self, "directions", _frozen(e))
@@ -210,11 +241,33 @@ class Problem:
             rigid_weight=self.rigid_weight if rigid_weight is None else rigid_weight,
         )
 
+    @property
+    def is_paper_objective(self) -> bool:
+        """True when the optional weight arrays are at their defaults (the paper's F)."""
+        return bool(
+            np.all(self.data_weights[self.mask] == 1.0)
+            and np.all(self.interval_weights == 1.0)
+            and np.all(self.temporal_axis_weights == 1.0)
+        )
+
+    def temporal_coupling(self) -> FloatArray:
+        """``w_t c_k a_j``: weight of the temporal difference of interval k on axis j, shape (N-1, 3)."""
+        return self.temporal_weight * self.interval_weights[:, None] * self.temporal_axis_weights[None, :]
+
+    def with_options(self, **changes: Any) -> Problem:
+        """A copy with other weights or weight arrays (``data_weights``, ``interval_weights``,
+        ``temporal_axis_weights``, ``temporal_weight``, ``rigid_weight``)."""
+        allowed = {"data_weights", "interval_weights", "temporal_axis_weights", "temporal_weight", "rigid_weight"}
+        unknown = set(changes) - allowed
+        if unknown:
+            raise InputError(f"unknown problem option(s) {', '.join(sorted(unknown))}")
+        return replace(self, **changes)
+
     def with_mask(self, mask: ArrayLike) -> Problem:
         """A copy in which only the detections where ``mask`` is true are kept."""
         keep = np.asarray(mask, dtype=bool) & self.mask
         pixels = None if self.pixels is None else np.where(keep[..., None], self.pixels, np.nan)
-        return replace(self, mask=keep, pixels=pixels)
+        return replace(self, mask=keep, pixels=pixels, data_weights=np.where(keep, self.data_weights, 0.0))
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -346,8 +399,9 @@ def objective_terms(
     Returns
     -------
     dict
-        ``data``, ``temporal``, ``rigid`` (unweighted sums of squares) and ``objective``
-        ``= data + w_t temporal + w_r rigid``.
+        ``data`` (``sum d_ki m_ki |P_ki (y_ki - s_k)|^2``), ``temporal``
+        (``sum_k c_k sum_ij a_j (y_{k+1,ij} - y_kij)^2``), ``rigid`` (sum of squares) and
+        ``objective = data + w_t temporal + w_r rigid``.
     """
     y = np.asarray(points_mm, dtype=float)
     r = np.asarray(rotations, dtype=float)
@@ -356,8 +410,9 @@ def objective_terms(
     along = np.einsum("kij,kij->ki", rel, problem.directions)
     perp = rel - along[..., None] * problem.directions  # P_ki (y_ki - s_k), no cancellation
     perp2 = np.einsum("kij,kij->ki", perp, perp)
-    data = float(np.sum(np.where(problem.mask, perp2, 0.0)))
-    temporal = float(np.sum(np.diff(y, axis=0) ** 2))
+    data = float(np.sum(np.where(problem.mask, problem.data_weights * perp2, 0.0)))
+    diff2 = np.sum(np.diff(y, axis=0) ** 2, axis=1)  # (N-1, 3): summed over points
+    temporal = float(np.sum(problem.interval_weights[:, None] * problem.temporal_axis_weights[None, :] * diff2))
     fitted = np.einsum("kab,ib->kia", r, problem.reference_mm) + t[:, None, :]
     rigid = float(np.sum((y - fitted) ** 2))
     total = data + problem.temporal_weight * temporal + problem.rigid_weight * rigid

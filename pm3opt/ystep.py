@@ -5,7 +5,9 @@ With (R, T) fixed, F is a convex quadratic in Y that separates by point i:
     (M_i + w_t L + w_r I) y_i = b_i,
     M_i = blockdiag_k(m_ki P_ki),   b_i = stack_k(m_ki P_ki s_k + w_r (R_k x_i + T_k)),
 
-with ``L`` the path-graph Laplacian over frames (Kronecker I3). Ordering the unknowns of
+with ``L`` the path-graph Laplacian over frames (Kronecker I3). With the problem's
+optional weight arrays, ``m_ki P_ki`` carries ``d_ki`` and ``L`` becomes the weighted
+Laplacian with edge weights ``c_k a_j`` per interval and axis. Ordering the unknowns of
 point i as ``(k, axis)`` makes each system banded: the 3x3 diagonal blocks reach two
 places off the diagonal and the temporal coupling ``-w_t`` sits exactly three places
 off it, so the matrix has three super-diagonals. The n systems are stacked into one
@@ -23,7 +25,7 @@ from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 from .errors import SolverError
 from .problem import Problem
 
-__all__ = ["YStep", "banded_block_tridiagonal", "ray_projectors"]
+__all__ = ["YStep", "banded_block_tridiagonal", "path_degree", "ray_projectors", "temporal_diagonal"]
 
 FloatArray = NDArray[np.float64]
 
@@ -32,22 +34,39 @@ BANDWIDTH = 3
 
 
 def ray_projectors(problem: Problem) -> FloatArray:
-    """``m_ki P_ki = m_ki (I - e_ki e_ki^T)``, shape (N, n, 3, 3); zero where not detected."""
+    """``d_ki m_ki P_ki = d_ki m_ki (I - e_ki e_ki^T)``, shape (N, n, 3, 3); zero where not detected.
+
+    ``d_ki`` are the problem's ``data_weights`` (ones for the paper's objective).
+    """
     e = problem.directions
     eye = np.eye(3)
     p = eye - e[..., :, None] * e[..., None, :]
-    return np.where(problem.mask[..., None, None], p, 0.0)
+    weight = np.where(problem.mask, problem.data_weights, 0.0)
+    return weight[..., None, None] * p
 
 
-def banded_block_tridiagonal(diagonal_blocks: FloatArray, coupling: float) -> FloatArray:
+def temporal_diagonal(coupling: FloatArray, n_frames: int) -> FloatArray:
+    """Diagonal of the weighted path Laplacian per frame and axis, shape (N, 3).
+
+    ``coupling`` (N-1, 3) holds the weight of each interval and axis; frame k gets the
+    sum of the weights of the intervals it belongs to.
+    """
+    degree = np.zeros((n_frames, 3))
+    degree[:-1] += coupling
+    degree[1:] += coupling
+    return degree
+
+
+def banded_block_tridiagonal(diagonal_blocks: FloatArray, coupling: float | FloatArray) -> FloatArray:
     """Upper banded storage of stacked block-tridiagonal systems.
 
     Parameters
     ----------
     diagonal_blocks : ndarray, shape (B, N, 3, 3)
         Symmetric diagonal blocks of B independent systems, each over N frames.
-    coupling : float
-        ``c`` in the off-diagonal blocks ``-c I`` between frames k and k+1.
+    coupling : float or ndarray, shape (N - 1, 3)
+        ``c`` in the off-diagonal blocks ``-diag(c_k)`` between frames k and k+1 (a
+        scalar means ``c I`` for every interval).
 
     Returns
     -------
@@ -63,7 +82,7 @@ def banded_block_tridiagonal(diagonal_blocks: FloatArray, coupling: float) -> Fl
     ab[2, :, :, 1] = d[:, :, 0, 1]
     ab[2, :, :, 2] = d[:, :, 1, 2]
     ab[1, :, :, 2] = d[:, :, 0, 2]
-    ab[0, :, 1:, :] = -coupling
+    ab[0, :, 1:, :] = -np.broadcast_to(np.asarray(coupling, dtype=float), (n_frames - 1, 3))
     return ab.reshape(BANDWIDTH + 1, -1)
 
 
@@ -109,9 +128,10 @@ class YStep:
         self.problem = problem
         projectors = ray_projectors(problem)  # (N, n, 3, 3)
         n_frames, n_points = problem.n_frames, problem.n_points
-        shift = problem.temporal_weight * path_degree(n_frames) + problem.rigid_weight
-        blocks = projectors.transpose(1, 0, 2, 3) + shift[None, :, None, None] * np.eye(3)
-        self._factor = factor_banded(banded_block_tridiagonal(blocks, problem.temporal_weight), "Y-step")
+        coupling = problem.temporal_coupling()  # (N-1, 3)
+        shift = temporal_diagonal(coupling, n_frames) + problem.rigid_weight  # (N, 3)
+        blocks = projectors.transpose(1, 0, 2, 3) + shift[None, :, :, None] * np.eye(3)
+        self._factor = factor_banded(banded_block_tridiagonal(blocks, coupling), "Y-step")
         # Constant part of b: m_ki P_ki s_k, ordered (i, k, axis).
         self._data_rhs = np.einsum("kiab,kb->ika", projectors, problem.sources_mm)
         self._shape = (n_points, n_frames, 3)
