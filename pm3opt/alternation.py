@@ -66,8 +66,9 @@ def initial_pose(
 
 def relative_change(new: FloatArray, old: FloatArray) -> float:
     """``max_ki |y_ki^t - y_ki^{t-1}| / max_ki |y_ki^t|`` (the stopping norm)."""
-    change = np.sqrt(np.max(np.einsum("kia,kia->ki", new - old, new - old)))
-    scale = np.sqrt(np.max(np.einsum("kia,kia->ki", new, new)))
+    delta = new - old
+    change = np.sqrt(np.max(np.sum(delta * delta, axis=-1)))
+    scale = np.sqrt(np.max(np.sum(new * new, axis=-1)))
     return float(change / scale) if scale > 0 else float(change)
 
 
@@ -112,7 +113,8 @@ def solve_alternation(
     points = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
     history = [objective(problem, points, rotations, translations)]
     status, change, iterations = "max_iterations", np.inf, 0
-    for iterations in range(1, max_iterations + 1):
+    for iteration in range(1, max_iterations + 1):
+        iterations = iteration
         new_points = ystep.solve(rotations, translations)
         rotations, translations = horn_absolute_orientation(x, new_points)
         change = relative_change(new_points, points)

@@ -136,9 +136,7 @@ class Geometry:
             if getattr(self, name) <= 0:
                 raise InputError(f"{source}: {name} must be positive, got {getattr(self, name)!r}")
         if self.marker_polarity not in ("dark", "bright"):
-            raise InputError(
-                f"{source}: marker_polarity must be 'dark' or 'bright', got {self.marker_polarity!r}"
-            )
+            raise InputError(f"{source}: marker_polarity must be 'dark' or 'bright', got {self.marker_polarity!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "geometry") -> Geometry:

@@ -226,9 +226,7 @@ def read_detections(path: str | Path, n_points: int) -> Detections:
         raise InputError(f"{path}: missing column gantry_deg (or kv_source_deg)")
     if not rows:
         raise InputError(f"{path}: no detections (the table has only a header)")
-    extra_names = [
-        c for c in header if c not in DETECTIONS_COLUMNS and c not in ("kv_source_deg", "")
-    ]
+    extra_names = [c for c in header if c not in DETECTIONS_COLUMNS and c not in ("kv_source_deg", "")]
     per_frame: dict[int, tuple[int, float, float, float]] = {}
     seen: dict[tuple[int, int], int] = {}
     entries: list[tuple[int, int, float, float, dict[str, float]]] = []
@@ -243,19 +241,15 @@ def read_detections(path: str | Path, n_points: int) -> Detections:
         if previous is None:
             per_frame[frame] = (line, time_s, gantry, kv)
         else:
-            p_line, p_time, p_gantry, p_kv = previous
+            p_line, p_time, p_gantry, _p_kv = previous
             if p_time != time_s or not (p_gantry == gantry or (math.isnan(p_gantry) and math.isnan(gantry))):
-                raise InputError(
-                    f"{path}: row {line}: frame {frame} has time_s/gantry_deg different from row {p_line}"
-                )
+                raise InputError(f"{path}: row {line}: frame {frame} has time_s/gantry_deg different from row {p_line}")
         col_text, row_text = row.get("col_px", ""), row.get("row_px", "")
         if col_text == "" and row_text == "":
             continue  # a frame with no marker found at this point (or at all)
         point = _integer(path, line, row, "point")
         if not 0 <= point < n_points:
-            raise InputError(
-                f"{path}: row {line}: point {point} is not in reference.csv (ids 0..{n_points - 1})"
-            )
+            raise InputError(f"{path}: row {line}: point {point} is not in reference.csv (ids 0..{n_points - 1})")
         if (frame, point) in seen:
             raise InputError(
                 f"{path}: row {line}: duplicate detection of point {point} in frame {frame} "

@@ -126,14 +126,14 @@ class Problem:
     time_s: FloatArray
     temporal_weight: float = 1.0
     rigid_weight: float = 1e-6
-    frame: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
-    gantry_deg: FloatArray = field(default=None)  # type: ignore[assignment]
-    kv_source_deg: FloatArray = field(default=None)  # type: ignore[assignment]
+    frame: NDArray[np.int64] = field(default=None)  # type: ignore[assignment, arg-type]
+    gantry_deg: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
+    kv_source_deg: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
     geometry: Geometry | None = None
     pixels: FloatArray | None = None
-    data_weights: FloatArray = field(default=None)  # type: ignore[assignment]
-    interval_weights: FloatArray = field(default=None)  # type: ignore[assignment]
-    temporal_axis_weights: FloatArray = field(default=None)  # type: ignore[assignment]
+    data_weights: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
+    interval_weights: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
+    temporal_axis_weights: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -231,9 +231,7 @@ class Problem:
         """How many frames have no detected point (they keep only temporal and rigid terms)."""
         return int(np.sum(~self.mask.any(axis=1)))
 
-    def with_weights(
-        self, temporal_weight: float | None = None, rigid_weight: float | None = None
-    ) -> Problem:
+    def with_weights(self, temporal_weight: float | None = None, rigid_weight: float | None = None) -> Problem:
         """A copy with other weights (the data are shared, not copied)."""
         return replace(
             self,
@@ -342,7 +340,7 @@ class Problem:
             time_s=np.asarray(time_s, float),
             temporal_weight=temporal_weight,
             rigid_weight=rigid_weight,
-            frame=None if frame is None else np.asarray(frame),
+            frame=None if frame is None else np.asarray(frame),  # type: ignore[arg-type]
             gantry_deg=gantry,
             kv_source_deg=phi,
             geometry=geometry,
@@ -406,21 +404,21 @@ def objective_terms(
     y = np.asarray(points_mm, dtype=float)
     r = np.asarray(rotations, dtype=float)
     t = np.asarray(translations_mm, dtype=float)
+    e = problem.directions
     rel = y - problem.sources_mm[:, None, :]
-    along = np.einsum("kij,kij->ki", rel, problem.directions)
-    perp = rel - along[..., None] * problem.directions  # P_ki (y_ki - s_k), no cancellation
-    perp2 = np.einsum("kij,kij->ki", perp, perp)
-    data = float(np.sum(np.where(problem.mask, problem.data_weights * perp2, 0.0)))
-    diff2 = np.sum(np.diff(y, axis=0) ** 2, axis=1)  # (N-1, 3): summed over points
-    temporal = float(np.sum(problem.interval_weights[:, None] * problem.temporal_axis_weights[None, :] * diff2))
-    fitted = np.einsum("kab,ib->kia", r, problem.reference_mm) + t[:, None, :]
-    rigid = float(np.sum((y - fitted) ** 2))
+    along = np.sum(rel * e, axis=-1)
+    perp = rel - along[..., None] * e  # P_ki (y_ki - s_k), without cancellation
+    data = float(np.sum(problem.data_weights * np.sum(perp * perp, axis=-1)))  # d_ki is 0 where undetected
+    step = y[1:] - y[:-1]
+    diff2 = np.sum(step * step, axis=1)  # (N-1, 3): summed over points
+    temporal = float(problem.interval_weights @ diff2 @ problem.temporal_axis_weights) if diff2.size else 0.0
+    fitted = np.matmul(r, problem.reference_mm.T).transpose(0, 2, 1) + t[:, None, :]
+    misfit = y - fitted
+    rigid = float(np.sum(misfit * misfit))
     total = data + problem.temporal_weight * temporal + problem.rigid_weight * rigid
     return {"data": data, "temporal": temporal, "rigid": rigid, "objective": total}
 
 
-def objective(
-    problem: Problem, points_mm: ArrayLike, rotations: ArrayLike, translations_mm: ArrayLike
-) -> float:
+def objective(problem: Problem, points_mm: ArrayLike, rotations: ArrayLike, translations_mm: ArrayLike) -> float:
     """F(Y, R, T) for the problem's weights (see :func:`objective_terms`)."""
     return objective_terms(problem, points_mm, rotations, translations_mm)["objective"]

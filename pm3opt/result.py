@@ -97,7 +97,14 @@ class Result:
         write_trajectory(out / "trajectory.csv", problem.frame, problem.time_s, problem.gantry_deg, self.points_mm)
         angles, quats = self.angles_deg, self.quaternions
         rows = (
-            (int(problem.frame[k]), problem.time_s[k], problem.gantry_deg[k], *self.translations_mm[k], *angles[k], *quats[k])
+            (
+                int(problem.frame[k]),
+                problem.time_s[k],
+                problem.gantry_deg[k],
+                *self.translations_mm[k],
+                *angles[k],
+                *quats[k],
+            )
             for k in range(problem.n_frames)
         )
         write_csv(out / "poses.csv", POSES_COLUMNS, rows)

@@ -42,7 +42,7 @@ def quaternion_from_matrix(rotations: ArrayLike) -> FloatArray:
     xyzw = Rotation.from_matrix(r.reshape(-1, 3, 3)).as_quat()
     wxyz = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
     wxyz *= np.where(wxyz[:, :1] < 0, -1.0, 1.0)
-    return wxyz.reshape(r.shape[:-2] + (4,))
+    return wxyz.reshape((*r.shape[:-2], 4))
 
 
 def angles_deg_from_matrix(rotations: ArrayLike) -> FloatArray:
@@ -56,7 +56,7 @@ def angles_deg_from_matrix(rotations: ArrayLike) -> FloatArray:
 
     r = np.asarray(rotations, dtype=float)
     zyx = Rotation.from_matrix(r.reshape(-1, 3, 3)).as_euler("ZYX", degrees=True)
-    return zyx[:, ::-1].reshape(r.shape[:-2] + (3,))
+    return zyx[:, ::-1].reshape((*r.shape[:-2], 3))
 
 
 def matrix_from_angles_deg(angles_deg: ArrayLike) -> FloatArray:
@@ -65,18 +65,68 @@ def matrix_from_angles_deg(angles_deg: ArrayLike) -> FloatArray:
 
     a = np.asarray(angles_deg, dtype=float)
     flat = a.reshape(-1, 3)[:, ::-1]
-    return Rotation.from_euler("ZYX", flat, degrees=True).as_matrix().reshape(a.shape[:-1] + (3, 3))
+    return Rotation.from_euler("ZYX", flat, degrees=True).as_matrix().reshape((*a.shape[:-1], 3, 3))
 
 
-def horn_absolute_orientation(
-    reference_mm: ArrayLike, points_mm: ArrayLike
-) -> tuple[FloatArray, FloatArray]:
+def _horn_matrix_map() -> FloatArray:
+    """Constant map from vec(S) (9,) to Horn's symmetric 4x4 matrix N (16,)."""
+    c = np.zeros((3, 3, 4, 4))
+    # (row, col) of N and the (a, b) entries of S with their signs, Horn (1987) eq. (4.5).
+    entries = {
+        (0, 0): [(0, 0, 1), (1, 1, 1), (2, 2, 1)],
+        (0, 1): [(1, 2, 1), (2, 1, -1)],
+        (0, 2): [(2, 0, 1), (0, 2, -1)],
+        (0, 3): [(0, 1, 1), (1, 0, -1)],
+        (1, 1): [(0, 0, 1), (1, 1, -1), (2, 2, -1)],
+        (1, 2): [(0, 1, 1), (1, 0, 1)],
+        (1, 3): [(2, 0, 1), (0, 2, 1)],
+        (2, 2): [(0, 0, -1), (1, 1, 1), (2, 2, -1)],
+        (2, 3): [(1, 2, 1), (2, 1, 1)],
+        (3, 3): [(0, 0, -1), (1, 1, -1), (2, 2, 1)],
+    }
+    for (r, col), terms in entries.items():
+        for a, b, sign in terms:
+            c[a, b, r, col] = sign
+            c[a, b, col, r] = sign
+    return c.reshape(9, 16)
+
+
+def _quaternion_matrix_map() -> FloatArray:
+    """Constant map from the outer product q q^T (16,) to the rotation matrix (9,).
+
+    ``R(q)`` of a unit quaternion ``(w, x, y, z)`` is quadratic in q:
+    ``R = (w^2 - |v|^2) I + 2 v v^T + 2 w [v]_x``.
+    """
+    w, x, y, z = range(4)
+    m = np.zeros((4, 4, 3, 3))
+    squares = {0: (1, 1, -1, -1), 1: (1, -1, 1, -1), 2: (1, -1, -1, 1)}  # signs of w^2, x^2, y^2, z^2
+    for i, signs in squares.items():
+        for a, sign in enumerate(signs):
+            m[a, a, i, i] = sign
+    # 2 (v v^T)_ij + 2 w [v]_x ij for i != j, each product q_a q_b split over (a, b) and (b, a).
+    products = {
+        (0, 1): [((x, y), 1), ((w, z), -1)], (0, 2): [((x, z), 1), ((w, y), 1)],
+        (1, 0): [((x, y), 1), ((w, z), 1)], (1, 2): [((y, z), 1), ((w, x), -1)],
+        (2, 0): [((x, z), 1), ((w, y), -1)], (2, 1): [((y, z), 1), ((w, x), 1)],
+    }  # fmt: skip
+    for (i, j), terms in products.items():
+        for (a, b), sign in terms:
+            m[a, b, i, j] += sign
+            m[b, a, i, j] += sign
+    return m.reshape(16, 9)
+
+
+_HORN_MAP = _horn_matrix_map()
+_QUAT_MAP = _quaternion_matrix_map()
+
+
+def horn_absolute_orientation(reference_mm: ArrayLike, points_mm: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Least-squares rigid poses, batched: ``min_{R,T} sum_i |y_ki - R x_i - T|^2`` per frame.
 
     Horn's closed form: with centred points, the optimal unit quaternion is the
     eigenvector of the largest eigenvalue of a symmetric 4x4 matrix ``N_k`` built from the
     cross-covariance ``S_k = sum_i (x_i - x_mean)(y_ki - y_mean_k)^T``; then
-    ``T_k = y_mean_k - R_k x_mean``.
+    ``T_k = y_mean_k - R_k x_mean``. All frames are solved in one batched call.
 
     Parameters
     ----------
@@ -97,27 +147,14 @@ def horn_absolute_orientation(
     """
     x = np.asarray(reference_mm, dtype=float)
     y = np.asarray(points_mm, dtype=float)
+    n_frames = y.shape[0]
     x_mean = x.mean(axis=0)
     y_mean = y.mean(axis=1)
-    xc = x - x_mean
-    yc = y - y_mean[:, None, :]
-    s = np.einsum("ia,kib->kab", xc, yc)  # S[k, a, b] = sum_i xc_ia yc_kib
-    sxx, sxy, sxz = s[:, 0, 0], s[:, 0, 1], s[:, 0, 2]
-    syx, syy, syz = s[:, 1, 0], s[:, 1, 1], s[:, 1, 2]
-    szx, szy, szz = s[:, 2, 0], s[:, 2, 1], s[:, 2, 2]
-    n_mat = np.empty((y.shape[0], 4, 4))
-    n_mat[:, 0, 0] = sxx + syy + szz
-    n_mat[:, 0, 1] = n_mat[:, 1, 0] = syz - szy
-    n_mat[:, 0, 2] = n_mat[:, 2, 0] = szx - sxz
-    n_mat[:, 0, 3] = n_mat[:, 3, 0] = sxy - syx
-    n_mat[:, 1, 1] = sxx - syy - szz
-    n_mat[:, 1, 2] = n_mat[:, 2, 1] = sxy + syx
-    n_mat[:, 1, 3] = n_mat[:, 3, 1] = szx + sxz
-    n_mat[:, 2, 2] = -sxx + syy - szz
-    n_mat[:, 2, 3] = n_mat[:, 3, 2] = syz + szy
-    n_mat[:, 3, 3] = -sxx - syy + szz
-    _, vectors = np.linalg.eigh(n_mat)
+    s = np.matmul((x - x_mean).T, y - y_mean[:, None, :])  # S[k, a, b] = sum_i xc_ia yc_kib
+    n_mat = (s.reshape(n_frames, 9) @ _HORN_MAP).reshape(n_frames, 4, 4)
+    _, vectors = np.linalg.eigh(n_mat)  # batched; ascending eigenvalues
     q = vectors[:, :, -1]
-    rotations = matrix_from_quaternion(q)
-    translations = y_mean - np.einsum("kab,b->ka", rotations, x_mean)
+    outer = (q[:, :, None] * q[:, None, :]).reshape(n_frames, 16)
+    rotations = (outer @ _QUAT_MAP).reshape(n_frames, 3, 3)
+    translations = y_mean - rotations @ x_mean
     return rotations, translations

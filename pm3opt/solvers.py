@@ -18,6 +18,7 @@ __all__ = ["SOLVER_PATHS", "get_solver", "solver_names"]
 SOLVER_PATHS: dict[str, str] = {
     "alternation": "pm3opt.alternation:solve_alternation",
     "pm3": "pm3opt.pm3:solve_pm3",
+    "ipopt": "formulations.ipopt_joint:solve_ipopt",
 }
 
 

@@ -11,8 +11,8 @@ from ..alternation import solve_alternation
 from ..figures import plot_trajectories
 from ..io import write_json
 from ..metrics import rotation_errors, trajectory_errors
-from ..problem import WEIGHT_READINGS
 from ..pm3 import solve_pm3
+from ..problem import WEIGHT_READINGS
 from ..simulate import simulate
 from ._common import DEFAULT_READING, check_out_dir, metrics_table
 
@@ -29,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "saves the Fig. 5-style figure trajectories.png."
         ),
     )
-    p.add_argument("--out", type=Path, default=Path("pm3opt-demo"), metavar="DIR", help="output folder (default ./pm3opt-demo)")
+    p.add_argument(
+        "--out", type=Path, default=Path("pm3opt-demo"), metavar="DIR", help="output folder (default ./pm3opt-demo)"
+    )
     p.add_argument("--scenario", default="TRM", help="scenario (default TRM)")
     p.add_argument("--noise-mm", type=float, default=0.0, metavar="SIGMA", help="2D noise, mm (default 0)")
     p.add_argument("--seed", type=int, default=0)
@@ -41,7 +43,13 @@ def run(args: argparse.Namespace) -> int:
     console = Console(width=max(Console().width, 100))
     out = check_out_dir(args.out)
     weights = WEIGHT_READINGS[args.weights]
-    sim = simulate(args.scenario, noise_mm=args.noise_mm, seed=args.seed, **weights)
+    sim = simulate(
+        args.scenario,
+        noise_mm=args.noise_mm,
+        seed=args.seed,
+        temporal_weight=weights["temporal_weight"],
+        rigid_weight=weights["rigid_weight"],
+    )
     sim.write(out / "input")
     problem = sim.problem
     with console.status("reconstructing"):

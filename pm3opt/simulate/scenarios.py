@@ -78,7 +78,12 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("TRM-si", True, (0, 0, 14), description="translation + rotation about si"),
         Scenario("TRM", True, (12, 10, 20), description="translation + rotation about all three axes"),
         Scenario(
-            "TM-0.3s", True, (0, 0, 0), interval_s=0.3, n_frames=400, range_mm=(1.0, 6.0, 8.0),
+            "TM-0.3s",
+            True,
+            (0, 0, 0),
+            interval_s=0.3,
+            n_frames=400,
+            range_mm=(1.0, 6.0, 8.0),
             description="translation only, 0.3 s between projections (Simulation III)",
         ),
     ]
@@ -129,8 +134,11 @@ class Simulation:
         p = self.problem
         with atomic_writer(out / "geometry.toml") as handle:
             handle.write(self.geometry.to_toml())
-        write_csv(out / "reference.csv", ("point", "lr_mm", "ap_mm", "si_mm"),
-                  ((i, *xyz) for i, xyz in enumerate(p.reference_mm)))
+        write_csv(
+            out / "reference.csv",
+            ("point", "lr_mm", "ap_mm", "si_mm"),
+            ((i, *xyz) for i, xyz in enumerate(p.reference_mm)),
+        )
         assert p.pixels is not None
         rows = []
         for k in range(p.n_frames):
