@@ -20,6 +20,7 @@ from .rigid import angles_deg_from_matrix
 
 __all__ = ["THRESHOLDS_MM", "point_errors", "rotation_errors", "trajectory_errors"]
 
+#: The paper's 3D error thresholds, mm: the percentage of samples above each is reported.
 THRESHOLDS_MM = (1.0, 1.5, 2.0, 3.0)
 AXES = ("lr", "ap", "si")
 

@@ -6,7 +6,10 @@ linear least-squares problem in T:
     min_T  sum_k sum_i m_ki |P_ki (x_i + T_k - s_k)|^2 + w_t n sum_{k<N} |T_{k+1} - T_k|^2,
 
 whose normal equations are one 3N x 3N block-tridiagonal system
-``(sum_i M_i + n w_t L) T = sum_i M_i (s - x_i)``, solved by one banded Cholesky.
+``(sum_i M_i + n w_t L) T = sum_i M_i (s - x_i)``, solved by one banded Cholesky. With the
+problem's optional motion prior, the term ``sum_ki (x_i + T_k - mu_i)^T Lambda_i (x_i + T_k
+- mu_i)`` adds ``sum_i Lambda_i`` to every diagonal block and ``sum_i Lambda_i (mu_i - x_i)``
+to every frame's right-hand side.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ PM3_TEMPORAL_WEIGHT = 1.0
 def pm3_translations(problem: Problem, temporal_weight: float | None = None) -> FloatArray:
     """Translations ``T_k`` of translation-only PM3, shape (N, 3).
 
+    With a motion prior set on the problem, its term (with ``y_ki = x_i + T_k``) is included.
+
     Parameters
     ----------
     problem : Problem
@@ -47,9 +52,13 @@ def pm3_translations(problem: Problem, temporal_weight: float | None = None) -> 
     n = problem.n_points
     coupling = n * problem.with_weights(temporal_weight=w_t).temporal_coupling()  # (N-1, 3)
     blocks = projectors.sum(axis=1) + temporal_diagonal(coupling, problem.n_frames)[:, :, None] * np.eye(3)
-    factor = factor_banded(banded_block_tridiagonal(blocks[None], coupling), "translation-only PM3")
     rel = problem.sources_mm[:, None, :] - problem.reference_mm[None, :, :]
     rhs = np.einsum("kiab,kib->ka", projectors, rel)
+    if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
+        lam = problem.motion_prior_precision  # (n, 3, 3)
+        blocks = blocks + lam.sum(axis=0)
+        rhs = rhs + np.einsum("iab,ib->a", lam, problem.motion_prior_mean_mm - problem.reference_mm)
+    factor = factor_banded(banded_block_tridiagonal(blocks[None], coupling), "translation-only PM3")
     return cho_solve_banded((factor, False), rhs.reshape(-1), check_finite=False).reshape(-1, 3)
 
 

@@ -14,9 +14,18 @@ arrays generalise it without changing it at their defaults (all ones):
 - ``interval_weights`` ``c_k >= 0`` multiply the temporal term of the interval k -> k+1
   (time-aware weights for uneven frame spacing);
 - ``temporal_axis_weights`` ``a = (a_lr, a_ap, a_si) >= 0`` weigh the temporal term per axis:
-  ``w_t sum_k c_k sum_i sum_j a_j (y_{k+1,ij} - y_kij)^2``. It is validated once at construction; every solver
-trusts it. Build one with :meth:`Problem.from_arrays` (rays given) or
-:meth:`Problem.from_detections` / :meth:`Problem.from_files` (pixels and geometry).
+  ``w_t sum_k c_k sum_i sum_j a_j (y_{k+1,ij} - y_kij)^2``.
+
+One optional term (absent by default) adds a Gaussian motion prior per point (for real
+data; :mod:`pm3opt.variants`):
+
+- ``motion_prior_mean_mm`` ``mu_i`` (n, 3) and ``motion_prior_precision`` ``Lambda_i``
+  (n, 3, 3), symmetric positive semi-definite:
+  ``prior = sum_k sum_i (y_ki - mu_i)^T Lambda_i (y_ki - mu_i)``, added to F with weight 1.
+
+A problem is validated once at construction; every solver trusts it. Build one with
+:meth:`Problem.from_arrays` (rays given) or :meth:`Problem.from_detections` /
+:meth:`Problem.from_files` (pixels and geometry).
 """
 
 from __future__ import annotations
@@ -78,6 +87,39 @@ def check_reference_points(points_mm: ArrayLike) -> FloatArray:
     return x
 
 
+def _check_motion_prior(mean: Any, precision: Any, n_points: int) -> tuple[FloatArray, FloatArray] | None:
+    """Validated ``(mu (n, 3), Lambda (n, 3, 3))`` of the motion-prior term, or None when absent.
+
+    ``Lambda`` must be symmetric to 1e-9 of its largest entry (it is then symmetrised) and
+    positive semi-definite to 1e-12 of its largest eigenvalue.
+    """
+    if mean is None and precision is None:
+        return None
+    if mean is None or precision is None:
+        raise InputError("motion_prior_mean_mm and motion_prior_precision must be given together")
+    mu = np.asarray(mean, dtype=float)
+    lam = np.asarray(precision, dtype=float)
+    if mu.shape != (n_points, 3):
+        raise InputError(f"Expected motion_prior_mean_mm of shape ({n_points}, 3), got {mu.shape}")
+    if lam.shape != (n_points, 3, 3):
+        raise InputError(f"Expected motion_prior_precision of shape ({n_points}, 3, 3), got {lam.shape}")
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(lam))):
+        raise InputError("motion_prior_mean_mm and motion_prior_precision must be finite")
+    scale = float(np.max(np.abs(lam)))
+    asymmetry = float(np.max(np.abs(lam - lam.transpose(0, 2, 1))))
+    if asymmetry > 1e-9 * scale:
+        raise InputError(f"motion_prior_precision must be symmetric; largest |L - L^T| is {asymmetry:.3g}")
+    lam = 0.5 * (lam + lam.transpose(0, 2, 1))
+    eigenvalues = np.linalg.eigvalsh(lam)
+    if np.min(eigenvalues) < -1e-12 * max(float(np.max(eigenvalues)), 0.0):
+        i = int(np.argmin(np.min(eigenvalues, axis=1)))
+        raise InputError(
+            f"motion_prior_precision must be positive semi-definite; point {i} has eigenvalue "
+            f"{float(np.min(eigenvalues[i])):.3g}"
+        )
+    return mu, lam
+
+
 def _frozen(array: NDArray[Any]) -> NDArray[Any]:
     array = np.ascontiguousarray(array)
     array.setflags(write=False)
@@ -117,6 +159,11 @@ class Problem:
         ``c_k >= 0`` on the temporal term of each interval (default ones).
     temporal_axis_weights : ndarray, shape (3,)
         ``(a_lr, a_ap, a_si) >= 0`` on the temporal term per axis (default ones).
+    motion_prior_mean_mm : ndarray, shape (n, 3), or None
+        ``mu_i`` of the optional motion-prior term (None: no such term, the paper's F).
+    motion_prior_precision : ndarray, shape (n, 3, 3), or None
+        ``Lambda_i``, symmetric positive semi-definite, in the data term's units (mm^-2
+        times mm^2: the term is a squared distance in mm^2); given together with the mean.
     """
 
     reference_mm: FloatArray
@@ -134,6 +181,8 @@ class Problem:
     data_weights: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
     interval_weights: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
     temporal_axis_weights: FloatArray = field(default=None)  # type: ignore[assignment, arg-type]
+    motion_prior_mean_mm: FloatArray | None = None
+    motion_prior_precision: FloatArray | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -204,6 +253,9 @@ class Problem:
         set_(self, "data_weights", _frozen(np.where(m, d, 0.0)))
         set_(self, "interval_weights", _frozen(c))
         set_(self, "temporal_axis_weights", _frozen(a))
+        prior = _check_motion_prior(self.motion_prior_mean_mm, self.motion_prior_precision, n)
+        set_(self, "motion_prior_mean_mm", None if prior is None else _frozen(prior[0]))
+        set_(self, "motion_prior_precision", None if prior is None else _frozen(prior[1]))
         set_(self, "reference_mm", _frozen(x))
         set_(self, "sources_mm", _frozen(s))
         set_(self, "directions", _frozen(e))
@@ -241,12 +293,29 @@ class Problem:
 
     @property
     def is_paper_objective(self) -> bool:
-        """True when the optional weight arrays are at their defaults (the paper's F)."""
+        """True when the optional weight arrays are at their defaults and no motion prior is set (the paper's F)."""
         return bool(
             np.all(self.data_weights[self.mask] == 1.0)
             and np.all(self.interval_weights == 1.0)
             and np.all(self.temporal_axis_weights == 1.0)
+            and self.motion_prior_precision is None
         )
+
+    @property
+    def has_motion_prior(self) -> bool:
+        """True when the optional motion-prior term is set."""
+        return self.motion_prior_precision is not None
+
+    def motion_prior_root(self) -> FloatArray:
+        """``C_i`` with ``C_i C_i^T = Lambda_i``, shape (n, 3, 3), so the prior is ``sum |C_i^T (y_ki - mu_i)|^2``.
+
+        From the eigen-decomposition ``Lambda_i = V diag(w) V^T``: ``C_i = V diag(sqrt(w))``
+        (works for a singular ``Lambda_i``). Zeros when no prior is set.
+        """
+        if self.motion_prior_precision is None:
+            return np.zeros((self.n_points, 3, 3))
+        w, v = np.linalg.eigh(self.motion_prior_precision)
+        return np.asarray(v * np.sqrt(np.maximum(w, 0.0))[:, None, :], dtype=np.float64)
 
     def temporal_coupling(self) -> FloatArray:
         """``w_t c_k a_j``: weight of the temporal difference of interval k on axis j, shape (N-1, 3)."""
@@ -254,8 +323,12 @@ class Problem:
 
     def with_options(self, **changes: Any) -> Problem:
         """A copy with other weights or weight arrays (``data_weights``, ``interval_weights``,
-        ``temporal_axis_weights``, ``temporal_weight``, ``rigid_weight``)."""
-        allowed = {"data_weights", "interval_weights", "temporal_axis_weights", "temporal_weight", "rigid_weight"}
+        ``temporal_axis_weights``, ``temporal_weight``, ``rigid_weight``) or motion prior
+        (``motion_prior_mean_mm`` and ``motion_prior_precision``; both None removes it)."""
+        allowed = {
+            "data_weights", "interval_weights", "temporal_axis_weights", "temporal_weight", "rigid_weight",
+            "motion_prior_mean_mm", "motion_prior_precision",
+        }  # fmt: skip
         unknown = set(changes) - allowed
         if unknown:
             raise InputError(f"unknown problem option(s) {', '.join(sorted(unknown))}")
@@ -283,7 +356,28 @@ class Problem:
     ) -> Problem:
         """Build from rays directly.
 
-        ``mask`` defaults to "detected wherever the direction is finite and non-zero".
+        Parameters
+        ----------
+        reference_mm : array_like, shape (n, 3)
+            Reference points ``x_i``.
+        sources_mm : array_like, shape (N, 3)
+            Source position ``s_k`` of each frame.
+        directions : array_like, shape (N, n, 3)
+            Unit ray directions ``e_ki``; NaN or zero where the point was not detected.
+        time_s : array_like, shape (N,)
+            Acquisition times, strictly increasing.
+        mask : array_like of bool, shape (N, n), optional
+            ``m_ki``; by default "detected wherever the direction is finite and non-zero".
+        temporal_weight, rigid_weight : float
+            ``w_t`` and ``w_r``.
+        **metadata
+            Further :class:`Problem` fields (``frame``, ``gantry_deg``, ``kv_source_deg``,
+            ``geometry``, ``pixels``, ``data_weights``, ``interval_weights``,
+            ``temporal_axis_weights``, ``motion_prior_mean_mm``, ``motion_prior_precision``).
+
+        Returns
+        -------
+        Problem
         """
         e = np.asarray(directions, dtype=float)
         if mask is None:
@@ -357,7 +451,20 @@ class Problem:
         temporal_weight: float = 1.0,
         rigid_weight: float = 1e-6,
     ) -> Problem:
-        """Build from the contract files ``geometry.toml``, ``reference.csv``, ``detections.csv``."""
+        """Build from the contract files ``geometry.toml``, ``reference.csv``, ``detections.csv``.
+
+        Parameters
+        ----------
+        geometry, reference, detections : str or Path
+            The three files; each is validated, and bad content raises
+            :class:`~pm3opt.errors.InputError` naming the file, row and field.
+        temporal_weight, rigid_weight : float
+            ``w_t`` and ``w_r``.
+
+        Returns
+        -------
+        Problem
+        """
         from .io import read_detections, read_reference
 
         geo = Geometry.from_toml(geometry)
@@ -382,7 +489,7 @@ class Problem:
 def objective_terms(
     problem: Problem, points_mm: ArrayLike, rotations: ArrayLike, translations_mm: ArrayLike
 ) -> dict[str, float]:
-    """The three terms of F, unweighted and weighted.
+    """The terms of F, unweighted, and F.
 
     Parameters
     ----------
@@ -398,8 +505,9 @@ def objective_terms(
     -------
     dict
         ``data`` (``sum d_ki m_ki |P_ki (y_ki - s_k)|^2``), ``temporal``
-        (``sum_k c_k sum_ij a_j (y_{k+1,ij} - y_kij)^2``), ``rigid`` (sum of squares) and
-        ``objective = data + w_t temporal + w_r rigid``.
+        (``sum_k c_k sum_ij a_j (y_{k+1,ij} - y_kij)^2``), ``rigid`` (sum of squares),
+        ``prior`` (``sum_k sum_i (y_ki - mu_i)^T Lambda_i (y_ki - mu_i)``, 0.0 without a
+        motion prior) and ``objective = data + w_t temporal + w_r rigid + prior``.
     """
     y = np.asarray(points_mm, dtype=float)
     r = np.asarray(rotations, dtype=float)
@@ -415,8 +523,12 @@ def objective_terms(
     fitted = np.matmul(r, problem.reference_mm.T).transpose(0, 2, 1) + t[:, None, :]
     misfit = y - fitted
     rigid = float(np.sum(misfit * misfit))
-    total = data + problem.temporal_weight * temporal + problem.rigid_weight * rigid
-    return {"data": data, "temporal": temporal, "rigid": rigid, "objective": total}
+    prior = 0.0
+    if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
+        dev = y - problem.motion_prior_mean_mm[None]
+        prior = float(np.einsum("kia,iab,kib->", dev, problem.motion_prior_precision, dev))
+    total = data + problem.temporal_weight * temporal + problem.rigid_weight * rigid + prior
+    return {"data": data, "temporal": temporal, "rigid": rigid, "prior": prior, "objective": total}
 
 
 def objective(problem: Problem, points_mm: ArrayLike, rotations: ArrayLike, translations_mm: ArrayLike) -> float:

@@ -89,6 +89,15 @@ class Result:
         """Write ``trajectory.csv``, ``poses.csv`` and ``summary.json`` into ``out_dir``.
 
         Each file is written atomically.
+
+        Parameters
+        ----------
+        out_dir : str or Path
+            Output folder, created if missing.
+        problem : Problem
+            The problem this result solves (frames, times, angles and weights for the files).
+        extra_summary : dict, optional
+            More entries for ``summary.json`` (for example the weights reading).
         """
         from .io import POSES_COLUMNS, write_csv, write_json, write_trajectory
 

@@ -15,9 +15,11 @@ from .errors import InputError
 
 __all__ = ["SOLVER_PATHS", "get_solver", "solver_names"]
 
+#: Solver name -> ``"module:function"``; the function is ``run(problem, **options) -> Result``.
 SOLVER_PATHS: dict[str, str] = {
     "alternation": "pm3opt.alternation:solve_alternation",
     "pm3": "pm3opt.pm3:solve_pm3",
+    "fast": "pm3opt.fast:solve_fast",
     "ipopt": "formulations.ipopt_joint:solve_ipopt",
 }
 

@@ -7,7 +7,10 @@ With (R, T) fixed, F is a convex quadratic in Y that separates by point i:
 
 with ``L`` the path-graph Laplacian over frames (Kronecker I3). With the problem's
 optional weight arrays, ``m_ki P_ki`` carries ``d_ki`` and ``L`` becomes the weighted
-Laplacian with edge weights ``c_k a_j`` per interval and axis. Ordering the unknowns of
+Laplacian with edge weights ``c_k a_j`` per interval and axis. The optional motion-prior
+term ``sum_k (y_ki - mu_i)^T Lambda_i (y_ki - mu_i)`` adds ``Lambda_i`` to every 3x3
+diagonal block of point i and ``Lambda_i mu_i`` to each frame's right-hand side, which
+leaves the band unchanged. Ordering the unknowns of
 point i as ``(k, axis)`` makes each system banded: the 3x3 diagonal blocks reach two
 places off the diagonal and the temporal coupling ``-w_t`` sits exactly three places
 off it, so the matrix has three super-diagonals. The n systems are stacked into one
@@ -131,9 +134,14 @@ class YStep:
         coupling = problem.temporal_coupling()  # (N-1, 3)
         shift = temporal_diagonal(coupling, n_frames) + problem.rigid_weight  # (N, 3)
         blocks = projectors.transpose(1, 0, 2, 3) + shift[None, :, :, None] * np.eye(3)
+        if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
+            blocks = blocks + problem.motion_prior_precision[:, None]  # Lambda_i in every frame of point i
         self._factor = factor_banded(banded_block_tridiagonal(blocks, coupling), "Y-step")
-        # Constant part of b: m_ki P_ki s_k, ordered (i, k, axis).
+        # Constant part of b: m_ki P_ki s_k (+ Lambda_i mu_i), ordered (i, k, axis).
         self._data_rhs = np.einsum("kiab,kb->ika", projectors, problem.sources_mm)
+        if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
+            prior_rhs = np.einsum("iab,ib->ia", problem.motion_prior_precision, problem.motion_prior_mean_mm)
+            self._data_rhs = self._data_rhs + prior_rhs[:, None, :]
         self._shape = (n_points, n_frames, 3)
 
     def solve(self, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:

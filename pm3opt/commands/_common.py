@@ -9,8 +9,13 @@ from typing import Any
 from ..errors import InputError
 from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
 
-#: Reading of the paper's weights used when none is given (see FORMULATION.md).
-DEFAULT_READING = "paper-rigid"
+#: Reading of the paper's weights used when none is given (see FORMULATION.md). Measured:
+#: "paper-rigid" reproduces the paper's noise-free Simulation I when solved exactly, but its
+#: minimiser drifts 15-56 mm along the rays once the 2D positions carry noise (simulated,
+#: sigma 0.22-0.776 mm) and is worse on the real KIM phantom data; "paper-temporal" is
+#: stable under noise (about 3.4 mm on the simulated arcs) and converges in 2-3 iterations.
+#: A safe default for real data wins; the study of both readings is `pm3opt reproduce`.
+DEFAULT_READING = "paper-temporal"
 
 
 def add_weight_options(parser: argparse.ArgumentParser) -> None:
@@ -21,9 +26,10 @@ def add_weight_options(parser: argparse.ArgumentParser) -> None:
         choices=sorted(WEIGHT_READINGS),
         default=DEFAULT_READING,
         help=(
-            "reading of the paper's alpha=1, beta=1e-6: 'paper-rigid' puts 1 on the rigid term "
-            "and 1e-6 on the temporal term, 'paper-temporal' the other way round "
-            f"(default {DEFAULT_READING}); --temporal-weight/--rigid-weight override it"
+            "reading of the paper's alpha=1, beta=1e-6: 'paper-temporal' puts 1 on the temporal term "
+            "and 1e-6 on the rigid term, 'paper-rigid' the other way round "
+            f"(default {DEFAULT_READING}: stable under 2D noise; paper-rigid drifts along the rays); "
+            "--temporal-weight/--rigid-weight override it"
         ),
     )
     group.add_argument("--temporal-weight", type=float, metavar="W", help="weight w_t of the temporal term")
@@ -60,7 +66,7 @@ def metrics_table(rows: list[tuple[str, dict[str, Any]]], title: str = "errors")
         (">1mm%", "pct_over_1.0mm", "{:.1f}"), (">3mm%", "pct_over_3.0mm", "{:.1f}"),
         ("pitch°", "rot_lr", "{}"), ("yaw°", "rot_ap", "{}"), ("roll°", "rot_si", "{}"),
     ]  # fmt: skip
-    table.add_column("")
+    table.add_column("", no_wrap=True)
     for label, _, _ in columns:
         table.add_column(label, justify="right")
     for name, m in rows:

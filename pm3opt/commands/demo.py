@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 from rich.console import Console
 
 from ..alternation import solve_alternation
+from ..fast import solve_fast
 from ..figures import plot_trajectories
 from ..io import write_json
 from ..metrics import rotation_errors, trajectory_errors
@@ -25,8 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help=HELP,
         description=(
             HELP + ". Simulates the paper's TRM scenario (40 projections, 18 deg apart), writes the "
-            "contract files, reconstructs with the production solver, prints the error table and "
-            "saves the Fig. 5-style figure trajectories.png."
+            "contract files, reconstructs with the production solver (the paper's alternation, under "
+            "--weights) and, for comparison, under the other reading of the paper's weights with the "
+            "fast exact solver, prints the error table and "
+            "saves the Fig. 5-style figure trajectories.png. Then the image pipeline on the same "
+            "scenario with two 10 mm markers: renders the kV projections (images-input/images), "
+            "identifies the endpoints, reconstructs, and adds the errors from the identified and "
+            "from the exact 2D positions to the table (identification.json: 2D accuracy)."
         ),
     )
     p.add_argument(
@@ -36,11 +44,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--noise-mm", type=float, default=0.0, metavar="SIGMA", help="2D noise, mm (default 0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights", choices=sorted(WEIGHT_READINGS), default=DEFAULT_READING)
+    p.add_argument(
+        "--no-images", action="store_true",
+        help="skip the image pipeline (render projections of two 10 mm markers, identify, reconstruct)",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    console = Console(width=max(Console().width, 100))
+    console = Console(width=max(Console().width, 132))
     out = check_out_dir(args.out)
     weights = WEIGHT_READINGS[args.weights]
     sim = simulate(
@@ -52,17 +64,23 @@ def run(args: argparse.Namespace) -> int:
     )
     sim.write(out / "input")
     problem = sim.problem
+    other = next(name for name in WEIGHT_READINGS if name != args.weights)
     with console.status("reconstructing"):
         pm3 = solve_pm3(problem)
         result = solve_alternation(problem)
+        # The other reading of the paper's weights, solved to its optimum by the fast solver
+        # (the alternation needs thousands of iterations under paper-rigid).
+        other_result = solve_fast(problem.with_weights(**WEIGHT_READINGS[other]))
     result.write(out / "reconstruction", problem, {"weights_reading": args.weights})
     rows = []
     metrics = {}
-    for name, res in (("PM3 (T only)", pm3), ("6-DoF PM3", result)):
+    for name, res in (("PM3 (T only)", pm3), ("6-DoF PM3", result), (f"6-DoF, {other} (fast)", other_result)):
         m = trajectory_errors(res.points_mm, sim.truth_points_mm)
         m.update(rotation_errors(res.rotations, sim.truth_rotations))
         metrics[name] = m
         rows.append((name, m))
+    if not getattr(args, "no_images", False):
+        rows += _image_pipeline(out, args, weights, metrics, console)
     write_json(out / "metrics.json", metrics)
     figure = plot_trajectories(
         out / "trajectories.png", problem.time_s, result.points_mm, sim.truth_points_mm,
@@ -70,8 +88,62 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     console.print(metrics_table(rows, title=f"{sim.scenario.name}: errors against the truth (mm, deg)"))
     console.print(
-        f"6-DoF PM3: {result.status} after {result.iterations} iterations in {result.seconds:.2f} s, "
-        f"objective {result.objective:.6g}"
+        f"6-DoF PM3 ({args.weights}, alternation): {result.status} after {result.iterations} iterations in "
+        f"{result.seconds:.2f} s, objective {result.objective:.6g}; {other} (fast solver): {other_result.status} "
+        f"after {other_result.iterations} steps in {other_result.seconds:.2f} s"
     )
     console.print(f"inputs: {out / 'input'}; reconstruction: {out / 'reconstruction'}; figure: {figure}")
     return 0
+
+
+def _image_pipeline(
+    out: Path, args: argparse.Namespace, weights: dict[str, float], metrics: dict[str, Any], console: Console
+) -> list[tuple[str, dict[str, object]]]:
+    """Images -> identification -> reconstruction -> evaluation, beside the exact-2D result,
+    on the same scenario with the two-marker reference (issue 4)."""
+    from ..detect import detect_images, write_detections
+    from ..problem import Problem
+    from ..simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+
+    sim = simulate(
+        args.scenario, noise_mm=0.0, seed=args.seed, reference_mm=TWO_MARKER_REFERENCE_MM,
+        temporal_weight=weights["temporal_weight"], rigid_weight=weights["rigid_weight"],
+    )  # fmt: skip
+    folder = out / "images-input"
+    sim.write(folder)
+    p = sim.problem
+    with console.status(f"rendering {p.n_frames} kV projections"):
+        write_image_arc(folder / "images", sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg,
+                        frame=p.frame, rotations=sim.truth_rotations, image_format="tiff", seed=args.seed)  # fmt: skip
+    with console.status("identifying marker endpoints"):
+        run_ = detect_images(folder / "images", sim.geometry, TWO_MARKER_REFERENCE_MM)
+        write_detections(folder / "detections-identified.csv", run_)
+    found = np.isfinite(run_.pixels[..., 0])
+    err = np.abs(run_.pixels - sim.pixels_exact)[found]
+    detected = Problem.from_detections(sim.geometry, TWO_MARKER_REFERENCE_MM, run_.pixels, run_.time_s,
+                                       run_.gantry_deg, frame=run_.frame, **weights)  # fmt: skip
+    rows = []
+    with console.status("reconstructing from exact and from identified 2D positions"):
+        for name, problem in (("2 markers, exact 2D", p), ("2 markers, from images", detected)):
+            res = solve_alternation(problem)
+            m = trajectory_errors(res.points_mm, sim.truth_points_mm)
+            m.update(rotation_errors(res.rotations, sim.truth_rotations))
+            metrics[name] = m
+            rows.append((name, m))
+    ms = 1000.0 * float(np.mean([d.seconds for d in run_.detections]))
+    write_json(
+        out / "identification.json",
+        {
+            "endpoints_found_pct": 100.0 * float(found.mean()),
+            "within_1px_u_and_v_pct": 100.0 * float(np.mean(np.all(err <= 1, 1))) if err.size else None,
+            "max_error_px": float(err.max()) if err.size else None,
+            "ms_per_projection": ms,
+            "failures": [message for _, message in run_.failures],
+        },
+    )
+    within = 100.0 * float(np.mean(np.all(err <= 1, 1))) if err.size else float("nan")
+    console.print(
+        f"identification: {100 * found.mean():.1f}% of endpoints found, {within:.1f}% within 1 px (u and v), "
+        f"max error {err.max() if err.size else float('nan'):.2f} px, {ms:.1f} ms per projection"
+    )
+    return rows

@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--solver", default="alternation", choices=solver_names(),
         help=(
             "alternation: the paper's method (default); pm3: translation only; ipopt: the joint "
-            "problem in casadi/IPOPT (--tol is then IPOPT's own tol, --max-iterations its max_iter)"
+            "problem in casadi/IPOPT (--tol is then IPOPT's own tol, --max-iterations its max_iter, at most 3000)"
         ),
     )  # fmt: skip
     p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")

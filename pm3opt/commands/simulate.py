@@ -27,10 +27,26 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--missing-fraction", type=float, default=0.0, metavar="F",
         help="fraction of detections removed at random (default 0)",
     )  # fmt: skip
+    images = p.add_argument_group("images (issue 4)")
+    images.add_argument(
+        "--images", action="store_true",
+        help="also render the kV projections (two 10 mm markers, TWO_MARKER_REFERENCE_MM) into DIR/images",
+    )  # fmt: skip
+    images.add_argument("--image-format", choices=["dicom", "tiff", "png"], default="dicom", help="default dicom")
+    images.add_argument("--bend-mm", type=float, default=0.0, metavar="MM", help="marker bend (sagitta), default 0")
+    images.add_argument(
+        "--i0-quanta", type=float, default=None, metavar="Q",
+        help="detected quanta per pixel without object (sets the quantum noise; default 40000)",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    reference = None
+    if getattr(args, "images", False):
+        from ..simulate.images import TWO_MARKER_REFERENCE_MM
+
+        reference = TWO_MARKER_REFERENCE_MM
     sim = simulate(
         args.scenario,
         noise_mm=args.noise_mm,
@@ -39,11 +55,27 @@ def run(args: argparse.Namespace) -> int:
         n_frames=args.frames,
         interval_s=args.interval_s,
         missing_fraction=args.missing_fraction,
+        reference_mm=reference,
     )
     out = check_out_dir(args.out)
     sim.write(out)
+    if reference is not None:
+        from dataclasses import replace
+
+        from ..simulate.images import ImageSettings, write_image_arc
+
+        settings = replace(ImageSettings(), bend_mm=args.bend_mm)
+        if args.i0_quanta is not None:
+            settings = replace(settings, i0_quanta=args.i0_quanta)
+        p = sim.problem
+        with Console(stderr=True).status(f"rendering {p.n_frames} projections"):
+            write_image_arc(
+                out / "images", sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
+                rotations=sim.truth_rotations, image_format=args.image_format, settings=settings, seed=args.seed,
+            )  # fmt: skip
     Console(stderr=True).print(
         f"{sim.scenario.name}: {sim.problem.n_frames} projections, {int(sim.problem.mask.sum())} detections "
-        f"-> {out} (geometry.toml, reference.csv, detections.csv, truth.csv)"
+        f"-> {out} (geometry.toml, reference.csv, detections.csv, truth.csv"
+        + (f", images/ as {args.image_format} with truth_pixels.csv)" if reference is not None else ")")
     )
     return 0

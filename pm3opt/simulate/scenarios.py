@@ -2,18 +2,17 @@
 
 Scenario names (FORMULATION.md, "The paper's simulation protocol"):
 
-=========== =============================================================
-``TM``      translation only (breathing trace, range 3.5/7/8 mm lr/ap/si)
-``RM-lr``   rotation only, oscillation of amplitude 14 deg about lr
-``RM-ap``   ... about ap
-``RM-si``   ... about si
-``RM-all``  rotation about all three axes, amplitudes 12/10/20 deg
-``TRM-ap``  translation and rotation about ap
-``TRM-si``  translation and rotation about si
-``TRM``     translation and rotation about all three (alias ``TRM-all``)
-``TM-0.3s`` translation only, one projection every 0.3 s (Simulation III,
-            range 1/6/8 mm)
-=========== =============================================================
+| name | motion |
+| --- | --- |
+| ``TM`` | translation only (breathing trace, range 3.5/7/8 mm lr/ap/si) |
+| ``RM-lr`` | rotation only, oscillation of amplitude 14 deg about lr |
+| ``RM-ap`` | ... about ap |
+| ``RM-si`` | ... about si |
+| ``RM-all`` | rotation about all three axes, amplitudes 12/10/20 deg |
+| ``TRM-ap`` | translation and rotation about ap |
+| ``TRM-si`` | translation and rotation about si |
+| ``TRM`` | translation and rotation about all three (alias ``TRM-all``) |
+| ``TM-0.3s`` | translation only, one projection every 0.3 s (Simulation III, range 1/6/8 mm) |
 
 By default one projection every 3 s with the gantry turning 6 deg/s (18 deg between
 projections), 40 projections; Simulation III keeps the 120 s arc with 400 projections.
@@ -66,6 +65,7 @@ class Scenario:
     description: str = ""
 
 
+#: The paper's scenarios by name (see the module docstring).
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in [
@@ -184,8 +184,22 @@ def simulate(
         Breathing model, or the built-in real liver trace (scaled to the scenario's range).
     n_frames, interval_s : optional
         Override the scenario's number of projections and time between them.
+    gantry_speed_deg_s, gantry_start_deg : float
+        Gantry speed (deg/s) and gantry angle of the first projection (deg).
     missing_fraction : float
         Fraction of (frame, point) detections removed at random.
+    reference_mm : ndarray, shape (n, 3), optional
+        Reference points ``x_i``; the paper's four (:data:`PAPER_REFERENCE_MM`) by default.
+    geometry : Geometry, optional
+        Imager geometry; the contract's example geometry (``Geometry()``) by default.
+    temporal_weight, rigid_weight : float
+        Weights ``w_t`` and ``w_r`` of the returned problem.
+
+    Returns
+    -------
+    Simulation
+        The problem built from the (noisy, possibly incomplete) pixel detections, with
+        the true points ``(N, n, 3)``, rotations ``(N, 3, 3)`` and translations ``(N, 3)``.
     """
     sc = scenario(name)
     if noise_mm < 0 or not np.isfinite(noise_mm):

@@ -1,0 +1,218 @@
+"""Validation study on real KIM phantom data: our formulations against KIM and the robot truth.
+
+For every case of the converted KIM-QA data (``kim-qa/varian/<case>/``: contract files,
+KIM's own estimate ``kim_trajectory.csv`` and the robot truth ``robot_truth.csv``), run
+
+- translation-only PM3 (its own temporal weight, 1.0);
+- 6-DoF PM3 under both readings of the paper's weights (``paper-temporal`` by the
+  alternation; ``paper-rigid`` by the fast solver when it is available, else by the
+  alternation with an iteration cap, flagged);
+- each formulation variant of :mod:`pm3opt.variants` alone, on translation-only PM3;
+- the recommended setting :data:`pm3opt.variants.REAL_DATA_SETTING` (translation-only)
+  and the same setting in 6-DoF;
+
+and print the 3D RMS error (mm, over points and frames) against the robot truth, with
+the per-axis mean error removed on the offset-flagged cases (README of the data:
+``Erratic``, ``Large_SI_AP``, ``Transient``). ``Dyn_Large_SI`` duplicates ``Large_SI``
+and is left out. One setting for all cases; nothing is tuned per case.
+
+``--simulated`` also prints the same settings on the paper's simulated scenarios.
+
+Usage (from the repository root)::
+
+    python benchmarks/kim_validation.py [--data ../shared/data/kim-qa] [--simulated]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pm3opt import variants as V
+from pm3opt.alternation import solve_alternation
+from pm3opt.errors import InputError
+from pm3opt.io import read_detections, read_trajectory
+from pm3opt.pm3 import solve_pm3
+from pm3opt.problem import WEIGHT_READINGS, Problem
+from pm3opt.result import Result
+from pm3opt.solvers import SOLVER_PATHS, get_solver
+
+#: Cases with the constant phantom placement offset: compared with the bias removed.
+OFFSET_CASES = ("Erratic", "Large_SI_AP", "Transient")
+#: Same acquisition as Large_SI.
+DUPLICATE_CASES = ("Dyn_Large_SI",)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One converted KIM case: problem, KIM's estimate, truth, correlation (N, n)."""
+
+    name: str
+    problem: Problem
+    kim_mm: np.ndarray
+    truth_mm: np.ndarray
+    correlation: np.ndarray
+
+    @property
+    def offset(self) -> bool:
+        return self.name in OFFSET_CASES
+
+
+def load_case(folder: Path) -> Case:
+    """Read one case folder."""
+    problem = Problem.from_files(folder / "geometry.toml", folder / "reference.csv", folder / "detections.csv")
+    det = read_detections(folder / "detections.csv", problem.n_points)
+    kim = read_trajectory(folder / "kim_trajectory.csv")
+    truth = read_trajectory(folder / "robot_truth.csv")
+    for name, table in (("kim_trajectory.csv", kim), ("robot_truth.csv", truth)):
+        if not np.array_equal(table.frame, problem.frame):
+            raise InputError(f"{folder / name}: frames differ from detections.csv")
+    corr = det.extra.get("correlation", np.full(problem.mask.shape, np.nan))
+    return Case(folder.name, problem, kim.points_mm, truth.points_mm, corr)
+
+
+def rms_3d_mm(estimate_mm: np.ndarray, truth_mm: np.ndarray, remove_bias: bool) -> float:
+    """3D RMS over points and frames; with ``remove_bias`` the per-axis mean error is subtracted."""
+    err = (estimate_mm - truth_mm).reshape(-1, 3)
+    if remove_bias:
+        err = err - err.mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def paper_rigid_solver() -> tuple[str, Callable[[Problem], Result]]:
+    """The fast solver if registered (or importable), else the capped alternation."""
+    if "fast" in SOLVER_PATHS:
+        return "fast", get_solver("fast")
+    try:
+        from pm3opt.fast import solve_fast
+    except ImportError:
+        return "alternation (cap 2000)", lambda p: solve_alternation(p, max_iterations=2000, track_objective=False)
+    return "fast", solve_fast
+
+
+def methods(corr: np.ndarray) -> dict[str, Callable[[Problem], Result]]:
+    """Every column of the table (except KIM), by label."""
+    rigid_name, rigid = paper_rigid_solver()
+    setting = V.REAL_DATA_SETTING
+    return {
+        "PM3": lambda p: solve_pm3(p),
+        "6DoF temporal": lambda p: solve_alternation(p.with_options(**WEIGHT_READINGS["paper-temporal"])),
+        f"6DoF rigid [{rigid_name}]": lambda p: rigid(p.with_options(**WEIGHT_READINGS["paper-rigid"])),
+        "PM3 si-weak": lambda p: solve_pm3(V.si_weak_temporal(p, 0.1)),
+        "PM3 time-aware": lambda p: solve_pm3(V.time_aware_intervals(p)),
+        "PM3 corr>=0.5": lambda p: solve_pm3(V.correlation_weights(p, corr, threshold=0.5)),
+        "PM3 cauchy": lambda p: V.robust_reweighting(
+            p, solve_pm3, loss="cauchy", iterations=setting["robust_iterations"]
+        ),
+        "PM3 prior": lambda p: V.solve_motion_prior(p.with_weights(temporal_weight=0.0), six_dof=False),
+        "best (PM3)": lambda p: V.solve_real_data(p),
+        "best 6DoF": lambda p: V.solve_real_data(p, six_dof=True),
+    }
+
+
+def print_table(title: str, labels: list[str], rows: list[tuple[str, list[float]]], note: str) -> None:
+    width = max(11, *(len(lbl) for lbl in labels))
+    print(f"\n{title}")
+    print(f"{'case':<28}" + "".join(f"{lbl:>{width + 1}}" for lbl in labels))
+    for name, values in rows:
+        print(f"{name:<28}" + "".join(f"{v:>{width + 1}.3f}" for v in values))
+    print(note)
+
+
+def real_data_study(data: Path) -> int:
+    folder = data / "varian"
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not found; give --data, the kim-qa folder")
+    names = sorted(p.name for p in folder.iterdir() if p.is_dir() and p.name not in DUPLICATE_CASES)
+    rows: list[tuple[str, list[float]]] = []
+    seconds: dict[str, float] = {}
+    labels: list[str] = []
+    for name in names:
+        case = load_case(folder / name)
+        table = methods(case.correlation)
+        labels = ["KIM", *table]
+        values = [rms_3d_mm(case.kim_mm, case.truth_mm, case.offset)]
+        for label, solve in table.items():
+            start = time.perf_counter()
+            result = solve(case.problem)
+            seconds[label] = seconds.get(label, 0.0) + time.perf_counter() - start
+            values.append(rms_3d_mm(result.points_mm, case.truth_mm, case.offset))
+        rows.append((name + (" ‡" if case.offset else ""), values))
+        print(f"  {name}: {case.problem.n_frames} frames done", file=sys.stderr, flush=True)
+    array = np.array([v for _, v in rows])
+    plain = np.array([not n.endswith("‡") for n, _ in rows])
+    rows.append(("mean, all 9", array.mean(axis=0).tolist()))
+    rows.append(("mean, not offset-flagged", array[plain].mean(axis=0).tolist()))
+    best = labels.index("best (PM3)")
+    wins = array[:, best] < array[:, 0]
+    print_table(
+        "3D RMS error vs robot truth, mm (‡: offset-flagged, per-axis mean error removed)",
+        labels, rows,
+        "time, s (all cases): " + ", ".join(f"{k} {v:.1f}" for k, v in seconds.items()),
+    )  # fmt: skip
+    losses = [n for (n, _), w in zip(rows, wins) if not w]
+    print(f"best (PM3) beats KIM on {int(np.sum(wins))} of {len(wins)} cases; not on: " + (", ".join(losses) or "none"))
+    return 0
+
+
+def simulated_study(seeds: int) -> int:
+    from pm3opt.metrics import trajectory_errors
+    from pm3opt.simulate import PAPER_NOISE_MM, SCENARIOS, simulate
+
+    rigid_name, rigid = paper_rigid_solver()
+    table: dict[str, Callable[[Problem], Result]] = {
+        "PM3": lambda p: solve_pm3(p),
+        "6DoF temporal": lambda p: solve_alternation(p.with_options(**WEIGHT_READINGS["paper-temporal"])),
+        f"6DoF rigid [{rigid_name}]": lambda p: rigid(p.with_options(**WEIGHT_READINGS["paper-rigid"])),
+        "best (PM3)": lambda p: V.solve_real_data(p),
+        "best 6DoF": lambda p: V.solve_real_data(p, six_dof=True),
+    }
+    labels = [f"{m} {q}" for m in table for q in ("mm", "deg")]
+    rows: list[tuple[str, list[float]]] = []
+    for scenario in SCENARIOS:
+        for noise in (0.0, PAPER_NOISE_MM[1], PAPER_NOISE_MM[3]):
+            values = np.zeros(len(labels))
+            for seed in range(seeds):
+                sim = simulate(scenario, noise_mm=noise, seed=seed)
+                for j, solve in enumerate(table.values()):
+                    result = solve(sim.problem)
+                    values[2 * j] += trajectory_errors(result.points_mm, sim.truth_points_mm)["rms_3d_mm"]
+                    cos = (np.einsum("kab,kab->k", result.rotations, sim.truth_rotations) - 1.0) / 2.0
+                    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+                    values[2 * j + 1] += float(np.sqrt(np.mean(angle**2)))
+            rows.append((f"{scenario} σ={noise:g}", (values / seeds).tolist()))
+    print_table(
+        "Simulated paper scenarios: 3D RMS point error (mm) and RMS rotation-angle error (deg), "
+        f"mean of {seeds} seed(s)",
+        labels, rows, "",
+    )  # fmt: skip
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    default = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "kim-qa"
+    parser.add_argument("--data", type=Path, default=default, help="the kim-qa folder (default ../shared/data/kim-qa)")
+    parser.add_argument("--simulated", action="store_true", help="also run the simulated paper scenarios")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per simulated scenario (default 3)")
+    parser.add_argument("--no-real", action="store_true", help="skip the real-data study")
+    args = parser.parse_args(argv)
+    try:
+        if not args.no_real:
+            real_data_study(args.data)
+        if args.simulated:
+            simulated_study(args.seeds)
+    except InputError as exc:
+        print(f"kim_validation: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

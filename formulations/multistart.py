@@ -1,0 +1,198 @@
+"""Multi-start study: local solvers from PM3 and from random rotations, against the certified minimum.
+
+For one problem: run each local solver from the PM3 start and from ``n_random`` random
+starts (rotations drawn uniformly on SO(3), independently per frame, translations from
+translation-only PM3), collect the final objectives, and compare them with the best
+minimum found, which is then put through the certificate (:mod:`formulations.certificate`).
+
+Every end point is also polished by Riemannian Newton on the reduced problem
+(:func:`formulations.certificate.polish`), which tells "stopped early in the right basin"
+(the alternation at its iteration cap) apart from "converged to another local minimum".
+
+A start **reaches** the minimum when its final F is within ``relative_tolerance`` of the
+best F found, and lies in its **basin** when its polished F is.
+
+The local solvers are the alternation (:func:`pm3opt.alternation.solve_alternation`),
+IPOPT on the joint problem (``formulations.ipopt_joint.solve_ipopt``) and the damped Newton
+solver ``pm3opt.fast.solve_fast``; the latter two are used when their modules are present.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pm3opt.errors import InputError
+from pm3opt.pm3 import PM3_TEMPORAL_WEIGHT, pm3_translations
+from pm3opt.problem import Problem
+from pm3opt.result import Result
+
+from .certificate import Certificate, certify, polish
+from .reduced import ReducedProblem, reduced_problem
+
+__all__ = ["LOCAL_SOLVERS", "MultiStart", "available_solvers", "multistart", "random_rotations"]
+
+FloatArray = NDArray[np.float64]
+
+#: Local solvers of the study by name: ``module:function`` taking ``(problem, initial=(R, T), **options)``.
+LOCAL_SOLVERS: dict[str, str] = {
+    "alternation": "pm3opt.alternation:solve_alternation",
+    "ipopt": "formulations.ipopt_joint:solve_ipopt",
+    "fast": "pm3opt.fast:solve_fast",
+}
+
+#: Relative tolerance on F within which a start counts as reaching the best minimum.
+DEFAULT_RELATIVE_TOLERANCE = 1e-6
+
+
+def available_solvers() -> list[str]:
+    """Names in :data:`LOCAL_SOLVERS` whose modules import."""
+    names = []
+    for name, path in LOCAL_SOLVERS.items():
+        try:
+            importlib.import_module(path.partition(":")[0])
+        except ImportError:
+            continue
+        names.append(name)
+    return names
+
+
+def _solver(name: str) -> Callable[..., Result]:
+    if name not in LOCAL_SOLVERS:
+        raise InputError(f"unknown local solver {name!r}; choose from {', '.join(LOCAL_SOLVERS)}")
+    module, _, attribute = LOCAL_SOLVERS[name].partition(":")
+    return getattr(importlib.import_module(module), attribute)  # type: ignore[no-any-return]
+
+
+def random_rotations(n_frames: int, rng: np.random.Generator) -> FloatArray:
+    """Rotations uniform on SO(3) (Haar measure), independent per frame, shape (N, 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(n_frames, random_state=rng).as_matrix()  # type: ignore[no-any-return]
+
+
+@dataclass(frozen=True, eq=False)
+class MultiStart:
+    """Outcome of :func:`multistart`.
+
+    Attributes
+    ----------
+    objectives : dict of str to ndarray, shape (S,)
+        Final F per solver and start (start 0 is PM3, then the random ones).
+    polished : dict of str to ndarray, shape (S,)
+        ``r^T Q r`` after polishing each end point.
+    seconds : dict of str to ndarray, shape (S,)
+        Time of each solve.
+    best_objective : float
+        Lowest polished F over every solver and start.
+    best_rotations : ndarray, shape (N, 3, 3)
+    certificate : Certificate
+        Of the best rotations.
+    relative_tolerance : float
+    """
+
+    objectives: dict[str, FloatArray]
+    polished: dict[str, FloatArray]
+    seconds: dict[str, FloatArray]
+    best_objective: float
+    best_rotations: FloatArray
+    certificate: Certificate
+    relative_tolerance: float
+
+    def _within(self, values: FloatArray) -> FloatArray:
+        best = self.best_objective
+        return np.asarray(values <= best + self.relative_tolerance * abs(best) + 1e-12, dtype=float)
+
+    def reach_rate(self, solver: str) -> float:
+        """Fraction of starts whose final F is within tolerance of the best minimum."""
+        return float(self._within(self.objectives[solver]).mean())
+
+    def basin_rate(self, solver: str) -> float:
+        """Fraction of starts whose polished end point is within tolerance of the best minimum."""
+        return float(self._within(self.polished[solver]).mean())
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready fields."""
+        out: dict[str, Any] = {"best_objective": self.best_objective, "certified": self.certificate.certified,
+                               "min_eigenvalue": self.certificate.min_eigenvalue}  # fmt: skip
+        for name in self.objectives:
+            out[f"{name}_reach"] = self.reach_rate(name)
+            out[f"{name}_basin"] = self.basin_rate(name)
+            out[f"{name}_objectives"] = self.objectives[name].tolist()
+            out[f"{name}_seconds"] = float(self.seconds[name].sum())
+        return out
+
+
+def multistart(
+    problem: Problem,
+    *,
+    solvers: Sequence[str] | None = None,
+    n_random: int = 10,
+    seed: int = 0,
+    solver_options: dict[str, dict[str, Any]] | None = None,
+    relative_tolerance: float = DEFAULT_RELATIVE_TOLERANCE,
+    reduced: ReducedProblem | None = None,
+) -> MultiStart:
+    """Run the local solvers from PM3 and from random rotations; certify the best minimum.
+
+    Parameters
+    ----------
+    problem : Problem
+    solvers : sequence of str, optional
+        Names from :data:`LOCAL_SOLVERS`; all available ones by default.
+    n_random : int
+        Random starts (besides the PM3 start).
+    seed : int
+        Seed of the random rotations (the same starts for every solver).
+    solver_options : dict, optional
+        Per solver name, keyword options (for example ``{"alternation": {"max_iterations": 2000}}``).
+    relative_tolerance : float
+        Of "reaches the best minimum".
+    reduced : ReducedProblem, optional
+        Prebuilt reduced problem.
+
+    Returns
+    -------
+    MultiStart
+    """
+    if n_random < 0:
+        raise InputError(f"n_random must be >= 0, got {n_random!r}")
+    names = list(solvers) if solvers is not None else available_solvers()
+    options = solver_options or {}
+    red = reduced if reduced is not None else reduced_problem(problem)
+    rng = np.random.default_rng(seed)
+    translations = pm3_translations(problem, PM3_TEMPORAL_WEIGHT)
+    identity = np.broadcast_to(np.eye(3), (problem.n_frames, 3, 3)).copy()
+    starts = [identity] + [random_rotations(problem.n_frames, rng) for _ in range(n_random)]
+    objectives: dict[str, list[float]] = {}
+    polished: dict[str, list[float]] = {}
+    seconds: dict[str, list[float]] = {}
+    best_value, best_rotations = np.inf, identity
+    for name in names:
+        solve = _solver(name)
+        for rotations in starts:
+            tic = time.perf_counter()
+            result = solve(problem, initial=(rotations, translations), **options.get(name, {}))
+            seconds.setdefault(name, []).append(time.perf_counter() - tic)
+            objectives.setdefault(name, []).append(float(result.objective))
+            refined, _ = polish(red, result.rotations)
+            value = red.value(refined)
+            polished.setdefault(name, []).append(value)
+            if value < best_value:
+                best_value, best_rotations = value, refined
+    certificate = certify(red, best_rotations)
+    return MultiStart(
+        objectives={k: np.asarray(v) for k, v in objectives.items()},
+        polished={k: np.asarray(v) for k, v in polished.items()},
+        seconds={k: np.asarray(v) for k, v in seconds.items()},
+        best_objective=float(best_value),
+        best_rotations=best_rotations,
+        certificate=certificate,
+        relative_tolerance=relative_tolerance,
+    )

@@ -1,0 +1,191 @@
+"""``pm3opt certify``: global-optimality check of a solution (formulations/certificate.py)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..io import write_json
+from ..problem import Problem
+from ..rigid import matrix_from_quaternion
+from ..solvers import get_solver, solver_names
+from ._common import add_weight_options, weights_from_args
+
+HELP = "global-optimality check of a solution: certificate, verdict, SDP bound"
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "certify",
+        help=HELP,
+        description=(
+            HELP + ". Takes the rotations of a reconstruction (poses.csv in the folder written by "
+            "`pm3opt reconstruct`, with the same weights) or reruns one with --solver, eliminates Y and T "
+            "(F = r^T Q r), forms the certificate matrix S = Q - Lambda from the first-order multipliers "
+            "and prints its smallest eigenvalue and the verdict. --sdp-frames N also solves the Shor "
+            "relaxation on the first N frames (the whole problem when N is its length)."
+        ),
+    )
+    p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
+    p.add_argument("--reference", type=Path, required=True, metavar="R", help="reference.csv")
+    p.add_argument("--detections", type=Path, required=True, metavar="D", help="detections.csv")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--reconstruction", type=Path, metavar="DIR", help="folder with poses.csv to certify")
+    source.add_argument(
+        "--solver", choices=solver_names(), default="alternation",
+        help="rerun this solver when no --reconstruction is given (default alternation)",
+    )  # fmt: skip
+    p.add_argument("--max-iterations", type=int, default=20000, metavar="K", help="alternation cap (default 20000)")
+    p.add_argument(
+        "--polish", action="store_true",
+        help="first refine the rotations by Riemannian Newton on r^T Q r (for a solve stopped early)",
+    )  # fmt: skip
+    p.add_argument(
+        "--relative-gap", type=float, default=1e-6, metavar="DELTA",
+        help="certified means proven within this relative gap of the global minimum (default 1e-6)",
+    )  # fmt: skip
+    p.add_argument(
+        "--sdp-frames", type=int, default=0, metavar="N",
+        help="also compute the SDP bound on the first N frames (about N <= 10 here; default 0: none)",
+    )  # fmt: skip
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
+    add_weight_options(p)
+    p.set_defaults(func=run)
+
+
+def read_pose_rotations(path: Path, problem: Problem) -> np.ndarray:
+    """Rotations of ``poses.csv`` (its quaternions), matched to the problem's frames, shape (N, 3, 3)."""
+    if not path.is_file():
+        raise InputError(f"{path}: not found (expected poses.csv written by pm3opt reconstruct)")
+    columns = ("frame", "qw", "qx", "qy", "qz")
+    quaternions: dict[int, list[float]] = {}
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        missing = [c for c in columns if c not in (reader.fieldnames or [])]
+        if missing:
+            raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+        for line, row in enumerate(reader, start=2):
+            try:
+                quaternions[int(row["frame"])] = [float(row[c]) for c in columns[1:]]
+            except (TypeError, ValueError):
+                raise InputError(f"{path}: row {line}: frame and qw, qx, qy, qz must be numbers") from None
+    absent = [int(f) for f in problem.frame if int(f) not in quaternions]
+    if absent:
+        raise InputError(f"{path}: no pose for frame {absent[0]} of the detections")
+    q = np.array([quaternions[int(f)] for f in problem.frame])
+    if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=1) == 0):
+        raise InputError(f"{path}: quaternions must be finite and non-zero")
+    return matrix_from_quaternion(q)
+
+
+def _recorded_objective(folder: Path, problem: Problem) -> float | None:
+    """The objective in the reconstruction's summary.json, after checking its weights match."""
+    summary = folder / "summary.json"
+    if not summary.is_file():
+        return None
+    try:
+        data = json.loads(summary.read_text())
+        value = data.get("objective")
+    except (json.JSONDecodeError, AttributeError):
+        raise InputError(f"{summary}: not a JSON object") from None
+    for key in ("temporal_weight", "rigid_weight"):
+        used = data.get(key)
+        if used is not None and not np.isclose(float(used), getattr(problem, key), rtol=1e-12, atol=0.0):
+            raise InputError(
+                f"{summary}: the reconstruction used temporal_weight={data.get('temporal_weight')}, "
+                f"rigid_weight={data.get('rigid_weight')}; certify it with the same weights "
+                f"(--temporal-weight, --rigid-weight), not {problem.temporal_weight:g}, {problem.rigid_weight:g}"
+            )
+    return None if value is None else float(value)
+
+
+def run(args: argparse.Namespace) -> int:
+    from formulations.certificate import certify, polish
+    from formulations.reduced import reduced_problem
+    from formulations.sdp import first_frames, sdp_bound
+
+    start = time.perf_counter()
+    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
+        raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
+    recorded: float | None
+    if args.reconstruction is not None:
+        rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
+        recorded, origin = _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
+    else:
+        options: dict[str, Any] = {}
+        if args.solver != "pm3":
+            options = {"tol": args.tol, "max_iterations": args.max_iterations}
+        result = get_solver(args.solver)(problem, **options)
+        rotations, recorded = result.rotations, float(result.objective)
+        origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
+    tic = time.perf_counter()
+    reduced = reduced_problem(problem)
+    build_seconds = time.perf_counter() - tic
+    if args.polish:
+        rotations, _ = polish(reduced, rotations)
+    cert = certify(reduced, rotations, relative_gap=args.relative_gap)
+    out: dict[str, Any] = {
+        "candidate": origin, "polished": bool(args.polish), "frames": problem.n_frames,
+        "recorded_objective": recorded, **cert.summary(), "build_seconds": build_seconds,
+    }  # fmt: skip
+    lines = [
+        f"candidate            {origin}{' (polished)' if args.polish else ''}",
+        f"objective            {cert.objective:.9g}  (min over Y, T at the candidate's rotations)",
+    ]
+    if recorded is not None:
+        lines.append(f"recorded objective   {recorded:.9g}")
+    lines += [
+        f"lambda_min(Q - L)    {cert.min_eigenvalue:.3e}  (rounding floor {cert.eigenvalue_floor:.1e})",
+    ]
+    if cert.redundant_iterations:
+        lines.append(
+            f"with redundant       {cert.redundant_min_eigenvalue:.3e}  (multipliers of rows, cross products; "
+            f"{cert.redundant_iterations} L-BFGS iterations)"
+        )
+    lines += [
+        f"suboptimality bound  {cert.suboptimality_bound:.3e}  (lower bound {cert.lower_bound:.9g}, {cert.method})",
+        f"gradient norm        {cert.gradient_norm:.3e}",
+    ]
+    if cert.improvement > 0:
+        lines.append(
+            f"Newton improvement   {cert.improvement:.3e}  (two steps lower F by this much"
+            f"{': not stationary, try --polish' if not cert.redundant_iterations else ''})"
+        )
+    lines += [
+        f"verdict              {cert.verdict} (relative gap {cert.relative_gap:g})",
+        f"certificate seconds  {cert.seconds:.3f}  (building Q {build_seconds:.3f})",
+    ]
+    if args.sdp_frames:
+        sub = first_frames(problem, args.sdp_frames)
+        sub_reduced = reduced if args.sdp_frames == problem.n_frames else reduced_problem(sub)
+        bound = sdp_bound(sub_reduced)
+        sub_rotations = rotations[: args.sdp_frames]
+        if args.sdp_frames < problem.n_frames:  # the cut problem's own local minimum near the candidate
+            sub_rotations, _ = polish(sub_reduced, sub_rotations)
+        value = sub_reduced.value(sub_rotations)
+        cut = f"; candidate cut to {args.sdp_frames} frames and polished" if args.sdp_frames < problem.n_frames else ""
+        gap = value - bound.bound
+        out.update(sdp_frames=args.sdp_frames, sdp_bound=bound.bound, sdp_gap=gap, sdp_rank=bound.rank,
+                   sdp_status=bound.status, sdp_seconds=bound.seconds, sdp_candidate_objective=value)  # fmt: skip
+        lines += [
+            f"SDP bound (N={args.sdp_frames:<3d})   {bound.bound:.9g}  ({bound.status}, rank {bound.rank}, "
+            f"{bound.seconds:.2f} s)",
+            f"SDP gap              {gap:.3e}  (relative {gap / abs(value) if value else gap:.2e}{cut})",
+        ]
+    seconds = time.perf_counter() - start
+    out["total_seconds"] = seconds
+    lines.append(f"total seconds        {seconds:.3f}")
+    print("\n".join(lines))
+    if args.json:
+        write_json(args.json, out)
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,92 @@
+"""``pm3opt detect``: 2D marker endpoint identification in a folder of kV projections."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rich.console import Console
+
+from ..errors import InputError
+from ..geometry import Geometry
+from ..io import read_reference
+
+HELP = "2D marker endpoint identification: detections.csv from a folder of kV projections"
+
+
+def _frame_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip() != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected frame numbers separated by commas, got {text!r}") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "detect",
+        help=HELP,
+        description=(
+            HELP + ". IMAGES is a folder of DICOM RT Image files or of 16-bit TIFF/PNG images with "
+            "frames.csv (CONTRACT.md). The reference must hold two linear markers: points 0, 1 = "
+            "marker A, 2, 3 = marker B. Writes the contract's detections.csv with a confidence column; "
+            "a marker not found is left out. Exit status 1 when some frames could not be read "
+            "(the others are written), 2 when nothing could."
+        ),
+    )
+    p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
+    p.add_argument("--reference", type=Path, required=True, metavar="R", help="reference.csv (4 points)")
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder of projections")
+    p.add_argument("--out", type=Path, required=True, metavar="D.csv", help="detections.csv to write")
+    p.add_argument("--figures", type=Path, metavar="DIR", help="write the Fig. 3 panels of chosen frames here")
+    p.add_argument(
+        "--figure-frames", type=_frame_list, default=None, metavar="LIST",
+        help="frames to draw with --figures, e.g. 0,10,20 (default: the first frame)",
+    )  # fmt: skip
+    p.add_argument(
+        "--motion-range-mm", type=float, default=30.0, metavar="MM",
+        help="expected motion range Delta of the ROI radius (default 30, the paper's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-refine", action="store_true", help="keep the paper's pixel endpoints (no sub-pixel refinement)"
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..detect import DetectorSettings, detect_images, write_detections
+
+    console = Console(stderr=True)
+    geometry = Geometry.from_toml(args.geometry)
+    reference = read_reference(args.reference)
+    if reference.points_mm.shape[0] != 4:
+        raise InputError(
+            f"{args.reference}: identification needs two linear markers (4 points: 0, 1 = marker A, "
+            f"2, 3 = marker B), got {reference.points_mm.shape[0]} points"
+        )
+    if args.out.exists() and args.out.is_dir():
+        raise InputError(f"{args.out}: is a folder, expected the detections.csv file to write")
+    settings = DetectorSettings(motion_range_mm=args.motion_range_mm, refine=not args.no_refine)
+    with console.status("identifying marker endpoints"):
+        run_ = detect_images(
+            args.images, geometry, reference.points_mm, settings,
+            figures_dir=args.figures, figure_frames=args.figure_frames,
+        )  # fmt: skip
+    for _, message in run_.failures:
+        print(f"pm3opt detect: error: {message}", file=sys.stderr)
+    if not run_.detections:
+        raise InputError(f"{args.images}: no frame could be read ({len(run_.failures)} failed)")
+    rows = write_detections(args.out, run_)
+    n = len(run_.detections)
+    markers = sum(int(d.found.sum()) for d in run_.detections)
+    none = sum(1 for d in run_.detections if not d.found.any())
+    ms = 1000.0 * sum(d.seconds for d in run_.detections) / n
+    console.print(
+        f"{n} frames: {markers} of {2 * n} markers found ({rows} endpoints), {none} frame(s) with no marker, "
+        f"{ms:.1f} ms per frame -> {args.out}"
+    )
+    if run_.failures:
+        failed = ", ".join(Path(f).name for f, _ in run_.failures)
+        console.print(f"{len(run_.failures)} frame(s) failed: {failed}")
+        return 1
+    return 0

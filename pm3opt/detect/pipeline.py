@@ -1,0 +1,430 @@
+"""The seven steps for one projection, and for a folder of projections.
+
+:func:`identify_endpoints` runs steps 1-6 on one image (modules :mod:`.roi`,
+:mod:`.filters`, :mod:`.groups`, :mod:`.endpoints`); :func:`detect_images` runs it over
+the frames of an image folder (:mod:`.readers`) and :func:`write_detections` writes the
+contract's ``detections.csv`` with an extra ``confidence`` column.
+
+A marker is reported only when its group passes plausibility checks (line fit
+``R^2 >= min_r2``, projected length within ``min_length_fraction`` to
+``max_length_fraction`` of the planned projection, centre inside an ROI circle, and the
+pair consistent with the planned vector between the markers);
+otherwise it is left out, never guessed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..errors import InputError
+from ..geometry import Geometry
+from .endpoints import (
+    MarkerFit,
+    assign_markers,
+    coarse_endpoints,
+    order_by_v,
+    refine_endpoints,
+    refine_endpoints_profile,
+)
+from .filters import attenuation_image, bar_templates, laplacian, match_orientations
+from .groups import find_groups
+from .roi import marker_roi, roi_radius_px
+
+__all__ = ["DetectorSettings", "FrameDetection", "detect_images", "identify_endpoints", "write_detections"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    """Settings of the identification (defaults: the paper's values where it gives them).
+
+    Attributes
+    ----------
+    motion_range_mm : float
+        Expected motion range ``Delta`` of the ROI radius (paper: 30 mm).
+    marker_length_mm : float or None
+        ``l`` of the ROI radius; None: the length of each reference marker.
+    smoothing_px : float
+        Gaussian smoothing of the attenuation image before steps 2-3.
+    template_px : int
+        Template size (paper: 17 x 17).
+    n_orientations : int
+        Template orientations (paper: 8, 22.5 deg apart).
+    merge_max_px, merge_min_r2 : int, float
+        Step 4 iii (paper: < 60 px, R^2 > 0.6).
+    min_groups, max_groups : int
+        Step 4 stopping range (paper: 2-5).
+    min_group_px : int
+        Smallest group counted in step 4.
+    min_score : float
+        Step 4 i: smallest template score of a candidate pixel (an addition to the paper).
+    merge_gap_px : int
+        Step 4 iii: gap between groups bridged when looking for groups to merge.
+    refine : bool
+        Sub-pixel refinement of the endpoints.
+    min_r2, min_length_px, min_length_fraction, max_length_fraction, length_slack_px : float
+        Plausibility checks before a marker is reported: line fit, and a projected
+        length between ``min_length_fraction`` and ``max_length_fraction`` times the
+        marker's planned projection at this angle (at least ``min_length_px``, at most
+        the longest possible projection plus ``length_slack_px``). The defaults allow
+        rotations of about 25 deg for markers inclined like the two-marker reference.
+    min_confidence : float
+        A marker whose confidence (template score times ``min(1, CNR/10)``) is lower is
+        not reported (with the profile refinement, noise alone can give a plateau).
+    max_pair_mismatch_mm : float
+        Step 6: largest change (mm at the isocentre) of the vector between the two
+        markers' centres from its planned projection; beyond it the pair is inconsistent.
+    """
+
+    motion_range_mm: float = 30.0
+    marker_length_mm: float | None = None
+    smoothing_px: float = 1.5
+    template_px: int = 17
+    n_orientations: int = 8
+    merge_max_px: int = 60
+    merge_min_r2: float = 0.6
+    min_groups: int = 2
+    max_groups: int = 5
+    min_group_px: int = 5
+    min_score: float = 0.4
+    merge_gap_px: int = 1
+    refine: bool = True
+    profile_ends: bool = True
+    min_r2: float = 0.6
+    min_length_px: float = 4.0
+    min_length_fraction: float = 0.45
+    max_length_fraction: float = 1.35
+    length_slack_px: float = 6.0
+    max_pair_mismatch_mm: float = 8.0
+    min_confidence: float = 0.15
+
+    def __post_init__(self) -> None:
+        if self.template_px < 5 or self.template_px % 2 == 0:
+            raise InputError(f"template_px must be odd and >= 5, got {self.template_px}")
+        if self.motion_range_mm < 0:
+            raise InputError(f"motion_range_mm must be >= 0, got {self.motion_range_mm}")
+        if not 1 <= self.min_groups <= self.max_groups:
+            raise InputError(f"need 1 <= min_groups <= max_groups, got {self.min_groups}, {self.max_groups}")
+
+
+@dataclass(frozen=True)
+class FrameDetection:
+    """The endpoints found in one projection.
+
+    Attributes
+    ----------
+    pixels : ndarray, shape (2m, 2)
+        ``(col, row)`` per reference point, NaN where its marker was not found.
+    confidence : ndarray, shape (2m,)
+        In [0, 1], NaN where not found.
+    found : ndarray of bool, shape (m,)
+    threshold : float
+        Final Laplacian threshold of step 4.
+    n_groups : int
+        Groups counted at that threshold.
+    seconds : float
+    diagnostics : dict
+        With ``keep_diagnostics``: the ROI, Laplacian, score, orientation and group
+        images (box coordinates) and the box origin, for the Fig. 3 panels.
+    """
+
+    pixels: FloatArray
+    confidence: FloatArray
+    found: NDArray[np.bool_]
+    threshold: float
+    n_groups: int
+    seconds: float
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+
+def identify_endpoints(
+    image: ArrayLike,
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    phi_deg: float,
+    settings: DetectorSettings | None = None,
+    *,
+    pixel_shift: ArrayLike | None = None,
+    keep_diagnostics: bool = False,
+) -> FrameDetection:
+    """Find the marker endpoints in one projection (steps 1-6).
+
+    Parameters
+    ----------
+    image : array_like, shape (rows, columns)
+        Detector intensities, markers dark (invert ``bright`` images before).
+    geometry : Geometry
+    reference_mm : array_like, shape (4, 3)
+        Planned endpoints of two linear markers (points 0, 1 = marker A; 2, 3 = marker B).
+    phi_deg : float
+        kV source angle of the projection.
+    pixel_shift : array_like, shape (2,), optional
+        ``(col, row)`` offset of this image's projections from the geometry's (a per-image
+        piercing point); the returned pixels are in the image's own coordinates.
+
+    Returns
+    -------
+    FrameDetection
+    """
+    start = time.perf_counter()
+    settings = settings or DetectorSettings()
+    img = np.asarray(image)
+    x = np.asarray(reference_mm, dtype=float)
+    if x.shape != (4, 3):
+        raise InputError(f"identification needs two linear markers (4 reference points), got shape {x.shape}")
+    if img.shape != (geometry.rows, geometry.columns):
+        raise InputError(
+            f"image of {img.shape[1]} x {img.shape[0]} pixels, geometry says {geometry.columns} x {geometry.rows}"
+        )
+    ends = x.reshape(2, 2, 3)
+    length_mm = float(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1).max())
+    l_mm = settings.marker_length_mm if settings.marker_length_mm is not None else length_mm
+    radius = roi_radius_px(geometry, l_mm, settings.motion_range_mm)
+    shift = None if pixel_shift is None else np.asarray(pixel_shift, dtype=float)
+    # Step 1: ROI.
+    roi = marker_roi(geometry, x, phi_deg, radius, pad_px=settings.template_px // 2 + 2, pixel_shift=shift)
+    h, w = roi.shape
+    n_points = 4
+    empty = FrameDetection(np.full((n_points, 2), np.nan), np.full(n_points, np.nan), np.zeros(2, bool), np.nan, 0, 0.0)
+    if h < settings.template_px or w < settings.template_px:
+        return _finish(empty, start)
+    box = img[roi.row0 : roi.row0 + h, roi.col0 : roi.col0 + w]
+    attenuation = attenuation_image(box, settings.smoothing_px)
+    # Step 2: Laplacian, masked by the ROI.
+    lap = laplacian(attenuation)
+    # Step 3: oriented templates.
+    templates = bar_templates(settings.template_px, settings.n_orientations)
+    score, orientation = match_orientations(attenuation, templates)
+    inner = np.zeros_like(roi.mask)
+    half = settings.template_px // 2
+    inner[half : h - half, half : w - half] = True
+    mask = roi.mask & inner
+    # Step 4: groups, threshold moved until 2-5 remain.
+    groups = find_groups(
+        lap, orientation, mask,
+        n_orientations=settings.n_orientations, merge_max_px=settings.merge_max_px,
+        merge_min_r2=settings.merge_min_r2, min_group_px=settings.min_group_px,
+        min_groups=settings.min_groups, max_groups=settings.max_groups,
+        score=score, min_score=settings.min_score, merge_gap_px=settings.merge_gap_px,
+    )  # fmt: skip
+    # Step 5: the two largest groups, their farthest-apart pixels (and refinement).
+    largest = np.argsort(-groups.sizes, kind="stable")[: max(settings.max_groups, 2)]
+    max_length_px = length_mm * geometry.sid_mm / (geometry.sad_mm - 2 * length_mm) / geometry.pixel_mm
+    origin = np.array([roi.col0, roi.row0], dtype=float)
+    planned_px = np.linalg.norm(roi.endpoints_px[:, 1] - roi.endpoints_px[:, 0], axis=1)
+    shortest_px = settings.min_length_px
+    fits: list[MarkerFit] = []
+    for g in largest.tolist():
+        if len(fits) == 2:
+            break
+        if groups.sizes[g] < settings.min_group_px or groups.r2[g] < settings.min_r2:
+            continue
+        rows, cols = np.nonzero(groups.labels == g + 1)
+        coarse = coarse_endpoints(cols, rows)
+        refined_ok = False
+        cnr = np.nan
+        ends_box = coarse
+        if settings.refine:
+            extension = max(max_length_px - float(np.linalg.norm(coarse[1] - coarse[0])), 0.0) + 4.0
+            if settings.profile_ends:
+                j_near = int(np.argmin(np.linalg.norm(roi.centres_px - (coarse.mean(axis=0) + origin), axis=1)))
+                lo = max(shortest_px, settings.min_length_fraction * planned_px[j_near])
+                hi = min(
+                    max_length_px + settings.length_slack_px, settings.max_length_fraction * planned_px[j_near] + 2
+                )
+                ends_box, cnr, refined_ok = refine_endpoints_profile(
+                    attenuation, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
+                )
+            else:
+                ends_box, cnr, refined_ok = refine_endpoints(
+                    attenuation, lap, cols, rows, coarse, extension_px=extension
+                )
+        if not np.isfinite(cnr):
+            _, cnr, _ = refine_endpoints(attenuation, lap, cols, rows, coarse)
+        length = float(np.linalg.norm(ends_box[1] - ends_box[0]))
+        if not shortest_px <= length <= max_length_px + settings.length_slack_px:
+            continue
+        centre = ends_box.mean(axis=0) + origin
+        near = np.linalg.norm(roi.centres_px - centre, axis=1)
+        if near.min() > radius:
+            continue
+        j = int(np.argmin(near))  # the length check against the nearer marker's planned projection
+        if (
+            not settings.min_length_fraction * planned_px[j]
+            <= length
+            <= settings.max_length_fraction * planned_px[j] + 2
+        ):
+            continue
+        mean_score = float(np.mean(score[rows, cols]))
+        if np.clip(mean_score, 0.0, 1.0) * min(1.0, float(cnr) / 10.0) < settings.min_confidence:
+            continue
+        if any(_same_marker(ends_box + origin, f.endpoints_px) for f in fits):
+            continue  # a fragment of a marker already found (the refinement grew it)
+        fits.append(
+            MarkerFit(
+                endpoints_px=ends_box + origin, coarse_px=coarse + origin, group_id=g + 1,
+                size_px=int(groups.sizes[g]), r2=float(groups.r2[g]),
+                score=float(np.mean(score[rows, cols])), cnr=float(cnr), refined=refined_ok,
+            )
+        )  # fmt: skip
+    # Step 6: correspondence.
+    mismatch_px = settings.max_pair_mismatch_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
+    assigned = assign_markers(fits, roi.centres_px, mismatch_px)
+    pixels = np.full((n_points, 2), np.nan)
+    confidence = np.full(n_points, np.nan)
+    found = np.zeros(2, dtype=bool)
+    v_sign = 1.0 if geometry.flip_v else -1.0
+    for j, fit in enumerate(assigned):
+        if fit is None:
+            continue
+        pixels[2 * j : 2 * j + 2] = order_by_v(fit.endpoints_px, roi.endpoints_px[j], v_sign)
+        confidence[2 * j : 2 * j + 2] = fit.confidence
+        found[j] = True
+    diagnostics: dict[str, Any] = {}
+    if keep_diagnostics:
+        diagnostics = {
+            "origin": (roi.row0, roi.col0), "roi": box, "mask": roi.mask, "laplacian": lap * roi.mask,
+            "score": score, "orientation": orientation, "labels": groups.labels,
+            "selected": [f.group_id for f in fits], "fits": assigned, "centres_px": roi.centres_px,
+            "radius_px": radius,
+        }  # fmt: skip
+    result = FrameDetection(pixels, confidence, found, groups.threshold, groups.counted, 0.0, diagnostics)
+    return _finish(result, start)
+
+
+def _same_marker(a_px: FloatArray, b_px: FloatArray, tolerance_px: float = 3.0) -> bool:
+    """Whether two found segments, shape (2, 2), are the same marker (ends within tolerance)."""
+    straight = np.linalg.norm(a_px - b_px, axis=1).max()
+    swapped = np.linalg.norm(a_px - b_px[::-1], axis=1).max()
+    return bool(min(straight, swapped) <= tolerance_px)
+
+
+def _finish(result: FrameDetection, start: float) -> FrameDetection:
+    object.__setattr__(result, "seconds", time.perf_counter() - start)
+    return result
+
+
+@dataclass(frozen=True)
+class DetectionRun:
+    """Identification over a folder of projections.
+
+    Attributes
+    ----------
+    frame, time_s, gantry_deg, kv_source_deg : ndarray, shape (N,)
+        The frames that were read (``kv_source_deg`` NaN where not given directly).
+    detections : list of FrameDetection, length N
+    failures : list of (str, str)
+        ``(file, message)`` of the frames that could not be read or checked.
+    """
+
+    frame: NDArray[np.int64]
+    time_s: FloatArray
+    gantry_deg: FloatArray
+    kv_source_deg: FloatArray
+    detections: list[FrameDetection]
+    failures: list[tuple[str, str]]
+
+    @property
+    def pixels(self) -> FloatArray:
+        """``(col, row)`` in the geometry's coordinates, shape (N, 4, 2), NaN where missing."""
+        return np.stack([d.pixels for d in self.detections]) if self.detections else np.zeros((0, 4, 2))
+
+    @property
+    def confidence(self) -> FloatArray:
+        return np.stack([d.confidence for d in self.detections]) if self.detections else np.zeros((0, 4))
+
+
+def detect_images(
+    folder: str | Path,
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    settings: DetectorSettings | None = None,
+    *,
+    figures_dir: str | Path | None = None,
+    figure_frames: Sequence[int] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> DetectionRun:
+    """Identify the endpoints in every projection of an image folder.
+
+    Frames whose file cannot be read, or disagrees with the geometry, are listed in
+    ``failures`` and skipped; the others go on. Pixels are returned in the geometry's
+    coordinates: when a DICOM image's XRayImageReceptorTranslation puts its piercing
+    point elsewhere than the geometry's flexmap, the difference is removed, so that
+    ``pm3opt reconstruct`` with the same geometry back-projects the right rays.
+
+    With ``figures_dir``, the Fig. 3 panels of ``figure_frames`` (default: the first
+    frame) are written there as ``identification_frame_NNNNN.png``.
+    """
+    from .readers import read_image_folder
+
+    frames, failures = read_image_folder(folder, geometry)
+    x = np.asarray(reference_mm, dtype=float)
+    kept, detections = [], []
+    if figure_frames is None:  # with a figures folder: the first frame
+        wanted = {frames[0].frame} if (figures_dir is not None and frames) else set()
+    else:
+        wanted = {int(f) for f in figure_frames}
+    for index, item in enumerate(frames):
+        if progress is not None:
+            progress(index, len(frames))
+        try:
+            image = item.load()
+        except InputError as exc:
+            failures.append((str(item.file), str(exc)))
+            continue
+        phi = item.phi_deg(geometry)
+        shift = item.pixel_shift(geometry)
+        det = identify_endpoints(
+            image, geometry, x, phi, settings, pixel_shift=shift, keep_diagnostics=item.frame in wanted
+        )
+        if figures_dir is not None and item.frame in wanted:
+            from .figures import plot_identification
+
+            plot_identification(
+                Path(figures_dir) / f"identification_frame_{item.frame:05d}.png", det, title=f"frame {item.frame}"
+            )
+        if shift is not None:
+            object.__setattr__(det, "pixels", det.pixels - shift)
+        kept.append(item)
+        detections.append(det)
+    return DetectionRun(
+        frame=np.array([f.frame for f in kept], dtype=np.int64),
+        time_s=np.array([f.time_s for f in kept], dtype=float),
+        gantry_deg=np.array([f.gantry_deg for f in kept], dtype=float),
+        kv_source_deg=np.array([f.kv_source_deg for f in kept], dtype=float),
+        detections=detections,
+        failures=failures,
+    )
+
+
+def write_detections(path: str | Path, run: DetectionRun) -> int:
+    """Write ``detections.csv`` (contract columns plus ``kv_source_deg`` when any frame
+    gives it, and ``confidence``); a frame with no marker found keeps one row with empty
+    pixel fields. Returns the number of endpoint rows written."""
+    from ..io import DETECTIONS_COLUMNS, write_csv
+
+    with_kv = bool(np.isfinite(run.kv_source_deg).any())
+    columns = (*DETECTIONS_COLUMNS, *(("kv_source_deg",) if with_kv else ()), "confidence")
+    rows: list[tuple[Any, ...]] = []
+    n = 0
+    for k, det in enumerate(run.detections):
+        kv = (run.kv_source_deg[k],) if with_kv else ()
+        found = False
+        for i in range(det.pixels.shape[0]):
+            if np.all(np.isfinite(det.pixels[i])):
+                found = True
+                n += 1
+                rows.append((int(run.frame[k]), run.time_s[k], run.gantry_deg[k], i, *det.pixels[i], *kv,
+                             round(float(det.confidence[i]), 6)))  # fmt: skip
+        if not found:
+            rows.append((int(run.frame[k]), run.time_s[k], run.gantry_deg[k], "", None, None, *kv, None))
+    write_csv(path, columns, rows)
+    return n

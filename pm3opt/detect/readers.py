@@ -1,0 +1,308 @@
+"""Image folders for ``pm3opt detect`` (CONTRACT.md section 3, "Images for detect").
+
+Two layouts:
+
+- a folder of DICOM RT Image files, one projection each. Frames are ordered by
+  InstanceNumber (0020,0013); ``time_s`` comes from AcquisitionDateTime (0008,002A), else
+  AcquisitionTime (0008,0032), relative to the first frame; ``gantry_deg`` from
+  GantryAngle (300A,011E). RTImageSID (3002,0026), RadiationMachineSAD (3002,0022),
+  ImagePlanePixelSpacing (3002,0011) and the image size are checked against the
+  geometry (relative tolerance 1e-4); XRayImageReceptorTranslation (3002,000D), when
+  present, gives this image's piercing point ``(u0, v0)``. A PixelIntensityRelationshipSign
+  (0028,1041) of -1 is honoured (the image is inverted so that markers are dark).
+- a folder of 16-bit TIFF/PNG images with ``frames.csv``
+  (``frame,time_s,gantry_deg,file``, optionally ``kv_source_deg``); the geometry's
+  ``marker_polarity = "bright"`` inverts them.
+
+Problems with the folder itself (missing, empty, no DICOM and no frames.csv, a bad
+frames.csv) raise :class:`~pm3opt.errors.InputError`. Problems with one file (unreadable,
+not an image, wrong size or spacing, no gantry angle, missing) are returned as
+``(file, message)`` failures so the other frames can go on.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from itertools import pairwise
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InputError
+from ..geometry import Geometry, kv_source_angle_deg
+
+__all__ = ["ImageFrame", "read_image_folder"]
+
+IMAGE_SUFFIXES = (".tif", ".tiff", ".png")
+_RTOL = 1e-4
+
+
+@dataclass(frozen=True)
+class ImageFrame:
+    """One projection of an image folder, its pixels read on demand.
+
+    Attributes
+    ----------
+    frame : int
+    time_s, gantry_deg : float
+    kv_source_deg : float
+        NaN unless given directly (frames.csv column ``kv_source_deg``).
+    file : Path
+    piercing_mm : (float, float) or None
+        ``(u0, v0)`` from the DICOM XRayImageReceptorTranslation.
+    loader : callable
+        Returns the image, shape (rows, columns), markers dark; raises InputError.
+    """
+
+    frame: int
+    time_s: float
+    gantry_deg: float
+    kv_source_deg: float
+    file: Path
+    piercing_mm: tuple[float, float] | None
+    loader: Callable[[], NDArray[Any]]
+
+    def load(self) -> NDArray[Any]:
+        return self.loader()
+
+    def phi_deg(self, geometry: Geometry) -> float:
+        """kV source angle of this frame."""
+        return float(kv_source_angle_deg(np.array([self.gantry_deg]), geometry.kv_offset_deg,
+                                         np.array([self.kv_source_deg]))[0])  # fmt: skip
+
+    def pixel_shift(self, geometry: Geometry) -> NDArray[np.float64] | None:
+        """``(col, row)`` by which this image's projections differ from the geometry's
+        (its own piercing point against the geometry's flexmap), or None."""
+        if self.piercing_mm is None:
+            return None
+        phi = self.phi_deg(geometry)
+        u0, v0 = geometry.piercing_mm(phi)
+        d_uv = np.array([self.piercing_mm[0] - float(u0), self.piercing_mm[1] - float(v0)])
+        if np.allclose(d_uv, 0.0, atol=1e-9):
+            return None
+        shift = geometry.detector_mm_to_pixels(d_uv) - geometry.detector_mm_to_pixels(np.zeros(2))
+        return np.asarray(shift, dtype=float)
+
+
+def read_image_folder(folder: str | Path, geometry: Geometry) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
+    """List the projections of an image folder (see the module notes).
+
+    Returns
+    -------
+    frames : list of ImageFrame
+        In frame order.
+    failures : list of (str, str)
+        ``(file, one-line message)`` of files that cannot be used.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"{folder}: folder not found")
+    if not folder.is_dir():
+        raise InputError(f"{folder}: is not a folder")
+    if (folder / "frames.csv").exists():
+        return _read_frames_csv(folder, geometry)
+    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    if not files:
+        raise InputError(f"{folder}: empty folder, expected DICOM RT Image files or images with frames.csv")
+    return _read_dicom_folder(folder, files, geometry)
+
+
+# ---------------------------------------------------------------------------- DICOM
+def _dicom_time_s(ds: Any) -> float | None:
+    text = str(getattr(ds, "AcquisitionDateTime", "") or "").strip()
+    if text:
+        base = text.split("+")[0].split("-")[0]
+        for fmt in ("%Y%m%d%H%M%S.%f", "%Y%m%d%H%M%S", "%Y%m%d%H%M"):
+            try:
+                when = dt.datetime.strptime(base, fmt)
+                return (when - dt.datetime(1970, 1, 1)).total_seconds()
+            except ValueError:
+                continue
+    text = str(getattr(ds, "AcquisitionTime", "") or "").strip()
+    if text:
+        for fmt in ("%H%M%S.%f", "%H%M%S", "%H%M"):
+            try:
+                when = dt.datetime.strptime(text, fmt)
+                return when.hour * 3600.0 + when.minute * 60.0 + when.second + when.microsecond * 1e-6
+            except ValueError:
+                continue
+    return None
+
+
+def _close(a: float, b: float) -> bool:
+    return abs(a - b) <= _RTOL * max(abs(a), abs(b), 1e-12)
+
+
+def _check_dicom_header(
+    path: Path, ds: Any, geometry: Geometry
+) -> tuple[int, float, float, tuple[float, float] | None, int]:
+    """Checked (instance number, time, gantry angle, piercing point, intensity sign)."""
+    number = getattr(ds, "InstanceNumber", None)
+    if number is None or str(number).strip() == "":
+        raise InputError(f"{path}: DICOM without InstanceNumber (0020,0013), cannot order the frame")
+    gantry = getattr(ds, "GantryAngle", None)
+    if gantry is None or str(gantry).strip() == "":
+        raise InputError(f"{path}: DICOM without GantryAngle (300A,011E)")
+    time_s = _dicom_time_s(ds)
+    if time_s is None:
+        raise InputError(f"{path}: DICOM without AcquisitionDateTime (0008,002A) or AcquisitionTime (0008,0032)")
+    rows, cols = int(getattr(ds, "Rows", 0)), int(getattr(ds, "Columns", 0))
+    if (rows, cols) != (geometry.rows, geometry.columns):
+        raise InputError(f"{path}: image is {cols} x {rows} pixels, geometry says {geometry.columns} x {geometry.rows}")
+    spacing = getattr(ds, "ImagePlanePixelSpacing", None)
+    if spacing is None:
+        raise InputError(f"{path}: DICOM without ImagePlanePixelSpacing (3002,0011)")
+    if not all(_close(float(s), geometry.pixel_mm) for s in spacing):
+        raise InputError(
+            f"{path}: ImagePlanePixelSpacing {[float(s) for s in spacing]} mm disagrees with pixel_mm "
+            f"{geometry.pixel_mm} of the geometry"
+        )
+    for keyword, tag, expected, name in (
+        ("RTImageSID", "(3002,0026)", geometry.sid_mm, "sid_mm"),
+        ("RadiationMachineSAD", "(3002,0022)", geometry.sad_mm, "sad_mm"),
+    ):
+        value = getattr(ds, keyword, None)
+        if value is not None and str(value).strip() != "" and not _close(float(value), expected):
+            raise InputError(
+                f"{path}: {keyword} {tag} = {float(value)} mm disagrees with {name} = {expected} of the geometry"
+            )
+    piercing = None
+    translation = getattr(ds, "XRayImageReceptorTranslation", None)
+    if translation is not None and len(translation) >= 2:
+        piercing = (float(translation[0]), float(translation[1]))
+    sign = int(getattr(ds, "PixelIntensityRelationshipSign", 1) or 1)
+    return int(number), float(time_s), float(gantry), piercing, sign
+
+
+def _dicom_loader(path: Path, geometry: Geometry, sign: int) -> Callable[[], NDArray[Any]]:
+    def load() -> NDArray[Any]:
+        import pydicom
+
+        try:
+            ds = pydicom.dcmread(str(path))
+            pixels = ds.pixel_array
+        except Exception as exc:  # pydicom raises many types for broken files
+            raise InputError(f"{path}: cannot read the DICOM pixel data ({type(exc).__name__}: {exc})") from None
+        if pixels.shape != (geometry.rows, geometry.columns):
+            raise InputError(
+                f"{path}: pixel array of shape {pixels.shape}, geometry says {(geometry.rows, geometry.columns)}"
+            )
+        if sign < 0:
+            top = float(2 ** int(getattr(ds, "BitsStored", 16)) - 1)
+            pixels = top - pixels.astype(np.float64)
+        return pixels
+
+    return load
+
+
+def _read_dicom_folder(
+    folder: Path, files: list[Path], geometry: Geometry
+) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
+    import pydicom
+    from pydicom.errors import InvalidDicomError
+
+    headers = []
+    failures: list[tuple[str, str]] = []
+    for path in files:
+        try:
+            ds = pydicom.dcmread(str(path), stop_before_pixels=True)
+        except (InvalidDicomError, OSError, ValueError, AttributeError, EOFError) as exc:
+            failures.append((str(path), f"{path}: not a readable DICOM file ({type(exc).__name__})"))
+            continue
+        try:
+            number, time_s, gantry, piercing, sign = _check_dicom_header(path, ds, geometry)
+        except InputError as exc:
+            failures.append((str(path), str(exc)))
+            continue
+        except (TypeError, ValueError) as exc:
+            failures.append((str(path), f"{path}: malformed DICOM value ({exc})"))
+            continue
+        headers.append((number, time_s, gantry, piercing, sign, path))
+    if not headers:
+        if failures:
+            raise InputError(
+                f"{folder}: no usable DICOM image ({len(failures)} file(s) failed; first: {failures[0][1]})"
+            )
+        raise InputError(f"{folder}: no DICOM image found")
+    headers.sort(key=lambda h: h[0])
+    numbers = [h[0] for h in headers]
+    for a, b in pairwise(numbers):
+        if a == b:
+            raise InputError(f"{folder}: two DICOM files with InstanceNumber {a}")
+    t0 = headers[0][1]
+    frames = [
+        ImageFrame(number, time_s - t0, gantry, math.nan, path, piercing, _dicom_loader(path, geometry, sign))
+        for number, time_s, gantry, piercing, sign, path in headers
+    ]
+    return frames, failures
+
+
+# ---------------------------------------------------------------------------- TIFF / PNG
+def _image_loader(path: Path, geometry: Geometry) -> Callable[[], NDArray[Any]]:
+    def load() -> NDArray[Any]:
+        import cv2
+
+        if not path.exists():
+            raise InputError(f"{path}: file not found (named in frames.csv)")
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise InputError(f"{path}: not a readable TIFF/PNG image")
+        if image.ndim != 2:
+            raise InputError(f"{path}: expected a single-channel (grey) image, got shape {image.shape}")
+        if image.dtype not in (np.uint16, np.uint8, np.float32):
+            raise InputError(f"{path}: expected 16-bit (or 8-bit) grey values, got {image.dtype}")
+        if image.shape != (geometry.rows, geometry.columns):
+            raise InputError(
+                f"{path}: image is {image.shape[1]} x {image.shape[0]} pixels, geometry says "
+                f"{geometry.columns} x {geometry.rows}"
+            )
+        if geometry.marker_polarity == "bright":
+            top = 65535.0 if image.dtype == np.uint16 else (255.0 if image.dtype == np.uint8 else float(image.max()))
+            return top - image.astype(np.float64)
+        return image
+
+    return load
+
+
+def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
+    from ..io import _integer, _number, _open_table
+
+    path, header, rows = _open_table(folder / "frames.csv", ("frame", "time_s", "file"))
+    has_gantry, has_kv = "gantry_deg" in header, "kv_source_deg" in header
+    if not (has_gantry or has_kv):
+        raise InputError(f"{path}: missing column gantry_deg (or kv_source_deg)")
+    if not rows:
+        raise InputError(f"{path}: no frames (the table has only a header)")
+    frames: list[ImageFrame] = []
+    failures: list[tuple[str, str]] = []
+    seen: dict[int, int] = {}
+    for line, row in rows:
+        frame = _integer(path, line, row, "frame")
+        if frame in seen:
+            raise InputError(f"{path}: row {line}: duplicate frame {frame} (first at row {seen[frame]})")
+        seen[frame] = line
+        time_s = _number(path, line, row, "time_s")
+        gantry = _number(path, line, row, "gantry_deg", allow_empty=has_kv) if has_gantry else math.nan
+        kv = _number(path, line, row, "kv_source_deg", allow_empty=True) if has_kv else math.nan
+        if math.isnan(gantry) and math.isnan(kv):
+            raise InputError(f"{path}: row {line}: gantry_deg and kv_source_deg are both empty")
+        name = row.get("file", "")
+        if not name:
+            raise InputError(f"{path}: row {line}: column file is empty")
+        image_path = (folder / name) if not Path(name).is_absolute() else Path(name)
+        if not image_path.is_file():
+            failures.append((str(image_path), f"{image_path}: file not found (frames.csv row {line})"))
+            continue
+        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, _image_loader(image_path, geometry)))
+    frames.sort(key=lambda f: f.frame)
+    for a, b in pairwise(frames):
+        if b.time_s <= a.time_s:
+            raise InputError(f"{path}: time_s must increase with frame, frame {b.frame} is not after frame {a.frame}")
+    if not frames:
+        raise InputError(f"{path}: none of the {len(rows)} image file(s) named exists (first: {failures[0][1]})")
+    return frames, failures

@@ -1,0 +1,582 @@
+"""A fast exact solver: damped Newton (Levenberg-Marquardt) on the joint problem, O(N) per step.
+
+The alternation (:mod:`pm3opt.alternation`) is a block-coordinate method; when the depth
+of the points along the rays is weakly constrained it needs thousands of iterations.
+This module minimises the same objective (FORMULATION.md, with the problem's optional
+weight arrays)
+
+    F(Y, R, T) =   sum_ki d_ki m_ki |P_ki (y_ki - s_k)|^2
+                 + w_t sum_k c_k sum_ij a_j (y_{k+1,ij} - y_kij)^2
+                 + w_r sum_ki |y_ki - R_k x_i - T_k|^2
+
+jointly over all unknowns, with second-order steps.
+
+Step
+----
+The unknowns of frame k are ``z_k = (y_k1, ..., y_kn, w_k, T_k)`` (``m = 3 n + 6``
+numbers), where ``w_k`` is a rotation increment: a step maps ``R_k -> R_k Exp(w_k)``
+(Rodrigues' formula), so every iterate stays exactly in SO(3). Around the current point
+(``w = 0``) the rigid residual is
+
+    r_ki(w) = y_ki - R_k Exp(w_k) x_i - T_k
+            = r_ki + R_k [x_i]_x w_k - 1/2 R_k [w_k]_x^2 x_i + O(|w|^3),
+
+with ``[a]_x`` the cross-product matrix. The gradient and Hessian of ``F / 2`` are
+
+    g_y  = P (y - s) + L y + w_r r,            g_w = w_r sum_i u_ki x x_i,   g_T = -w_r sum_i r_ki,
+    H_yy = P + deg + w_r I,                    H_yw = w_r R_k [x_i]_x,       H_yT = -w_r I,
+    H_ww = w_r sum_i (|x_i|^2 I - x_i x_i^T - sym(u_ki x_i^T) + (u_ki . x_i) I),
+    H_wT = w_r [sum_i x_i]_x R_k^T,            H_TT = n w_r I,
+
+With the problem's optional motion prior, ``F`` has the term
+``sum_ki (y_ki - mu_i)^T Lambda_i (y_ki - mu_i)`` too: it adds ``Lambda_i (y_ki - mu_i)`` to
+``g_y`` and ``Lambda_i`` to the diagonal 3x3 blocks of ``H_yy`` (nothing else changes, and
+the closed-form Y-step of the point elimination includes it). Here
+``u_ki = R_k^T r_ki``, ``P`` the weighted ray projectors ``d_ki m_ki P_ki``, ``L``
+the weighted path Laplacian (``deg`` its diagonal) and ``sym(A) = (A + A^T) / 2``. The
+last two terms of ``H_ww`` are the second-order part of the rotation (the exact Hessian);
+``hessian="gauss-newton"`` drops them. Only the temporal term couples frames, and only
+``y_k`` with ``y_{k+1}`` through diagonal entries, so with the unknowns ordered frame by
+frame the Hessian is block tridiagonal (banded with ``m`` super-diagonals) and a step
+costs O(N m^3): by default each frame's pose is eliminated (a 6 x 6 Schur complement)
+and the points' block-tridiagonal system is solved by block cyclic reduction
+(:func:`solve_block_tridiagonal`, batched over frames); ``linear_solver="banded"``
+factors the whole band with LAPACK instead (:func:`scipy.linalg.cholesky_banded`), which
+gives the same step but suffers from BLAS thread contention on a loaded machine.
+
+Points eliminated
+-----------------
+Given the poses, F is a convex quadratic in Y minimised by the closed-form Y-step
+(:class:`~pm3opt.ystep.YStep`, factored once). With ``eliminate_points=True`` (the
+default) every trial pose gets that optimal Y rather than ``Y + dY``: the joint Newton
+step with ``g_y = 0`` is the Newton step of the reduced function
+``min_Y F(Y, R, T)`` (variable projection), F at the trial point is never higher, and
+the curved valleys of the joint parameterisation where the rigid term dominates go away.
+
+Damping and acceptance
+----------------------
+The step solves ``(H + lambda D) delta = -g`` with ``D`` the diagonal of the
+Gauss-Newton Hessian (Marquardt's scaling, so ``lambda`` has no units). A step is
+accepted only if it lowers F (monotone); ``lambda`` then shrinks by
+``max(1/3, 1 - (2 rho - 1)^3)`` with ``rho`` the ratio of actual to predicted decrease
+(``lambda`` starts at ``damping``, 1e-8), and grows by a doubling factor after every
+rejection or failed factorisation (Nielsen's rule [1]_). Near the optimum the exact
+Hessian is positive definite, ``lambda`` goes to zero and the convergence is quadratic.
+
+Stopping rule
+-------------
+The solver stops with status ``"converged"`` at the first step whose relative change of
+Y (the alternation's norm, ``max_ki |dy_ki| / max_ki |y_ki|``) is at most ``tol`` and
+whose relative decrease of F is at most ``ftol`` (default 1e-12): either the actual
+decrease of an accepted step, ``(F_old - F_new) <= ftol F_new``, or the decrease the
+quadratic model predicts for an almost undamped step (``lambda <= 1``),
+``pred <= ftol F``, which covers a step below the rounding of F (then it is taken only
+if it does not raise F). It stops with ``"stalled"`` when ``lambda`` exceeds 1e16
+without an accepted step (F cannot be lowered further in floating point) and with
+``"max_iterations"`` at the cap. An iteration is one factorisation and trial step,
+accepted or not.
+
+The start is the alternation's (translation-only PM3 by default) followed by one
+closed-form Y-step and one Horn pose step, so F at the first Newton step is already at
+most F at the start.
+
+References
+----------
+.. [1] K. Madsen, H. B. Nielsen, O. Tingleff, "Methods for non-linear least squares
+       problems", 2nd ed., IMM, DTU (2004), section 3.2.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+
+from .alternation import Initial, initial_pose, relative_change
+from .errors import InputError
+from .pm3 import PM3_TEMPORAL_WEIGHT
+from .problem import DEFAULT_TOLERANCE, Problem, objective
+from .result import Result
+from .rigid import horn_absolute_orientation
+from .ystep import YStep, ray_projectors, temporal_diagonal
+
+__all__ = ["DEFAULT_FTOL", "JointHessian", "cross_matrix", "rotation_exp", "solve_fast"]
+
+FloatArray = NDArray[np.float64]
+
+#: Relative decrease of F below which a step counts as converged (see the module docstring).
+DEFAULT_FTOL = 1e-12
+
+#: Largest block inverted by one (augmented) batched Cholesky in
+#: :func:`inverse_cholesky_factor`.
+LEAF_SIZE = 6
+
+#: Systems of at most this many blocks are solved by one dense Cholesky in
+#: :func:`solve_block_tridiagonal` (the last levels of the reduction).
+DENSE_BLOCKS = 4
+
+#: ``lambda`` above which the solver gives up lowering F (status ``"stalled"``).
+MAX_DAMPING = 1e16
+
+#: ``lambda`` at or below which a predicted decrease is trusted for the stopping rule.
+TRUSTED_DAMPING = 1.0
+
+
+def cross_matrix(vectors: FloatArray) -> FloatArray:
+    """Cross-product matrices ``[a]_x`` with ``[a]_x b = a x b``, shape (..., 3) -> (..., 3, 3)."""
+    a = np.asarray(vectors, dtype=float)
+    out = np.zeros((*a.shape, 3))
+    out[..., 0, 1], out[..., 0, 2] = -a[..., 2], a[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = a[..., 2], -a[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -a[..., 1], a[..., 0]
+    return out
+
+
+def rotation_exp(rotation_vectors: FloatArray) -> FloatArray:
+    """``Exp(w)``: rotation matrices from rotation vectors (radians), shape (..., 3) -> (..., 3, 3).
+
+    Rodrigues' formula ``I + sin(t)/t [w]_x + (1 - cos t)/t^2 [w]_x^2`` with ``t = |w|``;
+    below ``t = 1e-4`` the coefficients are their Taylor series (exact to rounding).
+    """
+    w = np.asarray(rotation_vectors, dtype=float)
+    theta2 = np.einsum("...a,...a->...", w, w)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    k = cross_matrix(w)
+    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+class JointHessian:
+    """Gradient and banded Hessian of ``F / 2`` in ``(Y, w, T)``, frame by frame.
+
+    The parts that depend only on the rays and weights are computed once.
+
+    Parameters
+    ----------
+    problem : Problem
+    exact : bool
+        Include the second-order rotation terms in ``H_ww`` (Newton); otherwise
+        Gauss-Newton.
+    """
+
+    def __init__(self, problem: Problem, exact: bool = True) -> None:
+        self.problem = problem
+        self.exact = exact
+        n_frames, n = problem.n_frames, problem.n_points
+        self.n_frames, self.n_points = n_frames, n
+        self.block = m = 3 * n + 6
+        self._projectors = ray_projectors(problem)  # (N, n, 3, 3)
+        # Optional motion prior: Lambda_i (zero without a prior) on the y-y diagonal blocks.
+        prior = problem.motion_prior_precision
+        self._prior = np.zeros((n, 3, 3)) if prior is None else prior  # (n, 3, 3)
+        self._coupling = problem.temporal_coupling()  # (N-1, 3)
+        w_r = problem.rigid_weight
+        x = problem.reference_mm
+        # The constant part of the diagonal blocks (N, m, m): everything except H_yw, H_wT, H_ww.
+        const = np.zeros((n_frames, m, m))
+        degree = temporal_diagonal(self._coupling, n_frames)  # (N, 3)
+        eye = np.eye(3)
+        t0 = 3 * n + 3
+        for i in range(n):  # loop over the few points, not over frames
+            sl = slice(3 * i, 3 * i + 3)
+            const[:, sl, sl] = self._projectors[:, i] + self._prior[i] + (degree[:, :, None] + w_r) * eye
+            const[:, sl, t0:] = -w_r * eye
+            const[:, t0:, sl] = -w_r * eye
+        const[:, t0:, t0:] = n * w_r * eye
+        self._const = const
+        self._gram = w_r * (np.sum(x**2) * eye - x.T @ x)  # sum_i [x_i]_x^T [x_i]_x, weighted
+        self._cross_x = w_r * cross_matrix(x)  # (n, 3, 3)
+        self._cross_sum = w_r * cross_matrix(x.sum(axis=0))
+        self._upper = np.triu_indices(m)
+        # Temporal coupling of y_{k,i,j} with y_{k+1,i,j}, m places off the diagonal.
+        self._off = -np.tile(self._coupling, (1, n))  # (N-1, 3n)
+        self._data_rhs = np.einsum("kiab,kb->kia", self._projectors, problem.sources_mm)
+        if problem.motion_prior_mean_mm is not None:  # + Lambda_i mu_i
+            self._data_rhs = self._data_rhs + np.einsum("iab,ib->ia", self._prior, problem.motion_prior_mean_mm)[None]
+        self._upper_points: FloatArray | None = None
+
+    def gradient_and_blocks(
+        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Gradient (N, m) and diagonal Hessian blocks (N, m, m) of ``F / 2`` at ``w = 0``.
+
+        Parameters
+        ----------
+        points_mm : ndarray, shape (N, n, 3)
+        rotations : ndarray, shape (N, 3, 3)
+        translations_mm : ndarray, shape (N, 3)
+        """
+        p = self.problem
+        n, w_r, x = self.n_points, p.rigid_weight, p.reference_mm
+        y, rot, t = points_mm, rotations, translations_mm
+        residual = y - np.einsum("kab,ib->kia", rot, x) - t[:, None, :]  # r_ki
+        g_y = np.einsum("kiab,kib->kia", self._projectors, y) - self._data_rhs + w_r * residual
+        if p.motion_prior_precision is not None:
+            g_y += np.einsum("iab,kib->kia", self._prior, y)
+        if self.n_frames > 1:
+            flow = self._coupling[:, None, :] * np.diff(y, axis=0)  # (N-1, n, 3)
+            g_y[:-1] -= flow
+            g_y[1:] += flow
+        u = np.einsum("kba,kib->kia", rot, residual)  # R_k^T r_ki
+        g_w = w_r * np.cross(u, x[None]).sum(axis=1)
+        g_t = -w_r * residual.sum(axis=1)
+        grad = np.concatenate([g_y.reshape(self.n_frames, -1), g_w, g_t], axis=1)
+
+        blocks = self._const.copy()
+        w0, t0 = 3 * n, 3 * n + 3
+        h_yw = np.einsum("kab,ibc->kiac", rot, self._cross_x)  # (N, n, 3, 3): w_r R_k [x_i]_x
+        blocks[:, :w0, w0:t0] = h_yw.reshape(self.n_frames, w0, 3)
+        blocks[:, w0:t0, :w0] = h_yw.transpose(0, 3, 1, 2).reshape(self.n_frames, 3, w0)
+        h_wt = self._cross_sum @ rot.transpose(0, 2, 1)  # w_r [sum x]_x R_k^T
+        blocks[:, w0:t0, t0:] = h_wt
+        blocks[:, t0:, w0:t0] = h_wt.transpose(0, 2, 1)
+        h_ww = np.broadcast_to(self._gram, (self.n_frames, 3, 3))
+        if self.exact:
+            ux = np.einsum("kia,ib->kab", u, x)  # sum_i u_ki x_i^T
+            trace = np.einsum("kaa->k", ux)
+            h_ww = h_ww - w_r * (0.5 * (ux + ux.transpose(0, 2, 1)) - trace[:, None, None] * np.eye(3))
+        blocks[:, w0:t0, w0:t0] = h_ww
+        return grad, blocks
+
+    def gauss_newton_diagonal(self) -> FloatArray:
+        """Diagonal of the Gauss-Newton Hessian, shape (N, m): the damping scale ``D``.
+
+        It does not depend on the current point (``[x_i]_x^T [x_i]_x`` is rotation-free).
+        """
+        diag = np.diagonal(self._const, axis1=1, axis2=2).copy()
+        diag[:, 3 * self.n_points : 3 * self.n_points + 3] = np.diag(self._gram)
+        return diag
+
+    def banded(self, blocks: FloatArray, damping: FloatArray) -> FloatArray:
+        """Upper banded storage ``ab[m + r - c, c] = A[r, c]`` of ``H + diag(damping)``.
+
+        Parameters
+        ----------
+        blocks : ndarray, shape (N, m, m)
+        damping : ndarray, shape (N, m)
+
+        Returns
+        -------
+        ab : ndarray, shape (m + 1, N m)
+        """
+        m = self.block
+        rows, cols = self._upper
+        ab = np.zeros((m + 1, self.n_frames, m))
+        ab[m + rows - cols, :, cols] = blocks[:, rows, cols].T
+        ab[m] += damping
+        ab[0, 1:, : 3 * self.n_points] = self._off
+        return ab.reshape(m + 1, -1)
+
+    def upper_blocks(self) -> FloatArray:
+        """Blocks ``H[k, k+1]``, shape (N - 1, m, m): ``-w_t c_k a_j`` on the y entries."""
+        upper = np.zeros((self.n_frames - 1, self.block, self.block))
+        idx = np.arange(3 * self.n_points)
+        upper[:, idx, idx] = self._off
+        return upper
+
+    def step(self, grad: FloatArray, blocks: FloatArray, damping: FloatArray, linear_solver: str) -> FloatArray | None:
+        """``delta = -(H + diag(damping))^{-1} g``, shape (N, m); None if not positive definite.
+
+        ``linear_solver`` is ``"cyclic-reduction"`` or ``"banded"`` (LAPACK's banded
+        Cholesky of the whole matrix, :func:`scipy.linalg.cholesky_banded`). Cyclic
+        reduction first eliminates each frame's pose ``p_k = (w_k, T_k)``, which couples
+        only to that frame's points: with ``H_pp = L_p L_p^T``, ``W = L_p^{-1} H_py`` and
+        ``v = L_p^{-1} g_p``, the points solve the block-tridiagonal Schur complement
+        ``(H_yy - W^T W) dy = -(g_y - W^T v)`` (blocks of ``3 n``, by
+        :func:`solve_block_tridiagonal`), and then ``dp = -L_p^{-T} (v + W dy)``.
+        """
+        m, a = self.block, 3 * self.n_points
+        try:
+            if linear_solver == "banded":
+                factor = cholesky_banded(self.banded(blocks, damping), lower=False, check_finite=False)
+                return -cho_solve_banded((factor, False), grad.reshape(-1), check_finite=False).reshape(grad.shape)
+            if self._upper_points is None:
+                self._upper_points = self.upper_blocks()[:, :a, :a]
+            diagonal = blocks.copy()
+            diagonal[:, np.arange(m), np.arange(m)] += damping
+            inv_pose = inverse_cholesky_factor(diagonal[:, a:, a:])  # L_p^{-1}, (N, 6, 6)
+            w = inv_pose @ diagonal[:, a:, :a]  # (N, 6, 3n)
+            v = np.einsum("kab,kb->ka", inv_pose, grad[:, a:])
+            w_t = w.transpose(0, 2, 1)
+            schur = diagonal[:, :a, :a] - w_t @ w
+            rhs = np.einsum("kab,kb->ka", w_t, v) - grad[:, :a]
+            d_y = solve_block_tridiagonal(schur, self._upper_points, rhs)
+            d_p = -np.einsum("kba,kb->ka", inv_pose, v + np.einsum("kab,kb->ka", w, d_y))
+            return np.concatenate([d_y, d_p], axis=1)
+        except LinAlgError:
+            return None
+
+
+def _inverse_cholesky_augmented(blocks: FloatArray) -> FloatArray:
+    """``L^{-1}`` for SPD blocks ``A = L L^T`` from one Cholesky of ``[[A, I], [I, c I]]``.
+
+    The lower-left block of that factor is ``L^{-T}`` (a triangular solve inside the
+    factorisation); ``c`` only keeps the trailing block positive definite and is not used.
+    """
+    count, m = blocks.shape[:2]
+    augmented = np.zeros((count, 2 * m, 2 * m))
+    augmented[:, :m, :m] = blocks
+    idx = np.arange(m)
+    augmented[:, idx, m + idx] = 1.0
+    augmented[:, m + idx, idx] = 1.0
+    augmented[:, m + idx, m + idx] = 1e200
+    return np.linalg.cholesky(augmented)[:, m:, :m].transpose(0, 2, 1)
+
+
+def inverse_cholesky_factor(blocks: FloatArray) -> FloatArray:
+    """Inverse Cholesky factors ``L^{-1}`` of a batch of SPD matrices, shape (K, m, m).
+
+    Recursively split in halves,
+    ``L^{-1} = [[L11^{-1}, 0], [-L22^{-1} L21 L11^{-1}, L22^{-1}]]`` with
+    ``L21 = A21 L11^{-T}`` and ``L22`` the factor of the Schur complement
+    ``A22 - L21 L21^T``, down to blocks of at most :data:`LEAF_SIZE` that go to
+    :func:`_inverse_cholesky_augmented`. Batched Cholesky factorisations stay small
+    (LAPACK's fast unblocked path); everything else is batched matrix products.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If a block is not positive definite.
+    """
+    m = blocks.shape[1]
+    if m <= LEAF_SIZE:
+        return _inverse_cholesky_augmented(blocks)
+    h = m // 2
+    inv11 = inverse_cholesky_factor(blocks[:, :h, :h])
+    l21 = blocks[:, h:, :h] @ inv11.transpose(0, 2, 1)
+    inv22 = inverse_cholesky_factor(blocks[:, h:, h:] - l21 @ l21.transpose(0, 2, 1))
+    out = np.zeros_like(blocks)
+    out[:, :h, :h] = inv11
+    out[:, h:, h:] = inv22
+    out[:, h:, :h] = -(inv22 @ (l21 @ inv11))
+    return out
+
+
+def solve_block_tridiagonal(diagonal: FloatArray, upper: FloatArray, rhs: FloatArray) -> FloatArray:
+    """Solve a symmetric positive definite block-tridiagonal system by block cyclic reduction.
+
+    Parameters
+    ----------
+    diagonal : ndarray, shape (K, m, m)
+        Diagonal blocks ``A_k``.
+    upper : ndarray, shape (K - 1, m, m)
+        ``B_k``, the block in row k and column k + 1 (the one below the diagonal is ``B_k^T``).
+    rhs : ndarray, shape (K, m)
+
+    Returns
+    -------
+    x : ndarray, shape (K, m)
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If the matrix is not positive definite.
+
+    Notes
+    -----
+    The odd blocks are eliminated in favour of the even ones, which leaves a
+    block-tridiagonal system of half the size with
+    ``A'_j = A_2j - B_2j A_2j+1^-1 B_2j^T - B_2j-1^T A_2j-1^-1 B_2j-1`` and
+    ``B'_j = -B_2j A_2j+1^-1 B_2j+1``; it is solved in the same way and the odd unknowns
+    follow by back-substitution. This is block Cholesky in the odd-even order, so the
+    pivots ``A_2j+1`` are all positive definite exactly when the matrix is (a failed
+    batched Cholesky says it is not). The work is O(K m^3) in about ``log2 K`` batched
+    passes, without a Python loop over blocks.
+    """
+    a, b, f = diagonal, upper, rhs
+    count, m = a.shape[:2]
+    if count <= max(DENSE_BLOCKS, 1):  # a few blocks left: one dense Cholesky
+        dense = np.zeros((count, m, count, m))
+        idx = np.arange(count)
+        dense[idx, :, idx, :] = a
+        dense[idx[:-1], :, idx[1:], :] = b
+        dense[idx[1:], :, idx[:-1], :] = b.transpose(0, 2, 1)
+        low = np.linalg.cholesky(dense.reshape(count * m, count * m))
+        return scipy.linalg.cho_solve((low, True), f.reshape(-1), check_finite=False).reshape(count, m)
+    inv = inverse_cholesky_factor(a[1::2])  # L_o^{-1}, odd blocks o = 2q + 1
+    b_left, b_right = b[0::2], b[1::2]  # B_{o-1} (always there), B_o (when o + 1 < K)
+    n_odd, n_right = inv.shape[0], b_right.shape[0]
+    w_left = inv @ b_left.transpose(0, 2, 1)  # L_o^{-1} B_{o-1}^T
+    w_right = inv[:n_right] @ b_right  # L_o^{-1} B_o
+    w_rhs = np.einsum("qab,qb->qa", inv, f[1::2])  # L_o^{-1} f_o
+    a_even, f_even = a[0::2].copy(), f[0::2].copy()
+    a_even[:n_odd] -= w_left.transpose(0, 2, 1) @ w_left
+    f_even[:n_odd] -= np.einsum("qba,qb->qa", w_left, w_rhs)
+    a_even[1:] -= w_right.transpose(0, 2, 1) @ w_right
+    f_even[1:] -= np.einsum("qba,qb->qa", w_right, w_rhs[:n_right])
+    b_even = -(w_left[:n_right].transpose(0, 2, 1) @ w_right)
+    x_even = solve_block_tridiagonal(a_even, b_even, f_even)
+    v = w_rhs - np.einsum("qab,qb->qa", w_left, x_even[:n_odd])
+    v[:n_right] -= np.einsum("qab,qb->qa", w_right, x_even[1 : n_right + 1])
+    x = np.empty_like(f)
+    x[0::2] = x_even
+    x[1::2] = np.einsum("qba,qb->qa", inv, v)  # L_o^{-T} v
+    return x
+
+
+def _split(step: FloatArray, n_points: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(dY (N, n, 3), w (N, 3), dT (N, 3))`` from a step of shape (N, m)."""
+    w0 = 3 * n_points
+    return step[:, :w0].reshape(step.shape[0], n_points, 3), step[:, w0 : w0 + 3], step[:, w0 + 3 :]
+
+
+def solve_fast(
+    problem: Problem,
+    *,
+    initial: Initial = None,
+    tol: float = DEFAULT_TOLERANCE,
+    max_iterations: int = 1000,
+    ftol: float = DEFAULT_FTOL,
+    hessian: str = "exact",
+    damping: float = 1e-8,
+    pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
+    eliminate_points: bool = True,
+    linear_solver: str = "cyclic-reduction",
+) -> Result:
+    """Minimise F by damped Newton steps on the joint problem (see the module docstring).
+
+    Parameters
+    ----------
+    problem : Problem
+    initial : {"pm3", "identity"}, Result or (R, T), optional
+        Starting pose, as for :func:`~pm3opt.alternation.solve_alternation`; Y starts at
+        its closed-form optimum for that pose.
+    tol : float
+        Largest relative change of Y (the alternation's norm) of a converged step.
+    max_iterations : int
+        Cap on the number of trial steps (factorisations).
+    ftol : float
+        Largest relative decrease of F of a converged step.
+    hessian : {"exact", "gauss-newton"}
+        Newton's Hessian (quadratic convergence) or the Gauss-Newton one.
+    damping : float
+        Initial Levenberg-Marquardt ``lambda`` (relative to the Hessian's diagonal).
+    pm3_temporal_weight : float
+        Temporal weight of the translation-only PM3 start.
+
+    Returns
+    -------
+    Result
+        ``solver="fast"``; ``info`` holds the accepted steps, the final ``lambda``, the
+        last relative decrease and change, and the gradient's infinity norm.
+
+    Examples
+    --------
+    >>> from pm3opt.simulate import simulate
+    >>> problem = simulate("TRM", temporal_weight=1e-6, rigid_weight=1.0).problem
+    >>> result = solve_fast(problem)
+    >>> result.status, result.iterations < 50
+    ('converged', True)
+    """
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputError(f"tol must be positive, got {tol!r}")
+    if not (np.isfinite(ftol) and ftol > 0):
+        raise InputError(f"ftol must be positive, got {ftol!r}")
+    if max_iterations < 1:
+        raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
+    if hessian not in ("exact", "gauss-newton"):
+        raise InputError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    if linear_solver not in ("cyclic-reduction", "banded"):
+        raise InputError(f"linear_solver must be 'cyclic-reduction' or 'banded', got {linear_solver!r}")
+    if not (np.isfinite(damping) and damping >= 0):
+        raise InputError(f"damping must be finite and >= 0, got {damping!r}")
+    start = time.perf_counter()
+    rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
+    x = problem.reference_mm
+    first = objective(
+        problem, np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :], rotations, translations
+    )
+    ystep = YStep(problem)
+    points = ystep.solve(rotations, translations)
+    rotations, translations = horn_absolute_orientation(x, points)
+    if eliminate_points:
+        points = ystep.solve(rotations, translations)
+    value = objective(problem, points, rotations, translations)
+    history = [first, value]
+
+    model = JointHessian(problem, exact=hessian == "exact")
+    n = problem.n_points
+    scale = model.gauss_newton_diagonal()
+    lam, nu = float(damping), 2.0
+    status, iterations, accepted = "max_iterations", 0, 0
+    decrease, change = np.inf, np.inf
+    grad, blocks = model.gradient_and_blocks(points, rotations, translations)
+    while iterations < max_iterations:
+        iterations += 1
+        step = model.step(grad, blocks, lam * scale, linear_solver)
+        if step is None:  # H + lambda D not positive definite: damp more
+            lam, nu = max(lam, 1e-12) * nu, 2.0 * nu
+            history.append(value)
+            if lam > MAX_DAMPING:
+                status = "stalled"
+                break
+            continue
+        # Predicted decrease of F (twice that of F / 2): -g.d - 1/2 d.H.d with H d = -g - lambda D d.
+        predicted = float(-np.vdot(grad, step) + lam * np.vdot(scale * step, step))
+        d_y, w, d_t = _split(step, n)
+        new_rotations = rotations @ rotation_exp(w)
+        new_translations = translations + d_t
+        new_points = ystep.solve(new_rotations, new_translations) if eliminate_points else points + d_y
+        new_value = objective(problem, new_points, new_rotations, new_translations)
+        change = relative_change(new_points, points)
+        negligible = lam <= TRUSTED_DAMPING and predicted <= ftol * value and change <= tol
+        if new_value < value or (negligible and new_value <= value):
+            decrease = (value - new_value) / new_value if new_value > 0 else 0.0
+            rho = (value - new_value) / predicted if predicted > 0 else 1.0
+            points, rotations, translations, value = new_points, new_rotations, new_translations, new_value
+            accepted += 1
+            history.append(value)
+            lam, nu = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
+            if negligible or (decrease <= ftol and change <= tol):
+                status = "converged"
+                break
+            grad, blocks = model.gradient_and_blocks(points, rotations, translations)
+        else:
+            history.append(value)
+            if negligible:
+                status = "converged"
+                break
+            lam, nu = max(lam, 1e-12) * nu, 2.0 * nu
+            if lam > MAX_DAMPING:
+                status = "stalled"
+                break
+    grad, _ = model.gradient_and_blocks(points, rotations, translations)
+    seconds = time.perf_counter() - start
+    info: dict[str, Any] = {
+        "tol": tol,
+        "ftol": ftol,
+        "max_iterations": max_iterations,
+        "initial": start_name,
+        "hessian": hessian,
+        "accepted_steps": accepted,
+        "final_damping": lam,
+        "final_relative_decrease": float(decrease),
+        "final_relative_change": float(change),
+        "gradient_inf_norm": float(2.0 * np.max(np.abs(grad))),
+        "stopping_norm": "max_ki |dy_ki| / max_ki |y_ki| <= tol and relative decrease of F <= ftol",
+    }
+    return Result(
+        solver="fast",
+        points_mm=points,
+        rotations=rotations,
+        translations_mm=translations,
+        objective=value,
+        objective_history=np.asarray(history),
+        iterations=iterations,
+        status=status,
+        converged=status == "converged",
+        seconds=seconds,
+        log=(
+            f"start: {start_name}, then one Y-step and one Horn step",
+            f"{status} after {iterations} steps ({accepted} accepted), relative decrease {decrease:.3g}, "
+            f"relative change {change:.3g}",
+        ),
+        info=info,
+    )
