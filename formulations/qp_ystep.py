@@ -26,18 +26,17 @@ as :attr:`QPYStep.status` and :attr:`QPYStep.objective_value`.
 
 from __future__ import annotations
 
-import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from pm3opt.alternation import initial_pose, relative_change
-from pm3opt.errors import InputError, SolverError
-from pm3opt.problem import DEFAULT_TOLERANCE, Problem, objective
+from pm3opt.alternation import solve_alternation
+from pm3opt.errors import SolverError
+from pm3opt.problem import DEFAULT_TOLERANCE, Problem
 from pm3opt.result import Result
-from pm3opt.rigid import horn_absolute_orientation
 
 __all__ = ["CLARABEL_SETTINGS", "QPYStep", "check_status", "ray_normal_bases", "solve_qp_alternation"]
 
@@ -237,49 +236,17 @@ def solve_qp_alternation(
     Result
         ``solver="qp-alternation"``; ``info["qp_status"]`` is cvxpy's status of the last Y-step.
     """
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be positive, got {tol!r}")
-    if max_iterations < 1:
-        raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
-    start = time.perf_counter()
-    rotations, translations, start_name = initial_pose(problem, initial)
-    qp = QPYStep(problem, solver_settings)
-    x = problem.reference_mm
-    points = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
-    history = [objective(problem, points, rotations, translations)]
-    status, change, iterations = "max_iterations", np.inf, 0
-    for iteration in range(1, max_iterations + 1):
-        iterations = iteration
-        new_points = qp.solve(rotations, translations)
-        rotations, translations = horn_absolute_orientation(x, new_points)
-        change = relative_change(new_points, points)
-        points = new_points
-        history.append(objective(problem, points, rotations, translations))
-        if change <= tol:
-            status = "converged"
-            break
-    return Result(
+    steps: list[QPYStep] = []
+
+    def factory(p: Problem) -> QPYStep:
+        steps.append(QPYStep(p, solver_settings))
+        return steps[-1]
+
+    result = solve_alternation(problem, initial=initial, tol=tol, max_iterations=max_iterations, ystep_factory=factory)
+    qp = steps[0]
+    return replace(
+        result,
         solver="qp-alternation",
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=history[-1],
-        objective_history=np.asarray(history),
-        iterations=iterations,
-        status=status,
-        converged=status == "converged",
-        seconds=time.perf_counter() - start,
-        log=(
-            f"start: {start_name}",
-            f"{status} after {iterations} iterations ({qp.solves} Clarabel solves), relative change {change:.3g}",
-        ),
-        info={
-            "tol": tol,
-            "max_iterations": max_iterations,
-            "initial": start_name,
-            "final_relative_change": change,
-            "stopping_norm": "max_ki |dy_ki| / max_ki |y_ki|",
-            "qp_status": qp.status,
-            "clarabel_settings": qp.settings,
-        },
+        log=(*result.log, f"{qp.solves} Clarabel solves"),
+        info={**result.info, "qp_status": qp.status, "clarabel_settings": qp.settings},
     )

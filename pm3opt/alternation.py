@@ -16,6 +16,7 @@ objective never increases.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -80,6 +81,7 @@ def solve_alternation(
     max_iterations: int = 20000,
     track_objective: bool = True,
     pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
+    ystep_factory: Callable[[Problem], Any] | None = None,
 ) -> Result:
     """Solve the problem by the paper's alternation.
 
@@ -94,6 +96,9 @@ def solve_alternation(
         Iteration cap; reaching it gives status ``"max_iterations"``.
     pm3_temporal_weight : float
         Temporal weight of the translation-only PM3 start (used when ``initial`` is PM3).
+    ystep_factory : callable, optional
+        ``factory(problem)`` returning an object with ``.solve(R, T) -> Y``; the closed-form
+        :class:`~pm3opt.ystep.YStep` by default (the cvxpy cross-check passes its QP here).
     track_objective : bool
         Record F after every iteration (``objective_history``). Off, only the first and
         final values are recorded, which saves about a third of the time per iteration.
@@ -108,7 +113,7 @@ def solve_alternation(
         raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
     start = time.perf_counter()
     rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
-    ystep = YStep(problem)
+    ystep = (ystep_factory or YStep)(problem)
     x = problem.reference_mm
     points = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
     history = [objective(problem, points, rotations, translations)]
