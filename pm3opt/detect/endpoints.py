@@ -119,6 +119,32 @@ def _sample(image: NDArray[np.float32], cols: FloatArray, rows: FloatArray) -> F
     return out.reshape(np.shape(cols)).astype(float)
 
 
+def _group_axis(
+    lap: NDArray[np.float32],
+    cols: NDArray[np.int64],
+    rows: NDArray[np.int64],
+    coarse_px: FloatArray,
+    extension_px: float,
+    step_px: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, float, float, FloatArray]:
+    """A group's axis: Laplacian-weighted centre, principal direction (pointing from the
+    first coarse end to the second), its normal, the coarse ends' positions ``t0, t1`` along
+    it and the sample positions ``t`` from ``t0 - extension_px`` to ``t1 + extension_px``."""
+    weights = np.maximum(lap[rows, cols].astype(float), 1e-6)
+    x, y = cols.astype(float), rows.astype(float)
+    centre = np.array([np.sum(weights * x), np.sum(weights * y)]) / weights.sum()
+    cov = np.cov(np.stack([x, y]), aweights=weights) if len(x) > 2 else np.eye(2)
+    _, vecs = np.linalg.eigh(cov)
+    axis = vecs[:, 1]
+    if np.dot(coarse_px[1] - coarse_px[0], axis) < 0:
+        axis = -axis
+    normal = np.array([-axis[1], axis[0]])
+    t0 = float(np.dot(coarse_px[0] - centre, axis))
+    t1 = float(np.dot(coarse_px[1] - centre, axis))
+    t = np.arange(t0 - extension_px, t1 + extension_px + step_px / 2, step_px)
+    return centre, axis, normal, t0, t1, t
+
+
 def refine_endpoints(
     attenuation: NDArray[np.float32],
     lap: NDArray[np.float32],
@@ -138,19 +164,7 @@ def refine_endpoints(
     refined : bool
         False when a half-height crossing was not found (coarse ends are returned).
     """
-    weights = np.maximum(lap[rows, cols].astype(float), 1e-6)
-    x, y = cols.astype(float), rows.astype(float)
-    wsum = weights.sum()
-    centre = np.array([np.sum(weights * x), np.sum(weights * y)]) / wsum
-    cov = np.cov(np.stack([x, y]), aweights=weights) if len(x) > 2 else np.eye(2)
-    _, vecs = np.linalg.eigh(cov)
-    axis = vecs[:, 1]
-    if np.dot(coarse_px[1] - coarse_px[0], axis) < 0:
-        axis = -axis
-    normal = np.array([-axis[1], axis[0]])
-    t0 = float(np.dot(coarse_px[0] - centre, axis))
-    t1 = float(np.dot(coarse_px[1] - centre, axis))
-    t = np.arange(t0 - extension_px, t1 + extension_px + step_px / 2, step_px)
+    centre, axis, normal, t0, t1, t = _group_axis(lap, cols, rows, coarse_px, extension_px, step_px)
     across = np.arange(-2.0, 2.01, 0.5)
     base = centre[None, :] + t[:, None] * axis[None, :]  # (T, 2)
     pts = base[:, None, :] + across[None, :, None] * normal[None, None, :]  # (T, A, 2)
@@ -398,18 +412,7 @@ def refine_endpoints_profile(
     refined : bool
         False when no plausible plateau was found (the coarse ends are returned).
     """
-    weights = np.maximum(lap[rows, cols].astype(float), 1e-6)
-    x, y = cols.astype(float), rows.astype(float)
-    centre = np.array([np.sum(weights * x), np.sum(weights * y)]) / weights.sum()
-    cov = np.cov(np.stack([x, y]), aweights=weights) if len(x) > 2 else np.eye(2)
-    _, vecs = np.linalg.eigh(cov)
-    axis = vecs[:, 1]
-    if np.dot(coarse_px[1] - coarse_px[0], axis) < 0:
-        axis = -axis
-    normal = np.array([-axis[1], axis[0]])
-    t0 = float(np.dot(coarse_px[0] - centre, axis))
-    t1 = float(np.dot(coarse_px[1] - centre, axis))
-    t = np.arange(t0 - extension_px, t1 + extension_px + step_px / 2, step_px)
+    centre, axis, normal, t0, t1, t = _group_axis(lap, cols, rows, coarse_px, extension_px, step_px)
     across = np.arange(-3.0, 3.01, 0.5)
     sides = np.array([-6.0, -5.0, -4.0, 4.0, 5.0, 6.0])
     gauss = np.exp(-0.5 * (np.arange(-2.0, 2.01, 0.5) / 1.0) ** 2)
