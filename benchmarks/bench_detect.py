@@ -1,9 +1,11 @@
 """Milliseconds per projection of the 2D marker endpoint identification.
 
 Renders ``--frames`` projections of a TRM arc (two-marker reference) in memory, then
-times :func:`pm3opt.detect.identify_endpoints` on each (best of ``--repeat``), and
-separately its filter stage (steps 2-3: Laplacian and the eight template matches) and
-reading one 16-bit TIFF and one DICOM file. The paper reports about 310 ms per
+times :func:`pm3opt.detect.identify_endpoints` on each (best of ``--repeat``), then the
+time spent in each step over one more pass (the step functions of
+:mod:`pm3opt.detect.pipeline` wrapped by timers), the eight template matches by FFT
+beside eight calls of OpenCV's ``matchTemplate`` on the same box, and reading one 16-bit
+TIFF and one DICOM file. The paper reports about 310 ms per
 projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
 the load average is printed beside the figures.
 
@@ -20,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+import pm3opt.detect.pipeline as pipeline
 from pm3opt.detect import identify_endpoints
-from pm3opt.detect.filters import attenuation_image, bar_templates, laplacian, match_orientations
+from pm3opt.detect.filters import attenuation_image, bar_templates, match_orientations
 from pm3opt.detect.readers import read_image_folder
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
@@ -35,6 +38,49 @@ def best_of(fn, repeat: int) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return min(times)
+
+
+STAGES = {
+    "step 1: ROI": ("marker_roi",),
+    "steps 2-3: attenuation, ridge image, Laplacian": ("attenuation_image", "smooth_image", "ridge_image", "laplacian"),
+    "step 3: eight template matches (FFT)": ("match_orientations",),
+    "step 4: groups and threshold search": ("find_groups",),
+    "step 5: ends and sub-pixel refinement": ("coarse_endpoints", "refine_endpoints_profile", "refine_endpoints"),
+    "  of which touching markers refined again": ("_refine_touching",),
+}
+
+
+def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi: np.ndarray) -> dict[str, float]:
+    """Mean milliseconds per projection spent in each step (module functions wrapped)."""
+    spent: dict[str, float] = {}
+    originals = {}
+    for names in STAGES.values():
+        for name in names:
+            originals[name] = fn = getattr(pipeline, name)
+
+            def timed(*a, _fn=fn, _name=name, **k):  # type: ignore[no-untyped-def]
+                t = time.perf_counter()
+                out = _fn(*a, **k)
+                spent[_name] = spent.get(_name, 0.0) + time.perf_counter() - t
+                return out
+
+            setattr(pipeline, name, timed)
+    try:
+        t = time.perf_counter()
+        for k in range(len(images)):
+            identify_endpoints(images[k], geometry, x, phi[k])
+        total = time.perf_counter() - t
+    finally:
+        for name, fn in originals.items():
+            setattr(pipeline, name, fn)
+    n = len(images)
+    out = {"all steps (with the timers)": 1000 * total / n}
+    for label, names in STAGES.items():
+        out[label] = 1000 * sum(spent.get(name, 0.0) for name in names) / n
+    out["rest (checks, correspondence)"] = out["all steps (with the timers)"] - sum(
+        v for k, v in out.items() if k.startswith("step")
+    )
+    return out
 
 
 def main() -> None:
@@ -52,14 +98,17 @@ def main() -> None:
         best_of(lambda k=k: identify_endpoints(images[k], geometry, x, phi[k]), args.repeat) for k in range(len(images))
     ]
     templates = bar_templates()
-    box = images[0][230:430, 410:610]
+    box = attenuation_image(images[0][230:430, 410:610], 1.5)
 
-    def filters() -> None:
-        a = attenuation_image(box, 1.5)
-        laplacian(a)
-        match_orientations(a, templates)
+    def opencv_matching() -> None:
+        import cv2
 
-    filt = best_of(filters, args.repeat * 5)
+        scores = np.stack([cv2.matchTemplate(box, k, cv2.TM_CCOEFF_NORMED) for k in templates])
+        scores.argmax(axis=0)
+
+    fft_ms = 1000 * best_of(lambda: match_orientations(box, templates), args.repeat * 5)
+    opencv_ms = 1000 * best_of(opencv_matching, args.repeat * 5)
+    stages = time_stages(images, geometry, x, phi)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         write_image(folder / "tif" / "a.tif", images[0])
@@ -76,7 +125,11 @@ def main() -> None:
     print(f"{'identification, median per projection':44s} {np.median(ms):8.2f}")
     print(f"{'identification, mean per projection':44s} {ms.mean():8.2f}")
     print(f"{'identification, max':44s} {ms.max():8.2f}")
-    print(f"{'  of which steps 2-3 (200x200 px box)':44s} {1000 * filt:8.2f}")
+    print("time per projection in each step (one more pass, mean):")
+    for name, value in stages.items():
+        print(f"  {name:42s} {value:8.2f}")
+    print(f"{'eight template matches, 200x200 box: FFT':44s} {fft_ms:8.2f}")
+    print(f"{'  the same by 8 x cv2.matchTemplate':44s} {opencv_ms:8.2f}   ratio {opencv_ms / fft_ms:.2f}")
     print(f"{'read one 16-bit TIFF (listing + pixels)':44s} {1000 * read_tif:8.2f}")
     print(f"{'read one DICOM RT Image (listing + pixels)':44s} {1000 * read_dcm:8.2f}")
     print(

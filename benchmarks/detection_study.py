@@ -11,9 +11,15 @@ compares them with the projected true endpoints:
 - the paper's Fig. 4 histograms of the u and v errors (``fig4_histograms.png``);
 - the same without the sub-pixel refinement (the paper's pixel endpoints).
 
+Two scenes (``--anatomy``): ``abdomen`` (the default: body 300-350 x 210-250 mm with
+spine, ribs, lung base and bowel gas, :meth:`Anatomy.random`) and ``phantom`` (a
+200 x 150 mm tissue-equivalent block without bone or gas, like the liver phantom of the
+paper's identification study, :meth:`Anatomy.phantom`).
+
 Run::
 
     python benchmarks/detection_study.py --out detection-study            # 10 arcs x 100 = 1000
+    python benchmarks/detection_study.py --out detection-phantom --anatomy phantom
     python benchmarks/detection_study.py --out detection-study --arcs 2 --frames 20   # a quick look
 """
 
@@ -95,10 +101,13 @@ def main() -> None:
     parser.add_argument("--max-bend-mm", type=float, default=0.4)
     parser.add_argument("--touch-px", type=float, default=4.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--anatomy", choices=("abdomen", "phantom"), default="abdomen")
+    parser.add_argument("--min-confidence", type=float, default=0.35,
+                        help="also report the endpoints of at least this confidence")  # fmt: skip
     args = parser.parse_args()
     geometry = Geometry()
     rng = np.random.default_rng(args.seed)
-    errors, errors_coarse, touching, seconds, render_s = [], [], [], [], 0.0
+    errors, errors_coarse, touching, seconds, render_s, confidence = [], [], [], [], 0.0, []
     interval_s = 360.0 / 6.0 / args.frames  # the gantry turns 6 deg/s
     for arc in range(args.arcs):
         sim = simulate(
@@ -110,7 +119,8 @@ def main() -> None:
         sep = marker_separation_px(sim.pixels_exact)
         images = iter_arc_images(
             geometry, sim.truth_points_mm, phi, rotations=sim.truth_rotations, settings=settings,
-            anatomy=Anatomy.random(1000 + arc), seed=args.seed * 1000 + arc,
+            anatomy=(Anatomy.phantom if args.anatomy == "phantom" else Anatomy.random)(1000 + arc),
+            seed=args.seed * 1000 + arc,
         )  # fmt: skip
         t_render = time.perf_counter()
         for k, image in enumerate(images):
@@ -123,16 +133,20 @@ def main() -> None:
                 sink.append(np.stack([d[:, 0], -d[:, 1]], axis=1))  # (u, v) in pixels (no flips)
                 if refine:
                     seconds.append(det.seconds)
+                    confidence.append(det.confidence)
             touching.append(np.full(4, sep[k] < args.touch_px))
             t_render = time.perf_counter()
         print(f"arc {arc + 1}/{args.arcs}: {summarise(np.concatenate(errors[-args.frames :]))}", flush=True)
     err = np.concatenate(errors)
     err_c = np.concatenate(errors_coarse)
     touch = np.concatenate(touching)
+    conf = np.concatenate(confidence)
+    sure = np.isfinite(conf) & (conf >= args.min_confidence)
     table = {
         "all, refined": summarise(err),
         "touching/overlapping, refined": summarise(err[touch]),
         "not touching, refined": summarise(err[~touch]),
+        f"confidence >= {args.min_confidence:g}, refined": summarise(err[sure]),
         "all, pixel endpoints (no refinement)": summarise(err_c),
         "touching/overlapping, pixel endpoints": summarise(err_c[touch]),
     }
@@ -141,19 +155,21 @@ def main() -> None:
     info = {
         "projections": int(len(err) // 4), "arcs": args.arcs, "frames_per_arc": args.frames,
         "touching_projections": int(touch.sum() // 4), "touch_px": args.touch_px, "i0_quanta": args.i0_quanta,
+        "anatomy": args.anatomy,
         "identification_ms_median": 1000 * float(np.median(seconds)),
         "render_s_per_projection": render_s / (len(err) // 4),
         "results": table,
     }  # fmt: skip
     (args.out / "detection_study.json").write_text(json.dumps(info, indent=2) + "\n")
     print(f"{info['projections']} projections ({info['touching_projections']} with the markers touching/overlapping), "
-          f"i0 {args.i0_quanta:g} quanta/pixel")  # fmt: skip
+          f"i0 {args.i0_quanta:g} quanta/pixel, anatomy {args.anatomy}")  # fmt: skip
     header = (
-        f"{'case':40s} {'found%':>7s} {'u<=1px%':>8s} {'v<=1px%':>8s} {'both<=3px%':>10s} {'max u':>7s} {'max v':>7s}"
+        f"{'case':40s} {'n':>5s} {'found%':>7s} {'u<=1px%':>8s} {'v<=1px%':>8s} {'both<=3px%':>10s} "
+        f"{'max u':>7s} {'max v':>7s}"
     )
     print(header)
     for name, m in table.items():
-        print(f"{name:40s} {m['found_pct']:7.2f} {m.get('within_1px_u_pct', np.nan):8.2f} "
+        print(f"{name:40s} {m['endpoints']:5d} {m['found_pct']:7.2f} {m.get('within_1px_u_pct', np.nan):8.2f} "
               f"{m.get('within_1px_v_pct', np.nan):8.2f} {m.get('within_3px_both_pct', np.nan):10.2f} "
               f"{m.get('max_u_px', np.nan):7.2f} {m.get('max_v_px', np.nan):7.2f}")  # fmt: skip
     print(

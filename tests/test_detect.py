@@ -78,8 +78,8 @@ def test_refinement_beats_the_pixel_endpoints_on_a_smooth_phantom():
         for refine in errors:
             det = identify_endpoints(image, GEOMETRY, X, phi, DetectorSettings(refine=refine))
             errors[refine].append(np.abs(det.pixels - GEOMETRY.project(X, phi)))
-    rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in errors.items()}
-    assert rms[True] < 0.6 * rms[False]
+    mean_abs = {k: float(np.nanmean(v)) for k, v in errors.items()}
+    assert mean_abs[True] < 0.6 * mean_abs[False]
 
 
 def test_realistic_arc_with_motion_mostly_within_one_pixel():
@@ -279,3 +279,70 @@ def test_touching_markers_occur_in_the_simulated_arcs():
     sep = marker_separation_px(px)
     assert 0.03 < np.mean(sep < 3.0) < 0.3  # a few angles near 70 and 250 deg
     assert Path(__file__).name == "test_detect.py"
+
+
+def test_ridge_image_keeps_a_thin_ridge_and_removes_a_step_edge():
+    from pm3opt.detect.filters import ridge_image
+
+    yy, xx = np.mgrid[0:60, 0:60].astype(np.float32)
+    image = np.where(xx > 30, 1.0, 0.0).astype(np.float32) + 0.01 * yy  # a bone-like edge on a gradient
+    image[:, 15] += 0.3  # a thin marker-like ridge
+    ridges = ridge_image(image, 7)
+    assert ridges[10:50, 15].min() == pytest.approx(0.3, abs=0.02)  # the gradient shaves a little
+    assert np.abs(ridges[10:50, 25:36]).max() < 0.03  # of the unit step, only the gradient's shaving
+    assert ridge_image(image, 0) is image
+
+
+def test_fft_template_matching_equals_opencv():
+    import cv2
+
+    from pm3opt.detect.filters import bar_templates, match_orientations
+
+    rng = np.random.default_rng(4)
+    image = rng.normal(size=(70, 83)).astype(np.float32)
+    image[30, 10:60] += 3.0
+    templates = bar_templates(17, 8)
+    score, orientation = match_orientations(image, templates)
+    reference = np.stack([cv2.matchTemplate(image, k, cv2.TM_CCOEFF_NORMED) for k in templates])
+    inner = (slice(8, 70 - 8), slice(8, 83 - 8))
+    np.testing.assert_allclose(score[inner], reference.max(axis=0), atol=1e-4)
+    assert np.mean(orientation[inner] == reference.argmax(axis=0)) > 0.999
+    assert orientation[30, 35] == 0 and score[30, 35] > 0.3  # the horizontal bar
+    assert not score[:8].any() and not score[:, -8:].any()  # where the template does not fit
+
+
+def test_segment_distance_and_marker_subtraction():
+    from pm3opt.detect.endpoints import segment_distance, subtract_marker
+
+    a = np.array([[0.0, 0.0], [10.0, 0.0]])
+    assert segment_distance(a, np.array([[5.0, -3.0], [5.0, 3.0]])) == 0.0  # crossing
+    assert segment_distance(a, np.array([[13.0, 4.0], [20.0, 4.0]])) == pytest.approx(5.0)
+    yy, xx = np.mgrid[0:40, 0:60].astype(float)
+    bar = 0.5 * np.exp(-0.5 * ((yy - 20.0) / 1.1) ** 2) * ((xx >= 15) & (xx <= 45))
+    image = (bar + 0.2).astype(np.float32)
+    cleaned = subtract_marker(image, np.array([[15.0, 20.0], [45.0, 20.0]]))
+    assert np.abs(cleaned[15:26, 20:41] - 0.2).max() < 0.05  # the bar is gone, the background stays
+    assert np.abs(cleaned[:, :8] - 0.2).max() == 0.0  # nothing drawn far from it
+
+
+@pytest.mark.parametrize("phi_deg", [66.0, 72.0, 246.0, 252.0])
+def test_crossing_markers_are_refined_each_with_the_other_subtracted(phi_deg):
+    # The markers' projections cross at these angles (test_touching_markers_occur_in_...).
+    assert marker_separation_px(GEOMETRY.project(X, phi_deg)[None])[0] < 2.0
+    image = render_projection(GEOMETRY, X, phi_deg, anatomy=Anatomy.phantom(2),
+                              rng=np.random.default_rng(int(phi_deg)),
+                              settings=ImageSettings(i0_quanta=160000.0))  # fmt: skip
+    truth = GEOMETRY.project(X, phi_deg)
+    joint = identify_endpoints(image, GEOMETRY, X, phi_deg)
+    alone = identify_endpoints(image, GEOMETRY, X, phi_deg, DetectorSettings(joint_refinement_px=0.0))
+    assert joint.found.all()
+    assert np.abs(joint.pixels - truth).max() < 1.0
+    assert np.nanmax(np.abs(alone.pixels - truth)) > 0.7  # alone, an end runs on into the other marker
+
+
+def test_phantom_anatomy_has_no_bone_and_no_gas():
+    phantom = Anatomy.phantom(0)
+    assert phantom.cylinders.shape == (0, 8) and phantom.spheres.shape == (0, 5)
+    rays = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    source = np.array([0.0, -1000.0, 0.0])
+    assert phantom.line_integrals(source, rays[:1])[0] == pytest.approx(0.019 * 150.0, rel=0.05)

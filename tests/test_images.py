@@ -151,3 +151,18 @@ def test_simulate_command_with_images(tmp_path):
     np.testing.assert_allclose(read_reference(out / "reference.csv").points_mm, TWO_MARKER_REFERENCE_MM, atol=1e-12)
     assert (out / "images" / "frames.csv").exists() and (out / "truth_pixels.csv").exists()
     assert len(list((out / "images").glob("*.tif"))) == 2
+
+
+def test_simulate_command_renders_the_phantom_anatomy(tmp_path):
+    from pm3opt.cli import main
+    from pm3opt.detect.readers import read_image_folder
+    from pm3opt.geometry import Geometry
+
+    for anatomy in ("abdomen", "phantom"):
+        out = tmp_path / anatomy
+        assert main(["simulate", "--scenario", "TRM", "--out", str(out), "--frames", "2", "--images",
+                     "--image-format", "tiff", "--anatomy", anatomy]) == 0  # fmt: skip
+    geometry = Geometry.from_toml(tmp_path / "phantom" / "geometry.toml")
+    mean = {a: float(read_image_folder(tmp_path / a / "images", geometry)[0][0].load().mean())
+            for a in ("abdomen", "phantom")}  # fmt: skip
+    assert mean["phantom"] > 2 * mean["abdomen"]  # a smaller block without bone lets more x-rays through

@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     images.add_argument("--image-format", choices=["dicom", "tiff", "png"], default="dicom", help="default dicom")
     images.add_argument("--bend-mm", type=float, default=0.0, metavar="MM", help="marker bend (sagitta), default 0")
     images.add_argument(
+        "--anatomy", choices=["abdomen", "phantom"], default="abdomen",
+        help="abdomen: body with spine, ribs, lung base, bowel gas (default); phantom: a 200 x 150 mm "
+        "tissue-equivalent block without bone or gas, like the paper's liver phantom",
+    )  # fmt: skip
+    images.add_argument(
         "--i0-quanta", type=float, default=None, metavar="Q",
         help="detected quanta per pixel without object (sets the quantum noise; default 40000)",
     )  # fmt: skip
@@ -62,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     if reference is not None:
         from dataclasses import replace
 
-        from ..simulate.images import ImageSettings, write_image_arc
+        from ..simulate.images import Anatomy, ImageSettings, write_image_arc
 
         settings = replace(ImageSettings(), bend_mm=args.bend_mm)
         if args.i0_quanta is not None:
@@ -72,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
             write_image_arc(
                 out / "images", sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
                 rotations=sim.truth_rotations, image_format=args.image_format, settings=settings, seed=args.seed,
+                anatomy=Anatomy.phantom(args.seed) if args.anatomy == "phantom" else None,
             )  # fmt: skip
     Console(stderr=True).print(
         f"{sim.scenario.name}: {sim.problem.n_frames} projections, {int(sim.problem.mask.sum())} detections "

@@ -19,6 +19,12 @@ prior). The centre curve is refitted over the plateau and the plateau found agai
 end is then refined by the blurred-step fit below (within +-1.5 px), and placed across
 the axis on the centre curve.
 
+The profile refinement samples the attenuation image smoothed by
+``DetectorSettings.refine_smoothing_px`` (0.7 px), less than steps 2-4 (1.5 px), so that
+the ends stay sharp. When the two markers touch or cross in projection,
+:func:`subtract_marker` removes a model of one from the image before the other is refined
+again (``DetectorSettings.joint_refinement_px``).
+
 The earlier refinement (:func:`refine_endpoints`, ``DetectorSettings(profile_ends=False)``): the marker's axis is the
 total-least-squares line through the group's pixels, weighted by the Laplacian. Along it,
 the ridge profile ``p(t)`` of the attenuation image (its largest value within +-2 px across
@@ -51,9 +57,21 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["MarkerFit", "assign_markers", "coarse_endpoints", "refine_endpoints", "refine_endpoints_profile"]
+__all__ = [
+    "MarkerFit",
+    "assign_markers",
+    "coarse_endpoints",
+    "refine_endpoints",
+    "refine_endpoints_profile",
+    "segment_distance",
+    "subtract_marker",
+]
 
 FloatArray = NDArray[np.float64]
+
+#: Widths (px) of the blurred-step end model tried by the end fit: about the detector blur
+#: (0.6-0.9 px) combined with the refinement smoothing (0.7 px).
+EDGE_WIDTHS_PX = (0.9, 1.2)
 
 
 @dataclass(frozen=True)
@@ -236,9 +254,10 @@ def _fit_edge(
     t: FloatArray, profile: FloatArray, t_start: float, direction: int, window_px: float = 6.0, search_px: float = 3.0
 ) -> float:
     """Least-squares end of a marker: the step ``b + A Phi(direction (t_e - t) / s)`` (Phi the
-    normal CDF) fitted to the unsmoothed profile within ``window_px`` of ``t_start``, by a
-    grid over ``t_e`` (+-``search_px``, 0.1 px steps) and the edge width ``s`` (1.2 or 1.8 px), ``A`` and ``b`` in
-    closed form; ``t_start`` is returned when the window is too short."""
+    normal CDF) fitted to the profile within ``window_px`` of ``t_start``, by a grid over
+    ``t_e`` (+-``search_px``, 0.1 px steps) and the edge width ``s``
+    (:data:`EDGE_WIDTHS_PX`), ``A`` and ``b`` in closed form; ``t_start`` is returned when
+    the window is too short."""
     from scipy.special import ndtr
 
     near = np.abs(t - t_start) <= window_px
@@ -247,7 +266,7 @@ def _fit_edge(
     tt, pp = t[near], profile[near]
     t_e = t_start + np.arange(-search_px, search_px + 1e-4, 0.1)
     best_t, best_cost = t_start, np.inf
-    for s in (1.2, 1.8):
+    for s in EDGE_WIDTHS_PX:
         phi = ndtr(direction * (t_e[:, None] - tt[None, :]) / s)  # (E, S)
         # Closed-form A, b per candidate: regression of pp on [phi, 1].
         n = tt.size
@@ -331,9 +350,20 @@ def _centre_curve(t: FloatArray, offset: FloatArray, weight: FloatArray, quadrat
             return coeffs
         scale = max(float(np.max(np.abs(t[keep]))), 1.0)
         u = t[keep] / scale
-        basis = np.stack([np.ones_like(u), u, u * u] if quadratic else [np.ones_like(u), u], axis=1)
-        sw = np.sqrt(weight[keep])
-        sol, *_ = np.linalg.lstsq(basis * sw[:, None], offset[keep] * sw, rcond=None)
+        wk = weight[keep]
+        yk = offset[keep]
+        # Weighted normal equations from the power sums (1, u, u^2 (, u^3, u^4)).
+        powers = [wk, wk * u, wk * u * u]
+        if quadratic:
+            powers += [powers[2] * u, powers[2] * u * u]
+        sums = [float(p.sum()) for p in powers]
+        size = 3 if quadratic else 2
+        normal_matrix = np.array([[sums[a + b] for b in range(size)] for a in range(size)])
+        rhs = np.array([float(np.dot(powers[a], yk)) for a in range(size)])
+        try:
+            sol = np.linalg.solve(normal_matrix, rhs)
+        except np.linalg.LinAlgError:
+            return coeffs
         coeffs = np.zeros(3)
         coeffs[0] = sol[0]
         coeffs[1] = sol[1] / scale
@@ -345,14 +375,26 @@ def _centre_curve(t: FloatArray, offset: FloatArray, weight: FloatArray, quadrat
 
 
 def _best_segment(
-    t: FloatArray, profile: FloatArray, min_length_px: float, max_length_px: float, t_inside: float
+    t: FloatArray,
+    profile: FloatArray,
+    min_length_px: float,
+    max_length_px: float,
+    t_inside: float,
+    decimate: int = 2,
 ) -> tuple[int, int] | None:
     """The marker's segment of a profile: the split into background, plateau and background
     (three constants, least squares) with the plateau above both backgrounds, its length
     within ``[min_length_px, max_length_px]`` and ``t_inside`` in it.
 
-    Returns the indices ``(i, j)`` of the plateau's first and last sample, or None.
+    Returns the indices ``(i, j)`` of the plateau's first and last sample, or None. The
+    search runs on every ``decimate``-th sample (the ends are refined afterwards by
+    :func:`_fit_edge`), which makes it ``decimate**2`` times cheaper.
     """
+    if decimate > 1 and t.size >= 8 * decimate:
+        found = _best_segment(t[::decimate], profile[::decimate], min_length_px, max_length_px, t_inside, 1)
+        if found is None:
+            return None
+        return found[0] * decimate, found[1] * decimate
     n = t.size
     c1 = np.r_[0.0, np.cumsum(profile)]
     step = float(t[1] - t[0]) if n > 1 else 1.0
@@ -431,7 +473,7 @@ def refine_endpoints_profile(
         offs = np.r_[across, sides]
         pts = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
         values = _sample(attenuation, pts[..., 0], pts[..., 1])
-        background = np.median(values[:, across.size :], axis=1)
+        background = np.sort(values[:, across.size :], axis=1)[:, 2:4].mean(axis=1)  # median of the six
         return values[:, : across.size] - background[:, None], shift
 
     def ridge_offsets(ridge: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -465,7 +507,9 @@ def refine_endpoints_profile(
     offset, height = ridge_offsets(ridge)
     inside = (t >= t[i] + 1.0) & (t <= t[j] - 1.0)
     refit = _centre_curve(t, offset + shift, np.where(inside, np.maximum(height, 0.0), 0.0), (t[j] - t[i]) > 15.0)
-    if np.any(refit):
+    on_plateau = t[i : j + 1]
+    moved = np.abs(np.polyval(refit[::-1] - coeffs[::-1], on_plateau)).max() if on_plateau.size else 0.0
+    if np.any(refit) and moved > 0.1:  # (a curve within 0.1 px gives the same plateau)
         ridge_new, shift_new = strip(refit)
         profile_new = ridge_new[:, middle] @ gauss
         segment_new = _best_segment(t, smooth(profile_new), min_length_px, max_length_px, 0.5 * (t[i] + t[j]))
@@ -493,3 +537,71 @@ def refine_endpoints_profile(
         coeffs2 = coeffs
     out = [centre + te * axis + (coeffs2[0] + coeffs2[1] * te + coeffs2[2] * te * te) * normal for te in ends_t]
     return np.stack(out), cnr, True
+
+
+def subtract_marker(image: NDArray[np.float32], ends_px: FloatArray, reach_px: float = 6.0) -> NDArray[np.float32]:
+    """``image`` minus a model of one found marker, so that a marker touching or crossing it
+    can be refined on its own (box coordinates, ``ends_px`` shape (2, 2) ``(col, row)``).
+
+    The model is a straight blurred bar between the two ends: across the axis a Gaussian of
+    height ``A`` and standard deviation ``s``, along it a step at each end blurred by the same
+    ``s``. ``A`` and ``s`` are measured on the image over the middle half of the marker
+    (``A``: the median ridge height above the median at 4-6 px each side; ``s`` from the
+    ridge's area, ``area = A s sqrt(2 pi)``). The model is drawn within ``reach_px`` of the
+    segment only.
+    """
+    from scipy.special import ndtr
+
+    p0, p1 = np.asarray(ends_px, dtype=float)
+    length = float(np.linalg.norm(p1 - p0))
+    if length < 2.0:
+        return image
+    axis = (p1 - p0) / length
+    normal = np.array([-axis[1], axis[0]])
+    t = np.linspace(0.25, 0.75, 9) * length
+    across = np.arange(-3.0, 3.01, 0.5)
+    sides = np.array([-6.0, -5.0, -4.0, 4.0, 5.0, 6.0])
+    offs = np.r_[across, sides]
+    pts = p0[None, None, :] + t[:, None, None] * axis[None, None, :] + offs[None, :, None] * normal[None, None, :]
+    values = _sample(image, pts[..., 0], pts[..., 1])
+    ridge = values[:, : across.size] - np.median(values[:, across.size :], axis=1, keepdims=True)
+    height = float(np.median(ridge[:, across.size // 2]))
+    if height <= 0:
+        return image
+    area = float(np.median(np.sum(np.maximum(ridge, 0.0), axis=1) * 0.5))
+    s = float(np.clip(area / (height * np.sqrt(2 * np.pi)), 0.5, 2.5))
+    h, w = image.shape
+    c0 = int(max(np.floor(min(p0[0], p1[0]) - reach_px), 0))
+    c1 = int(min(np.ceil(max(p0[0], p1[0]) + reach_px), w - 1))
+    r0 = int(max(np.floor(min(p0[1], p1[1]) - reach_px), 0))
+    r1 = int(min(np.ceil(max(p0[1], p1[1]) + reach_px), h - 1))
+    if c1 < c0 or r1 < r0:
+        return image
+    yy, xx = np.mgrid[r0 : r1 + 1, c0 : c1 + 1].astype(float)
+    rel_x, rel_y = xx - p0[0], yy - p0[1]
+    along = rel_x * axis[0] + rel_y * axis[1]
+    off = rel_x * normal[0] + rel_y * normal[1]
+    model = height * np.exp(-0.5 * (off / s) ** 2) * (ndtr(along / s) - ndtr((along - length) / s))
+    out = image.copy()
+    out[r0 : r1 + 1, c0 : c1 + 1] -= model.astype(np.float32)
+    return out
+
+
+def segment_distance(a_px: FloatArray, b_px: FloatArray) -> float:
+    """Smallest distance between two segments, each shape (2, 2) (0 when they cross)."""
+    a0, a1 = np.asarray(a_px, dtype=float)
+    b0, b1 = np.asarray(b_px, dtype=float)
+
+    def cross(o: FloatArray, p: FloatArray, q: FloatArray) -> float:
+        return float((p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0]))
+
+    if cross(a0, a1, b0) * cross(a0, a1, b1) < 0 and cross(b0, b1, a0) * cross(b0, b1, a1) < 0:
+        return 0.0
+
+    def point_segment(p: FloatArray, s0: FloatArray, s1: FloatArray) -> float:
+        d = s1 - s0
+        u = float(np.clip(np.dot(p - s0, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
+        return float(np.linalg.norm(p - (s0 + u * d)))
+
+    return min(point_segment(a0, b0, b1), point_segment(a1, b0, b1), point_segment(b0, a0, a1),
+               point_segment(b1, a0, a1))  # fmt: skip

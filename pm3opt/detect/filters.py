@@ -2,12 +2,15 @@
 
 The ROI is first turned into an attenuation-like image ``a = -log(I)`` (gold markers
 become bright ridges whose height does not depend on the local exposure), lightly smoothed
-by a Gaussian of ``smoothing_px``. Step 2 takes its negative Laplacian, ``-nabla^2 a``:
-large and positive on the thin marker, near zero on smooth anatomy. Step 3 correlates the
-ROI image with eight templates of a short bar (``template_px`` square, the bar
-``template_px - 4`` long and about the marker's projected width), rotated in 22.5 deg
-steps, by OpenCV's normalised cross-correlation (``TM_CCOEFF_NORMED``), and keeps per pixel
-the best score and the orientation of the template that gave it.
+by a Gaussian of ``smoothing_px``, and then into a *ridge image*: ``a`` minus its grey
+opening by a small disc (a white top-hat, :func:`ridge_image`), which keeps the thin
+markers and removes the smooth anatomy and its step edges (bone, gas, the diaphragm).
+Step 2 takes the negative Laplacian of the ridge image, ``-nabla^2``: large and positive
+on the thin marker, near zero elsewhere. Step 3 correlates the ridge image with eight
+templates of a short bar (``template_px`` square, the bar ``template_px - 4`` long and
+about the marker's projected width), rotated in 22.5 deg steps, by OpenCV's normalised
+cross-correlation (``TM_CCOEFF_NORMED``, computed for all templates at once by FFT), and
+keeps per pixel the best score and the orientation of the template that gave it.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["attenuation_image", "bar_templates", "laplacian", "match_orientations"]
+__all__ = ["attenuation_image", "bar_templates", "laplacian", "match_orientations", "ridge_image", "smooth_image"]
 
 FloatArray = NDArray[np.float64]
 Float32Array = NDArray[np.float32]
@@ -25,15 +28,37 @@ Float32Array = NDArray[np.float32]
 
 def attenuation_image(intensity: NDArray[np.generic], smoothing_px: float = 1.0) -> Float32Array:
     """``-log(I)`` of a detector-intensity image (markers dark), mean removed, smoothed, float32."""
+    a = -np.log(np.maximum(intensity.astype(np.float32), 1.0))
+    # Remove the mean: a normalised correlation treats windows whose variance is tiny
+    # relative to their squared mean as flat (score 0), which -log(I) ~ -7 would be.
+    a -= np.float32(a.mean())
+    return smooth_image(a, smoothing_px)
+
+
+def smooth_image(image: Float32Array, sigma_px: float) -> Float32Array:
+    """Gaussian smoothing of standard deviation ``sigma_px`` (the image itself for 0)."""
     import cv2
 
-    a = -np.log(np.maximum(intensity.astype(np.float32), 1.0))
-    # Remove the mean: OpenCV's normalised correlation treats windows whose variance is
-    # tiny relative to their squared mean as flat (score 0), which -log(I) ~ -7 would be.
-    a -= np.float32(a.mean())
-    if smoothing_px > 0:
-        a = cv2.GaussianBlur(a, (0, 0), smoothing_px)
-    return a
+    if sigma_px <= 0:
+        return image
+    return np.asarray(cv2.GaussianBlur(image, (0, 0), sigma_px), dtype=np.float32)
+
+
+def ridge_image(attenuation: Float32Array, width_px: int = 7) -> Float32Array:
+    """Thin bright ridges of the attenuation image, the smooth anatomy and its edges removed:
+    the white top-hat (the image minus its grey opening by a ``width_px`` square), float32.
+
+    The opening removes every bright structure narrower than ``width_px`` (the marker's
+    projection, 1-2 px wide) and keeps the slowly varying background and step edges (bone,
+    gas, the diaphragm), so that what is left is the markers on noise. ``width_px = 0``
+    returns the attenuation image itself.
+    """
+    import cv2
+
+    if width_px <= 0:
+        return attenuation
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (width_px, width_px))
+    return np.asarray(cv2.morphologyEx(attenuation, cv2.MORPH_TOPHAT, kernel), dtype=np.float32)
 
 
 def laplacian(attenuation: Float32Array) -> Float32Array:
@@ -69,6 +94,16 @@ def match_orientations(
 ) -> tuple[Float32Array, NDArray[np.int8]]:
     """Step 3: best normalised cross-correlation and its template index, per pixel.
 
+    The score is OpenCV's ``TM_CCOEFF_NORMED``,
+
+        R = sum T'(i, j) I(x + i, y + j) / sqrt(sum T'^2 * sum_window (I - mean_window)^2),
+
+    with ``T'`` the template minus its mean. It is computed for all templates at once:
+    the numerators by one real FFT of the image and one inverse FFT per template
+    (``scipy.fft``), the window sums of the denominator by box filters; this gives the
+    same scores as ``cv2.matchTemplate`` (to float32 rounding) in about a third of the
+    time of eight calls of it. Windows whose variance is negligible (flat) score 0.
+
     Parameters
     ----------
     image : ndarray of float32, shape (h, w)
@@ -77,12 +112,13 @@ def match_orientations(
     Returns
     -------
     score : ndarray of float32, shape (h, w)
-        Highest ``TM_CCOEFF_NORMED`` over the templates, centred on each pixel (0 within
-        ``t // 2`` of the border, where the template does not fit).
+        Highest score over the templates, centred on each pixel (0 within ``t // 2`` of
+        the border, where the template does not fit).
     orientation : ndarray of int8, shape (h, w)
         Index of the best template (angle ``index * 180 / len(templates)`` deg).
     """
     import cv2
+    from scipy import fft
 
     t = templates[0].shape[0]
     half = t // 2
@@ -91,8 +127,55 @@ def match_orientations(
     orientation = np.zeros((h, w), dtype=np.int8)
     if h < t or w < t:
         return score, orientation
-    scores = np.stack([cv2.matchTemplate(image, template, cv2.TM_CCOEFF_NORMED) for template in templates])
-    best = np.argmax(scores, axis=0)  # the first best on ties
-    score[half : h - half, half : w - half] = np.take_along_axis(scores, best[None], axis=0)[0]
-    orientation[half : h - half, half : w - half] = best.astype(np.int8)
+    shape = (fft.next_fast_len(h, real=True), fft.next_fast_len(w, real=True))
+    key = (
+        tuple(k.shape for k in templates),
+        b"".join(np.ascontiguousarray(k, np.float32).tobytes() for k in templates),
+    )
+    kernels, _ = _template_spectra(key, shape)
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    # Circular convolution with the flipped zero-mean template; the valid part does not wrap.
+    spectrum = fft.rfft2(img, s=shape).astype(np.complex64)
+    numer = fft.irfft2(spectrum[None] * kernels, s=shape)[:, t - 1 : h, t - 1 : w]
+    # Best template per pixel (a running maximum: faster than argmax over the first axis);
+    # the spectra are already divided by the templates' norms.
+    top = numer[0].copy()
+    best = np.zeros(top.shape, dtype=np.int8)
+    for k in range(1, len(templates)):
+        np.putmask(best, numer[k] > top, k)
+        np.maximum(top, numer[k], out=top)
+    n = float(t * t)
+    mean = cv2.boxFilter(img, cv2.CV_64F, (t, t), normalize=True, borderType=cv2.BORDER_ISOLATED)
+    mean_sq = cv2.boxFilter(img.astype(np.float64) ** 2, cv2.CV_64F, (t, t), normalize=True,
+                            borderType=cv2.BORDER_ISOLATED)  # fmt: skip
+    var = (mean_sq - mean * mean)[half : h - half, half : w - half] * n
+    scale = float(np.max(np.abs(img))) ** 2 * n
+    flat = var <= max(scale, 1e-30) * 1e-9
+    r = np.where(flat, 0.0, top / np.sqrt(np.where(flat, 1.0, var)))
+    score[half : h - half, half : w - half] = np.clip(r, -1.0, 1.0)
+    orientation[half : h - half, half : w - half] = best
     return score, orientation
+
+
+@lru_cache(maxsize=32)
+def _template_spectra(
+    key: tuple[tuple[tuple[int, ...], ...], bytes], shape: tuple[int, int]
+) -> tuple[NDArray[np.complex64], FloatArray]:
+    """Spectra of the flipped zero-mean templates at an FFT size, divided by the templates'
+    norms, and the norms (``key``:
+    the templates' shapes and float32 bytes, so that the cache sees equal templates as equal)."""
+    from scipy import fft
+
+    shapes, raw = key
+    flat = np.frombuffer(raw, dtype=np.float32)
+    templates, start = [], 0
+    for shp in shapes:
+        size = int(np.prod(shp))
+        templates.append(flat[start : start + size].reshape(shp))
+        start += size
+
+    zero_mean = [np.asarray(k, dtype=np.float64) - float(np.mean(k)) for k in templates]
+    norms = np.array([np.sqrt(np.sum(k * k)) for k in zero_mean])
+    flipped = np.stack([k[::-1, ::-1] for k in zero_mean])
+    spectra = fft.rfft2(flipped, s=shape) / norms[:, None, None]
+    return spectra.astype(np.complex64), norms

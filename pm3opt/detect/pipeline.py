@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +32,10 @@ from .endpoints import (
     order_by_v,
     refine_endpoints,
     refine_endpoints_profile,
+    segment_distance,
+    subtract_marker,
 )
-from .filters import attenuation_image, bar_templates, laplacian, match_orientations
+from .filters import attenuation_image, bar_templates, laplacian, match_orientations, ridge_image, smooth_image
 from .groups import find_groups
 from .roi import marker_roi, roi_radius_px
 
@@ -82,6 +84,17 @@ class DetectorSettings:
     max_pair_mismatch_mm : float
         Step 6: largest change (mm at the isocentre) of the vector between the two
         markers' centres from its planned projection; beyond it the pair is inconsistent.
+    tophat_px : int
+        Disc of the white top-hat that makes the ridge image of steps 2-3 (0: steps 2-3
+        on the smoothed attenuation image itself, as in the paper).
+    tophat_laplacian : bool
+        Whether step 2 takes the Laplacian of the ridge image (else of the attenuation
+        image; step 3 always matches the ridge image when ``tophat_px > 0``).
+    refine_smoothing_px : float
+        Gaussian smoothing of the attenuation image sampled by the sub-pixel refinement.
+    joint_refinement_px : float
+        When the two found markers come within this distance (px), each is refined again
+        with a model of the other subtracted (0: never).
     """
 
     motion_range_mm: float = 30.0
@@ -105,6 +118,10 @@ class DetectorSettings:
     length_slack_px: float = 6.0
     max_pair_mismatch_mm: float = 8.0
     min_confidence: float = 0.15
+    tophat_px: int = 7
+    refine_smoothing_px: float = 0.7
+    joint_refinement_px: float = 6.0
+    tophat_laplacian: bool = True
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -197,12 +214,15 @@ def identify_endpoints(
     if h < settings.template_px or w < settings.template_px:
         return _finish(empty, start)
     box = img[roi.row0 : roi.row0 + h, roi.col0 : roi.col0 + w]
-    attenuation = attenuation_image(box, settings.smoothing_px)
+    raw = attenuation_image(box, 0.0)
+    attenuation = smooth_image(raw, settings.smoothing_px)
+    fine = smooth_image(raw, settings.refine_smoothing_px) if settings.refine else attenuation
+    ridges = ridge_image(attenuation, settings.tophat_px)
     # Step 2: Laplacian, masked by the ROI.
-    lap = laplacian(attenuation)
+    lap = laplacian(ridges if settings.tophat_laplacian else attenuation)
     # Step 3: oriented templates.
     templates = bar_templates(settings.template_px, settings.n_orientations)
-    score, orientation = match_orientations(attenuation, templates)
+    score, orientation = match_orientations(ridges, templates)
     inner = np.zeros_like(roi.mask)
     half = settings.template_px // 2
     inner[half : h - half, half : w - half] = True
@@ -222,6 +242,7 @@ def identify_endpoints(
     planned_px = np.linalg.norm(roi.endpoints_px[:, 1] - roi.endpoints_px[:, 0], axis=1)
     shortest_px = settings.min_length_px
     fits: list[MarkerFit] = []
+    profile_args: dict[int, tuple[Any, ...]] = {}
     for g in largest.tolist():
         if len(fits) == 2:
             break
@@ -240,8 +261,9 @@ def identify_endpoints(
                 hi = min(
                     max_length_px + settings.length_slack_px, settings.max_length_fraction * planned_px[j_near] + 2
                 )
+                profile_args[g + 1] = (cols, rows, coarse, extension, lo, hi)
                 ends_box, cnr, refined_ok = refine_endpoints_profile(
-                    attenuation, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
+                    fine, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
                 )
             else:
                 ends_box, cnr, refined_ok = refine_endpoints(
@@ -275,6 +297,8 @@ def identify_endpoints(
                 score=float(np.mean(score[rows, cols])), cnr=float(cnr), refined=refined_ok,
             )
         )  # fmt: skip
+    if len(fits) == 2 and settings.joint_refinement_px > 0 and all(f.group_id in profile_args for f in fits):
+        fits = _refine_touching(fits, fine, lap, origin, profile_args, settings.joint_refinement_px)
     # Step 6: correspondence.
     mismatch_px = settings.max_pair_mismatch_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
     assigned = assign_markers(fits, roi.centres_px, mismatch_px)
@@ -298,6 +322,39 @@ def identify_endpoints(
         }  # fmt: skip
     result = FrameDetection(pixels, confidence, found, groups.threshold, groups.counted, 0.0, diagnostics)
     return _finish(result, start)
+
+
+def _refine_touching(
+    fits: list[MarkerFit],
+    fine: NDArray[np.float32],
+    lap: NDArray[np.float32],
+    origin: FloatArray,
+    profile_args: dict[int, tuple[Any, ...]],
+    reach_px: float,
+    rounds: int = 2,
+) -> list[MarkerFit]:
+    """Markers that touch or cross in projection, refined each on the image with a model of
+    the other subtracted (:func:`~.endpoints.subtract_marker`), ``rounds`` times in turn.
+
+    Only done when the two found segments come within ``reach_px`` of each other: there,
+    the profile along one marker runs on into the other, and its end is misplaced.
+    """
+    ends = [f.endpoints_px - origin for f in fits]
+    if segment_distance(ends[0], ends[1]) > reach_px:
+        return fits
+    refined = list(fits)
+    for _ in range(rounds):
+        for j in (0, 1):
+            other = ends[1 - j]
+            cols, rows, coarse, extension, lo, hi = profile_args[fits[j].group_id]
+            clean = subtract_marker(fine, other)
+            new_ends, cnr, ok = refine_endpoints_profile(
+                clean, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
+            )
+            if ok:
+                ends[j] = new_ends
+                refined[j] = replace(refined[j], endpoints_px=new_ends + origin, cnr=float(cnr))
+    return refined
 
 
 def _same_marker(a_px: FloatArray, b_px: FloatArray, tolerance_px: float = 3.0) -> bool:

@@ -128,6 +128,21 @@ class ImageSettings:
 
 
 # ---------------------------------------------------------------------------- anatomy
+def _texture_blobs(
+    rng: np.random.Generator,
+    n: int,
+    half_extent_mm: tuple[float, float, float],
+    sigma_mm: tuple[float, float],
+    mu_sd_per_mm: float,
+) -> FloatArray:
+    """``n`` soft-tissue texture blobs, rows ``(lr, ap, si, sigma_mm, mu_per_mm)``: centres
+    uniform in the box ``+-half_extent_mm``, widths uniform in ``sigma_mm``, attenuation
+    normal around 0 (in this order of draws)."""
+    columns = [rng.uniform(-e, e, n) for e in half_extent_mm]
+    columns += [rng.uniform(*sigma_mm, n), rng.normal(0.0, mu_sd_per_mm, n)]
+    return np.column_stack(columns)
+
+
 @dataclass(frozen=True)
 class Anatomy:
     """An anatomy-like phantom whose line integrals are analytic (attenuation per mm).
@@ -174,22 +189,30 @@ class Anatomy:
             # Bowel gas pocket near the target region.
             [rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(-60, -10), rng.uniform(10, 20), -0.019],
         ]
-        n_blobs = 30
-        blobs = np.column_stack(
-            [
-                rng.uniform(-120, 120, n_blobs),
-                rng.uniform(-80, 80, n_blobs),
-                rng.uniform(-120, 120, n_blobs),
-                rng.uniform(6, 30, n_blobs),
-                rng.normal(0, 0.003, n_blobs),
-            ]
-        )
+        blobs = _texture_blobs(rng, 30, (120.0, 80.0, 120.0), (6.0, 30.0), 0.003)
         return cls(
             body_semi_axes_mm=(float(rng.uniform(150, 175)), float(rng.uniform(105, 125))),
             body_centre_mm=(0.0, float(rng.uniform(-10, 10))),
             mu_water_per_mm=0.019,
             cylinders=np.array(cylinders, dtype=float),
             spheres=np.array(spheres, dtype=float),
+            blobs=blobs,
+        )
+
+    @classmethod
+    def phantom(cls, seed: int = 0) -> Anatomy:
+        """A liver phantom like the paper's (tissue-equivalent bolus material, no bone, no
+        gas): an elliptic cylinder of water-like material, 200 x 150 mm, with faint texture
+        (the paper's identification figures, 99.98 % / 99.91 % within one pixel, come from
+        such a phantom)."""
+        rng = np.random.default_rng(seed)
+        blobs = _texture_blobs(rng, 12, (80.0, 60.0, 100.0), (10.0, 30.0), 0.0015)
+        return cls(
+            body_semi_axes_mm=(100.0, 75.0),
+            body_centre_mm=(0.0, 0.0),
+            mu_water_per_mm=0.019,
+            cylinders=np.zeros((0, 8)),
+            spheres=np.zeros((0, 5)),
             blobs=blobs,
         )
 
@@ -616,6 +639,7 @@ def write_image_arc(
     settings: ImageSettings | None = None,
     seed: int = 0,
     truth_path: str | Path | None = None,
+    anatomy: Anatomy | None = None,
 ) -> dict[str, Any]:
     """Render and write a whole arc, plus ``truth_pixels.csv`` (the projected endpoints,
     with the smallest distance between the two markers' projections), written to
@@ -624,7 +648,8 @@ def write_image_arc(
 
     ``image_format`` is ``"dicom"`` (one RT Image per frame, ``frame_00000.dcm``..., InstanceNumber = frame) or
     ``"tiff"`` / ``"png"`` (16-bit images and ``frames.csv`` with
-    ``frame,time_s,gantry_deg,file``). Returns a summary of what was written.
+    ``frame,time_s,gantry_deg,file``). ``anatomy`` defaults to ``Anatomy.random(seed)``.
+    Returns a summary of what was written.
     """
     from ..io import write_csv
 
@@ -642,7 +667,7 @@ def write_image_arc(
 
     series, study = generate_uid(), generate_uid()
     files = []
-    images = iter_arc_images(geometry, pts, phi, rotations=rotations, settings=settings, seed=seed)
+    images = iter_arc_images(geometry, pts, phi, rotations=rotations, settings=settings, anatomy=anatomy, seed=seed)
     for k, image in enumerate(images):
         if image_format == "dicom":
             name = f"frame_{int(frames[k]):05d}.dcm"
