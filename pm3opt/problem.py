@@ -450,6 +450,7 @@ class Problem:
         *,
         temporal_weight: float = 1.0,
         rigid_weight: float = 1e-6,
+        min_confidence: float | None = None,
     ) -> Problem:
         """Build from the contract files ``geometry.toml``, ``reference.csv``, ``detections.csv``.
 
@@ -460,6 +461,10 @@ class Problem:
             :class:`~pm3opt.errors.InputError` naming the file, row and field.
         temporal_weight, rigid_weight : float
             ``w_t`` and ``w_r``.
+        min_confidence : float, optional
+            Leave out (as not detected) the detections whose ``confidence`` column, as
+            written by ``pm3opt detect``, is below this value or empty; the file must then
+            have that column.
 
         Returns
         -------
@@ -470,12 +475,20 @@ class Problem:
         geo = Geometry.from_toml(geometry)
         ref = read_reference(reference)
         det = read_detections(detections, ref.points_mm.shape[0])
+        pixels = det.pixels
+        if min_confidence is not None:
+            if "confidence" not in det.extra:
+                raise InputError(f"{detections}: no confidence column (needed for a minimum confidence)")
+            confident = det.extra["confidence"] >= min_confidence  # NaN (empty) is below
+            pixels = np.where(confident[..., None], pixels, np.nan)
+            if not np.isfinite(pixels).all(axis=-1).any():
+                raise InputError(f"{detections}: no detection has a confidence of at least {min_confidence:g}")
         if not det.mask.any():
             raise InputError(f"{detections}: no point is detected in any frame")
         return cls.from_detections(
             geo,
             ref.points_mm,
-            det.pixels,
+            pixels,
             det.time_s,
             det.gantry_deg,
             det.kv_source_deg,

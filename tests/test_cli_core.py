@@ -189,3 +189,34 @@ def test_demo_runs_and_saves_the_figure(tmp_path, capsys):
     metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert "6-DoF PM3" in metrics
     assert "6-DoF PM3" in capsys.readouterr().out
+
+
+def test_min_confidence_leaves_out_the_less_confident_detections(arc, tmp_path, capsys):
+    folder = tmp_path / "conf"
+    shutil.copytree(arc, folder)
+    lines = (folder / "detections.csv").read_text().splitlines()
+    # confidence 0.9 everywhere but 0.1 on point 3 of every frame, and empty on one row
+    rows = [lines[0] + ",confidence"]
+    for k, line in enumerate(lines[1:]):
+        point = int(line.split(",")[3])
+        rows.append(line + ("," if k == 0 else (",0.1" if point == 3 else ",0.9")))
+    (folder / "detections.csv").write_text("\n".join(rows) + "\n")
+    assert run_reconstruct(folder, tmp_path / "all") == 0
+    assert run_reconstruct(folder, tmp_path / "sure", "--min-confidence", "0.5") == 0
+    summary = json.loads((tmp_path / "sure" / "summary.json").read_text())
+    assert summary["min_confidence"] == 0.5
+    from pm3opt.problem import Problem
+
+    kept = Problem.from_files(folder / "geometry.toml", folder / "reference.csv", folder / "detections.csv",
+                              min_confidence=0.5)  # fmt: skip
+    full = Problem.from_files(folder / "geometry.toml", folder / "reference.csv", folder / "detections.csv")
+    assert not kept.mask[:, 3].any() and full.mask[:, 3].all()
+    assert kept.mask[:, :3].sum() == full.mask[:, :3].sum() - 1  # the row with an empty confidence
+    capsys.readouterr()
+    # bad uses: out of range, no confidence column, nothing left
+    assert run_reconstruct(folder, tmp_path / "x", "--min-confidence", "1.5") == 2
+    assert run_reconstruct(arc, tmp_path / "y", "--min-confidence", "0.5") == 2
+    assert run_reconstruct(folder, tmp_path / "z", "--min-confidence", "0.95") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and "[0, 1]" in err[0] and "no confidence column" in err[1] and "at least 0.95" in err[2]
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()

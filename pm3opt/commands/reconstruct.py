@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rich.console import Console
 
+from ..errors import InputError
 from ..problem import Problem
 from ..solvers import get_solver, solver_names
 from ._common import add_weight_options, check_out_dir, weights_from_args
@@ -36,6 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )  # fmt: skip
     p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
     p.add_argument("--max-iterations", type=int, default=20000, metavar="K", help="iteration cap (default 20000)")
+    p.add_argument(
+        "--min-confidence", type=float, default=None, metavar="C",
+        help="leave out detections whose confidence column (written by pm3opt detect) is below C (default: use all)",
+    )  # fmt: skip
     add_weight_options(p)
     p.set_defaults(func=run)
 
@@ -53,12 +58,17 @@ def solver_options(args: argparse.Namespace) -> dict[str, object]:
 
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
-    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    if args.min_confidence is not None and not 0.0 <= args.min_confidence <= 1.0:
+        raise InputError(f"--min-confidence must be in [0, 1], got {args.min_confidence:g}")
+    problem = Problem.from_files(
+        args.geometry, args.reference, args.detections, min_confidence=args.min_confidence, **weights_from_args(args)
+    )
     out = check_out_dir(args.out)
     solve = get_solver(args.solver)
     with console.status(f"solving {problem.n_frames} frames x {problem.n_points} points with {args.solver}"):
         result = solve(problem, **solver_options(args))
-    result.write(out, problem, {"weights_reading": args.weights, "tol": args.tol})
+    extra = {"weights_reading": args.weights, "tol": args.tol, "min_confidence": args.min_confidence}
+    result.write(out, problem, extra)
     console.print(
         f"{args.solver}: {result.status} after {result.iterations} iterations, objective {result.objective:.6g}, "
         f"{result.seconds:.3f} s; {problem.n_frames} frames ({problem.frames_without_detection} without "
