@@ -78,9 +78,11 @@ class DetectorSettings:
         marker's planned projection at this angle (at least ``min_length_px``, at most
         the longest possible projection plus ``length_slack_px``). The defaults allow
         rotations of about 25 deg for markers inclined like the two-marker reference.
-    min_confidence : float
-        A marker whose confidence (template score times ``min(1, CNR/10)``) is lower is
-        not reported (with the profile refinement, noise alone can give a plateau).
+    min_confidence, confident_group_px : float, int
+        A marker whose confidence (template score times ``min(1, CNR/10)``) is lower than
+        ``min_confidence`` is not reported unless its group has at least
+        ``confident_group_px`` pixels (with the profile refinement, noise alone can give a
+        plateau, but from a small group; touching markers have a low CNR but large groups).
     max_pair_mismatch_mm : float
         Step 6: largest change (mm at the isocentre) of the vector between the two
         markers' centres from its planned projection; beyond it the pair is inconsistent.
@@ -121,6 +123,7 @@ class DetectorSettings:
     tophat_px: int = 7
     refine_smoothing_px: float = 0.7
     joint_refinement_px: float = 6.0
+    confident_group_px: int = 15
     tophat_laplacian: bool = True
 
     def __post_init__(self) -> None:
@@ -286,7 +289,8 @@ def identify_endpoints(
         ):
             continue
         mean_score = float(np.mean(score[rows, cols]))
-        if np.clip(mean_score, 0.0, 1.0) * min(1.0, float(cnr) / 10.0) < settings.min_confidence:
+        weak = np.clip(mean_score, 0.0, 1.0) * min(1.0, float(cnr) / 10.0) < settings.min_confidence
+        if weak and groups.sizes[g] < settings.confident_group_px:
             continue
         if any(_same_marker(ends_box + origin, f.endpoints_px) for f in fits):
             continue  # a fragment of a marker already found (the refinement grew it)
