@@ -95,9 +95,9 @@ def test_realistic_arc_with_motion_mostly_within_one_pixel():
         errors.append(det.pixels - sim.pixels_exact[k])
     e = np.abs(np.concatenate(errors))
     found = np.isfinite(e[:, 0])
-    assert found.mean() >= 0.75
+    assert found.mean() >= 0.9  # measured 1.0
     # 32 endpoints only: the 1000-projection study (benchmarks/detection_study.py) gives the figures.
-    assert np.mean(np.all(e[found] <= 1.0, axis=1)) >= 0.7
+    assert np.mean(np.all(e[found] <= 1.0, axis=1)) >= 0.7  # measured 0.75
 
 
 def test_a_marker_outside_its_roi_is_left_out_never_guessed():
@@ -250,7 +250,7 @@ def test_detect_command_writes_contract_detections_and_figures(tmp_path, arc, ca
     assert det.frame.tolist() == [0, 1, 2, 3]
     assert "confidence" in det.extra
     found = det.mask
-    assert found.mean() >= 0.75
+    assert found.mean() >= 0.9  # measured 1.0
     err = np.abs(det.pixels[found] - sim.pixels_exact[found])
     assert np.median(err) < 0.5
     assert (tmp_path / "fig" / "identification_frame_00001.png").stat().st_size > 10000
