@@ -76,10 +76,11 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import eigh
 
 from pm3opt.errors import InputError
+from pm3opt.fast import cross_matrix
 from pm3opt.problem import Problem
 from pm3opt.result import Result
 
-from .reduced import ReducedProblem, project_to_so3, reduced_problem, rotation_vector
+from .reduced import ReducedProblem, project_to_so3, reduced_problem, rotation_vector, rotations_from_vector
 from .sdp import dual_bound, relaxation_constraints
 
 __all__ = ["DEFAULT_RELATIVE_GAP", "Certificate", "certify", "multipliers", "polish"]
@@ -90,13 +91,7 @@ FloatArray = NDArray[np.float64]
 DEFAULT_RELATIVE_GAP = 1e-6
 
 # Generators of so(3): E_j v = e_j x v.
-_GENERATORS = np.array(
-    [
-        [[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],
-        [[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],
-        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
-    ]
-)
+_GENERATORS = cross_matrix(np.eye(3))
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,7 +218,7 @@ def multipliers(reduced: ReducedProblem, rotations: ArrayLike) -> tuple[FloatArr
     rot = np.asarray(rotations, dtype=float)
     r = rotation_vector(rot)
     qr = reduced.matrix @ r
-    g = qr[:-1].reshape(-1, 3, 3).transpose(0, 2, 1)  # G_k, unvec column-major
+    g = rotations_from_vector(qr)  # G_k, unvec column-major
     lam = np.einsum("kab,kac->kbc", rot, g)
     lam = 0.5 * (lam + lam.transpose(0, 2, 1))
     return lam, float(qr[-1]), qr
@@ -297,8 +292,7 @@ def certify(
             gap = value - lower
             certified = gap <= tolerance
     # Riemannian gradient: d/d omega_kj of r^T Q r along R_k exp(omega E_j) is 2 <G_k, R_k E_j>.
-    g = qr[:-1].reshape(-1, 3, 3).transpose(0, 2, 1)
-    grad = 2.0 * np.einsum("kab,kac,jcb->kj", g, rot, _GENERATORS)
+    grad = 2.0 * np.einsum("kab,kac,jcb->kj", rotations_from_vector(qr), rot, _GENERATORS)
     seconds = time.perf_counter() - start
     return Certificate(
         objective=value,
@@ -412,12 +406,14 @@ def polish(
     value = reduced.value(rot)
     gradient_scale = float(np.abs(qrr).max()) or 1.0  # F's sensitivity to the rotations
     damping = 1e-9 * gradient_scale
+    sym = np.einsum("jab,lbc->jlac", _GENERATORS, _GENERATORS)
+    sym = 0.5 * (sym + sym.transpose(1, 0, 2, 3))  # (E_j E_l + E_l E_j) / 2
     iterations = 0
     while iterations < max_iterations:
         iterations += 1
         r = rotation_vector(rot)
         qr = q @ r
-        g = qr[:-1].reshape(-1, 3, 3).transpose(0, 2, 1)  # G_k
+        g = rotations_from_vector(qr)  # G_k
         re = np.einsum("kab,jbc->kjac", rot, _GENERATORS)  # R_k E_j, (N, 3, 3, 3)
         d = re.transpose(0, 1, 3, 2).reshape(n_frames, 3, 9)  # vec(R_k E_j), column-major
         grad = 2.0 * np.einsum("kjp,kp->kj", d, qr[:-1].reshape(n_frames, 9)).reshape(-1)
@@ -427,8 +423,6 @@ def polish(
         for j in range(3):  # three generators, not frames
             dmat[np.arange(9 * n_frames), np.repeat(3 * np.arange(n_frames) + j, 9)] = d[:, j, :].reshape(-1)
         hess = 2.0 * dmat.T @ qrr @ dmat
-        sym = np.einsum("jab,lbc->jlac", _GENERATORS, _GENERATORS)
-        sym = 0.5 * (sym + sym.transpose(1, 0, 2, 3))  # (E_j E_l + E_l E_j) / 2
         curvature = 2.0 * np.einsum("kab,kac,jlcb->kjl", g, rot, sym)
         blocks = np.arange(3 * n_frames).reshape(n_frames, 3)
         hess[blocks[:, :, None], blocks[:, None, :]] += curvature

@@ -33,9 +33,9 @@ import time
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from pm3opt.alternation import initial_pose
+from pm3opt.alternation import Initial, initial_pose
 from pm3opt.errors import InputError, SolverError
 from pm3opt.problem import Problem, objective
 from pm3opt.result import Result
@@ -167,7 +167,7 @@ def build_nlp(problem: Problem) -> tuple[dict[str, Any], tuple[int, int, int]]:
 def solve_ipopt(
     problem: Problem,
     *,
-    initial: str | Result | tuple[ArrayLike, ArrayLike] | None = None,
+    initial: Initial = None,
     tol: float = IPOPT_TOLERANCE,
     max_iterations: int = 3000,
     ipopt_options: dict[str, Any] | None = None,

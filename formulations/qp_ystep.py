@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from pm3opt.alternation import solve_alternation
+from pm3opt.alternation import Initial, solve_alternation
 from pm3opt.errors import SolverError
 from pm3opt.problem import DEFAULT_TOLERANCE, Problem
 from pm3opt.result import Result
@@ -208,7 +208,7 @@ class QPYStep:
 def solve_qp_alternation(
     problem: Problem,
     *,
-    initial: str | Result | tuple[ArrayLike, ArrayLike] | None = None,
+    initial: Initial = None,
     tol: float = DEFAULT_TOLERANCE,
     max_iterations: int = 20000,
     solver_settings: dict[str, Any] | None = None,

@@ -62,7 +62,7 @@ from scipy.sparse import csr_matrix
 
 from pm3opt.errors import InputError, SolverError
 from pm3opt.problem import Problem
-from pm3opt.ystep import YStep, banded_block_tridiagonal, factor_banded, ray_projectors, temporal_diagonal
+from pm3opt.ystep import YStep, ray_projectors
 
 __all__ = ["ReducedProblem", "band_fraction", "project_to_so3", "reduced_problem", "rotation_vector"]
 
@@ -174,14 +174,11 @@ def reduced_problem(problem: Problem) -> ReducedProblem:
     x = problem.reference_mm
     projectors = ray_projectors(problem)  # (N, n, 3, 3), d_ki m_ki P_ki
     coupling = problem.temporal_coupling()  # (N-1, 3), w_t c_k a_j
-    shift = temporal_diagonal(coupling, n_frames) + w_r  # (N, 3)
-    blocks = projectors.transpose(1, 0, 2, 3) + shift[None, :, :, None] * np.eye(3)
     # The optional motion prior (zeros without one): Lambda_i in every frame of point i.
     mean, precision = problem.motion_prior_mean_mm, problem.motion_prior_precision
     if mean is None or precision is None:
         mean, precision = np.zeros((n_points, 3)), np.zeros((n_points, 3, 3))
-    blocks = blocks + precision[:, None]
-    factor = factor_banded(banded_block_tridiagonal(blocks, coupling), "Y-step")
+    ystep = YStep(problem)  # H_i factored, and g_i (prior included)
 
     # Right-hand sides per point i: J_i = [A_i (rotation part), I (translation part)] and g_i.
     # A_i maps vec R_k (9, ordered column b then row a) to R_k x_i: entry (k a, k b a) = x_ib.
@@ -193,10 +190,9 @@ def reduced_problem(problem: Problem) -> ReducedProblem:
         for b in range(3):
             rhs[:, frames, a, 9 * frames + 3 * b + a] = x[:, b][:, None]
         rhs[:, frames, a, n_rot + 3 * frames + a] = 1.0
-    data_rhs = np.einsum("kiab,kb->ika", projectors, problem.sources_mm)  # g_i, (n, N, 3)
-    data_rhs = data_rhs + np.einsum("iab,ib->ia", precision, mean)[:, None, :]
+    data_rhs = ystep.data_rhs  # g_i, (n, N, 3)
     rhs[..., -1] = data_rhs
-    z = cho_solve_banded((factor, False), rhs.reshape(-1, n_cols), check_finite=False)
+    z = cho_solve_banded((ystep.factor, False), rhs.reshape(-1, n_cols), check_finite=False)
     z = z.reshape(n_points, n_frames, 3, n_cols)  # H_i^{-1} [J_i, g_i]
 
     # J_i has four non-zeros per row (three rotation entries and one translation entry):

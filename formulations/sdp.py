@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from pm3opt.errors import InputError, SolverError
 from pm3opt.problem import Problem
 
-from .reduced import ReducedProblem, project_to_so3, reduced_problem
+from .reduced import ReducedProblem, project_to_so3, reduced_problem, rotations_from_vector
 
 __all__ = ["Constraints", "SDPBound", "dual_bound", "first_frames", "relaxation_constraints", "sdp_bound"]
 
@@ -293,7 +293,7 @@ def sdp_bound(problem: Problem | ReducedProblem, *, solver_options: dict[str, fl
     rank = int(np.sum(eigenvalues > RANK_THRESHOLD * eigenvalues[0]))
     lead = vectors[:, 0] * np.sqrt(max(eigenvalues[0], 0.0))
     lead = lead / lead[h] if lead[h] != 0 else lead
-    rotations = project_to_so3(lead[:-1].reshape(n_frames, 3, 3).transpose(0, 2, 1))
+    rotations = project_to_so3(rotations_from_vector(lead))
     # A rigorous bound from the dual multipliers, whatever the solver's accuracy
     # (:func:`dual_bound`, on the shifted and scaled objective). cvxpy's sign convention
     # for the equality duals is tried both ways; each gives a valid bound, the larger is kept.

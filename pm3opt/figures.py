@@ -50,11 +50,19 @@ def plot_trajectories(
         bottom.set_xlabel("time (s)")
         bottom.set_ylabel(f"{name} error (mm)")
     axes[0, 0].legend(loc="best")
+    return finish_figure(fig, path, title)
+
+
+def finish_figure(fig: object, path: str | Path, title: str | None = None) -> Path:
+    """Give a matplotlib figure its title (if any), save it atomically (:func:`save_figure`),
+    close it and return the path."""
+    import matplotlib.pyplot as plt
+
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title)  # type: ignore[attr-defined]
     path = Path(path)
     save_figure(fig, path)
-    plt.close(fig)
+    plt.close(fig)  # type: ignore[arg-type]
     return path
 
 

@@ -28,9 +28,43 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
 
-__all__ = ["Geometry", "kv_source_angle_deg"]
+__all__ = ["Geometry", "kv_source_angle_deg", "segment_distance_px"]
 
 FloatArray = NDArray[np.float64]
+
+
+def segment_distance_px(a_px: ArrayLike, b_px: ArrayLike) -> FloatArray:
+    """Smallest distance between 2D segments ``a`` and ``b`` (0 where they cross).
+
+    Parameters
+    ----------
+    a_px, b_px : array_like, shape (..., 2, 2)
+        The two ends of each segment, ``(col, row)``.
+
+    Returns
+    -------
+    ndarray, shape (...)
+    """
+    a = np.asarray(a_px, dtype=float)
+    b = np.asarray(b_px, dtype=float)
+    a0, a1, b0, b1 = a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]
+
+    def cross(u: FloatArray, v: FloatArray) -> FloatArray:
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    def point_segment(q: FloatArray, s0: FloatArray, s1: FloatArray) -> FloatArray:
+        d = s1 - s0
+        t = np.clip(np.sum((q - s0) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-12), 0, 1)
+        return np.linalg.norm(q - (s0 + t[..., None] * d), axis=-1)
+
+    da, db = a1 - a0, b1 - b0
+    d1, d2 = cross(db, a0 - b0), cross(db, a1 - b0)
+    d3, d4 = cross(da, b0 - a0), cross(da, b1 - a0)
+    crossing = (d1 * d2 < 0) & (d3 * d4 < 0)
+    distance = np.minimum.reduce(
+        [point_segment(a0, b0, b1), point_segment(a1, b0, b1), point_segment(b0, a0, a1), point_segment(b1, a0, a1)]
+    )
+    return np.where(crossing, 0.0, distance)
 
 
 def kv_source_angle_deg(

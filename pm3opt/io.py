@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
 
@@ -34,10 +34,12 @@ __all__ = [
     "read_trajectory",
     "write_csv",
     "write_json",
+    "write_reference",
 ]
 
 FloatArray = NDArray[np.float64]
 
+REFERENCE_COLUMNS = ("point", "lr_mm", "ap_mm", "si_mm")
 TRAJECTORY_COLUMNS = ("frame", "time_s", "gantry_deg", "point", "lr_mm", "ap_mm", "si_mm")
 POSES_COLUMNS = (
     "frame", "time_s", "gantry_deg", "t_lr_mm", "t_ap_mm", "t_si_mm",
@@ -82,6 +84,11 @@ def write_csv(path: str | Path, columns: Sequence[str], rows: Iterable[Sequence[
         writer.writerow(columns)
         for row in rows:
             writer.writerow([_format(v) for v in row])
+
+
+def write_reference(path: str | Path, points_mm: ArrayLike) -> None:
+    """Write ``reference.csv``: one row ``point, lr_mm, ap_mm, si_mm`` per point, numbered from 0."""
+    write_csv(path, REFERENCE_COLUMNS, ((i, *xyz) for i, xyz in enumerate(np.asarray(points_mm, dtype=float))))
 
 
 def write_json(path: str | Path, data: Any) -> None:
@@ -162,7 +169,7 @@ class Reference:
 
 def read_reference(path: str | Path) -> Reference:
     """Read ``reference.csv``; points must be ids 0..n-1 (any order), n >= 3, not collinear."""
-    path, _, rows = _open_table(path, ("point", "lr_mm", "ap_mm", "si_mm"))
+    path, _, rows = _open_table(path, REFERENCE_COLUMNS)
     if not rows:
         raise InputError(f"{path}: no reference points (the table has only a header)")
     by_id: dict[int, tuple[float, float, float]] = {}

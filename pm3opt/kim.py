@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .geometry import Geometry
-from .io import atomic_writer, write_csv, write_json, write_trajectory
+from .io import atomic_writer, write_csv, write_json, write_reference, write_trajectory
 
 __all__ = [
     "KIM_GEOMETRY_PATH",
@@ -340,7 +340,7 @@ def import_kim(
     out.mkdir(parents=True, exist_ok=True)
     with atomic_writer(out / "geometry.toml") as handle:
         handle.write(geo.to_toml())
-    write_csv(out / "reference.csv", ("point", "lr_mm", "ap_mm", "si_mm"), ((i, *p) for i, p in enumerate(reference)))
+    write_reference(out / "reference.csv", reference)
     frames = np.arange(merged.n_frames)
     phi = merged.gantry_deg + geo.kv_offset_deg
 

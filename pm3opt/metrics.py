@@ -13,12 +13,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
 from .rigid import angles_deg_from_matrix
 
-__all__ = ["THRESHOLDS_MM", "point_errors", "rotation_errors", "trajectory_errors"]
+__all__ = ["THRESHOLDS_MM", "angle_differences_deg", "point_errors", "rotation_errors", "trajectory_errors"]
 
 #: The paper's 3D error thresholds, mm: the percentage of samples above each is reported.
 THRESHOLDS_MM = (1.0, 1.5, 2.0, 3.0)
@@ -66,6 +66,14 @@ def point_errors(estimate_mm: ArrayLike, truth_mm: ArrayLike) -> dict[str, Any]:
     return trajectory_errors(estimate_mm, truth_mm)
 
 
+def angle_differences_deg(estimate: ArrayLike, truth: ArrayLike) -> NDArray[np.float64]:
+    """Contract angles of ``estimate`` minus those of ``truth``, wrapped to [-180, 180) deg, shape (N, 3)."""
+    diff = angles_deg_from_matrix(np.asarray(estimate, dtype=float)) - angles_deg_from_matrix(
+        np.asarray(truth, dtype=float)
+    )
+    return np.asarray((diff + 180.0) % 360.0 - 180.0, dtype=np.float64)
+
+
 def rotation_errors(estimate: ArrayLike, truth: ArrayLike) -> dict[str, Any]:
     """Rotation-angle errors, mean and standard deviation per axis, degrees.
 
@@ -78,8 +86,7 @@ def rotation_errors(estimate: ArrayLike, truth: ArrayLike) -> dict[str, Any]:
     r_tru = np.asarray(truth, dtype=float)
     if r_est.shape != r_tru.shape or r_est.shape[-2:] != (3, 3):
         raise InputError(f"rotations must both have shape (N, 3, 3), got {r_est.shape} and {r_tru.shape}")
-    diff = angles_deg_from_matrix(r_est) - angles_deg_from_matrix(r_tru)
-    diff = (diff + 180.0) % 360.0 - 180.0
+    diff = angle_differences_deg(r_est, r_tru)
     relative = np.einsum("kab,kcb->kac", r_est, r_tru)
     cos_total = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     total = np.degrees(np.arccos(cos_total))

@@ -67,7 +67,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -252,16 +252,9 @@ def robust_reweighting(
         robust_loss=loss, robust_threshold=threshold, robust_scale_mm=scale, robust_iterations=iterations,
         data_weights=weights, downweighted=int(np.sum(weights[problem.mask] < 0.5 * base[problem.mask])),
     )  # fmt: skip
-    return Result(
+    return replace(
+        result,
         solver=f"robust({result.solver})",
-        points_mm=result.points_mm,
-        rotations=result.rotations,
-        translations_mm=result.translations_mm,
-        objective=result.objective,
-        objective_history=result.objective_history,
-        iterations=result.iterations,
-        status=result.status,
-        converged=result.converged,
         seconds=time.perf_counter() - start,
         log=(*result.log, f"{loss} IRLS, {iterations} rounds, c = {threshold:g} x {scale:.3g} mm"),
         info=info,

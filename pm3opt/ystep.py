@@ -116,6 +116,13 @@ class YStep:
     ----------
     problem : Problem
 
+    Attributes
+    ----------
+    factor : ndarray
+        Upper banded Cholesky factor of the stacked system, for ``cho_solve_banded``.
+    data_rhs : ndarray, shape (n, N, 3)
+        Constant part of the right-hand side, ``m_ki P_ki s_k (+ Lambda_i mu_i)``.
+
     Examples
     --------
     >>> from pm3opt.simulate import simulate_problem
@@ -136,12 +143,12 @@ class YStep:
         blocks = projectors.transpose(1, 0, 2, 3) + shift[None, :, :, None] * np.eye(3)
         if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
             blocks = blocks + problem.motion_prior_precision[:, None]  # Lambda_i in every frame of point i
-        self._factor = factor_banded(banded_block_tridiagonal(blocks, coupling), "Y-step")
+        self.factor = factor_banded(banded_block_tridiagonal(blocks, coupling), "Y-step")
         # Constant part of b: m_ki P_ki s_k (+ Lambda_i mu_i), ordered (i, k, axis).
-        self._data_rhs = np.einsum("kiab,kb->ika", projectors, problem.sources_mm)
+        self.data_rhs = np.einsum("kiab,kb->ika", projectors, problem.sources_mm)
         if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
             prior_rhs = np.einsum("iab,ib->ia", problem.motion_prior_precision, problem.motion_prior_mean_mm)
-            self._data_rhs = self._data_rhs + prior_rhs[:, None, :]
+            self.data_rhs = self.data_rhs + prior_rhs[:, None, :]
         self._shape = (n_points, n_frames, 3)
 
     def solve(self, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
@@ -158,6 +165,6 @@ class YStep:
         """
         x = self.problem.reference_mm
         fitted = np.einsum("kab,ib->ika", rotations, x) + translations_mm[None, :, :]
-        rhs = self._data_rhs + self.problem.rigid_weight * fitted
-        y = cho_solve_banded((self._factor, False), rhs.reshape(-1), check_finite=False)
+        rhs = self.data_rhs + self.problem.rigid_weight * fitted
+        y = cho_solve_banded((self.factor, False), rhs.reshape(-1), check_finite=False)
         return y.reshape(self._shape).transpose(1, 0, 2)

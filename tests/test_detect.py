@@ -312,7 +312,8 @@ def test_fft_template_matching_equals_opencv():
 
 
 def test_segment_distance_and_marker_subtraction():
-    from pm3opt.detect.endpoints import segment_distance, subtract_marker
+    from pm3opt.detect.endpoints import subtract_marker
+    from pm3opt.geometry import segment_distance_px as segment_distance
 
     a = np.array([[0.0, 0.0], [10.0, 0.0]])
     assert segment_distance(a, np.array([[5.0, -3.0], [5.0, 3.0]])) == 0.0  # crossing

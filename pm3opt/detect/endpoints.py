@@ -63,7 +63,6 @@ __all__ = [
     "coarse_endpoints",
     "refine_endpoints",
     "refine_endpoints_profile",
-    "segment_distance",
     "subtract_marker",
 ]
 
@@ -502,11 +501,17 @@ def refine_endpoints_profile(
         noise = 1.4826 * float(np.median(np.abs(profile - np.median(profile)))) + 1e-9
         return coarse_px.copy(), float(np.median(smoothed[inner]) / noise) if inner.any() else 0.0, False
     i, j = segment
+
     # Pass 3: the centre line over that plateau (the group may be a fragment whose axis is
     # tilted), and the plateau again along it.
-    offset, height = ridge_offsets(ridge)
-    inside = (t >= t[i] + 1.0) & (t <= t[j] - 1.0)
-    refit = _centre_curve(t, offset + shift, np.where(inside, np.maximum(height, 0.0), 0.0), (t[j] - t[i]) > 15.0)
+    def plateau_curve(ridge: FloatArray, shift: FloatArray, i: int, j: int) -> FloatArray:
+        """The centre curve refitted over the plateau ``i..j`` (1 px in from its ends)."""
+        offset, height = ridge_offsets(ridge)
+        inside = (t >= t[i] + 1.0) & (t <= t[j] - 1.0)
+        return _centre_curve(t, offset + shift, np.where(inside, np.maximum(height, 0.0), 0.0), (t[j] - t[i]) > 15.0)
+
+    refit = plateau_curve(ridge, shift, i, j)
+    final_curve = refit  # the curve over the final plateau (the ends are placed on it)
     on_plateau = t[i : j + 1]
     moved = np.abs(np.polyval(refit[::-1] - coeffs[::-1], on_plateau)).max() if on_plateau.size else 0.0
     if np.any(refit) and moved > 0.1:  # (a curve within 0.1 px gives the same plateau)
@@ -514,9 +519,10 @@ def refine_endpoints_profile(
         profile_new = ridge_new[:, middle] @ gauss
         segment_new = _best_segment(t, smooth(profile_new), min_length_px, max_length_px, 0.5 * (t[i] + t[j]))
         if segment_new is not None:
-            coeffs, ridge, shift, profile = refit, ridge_new, shift_new, profile_new
+            coeffs, profile = refit, profile_new
             smoothed = smooth(profile)
             i, j = segment_new
+            final_curve = plateau_curve(ridge_new, shift_new, i, j)
     on = np.zeros(t.size, dtype=bool)
     on[i : j + 1] = True
     plateau = float(np.median(smoothed[on]))
@@ -530,11 +536,7 @@ def refine_endpoints_profile(
         _fit_edge(t, profile, float(t[i]) - 0.5 * step_px, -1, search_px=1.5),
         _fit_edge(t, profile, float(t[j]) + 0.5 * step_px, 1, search_px=1.5),
     ]
-    offset, height = ridge_offsets(ridge)
-    inside = on & (t >= t[i] + 1.0) & (t <= t[j] - 1.0)
-    coeffs2 = _centre_curve(t, offset + shift, np.where(inside, np.maximum(height, 0.0), 0.0), (t[j] - t[i]) > 15.0)
-    if not np.any(coeffs2):
-        coeffs2 = coeffs
+    coeffs2 = final_curve if np.any(final_curve) else coeffs
     out = [centre + te * axis + (coeffs2[0] + coeffs2[1] * te + coeffs2[2] * te * te) * normal for te in ends_t]
     return np.stack(out), cnr, True
 
@@ -585,23 +587,3 @@ def subtract_marker(image: NDArray[np.float32], ends_px: FloatArray, reach_px: f
     out = image.copy()
     out[r0 : r1 + 1, c0 : c1 + 1] -= model.astype(np.float32)
     return out
-
-
-def segment_distance(a_px: FloatArray, b_px: FloatArray) -> float:
-    """Smallest distance between two segments, each shape (2, 2) (0 when they cross)."""
-    a0, a1 = np.asarray(a_px, dtype=float)
-    b0, b1 = np.asarray(b_px, dtype=float)
-
-    def cross(o: FloatArray, p: FloatArray, q: FloatArray) -> float:
-        return float((p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0]))
-
-    if cross(a0, a1, b0) * cross(a0, a1, b1) < 0 and cross(b0, b1, a0) * cross(b0, b1, a1) < 0:
-        return 0.0
-
-    def point_segment(p: FloatArray, s0: FloatArray, s1: FloatArray) -> float:
-        d = s1 - s0
-        u = float(np.clip(np.dot(p - s0, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
-        return float(np.linalg.norm(p - (s0 + u * d)))
-
-    return min(point_segment(a0, b0, b1), point_segment(a1, b0, b1), point_segment(b0, a0, a1),
-               point_segment(b1, a0, a1))  # fmt: skip

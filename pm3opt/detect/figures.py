@@ -25,7 +25,7 @@ def plot_identification(path: str | Path, detection: Any, title: str | None = No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..figures import save_figure
+    from ..figures import finish_figure
 
     d = detection.diagnostics
     if not d:
@@ -69,9 +69,4 @@ def plot_identification(path: str | Path, detection: Any, title: str | None = No
     for ax in axes:
         ax.set_xlabel("column (px)")
     axes[0].set_ylabel("row (px)")
-    if title:
-        fig.suptitle(title)
-    path = Path(path)
-    save_figure(fig, path)
-    plt.close(fig)
-    return path
+    return finish_figure(fig, path, title)

@@ -128,10 +128,7 @@ def match_orientations(
     if h < t or w < t:
         return score, orientation
     shape = (fft.next_fast_len(h, real=True), fft.next_fast_len(w, real=True))
-    key = (
-        tuple(k.shape for k in templates),
-        b"".join(np.ascontiguousarray(k, np.float32).tobytes() for k in templates),
-    )
+    key = tuple((k.shape, np.ascontiguousarray(k, np.float32).tobytes()) for k in templates)
     kernels, _ = _template_spectra(key, shape)
     img = np.ascontiguousarray(image, dtype=np.float32)
     # Circular convolution with the flipped zero-mean template; the valid part does not wrap.
@@ -159,21 +156,14 @@ def match_orientations(
 
 @lru_cache(maxsize=32)
 def _template_spectra(
-    key: tuple[tuple[tuple[int, ...], ...], bytes], shape: tuple[int, int]
+    key: tuple[tuple[tuple[int, ...], bytes], ...], shape: tuple[int, int]
 ) -> tuple[NDArray[np.complex64], FloatArray]:
     """Spectra of the flipped zero-mean templates at an FFT size, divided by the templates'
-    norms, and the norms (``key``:
-    the templates' shapes and float32 bytes, so that the cache sees equal templates as equal)."""
+    norms, and the norms (``key``: each template's shape and float32 bytes, so that the cache
+    sees equal templates as equal)."""
     from scipy import fft
 
-    shapes, raw = key
-    flat = np.frombuffer(raw, dtype=np.float32)
-    templates, start = [], 0
-    for shp in shapes:
-        size = int(np.prod(shp))
-        templates.append(flat[start : start + size].reshape(shp))
-        start += size
-
+    templates = [np.frombuffer(raw, dtype=np.float32).reshape(shp) for shp, raw in key]
     zero_mean = [np.asarray(k, dtype=np.float64) - float(np.mean(k)) for k in templates]
     norms = np.array([np.sqrt(np.sum(k * k)) for k in zero_mean])
     flipped = np.stack([k[::-1, ::-1] for k in zero_mean])

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputError
-from ..geometry import Geometry
+from ..geometry import Geometry, segment_distance_px
 from .endpoints import (
     MarkerFit,
     assign_markers,
@@ -32,7 +32,6 @@ from .endpoints import (
     order_by_v,
     refine_endpoints,
     refine_endpoints_profile,
-    segment_distance,
     subtract_marker,
 )
 from .filters import attenuation_image, bar_templates, laplacian, match_orientations, ridge_image, smooth_image
@@ -288,19 +287,16 @@ def identify_endpoints(
             <= settings.max_length_fraction * planned_px[j] + 2
         ):
             continue
-        mean_score = float(np.mean(score[rows, cols]))
-        weak = np.clip(mean_score, 0.0, 1.0) * min(1.0, float(cnr) / 10.0) < settings.min_confidence
-        if weak and groups.sizes[g] < settings.confident_group_px:
-            continue
-        if any(_same_marker(ends_box + origin, f.endpoints_px) for f in fits):
-            continue  # a fragment of a marker already found (the refinement grew it)
-        fits.append(
-            MarkerFit(
-                endpoints_px=ends_box + origin, coarse_px=coarse + origin, group_id=g + 1,
-                size_px=int(groups.sizes[g]), r2=float(groups.r2[g]),
-                score=float(np.mean(score[rows, cols])), cnr=float(cnr), refined=refined_ok,
-            )
+        candidate = MarkerFit(
+            endpoints_px=ends_box + origin, coarse_px=coarse + origin, group_id=g + 1,
+            size_px=int(groups.sizes[g]), r2=float(groups.r2[g]),
+            score=float(np.mean(score[rows, cols])), cnr=float(cnr), refined=refined_ok,
         )  # fmt: skip
+        if candidate.confidence < settings.min_confidence and candidate.size_px < settings.confident_group_px:
+            continue
+        if any(_same_marker(candidate.endpoints_px, f.endpoints_px) for f in fits):
+            continue  # a fragment of a marker already found (the refinement grew it)
+        fits.append(candidate)
     if len(fits) == 2 and settings.joint_refinement_px > 0 and all(f.group_id in profile_args for f in fits):
         fits = _refine_touching(fits, fine, lap, origin, profile_args, settings.joint_refinement_px)
     # Step 6: correspondence.
@@ -344,7 +340,7 @@ def _refine_touching(
     the profile along one marker runs on into the other, and its end is misplaced.
     """
     ends = [f.endpoints_px - origin for f in fits]
-    if segment_distance(ends[0], ends[1]) > reach_px:
+    if float(segment_distance_px(ends[0], ends[1])) > reach_px:
         return fits
     refined = list(fits)
     for _ in range(rounds):

@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputError
-from ..geometry import Geometry
+from ..geometry import Geometry, segment_distance_px
 
 __all__ = [
     "MARKER_DIAMETER_MM",
@@ -477,24 +477,7 @@ def marker_separation_px(pixels: ArrayLike) -> FloatArray:
     pixels : array_like, shape (N, 4, 2)
     """
     p = np.asarray(pixels, dtype=float)
-    a0, a1, b0, b1 = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
-
-    def cross(u: FloatArray, v: FloatArray) -> FloatArray:
-        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-    def point_segment(q: FloatArray, s0: FloatArray, s1: FloatArray) -> FloatArray:
-        d = s1 - s0
-        t = np.clip(np.sum((q - s0) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-12), 0, 1)
-        return np.linalg.norm(q - (s0 + t[:, None] * d), axis=-1)
-
-    da, db = a1 - a0, b1 - b0
-    d1, d2 = cross(db, a0 - b0), cross(db, a1 - b0)
-    d3, d4 = cross(da, b0 - a0), cross(da, b1 - a0)
-    crossing = (d1 * d2 < 0) & (d3 * d4 < 0)
-    distance = np.minimum.reduce(
-        [point_segment(a0, b0, b1), point_segment(a1, b0, b1), point_segment(b0, a0, a1), point_segment(b1, a0, a1)]
-    )
-    return np.where(crossing, 0.0, distance)
+    return segment_distance_px(p[:, 0:2], p[:, 2:4])
 
 
 # ---------------------------------------------------------------------------- writers

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError
 from ..geometry import Geometry
-from ..io import DETECTIONS_COLUMNS, write_csv, write_trajectory
+from ..io import DETECTIONS_COLUMNS, write_csv, write_reference, write_trajectory
 from ..problem import Problem
 from .motion import PAPER_RANGE_MM, liver_trace_mm, lujan_breathing_mm, oscillation_angles_deg, rotations_from_angles
 
@@ -134,11 +134,7 @@ class Simulation:
         p = self.problem
         with atomic_writer(out / "geometry.toml") as handle:
             handle.write(self.geometry.to_toml())
-        write_csv(
-            out / "reference.csv",
-            ("point", "lr_mm", "ap_mm", "si_mm"),
-            ((i, *xyz) for i, xyz in enumerate(p.reference_mm)),
-        )
+        write_reference(out / "reference.csv", p.reference_mm)
         assert p.pixels is not None
         rows = []
         for k in range(p.n_frames):

@@ -21,9 +21,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..metrics import rotation_errors, trajectory_errors
+from ..metrics import angle_differences_deg, rotation_errors, trajectory_errors
 from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
-from ..rigid import angles_deg_from_matrix
 from ..simulate import PAPER_NOISE_MM, simulate
 from ..solvers import get_solver
 
@@ -164,8 +163,7 @@ def run_case(case: Case) -> dict[str, Any]:
     )
     row.update(trajectory_errors(result.points_mm, sim.truth_points_mm))
     row.update(rotation_errors(result.rotations, sim.truth_rotations))
-    diff = angles_deg_from_matrix(result.rotations) - angles_deg_from_matrix(sim.truth_rotations)
-    diff = np.abs((diff + 180.0) % 360.0 - 180.0)
+    diff = np.abs(angle_differences_deg(result.rotations, sim.truth_rotations))
     for a, axis in enumerate(("lr", "ap", "si")):
         row[f"rot_{axis}_abs_mean_deg"] = float(np.mean(diff[:, a]))
         row[f"rot_{axis}_abs_std_deg"] = float(np.std(diff[:, a]))

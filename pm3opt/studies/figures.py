@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..figures import plot_trajectories, save_figure
+from ..figures import finish_figure, plot_trajectories
 from ..rigid import angles_deg_from_matrix
 from ..simulate import simulate
 from .cases import case_from_row
@@ -70,12 +70,7 @@ def plot_poses(
             ax.set_title(f"({'ab'[r]}{a + 1}) {name}")
         axes[1, a].set_xlabel("time (s)")
     axes[0, 0].legend(loc="best")
-    if title:
-        fig.suptitle(title)
-    path = Path(path)
-    save_figure(fig, path)
-    plt.close(fig)
-    return path
+    return finish_figure(fig, path, title)
 
 
 def plot_study_figures(rows: Any, out_dir: Path, reading: str) -> list[Path]:
@@ -151,9 +146,6 @@ def plot_heatmaps(per_setting: Any, out_dir: Path) -> list[Path]:
                 axes[index // columns, index % columns].set_visible(False)
             if image is not None:
                 fig.colorbar(image, ax=axes, label=f"log10 {label}", shrink=0.8)
-            fig.suptitle(f"parameter study, start {start}: {label}")
             path = out_dir / f"parameters-{start}-{metric}.png"
-            save_figure(fig, path)
-            plt.close(fig)
-            paths.append(path)
+            paths.append(finish_figure(fig, path, f"parameter study, start {start}: {label}"))
     return paths
