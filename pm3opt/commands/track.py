@@ -1,0 +1,244 @@
+"""``pm3opt track``: online (causal) reconstruction, one projection at a time, in time order."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+
+from ..errors import InputError
+from ..geometry import Geometry
+from ..io import read_detections, read_reference
+from ..online import OnlineEstimator, OnlineSettings, write_online
+
+HELP = "online reconstruction: replay detections or images frame by frame (causal and smoothed trajectories)"
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "track",
+        help=HELP,
+        description=(
+            HELP + ". Each frame is processed as if it had just been acquired: the causal estimate "
+            "uses only the frames up to it (trajectory_causal.csv, poses_causal.csv with latency_ms, "
+            "the time from detections in, or from the image read, to pose out). After the last frame the "
+            "whole arc is smoothed with the learnt model (trajectory.csv, poses.csv, summary.json). "
+            "--follow watches an image folder and processes each new image once it is completely "
+            "written (its size unchanged for one poll), until SIGINT/SIGTERM or --idle-timeout; the "
+            "files are then written complete."
+        ),
+    )
+    p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
+    p.add_argument("--reference", type=Path, required=True, metavar="R", help="reference.csv")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--detections", type=Path, metavar="D", help="detections.csv to replay")
+    source.add_argument("--images", type=Path, metavar="DIR", help="folder of projections, through detect")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--follow", action="store_true", help="watch --images for new projections")
+    p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
+                   help="--follow: stop after S seconds without a new image (default 30)")  # fmt: skip
+    p.add_argument("--poll", type=float, default=0.2, metavar="S", help="--follow: poll interval (default 0.2 s)")
+    model = p.add_argument_group("model (pm3opt.online.OnlineSettings)")
+    model.add_argument("--six-dof", action="store_true", help="estimate the rotation too (default: translation)")
+    model.add_argument("--lag-frames", type=int, default=OnlineSettings.lag_frames, metavar="L",
+                       help=f"fixed-lag window (default {OnlineSettings.lag_frames})")  # fmt: skip
+    model.add_argument("--motion-time", type=float, default=OnlineSettings.motion_time_s, metavar="S",
+                       help=f"random walk reaching the model's spread in S seconds (default {OnlineSettings.motion_time_s:g})")  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def _settings(args: argparse.Namespace) -> OnlineSettings:
+    return OnlineSettings(six_dof=args.six_dof, lag_frames=args.lag_frames, motion_time_s=args.motion_time)
+
+
+def replay_detections(estimator: OnlineEstimator, path: Path) -> int:
+    """Feed every frame of a detections file, in frame order; returns the number of frames."""
+    det = read_detections(path, estimator.n_points)
+    for k in range(det.frame.shape[0]):
+        estimator.update_pixels(
+            float(det.time_s[k]), float(det.gantry_deg[k]), det.pixels[k],
+            kv_source_deg=float(det.kv_source_deg[k]), frame=int(det.frame[k]),
+        )  # fmt: skip
+    return int(det.frame.shape[0])
+
+
+def _process_image(estimator: OnlineEstimator, item: Any, settings: Any) -> None:
+    """Read, identify and update with one projection (latency from the read on)."""
+    from ..detect import identify_endpoints
+
+    start = time.perf_counter()
+    image = item.load()
+    geometry = estimator.geometry
+    assert geometry is not None
+    phi = item.phi_deg(geometry)
+    shift = item.pixel_shift(geometry)
+    det = identify_endpoints(image, geometry, estimator.reference_mm, phi, settings, pixel_shift=shift)
+    pixels = det.pixels if shift is None else det.pixels - shift
+    estimator.update_pixels(
+        item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
+    )
+
+
+def replay_images(estimator: OnlineEstimator, folder: Path, report: Callable[[str], None]) -> int:
+    """Every projection of an image folder through detect and the estimator, in frame order."""
+    from ..detect import DetectorSettings
+    from ..detect.readers import read_image_folder
+
+    assert estimator.geometry is not None
+    frames, failures = read_image_folder(folder, estimator.geometry)
+    settings = DetectorSettings()
+    for item in frames:
+        try:
+            _process_image(estimator, item, settings)
+        except InputError as exc:
+            failures.append((str(item.file), str(exc)))
+    for _, message in failures:
+        report(message)
+    return len(frames)
+
+
+class _Stop:
+    """SIGINT/SIGTERM set a flag; the loop ends after the frame in hand."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _Stop:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+#: Files of an image folder that are not projections (frames.csv, notes, truth tables).
+_NOT_IMAGES = (".csv", ".json", ".toml", ".txt", ".md", ".tmp")
+
+
+def _stable_files(folder: Path, sizes: dict[str, tuple[int, int]], done: set[str]) -> list[Path]:
+    """New files whose size and modification time did not change since the previous poll."""
+    stable = []
+    current: dict[str, tuple[int, int]] = {}
+    for path in folder.iterdir():
+        if path.name.startswith(".") or path.suffix.lower() in _NOT_IMAGES or path.name in done or not path.is_file():
+            continue
+        stat = path.stat()
+        current[path.name] = (stat.st_size, stat.st_mtime_ns)
+        if stat.st_size > 0 and sizes.get(path.name) == current[path.name]:
+            stable.append(path)
+    sizes.clear()
+    sizes.update(current)
+    return sorted(stable)
+
+
+def _new_frames(
+    folder: Path, geometry: Geometry, files: list[Path], anchor: list[Path]
+) -> tuple[list[Any], list[tuple[str, str]]]:
+    """The ImageFrames of ``files`` in frame order, and the files that cannot be used.
+
+    frames.csv folders: the rows naming them (frames.csv is read again, it may grow). DICOM:
+    their headers, read with ``anchor`` (the arc's first file, kept in ``anchor[0]`` once
+    known) so that times stay relative to the arc's first frame.
+    """
+    from ..detect.readers import _read_dicom_folder, read_image_folder
+
+    names = {f.name for f in files}
+    if (folder / "frames.csv").exists():
+        try:
+            frames, _ = read_image_folder(folder, geometry)
+        except InputError:
+            return [], []  # frames.csv not complete or no image yet: try again at the next poll
+        return [f for f in frames if f.file.name in names], []
+    try:
+        frames, failures = _read_dicom_folder(folder, anchor[:1] + files, geometry)
+    except InputError as exc:
+        return [], [(str(f), str(exc)) for f in files]
+    if not anchor:
+        anchor.append(frames[0].file)
+    return [f for f in frames if f.file.name in names], [f for f in failures if Path(f[0]).name in names]
+
+
+def follow_images(
+    estimator: OnlineEstimator, folder: Path, idle_timeout_s: float, poll_s: float, report: Callable[[str], None]
+) -> int:
+    """Watch ``folder``; process each new projection once completely written; stop on a signal or when idle."""
+    from ..detect import DetectorSettings
+
+    if not folder.is_dir():
+        raise InputError(f"{folder}: folder not found (--images with --follow)")
+    assert estimator.geometry is not None
+    settings = DetectorSettings()
+    sizes: dict[str, tuple[int, int]] = {}
+    done: set[str] = set()
+    anchor: list[Path] = []
+    last_new = time.monotonic()
+    with _Stop() as stop:
+        while not stop.requested and time.monotonic() - last_new < idle_timeout_s:
+            files = _stable_files(folder, sizes, done)
+            frames, failures = _new_frames(folder, estimator.geometry, files, anchor) if files else ([], [])
+            for file, message in failures:
+                done.add(Path(file).name)
+                report(message)
+            for item in frames:
+                done.add(item.file.name)
+                if estimator.n_frames and item.frame <= estimator.causal().frame[-1]:
+                    report(f"{item.file}: frame {item.frame} arrived after a later frame; skipped")
+                    continue
+                try:
+                    _process_image(estimator, item, settings)
+                except InputError as exc:
+                    report(str(exc))
+                if stop.requested:
+                    break
+            if frames or failures:
+                last_new = time.monotonic()
+            time.sleep(poll_s)
+    return estimator.n_frames
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    geometry = Geometry.from_toml(args.geometry)
+    reference = read_reference(args.reference)
+    if args.follow and args.images is None:
+        raise InputError("--follow watches an image folder: give --images")
+    for name in ("idle_timeout", "poll"):
+        if not getattr(args, name) > 0:
+            raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name):g}")
+    estimator = OnlineEstimator(reference.points_mm, _settings(args), geometry=geometry)
+    out = args.out
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+
+    def report(message: str) -> None:
+        print(f"pm3opt track: error: {message}", file=sys.stderr)
+
+    if args.detections is not None:
+        replay_detections(estimator, args.detections)
+    elif args.follow:
+        console.print(f"following {args.images} (stop with Ctrl-C, or after {args.idle_timeout:g} s idle)")
+        follow_images(estimator, args.images, args.idle_timeout, args.poll, report)
+    else:
+        replay_images(estimator, args.images, report)
+    if estimator.n_frames == 0:
+        raise InputError("no frame was processed; nothing written")
+    info = write_online(out, estimator, {"source": str(args.detections or args.images), "follow": args.follow})
+    latency = estimator.causal().latency_ms
+    console.print(
+        f"{estimator.n_frames} frames, latency median {np.median(latency):.2f} ms, p99 "
+        f"{np.percentile(latency, 99):.2f} ms; noise {info['model_noise_mm']:.3f} mm -> {out}"
+    )
+    return 0

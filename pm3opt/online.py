@@ -1,0 +1,934 @@
+"""Online (causal) estimation: one projection at a time, the pose of the present.
+
+The retrospective solvers see the whole arc; gating or MLC tracking needs the pose of
+the frame just acquired from the frames up to it. :class:`OnlineEstimator` holds the
+state of the arc so far and takes one projection's detections at a time
+(:meth:`~OnlineEstimator.update`, or :meth:`~OnlineEstimator.update_pixels` with the
+imager geometry), returning the current pose with its uncertainty (:class:`OnlinePose`).
+
+Model
+-----
+The state of frame k is its pose ``theta_k``: the translation ``T_k`` (mm) and, with
+``six_dof``, the rotation vector ``omega_k`` (rad, ``R_k = exp([omega_k]_x)``). Over a
+window of the last ``lag_frames`` frames the estimator minimises, in the data term's units
+(mm^2, as the paper's F),
+
+    sum_j sum_i w_ji |P_ji (R_j x_i + T_j - s_j)|^2                  data (rays of frame j)
+  + sum_j (theta_j - mu)^T Lambda (theta_j - mu)                     stationary pose model
+  + sum_j (theta_{j+1} - theta_j)^T K_j (theta_{j+1} - theta_j)      random walk
+  + (theta_first - theta_prev)^T B (theta_first - theta_prev)        frames before the window
+
+with the pose model of :class:`RunningGaussianModel`: ``theta ~ N(mu, Sigma)`` learnt from
+the arc by incremental expectation-maximisation (as KIM learns a 3D Gaussian of the
+target position; a model on the pose, not per point, so it does not invent rotation),
+``Lambda = sigma^2 Sigma^-1`` with ``sigma`` the detection noise learnt with it, and a
+random walk whose variance per second is ``Sigma / motion_time_s`` per component
+(``K_j = sigma^2 motion_time_s / (dt_j Sigma_aa)``). ``B`` carries the frame that left the
+window last (its estimate and covariance, plus one random-walk step). The normal equations
+are block tridiagonal with d x d blocks (d = 3 or 6) and coupling ``-K_j`` exactly d places
+off the diagonal: one banded Cholesky per solve. The rotation enters through
+Gauss-Newton steps (linearised ``R x`` about the current estimate); the translation-only
+form is linear and exact in one step. Detections are weighted by a Cauchy loss of their
+ray distance (``w = 1 / (1 + (r / c)^2)``, ``c = robust_threshold * max(sigma,
+min_scale_mm)``), re-evaluated for the whole window at each update.
+
+Cost of an update: the window solve is O(lag_frames); the model refreshes the E-step of
+the window frames and of ``em_refresh_frames`` frames of its sliding model window (of
+``model_window_frames``) in turn, and keeps running sums, so an update costs the same at
+frame 100 as at frame 5000.
+
+Warm-up: until the arc spans ``warmup_deg`` of kV source angle and ``warmup_frames``
+frames, the stationary term is the broad ``N(0, initial_std_mm^2 I)`` (the planned
+position, a few centimetres of doubt), not the learnt model.
+
+Each frame's pose as known at its own time is the causal estimate; it is refined while it
+stays in the window (fixed-lag smoothing, :meth:`OnlineEstimator.lagged`), and
+:meth:`OnlineEstimator.smoothed` solves the whole arc once with the final model (a
+retrospective smoother of the same model).
+
+The model is pluggable: any object with the methods of :class:`MotionModel` can replace the
+running Gaussian.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import cho_solve_banded
+
+from .errors import InputError
+from .geometry import Geometry, kv_source_angle_deg
+from .problem import check_reference_points
+from .ystep import factor_banded
+
+__all__ = [
+    "FrameStats",
+    "MotionModel",
+    "OnlineEstimator",
+    "OnlinePose",
+    "OnlineSettings",
+    "RunningGaussianModel",
+    "replay_problem",
+]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+# ---------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class OnlineSettings:
+    """Settings of the causal estimator (see the module notes for the model).
+
+    Attributes
+    ----------
+    six_dof : bool
+        Estimate the rotation (6 parameters per frame) or only the translation (R = I).
+    lag_frames : int
+        Frames in the fixed-lag window (>= 1; 1: a filter without refinement).
+    model_window_frames : int
+        Frames the pose model learns from (the most recent ones).
+    em_refresh_frames : int
+        Model-window frames whose E-step is recomputed per update, in turn.
+    motion_time_s : float
+        Random walk: the variance of the pose model is reached in this time.
+    warmup_frames, warmup_deg : int, float
+        The learnt model is used once the arc has this many frames and spans this much kV
+        source angle.
+    initial_std_mm, initial_rotation_std_deg : float
+        The broad model of the warm-up, about the planned position (zero pose).
+    initial_noise_mm : float
+        Detection noise assumed before it is learnt.
+    robust_threshold : float or None
+        Cauchy loss constant in units of the noise; None: plain least squares.
+    min_scale_mm : float
+        Floor of the robust scale.
+    gauss_newton_iterations : int
+        Linearisations per update with ``six_dof``.
+    min_std_mm, min_rotation_std_deg : float
+        Floors on the model's standard deviations.
+    """
+
+    six_dof: bool = False
+    lag_frames: int = 20
+    model_window_frames: int = 2000
+    em_refresh_frames: int = 200
+    motion_time_s: float = 1.0
+    warmup_frames: int = 20
+    warmup_deg: float = 20.0
+    initial_std_mm: float = 20.0
+    initial_rotation_std_deg: float = 5.0
+    initial_noise_mm: float = 1.0
+    robust_threshold: float | None = 3.0
+    min_scale_mm: float = 0.1
+    gauss_newton_iterations: int = 2
+    min_std_mm: float = 0.5
+    min_rotation_std_deg: float = 0.01
+    perspective_depth: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("lag_frames", "model_window_frames", "em_refresh_frames", "gauss_newton_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.warmup_frames < 0:
+            raise InputError(f"warmup_frames must be >= 0, got {self.warmup_frames!r}")
+        for name in ("motion_time_s", "initial_std_mm", "initial_rotation_std_deg", "initial_noise_mm",
+                     "min_scale_mm", "min_std_mm", "min_rotation_std_deg"):  # fmt: skip
+            value = float(getattr(self, name))
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if not (np.isfinite(self.warmup_deg) and self.warmup_deg >= 0):
+            raise InputError(f"warmup_deg must be >= 0, got {self.warmup_deg!r}")
+        if self.robust_threshold is not None and not (
+            np.isfinite(self.robust_threshold) and self.robust_threshold > 0
+        ):
+            raise InputError(f"robust_threshold must be positive or None, got {self.robust_threshold!r}")
+
+    @property
+    def dof(self) -> int:
+        """Parameters per frame: 6 with ``six_dof``, else 3."""
+        return 6 if self.six_dof else 3
+
+    def model_floor(self) -> FloatArray:
+        """Floor of the model's standard deviation per state component, shape (d,)."""
+        rot = np.radians(self.min_rotation_std_deg)
+        return np.array([self.min_std_mm] * 3 + [rot] * (self.dof - 3))
+
+    def initial_std(self) -> FloatArray:
+        """Standard deviation of the warm-up model per state component, shape (d,)."""
+        rot = np.radians(self.initial_rotation_std_deg)
+        return np.array([self.initial_std_mm] * 3 + [rot] * (self.dof - 3))
+
+
+# ---------------------------------------------------------------------------- the pose model
+@dataclass(frozen=True)
+class FrameStats:
+    """Each frame's data term as a quadratic in its pose, over the arc so far.
+
+    ``cost_k(theta) = theta^T H_k theta - 2 h_k^T theta + c_k`` (mm^2), exact for the
+    translation-only form, linearised about the frame's current estimate with rotation.
+
+    Attributes
+    ----------
+    hessian : ndarray, shape (K, d, d)
+    information : ndarray, shape (K, d)
+    constant : ndarray, shape (K,)
+    detections : ndarray, shape (K,)
+        Detections with a positive weight per frame (0: the frame has no data).
+    phi_deg : ndarray, shape (K,)
+        kV source angle, unwrapped along the arc.
+    """
+
+    hessian: FloatArray
+    information: FloatArray
+    constant: FloatArray
+    detections: FloatArray
+    phi_deg: FloatArray
+
+
+class MotionModel(Protocol):
+    """What the estimator needs of a pose model (a small interface, so that models can be swapped)."""
+
+    @property
+    def noise_mm(self) -> float:
+        """Standard deviation of a detection's ray distance per direction, mm."""
+        ...
+
+    @property
+    def warm(self) -> bool:
+        """Whether the learnt model is in use (warm-up over)."""
+        ...
+
+    def stationary(self) -> tuple[FloatArray, FloatArray]:
+        """``(mu (d,), Lambda (d, d))`` of the per-frame pose term, in the data term's units."""
+        ...
+
+    def step_precision(self, dt_s: FloatArray) -> FloatArray:
+        """Random-walk weights ``K_j`` (diagonal), shape (len(dt_s), d), data units."""
+        ...
+
+    def learn(self, stats: FrameStats, changed: IntArray) -> None:
+        """Take the data of the arc so far; ``changed`` lists the frames whose data changed."""
+        ...
+
+
+class RunningGaussianModel:
+    """``theta ~ N(mu, Sigma)`` with detection noise ``sigma``, by incremental EM over a sliding window.
+
+    E-step of frame k (as :func:`pm3opt.variants.estimate_motion_prior`, on the pose):
+    ``A_k = H_k / sigma^2 + Sigma^-1``, ``m_k = A_k^-1 (h_k / sigma^2 + Sigma^-1 mu)``;
+    sufficient statistics ``m_k``, ``A_k^-1 + m_k m_k^T`` and the expected data cost
+    ``m_k^T H_k m_k - 2 h_k^T m_k + c_k + tr(H_k A_k^-1)``, kept per frame and summed over
+    the window. Each :meth:`learn` recomputes the E-step of the changed frames and of
+    ``em_refresh_frames`` others in turn (incremental EM, Neal and Hinton 1998), drops the
+    frames that left the window, and takes the M-step ``mu = mean m``, ``Sigma = mean
+    (A^-1 + m m^T) - mu mu^T`` (eigenvalues floored), ``sigma^2`` = expected cost per
+    direction (two per detection). Cost per call: O(changed + em_refresh_frames).
+    """
+
+    def __init__(self, settings: OnlineSettings) -> None:
+        self.settings = settings
+        d = settings.dof
+        self.dof = d
+        self.mean = np.zeros(d)
+        self.covariance = np.diag(settings.initial_std() ** 2)
+        self._noise2 = settings.initial_noise_mm**2
+        self._stats: dict[str, FloatArray] = {
+            "s1": np.zeros((0, d)), "s2": np.zeros((0, d, d)), "cost": np.zeros(0), "directions": np.zeros(0),
+        }  # fmt: skip
+        self._total = {key: np.zeros(value.shape[1:]) for key, value in self._stats.items()}
+        self._in_window = np.zeros(0, dtype=bool)
+        self._start = 0  # first frame of the model window
+        self._cursor = 0
+        self._frames = 0
+        self._span_deg = 0.0
+
+    @property
+    def noise_mm(self) -> float:
+        return float(np.sqrt(self._noise2))
+
+    @property
+    def warm(self) -> bool:
+        s = self.settings
+        return self._frames >= s.warmup_frames and self._span_deg >= s.warmup_deg
+
+    def stationary(self) -> tuple[FloatArray, FloatArray]:
+        if not self.warm:
+            initial = self.settings.initial_std() ** 2
+            return np.zeros(self.dof), np.diag(self._noise2 / initial)
+        return self.mean, self._noise2 * np.linalg.inv(self.covariance)
+
+    def step_precision(self, dt_s: FloatArray) -> FloatArray:
+        variance = np.diagonal(self.covariance).copy()
+        if not self.warm:  # the depth is not learnt yet: the si spread (observed in every frame) for the translation
+            variance[:3] = variance[2]
+        rate = variance / self.settings.motion_time_s  # variance per second
+        return np.asarray(self._noise2 / (np.asarray(dt_s)[:, None] * rate[None, :]), dtype=np.float64)
+
+    def _grow(self, count: int) -> None:
+        have = self._in_window.shape[0]
+        if count <= have:
+            return
+        size = max(count, 2 * have, 64)
+        for key, value in self._stats.items():
+            grown = np.zeros((size, *value.shape[1:]))
+            grown[:have] = value
+            self._stats[key] = grown
+        self._in_window = np.concatenate([self._in_window, np.zeros(size - have, dtype=bool)])
+
+    def _e_step(self, stats: FrameStats, index: IntArray) -> dict[str, FloatArray]:
+        prior_precision = np.linalg.inv(self.covariance)
+        h_mat = stats.hessian[index]
+        a_inv = np.linalg.inv(h_mat / self._noise2 + prior_precision)
+        rhs = stats.information[index] / self._noise2 + prior_precision @ self.mean
+        m = np.einsum("kab,kb->ka", a_inv, rhs)
+        cost = np.einsum("ka,kab,kb->k", m, h_mat, m) - 2.0 * np.einsum("ka,ka->k", stats.information[index], m)
+        cost += stats.constant[index] + np.einsum("kab,kba->k", h_mat, a_inv)
+        return {"s1": m, "s2": a_inv + m[:, :, None] * m[:, None, :], "cost": cost,
+                "directions": 2.0 * stats.detections[index]}  # fmt: skip
+
+    def _set(self, index: IntArray, values: dict[str, FloatArray] | None) -> None:
+        """Replace the statistics of frames ``index`` (None: remove them from the sums)."""
+        old = self._in_window[index]
+        for key, table in self._stats.items():
+            self._total[key] = self._total[key] - table[index][old].sum(axis=0)
+            if values is None:
+                table[index] = 0.0
+            else:
+                table[index] = values[key]
+                self._total[key] = self._total[key] + values[key].sum(axis=0)
+        self._in_window[index] = values is not None
+
+    def learn(self, stats: FrameStats, changed: IntArray) -> None:
+        count = stats.constant.shape[0]
+        self._grow(count)
+        self._frames = count
+        self._span_deg = float(np.ptp(stats.phi_deg)) if count else 0.0
+        start = max(0, count - self.settings.model_window_frames)
+        if start > self._start:
+            self._set(np.arange(self._start, start), None)
+            self._start = start
+        width = count - start
+        refresh = min(self.settings.em_refresh_frames, width)
+        cyclic = start + (self._cursor + np.arange(refresh)) % width
+        self._cursor = (self._cursor + refresh) % max(width, 1)
+        index = np.unique(np.concatenate([np.asarray(changed, dtype=np.int64), cyclic]))
+        index = index[(index >= start) & (stats.detections[index] > 0)]
+        if index.size:
+            self._set(index, self._e_step(stats, index))
+        self._m_step()
+
+    def _m_step(self) -> None:
+        n = int(np.sum(self._in_window))
+        if n == 0:
+            return
+        mean = self._total["s1"] / n
+        cov = self._total["s2"] / n - np.outer(mean, mean)
+        floor = self.settings.model_floor()  # in units where every component's floor is 1 (mm and rad differ)
+        w, v = np.linalg.eigh(0.5 * (cov + cov.T) / np.outer(floor, floor))
+        self.covariance = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
+        self.mean = mean
+        if self._total["directions"] > 0:
+            self._noise2 = max(float(self._total["cost"] / self._total["directions"]), 1e-12)
+
+
+# ---------------------------------------------------------------------------- rotations
+def _cross(v: FloatArray) -> FloatArray:
+    """``[v]_x`` for v of shape (..., 3)."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
+         np.stack([-v[..., 1], v[..., 0], z], -1)], -2,
+    )  # fmt: skip
+
+
+def _rotations(rotvec: FloatArray) -> FloatArray:
+    """``exp([omega]_x)``, shape (..., 3) -> (..., 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    flat = rotvec.reshape(-1, 3)
+    return np.asarray(Rotation.from_rotvec(flat).as_matrix().reshape((*rotvec.shape[:-1], 3, 3)))
+
+
+def _left_jacobian(rotvec: FloatArray) -> FloatArray:
+    """``J_l(omega)``: ``exp([omega + d]_x) ~ exp([J_l d]_x) exp([omega]_x)``, shape (..., 3, 3)."""
+    theta = np.linalg.norm(rotvec, axis=-1)[..., None, None]
+    k = _cross(rotvec)
+    small = theta < 1e-6
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5, (1.0 - np.cos(t)) / t**2)
+    b = np.where(small, 1.0 / 6.0, (t - np.sin(t)) / t**3)
+    return np.asarray(np.eye(3) + a * k + b * (k @ k), dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------- the window solve
+def block_tridiagonal_banded(diagonal_blocks: FloatArray, coupling: FloatArray) -> FloatArray:
+    """Upper banded storage (bandwidth d) of a block-tridiagonal matrix with diagonal coupling.
+
+    Parameters
+    ----------
+    diagonal_blocks : ndarray, shape (L, d, d)
+        Symmetric diagonal blocks.
+    coupling : ndarray, shape (L - 1, d)
+        ``c`` in the off-diagonal blocks ``-diag(c_j)`` between frames j and j+1.
+
+    Returns
+    -------
+    ab : ndarray, shape (d + 1, L d)
+        ``ab[d + r - c, c] = A[r, c]`` for ``r <= c``, for :func:`scipy.linalg.cholesky_banded`.
+        With d = 3 this is :func:`pm3opt.ystep.banded_block_tridiagonal` of one system.
+    """
+    n_frames, d = diagonal_blocks.shape[:2]
+    ab = np.zeros((d + 1, n_frames, d))
+    for offset in range(d):
+        rows = np.arange(d - offset)
+        ab[d - offset, :, rows + offset] = diagonal_blocks[:, rows, rows + offset].T
+    ab[0, 1:, :] = -coupling
+    return ab.reshape(d + 1, -1)
+
+
+def _without_depth(
+    hessian: FloatArray, gradient: FloatArray, cost: FloatArray, sources: FloatArray, fraction: float = 1.0
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The frame's data cost without ``fraction`` of its information on the depth (translation along its central ray).
+
+    ``fraction = 1``: the cost minimised over the depth, by the
+    Schur complement on the coordinate ``a = (u, 0)``, ``u = s_k / |s_k|``:
+    ``H' = H - H a a^T H / (a^T H a)``, ``g' = g - H a (a^T g) / (a^T H a)``,
+    ``e' = e - (a^T g)^2 / (a^T H a)``; a frame without detections is left as it is.
+    """
+    d = hessian.shape[1]
+    a = np.zeros((sources.shape[0], d))
+    a[:, :3] = sources / np.linalg.norm(sources, axis=1, keepdims=True)
+    ha = np.einsum("kde,ke->kd", hessian, a)
+    aha = np.einsum("kd,kd->k", a, ha)
+    ag = np.einsum("kd,kd->k", a, gradient)
+    inv = fraction * np.where(aha > 1e-12, 1.0 / np.where(aha > 1e-12, aha, 1.0), 0.0)
+    hessian = hessian - inv[:, None, None] * ha[:, :, None] * ha[:, None, :]
+    return hessian, gradient - (inv * ag)[:, None] * ha, cost - inv * ag**2
+
+
+def _frame_quadratics(
+    theta: FloatArray, sources: FloatArray, directions: FloatArray, weights: FloatArray, reference: FloatArray,
+    perspective_depth: float = 1.0,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(H, h, c)`` of each frame's data cost about ``theta`` (L, d): shapes (L, d, d), (L, d), (L,).
+
+    Without ``perspective_depth``, each frame's own information on its depth (from the
+    perspective of the marker layout) is taken out (:func:`_without_depth`).
+    """
+    d = theta.shape[1]
+    projector = np.eye(3) - directions[..., :, None] * directions[..., None, :]  # (L, n, 3, 3)
+    projector = weights[..., None, None] * projector
+    if d == 3:
+        fitted = reference[None] + theta[:, None, :]
+        jac = np.broadcast_to(np.eye(3), (*fitted.shape[:2], 3, 3))
+    else:
+        rot = _rotations(theta[:, 3:])
+        rx = np.einsum("kab,ib->kia", rot, reference)  # R_k x_i
+        fitted = rx + theta[:, None, :3]
+        rot_jac = -_cross(rx) @ _left_jacobian(theta[:, 3:])[:, None]  # d(R x)/d omega
+        jac = np.concatenate([np.broadcast_to(np.eye(3), rot_jac.shape), rot_jac], axis=-1)
+    residual = fitted - sources[:, None, :]  # (L, n, 3)
+    pj = projector @ jac  # (L, n, 3, d)
+    hessian = np.einsum("kiad,kiae->kde", jac, pj)
+    gradient = np.einsum("kiad,kia->kd", pj, residual)
+    cost = np.einsum("kia,kiab,kib->k", residual, projector, residual)
+    if perspective_depth < 1.0:
+        hessian, gradient, cost = _without_depth(hessian, gradient, cost, sources, 1.0 - perspective_depth)
+    information = np.einsum("kde,ke->kd", hessian, theta) - gradient
+    constant = cost - 2.0 * np.einsum("kd,kd->k", gradient, theta) + np.einsum("kd,kde,ke->k", theta, hessian, theta)
+    return hessian, information, constant
+
+
+def _solve_window(
+    hessian: FloatArray,
+    information: FloatArray,
+    prior: tuple[FloatArray, FloatArray],
+    step: FloatArray,
+    boundary: tuple[FloatArray, FloatArray] | None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Minimiser of the window objective and the covariances of its first and last frames.
+
+    Returns ``theta (L, d)`` and the covariance blocks (data units) of the first and last
+    frames, each (d, d).
+    """
+    n_frames, d = information.shape
+    mean, precision = prior
+    blocks = hessian + precision[None]
+    rhs = information + (precision @ mean)[None]
+    degree = np.zeros((n_frames, d))
+    degree[:-1] += step
+    degree[1:] += step
+    if boundary is not None:
+        previous, weight = boundary
+        blocks = blocks.copy()
+        blocks[0] += weight
+        rhs = rhs.copy()
+        rhs[0] += weight @ previous
+    blocks = blocks + degree[:, :, None] * np.eye(d)
+    factor = factor_banded(block_tridiagonal_banded(blocks, step), "online window")
+    unit = np.zeros((n_frames * d, 2 * d))
+    unit[:d, :d] = np.eye(d)
+    unit[-d:, d:] = np.eye(d)
+    solved = cho_solve_banded((factor, False), np.column_stack([rhs.reshape(-1), unit]), check_finite=False)
+    theta = solved[:, 0].reshape(n_frames, d)
+    return theta, solved[:d, 1 : 1 + d], solved[-d:, 1 + d :]
+
+
+# ---------------------------------------------------------------------------- per-frame output
+@dataclass(frozen=True)
+class OnlinePose:
+    """The pose of one frame as the estimator knows it.
+
+    Attributes
+    ----------
+    frame : int
+    time_s, gantry_deg : float
+    translation_mm : ndarray, shape (3,)
+    rotation : ndarray, shape (3, 3)
+        ``R`` (identity in the translation-only form).
+    translation_sd_mm : ndarray, shape (3,)
+    rotation_sd_deg : ndarray, shape (3,)
+        Standard deviations of the rotation-vector components (about lr, ap, si), which
+        are those of the contract angles to first order; zeros in the translation-only form.
+    points_mm : ndarray, shape (n, 3)
+        ``R x_i + T``.
+    latency_ms : float
+        Time from the detections in to this pose out.
+    warm : bool
+        Whether the learnt model was in use.
+    """
+
+    frame: int
+    time_s: float
+    gantry_deg: float
+    translation_mm: FloatArray
+    rotation: FloatArray
+    translation_sd_mm: FloatArray
+    rotation_sd_deg: FloatArray
+    points_mm: FloatArray
+    latency_ms: float
+    warm: bool
+
+
+class _Arc:
+    """Growable per-frame arrays of the arc so far (amortised O(1) append)."""
+
+    def __init__(self, n_points: int, dof: int) -> None:
+        self.count = 0
+        shapes: dict[str, tuple[int, ...]] = {
+            "time_s": (), "gantry_deg": (), "phi_deg": (), "sources": (3,), "directions": (n_points, 3),
+            "weights": (n_points,), "detected": (n_points,), "theta": (dof,), "causal": (dof,),
+            "causal_var": (dof,), "lagged_var": (dof,), "hessian": (dof, dof), "information": (dof,),
+            "constant": (), "detections": (), "latency_ms": (), "warm": (), "frame": (),
+        }  # fmt: skip
+        self.shapes = shapes
+        self.data = {key: np.zeros((16, *shape)) for key, shape in shapes.items()}
+
+    def append(self, **values: Any) -> int:
+        if self.count == self.data["time_s"].shape[0]:
+            for key, value in self.data.items():
+                grown = np.zeros((2 * value.shape[0], *value.shape[1:]))
+                grown[: self.count] = value
+                self.data[key] = grown
+        for key, value in values.items():
+            self.data[key][self.count] = value
+        self.count += 1
+        return self.count - 1
+
+    def __getitem__(self, key: str) -> FloatArray:
+        return self.data[key][: self.count]
+
+
+# ---------------------------------------------------------------------------- the estimator
+class OnlineEstimator:
+    """Causal pose estimation, one projection at a time.
+
+    Parameters
+    ----------
+    reference_mm : array_like, shape (n, 3)
+        Reference points ``x_i``.
+    settings : OnlineSettings, optional
+    geometry : Geometry, optional
+        Needed by :meth:`update_pixels`.
+    model : MotionModel, optional
+        The pose model; a :class:`RunningGaussianModel` of the settings by default.
+
+    Examples
+    --------
+    >>> from pm3opt.simulate import simulate_problem
+    >>> problem = simulate_problem("TM", noise_mm=0.2, seed=0).problem
+    >>> estimator = OnlineEstimator(problem.reference_mm)
+    >>> for k in range(problem.n_frames):
+    ...     pose = estimator.update(problem.time_s[k], problem.sources_mm[k], problem.directions[k],
+    ...                             problem.mask[k], frame=int(problem.frame[k]))
+    >>> pose.frame, estimator.n_frames
+    (39, 40)
+    """
+
+    def __init__(
+        self,
+        reference_mm: ArrayLike,
+        settings: OnlineSettings | None = None,
+        *,
+        geometry: Geometry | None = None,
+        model: MotionModel | None = None,
+    ) -> None:
+        self.reference_mm = check_reference_points(reference_mm)
+        self.settings = settings or OnlineSettings()
+        self.geometry = geometry
+        self.model: MotionModel = model or RunningGaussianModel(self.settings)
+        self._arc = _Arc(self.reference_mm.shape[0], self.settings.dof)
+        self._boundary: tuple[FloatArray, FloatArray] | None = None  # (theta, covariance) of the last frame out
+        self._last_phi = np.nan
+
+    @property
+    def n_points(self) -> int:
+        return int(self.reference_mm.shape[0])
+
+    @property
+    def n_frames(self) -> int:
+        """Frames taken so far."""
+        return self._arc.count
+
+    # ------------------------------------------------------------------ input
+    def update_pixels(
+        self,
+        time_s: float,
+        gantry_deg: float,
+        pixels: ArrayLike,
+        *,
+        kv_source_deg: float = np.nan,
+        frame: int | None = None,
+        started: float | None = None,
+    ) -> OnlinePose:
+        """Take one projection's detections in pixels (NaN where a point was not found).
+
+        Parameters
+        ----------
+        time_s, gantry_deg : float
+        pixels : array_like, shape (n, 2)
+            ``(col, row)`` per reference point.
+        kv_source_deg : float
+            Wins over ``gantry_deg + kv_offset_deg`` when finite.
+        frame : int, optional
+            Frame number (default: the count so far).
+        started : float, optional
+            ``time.perf_counter()`` at which the latency starts (default: now).
+        """
+        start = time.perf_counter() if started is None else started
+        if self.geometry is None:
+            raise InputError("update_pixels needs the imager geometry (OnlineEstimator(..., geometry=...))")
+        px = np.asarray(pixels, dtype=float)
+        if px.shape != (self.n_points, 2):
+            raise InputError(f"Expected pixels of shape ({self.n_points}, 2), got {px.shape}")
+        phi = float(kv_source_angle_deg(np.array([gantry_deg]), self.geometry.kv_offset_deg, np.array([kv_source_deg]))[0])
+        mask = np.all(np.isfinite(px), axis=-1)
+        sources, directions = self.geometry.backproject(np.nan_to_num(px), np.full(self.n_points, phi))
+        return self.update(
+            time_s, sources[0], directions, mask, frame=frame, gantry_deg=gantry_deg, phi_deg=phi, started=start
+        )
+
+    def update(
+        self,
+        time_s: float,
+        source_mm: ArrayLike,
+        directions: ArrayLike,
+        mask: ArrayLike,
+        *,
+        frame: int | None = None,
+        gantry_deg: float = np.nan,
+        phi_deg: float | None = None,
+        started: float | None = None,
+    ) -> OnlinePose:
+        """Take one projection's rays and return the current pose.
+
+        Parameters
+        ----------
+        time_s : float
+            Acquisition time, after the previous frame's.
+        source_mm : array_like, shape (3,)
+        directions : array_like, shape (n, 3)
+            Unit ray directions (ignored where not detected).
+        mask : array_like of bool, shape (n,)
+        frame : int, optional
+        gantry_deg, phi_deg : float
+            For the output and the warm-up rule (``phi_deg``, the kV source angle, is
+            taken from the source position when not given).
+        started : float, optional
+            ``time.perf_counter()`` at which the latency starts (default: now).
+        """
+        start = time.perf_counter() if started is None else started
+        k = self._append(time_s, source_mm, directions, mask, frame, gantry_deg, phi_deg)
+        self._solve(k)
+        return self._pose(k, (time.perf_counter() - start) * 1000.0)
+
+    def _append(
+        self, time_s: float, source_mm: ArrayLike, directions: ArrayLike, mask: ArrayLike,
+        frame: int | None, gantry_deg: float, phi_deg: float | None,
+    ) -> int:  # fmt: skip
+        arc = self._arc
+        s = np.asarray(source_mm, dtype=float)
+        e = np.asarray(directions, dtype=float)
+        m = np.asarray(mask, dtype=bool)
+        if s.shape != (3,) or e.shape != (self.n_points, 3) or m.shape != (self.n_points,):
+            raise InputError(
+                f"Expected source (3,), directions ({self.n_points}, 3), mask ({self.n_points},); "
+                f"got {s.shape}, {e.shape}, {m.shape}"
+            )
+        e = np.where(m[:, None], e, 0.0)
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(e)) and np.isfinite(time_s)):
+            raise InputError("source, directions and time_s must be finite")
+        if arc.count and not time_s > arc["time_s"][-1]:
+            raise InputError(f"time_s must increase: {time_s!r} is not after {arc['time_s'][-1]!r}")
+        frame = arc.count if frame is None else int(frame)
+        if arc.count and frame <= arc["frame"][-1]:
+            raise InputError(f"frame numbers must increase: {frame} after {int(arc['frame'][-1])}")
+        phi = float(np.degrees(np.arctan2(s[0], s[1]))) if phi_deg is None else float(phi_deg)
+        if np.isfinite(self._last_phi):  # unwrap along the arc
+            phi = self._last_phi + (phi - self._last_phi + 180.0) % 360.0 - 180.0
+        self._last_phi = phi
+        theta0 = arc["theta"][-1] if arc.count else np.zeros(self.settings.dof)
+        return arc.append(
+            time_s=time_s, gantry_deg=gantry_deg, phi_deg=phi, sources=s, directions=e, weights=m.astype(float),
+            detected=m, theta=theta0, frame=frame,
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ solve
+    def _window_weights(self, lo: int, hi: int) -> FloatArray:
+        """Cauchy weights of the window's detections at the current estimates."""
+        arc = self._arc
+        detected = arc["detected"][lo:hi] > 0
+        if self.settings.robust_threshold is None:
+            return detected.astype(float)
+        theta = arc["theta"][lo:hi]
+        fitted = self._points(theta)
+        rel = fitted - arc["sources"][lo:hi, None, :]
+        e = arc["directions"][lo:hi]
+        perp = rel - np.einsum("kia,kia->ki", rel, e)[..., None] * e
+        r = np.linalg.norm(perp, axis=-1)
+        c = self.settings.robust_threshold * max(self.model.noise_mm, self.settings.min_scale_mm)
+        return np.where(detected, 1.0 / (1.0 + (r / c) ** 2), 0.0)
+
+    def _solve_range(self, lo: int, hi: int, boundary: tuple[FloatArray, FloatArray] | None) -> tuple[FloatArray, ...]:
+        """Solve frames lo..hi-1 with the current weights (Gauss-Newton with rotation)."""
+        arc = self._arc
+        rounds = self.settings.gauss_newton_iterations if self.settings.six_dof else 1
+        prior = self.model.stationary()
+        step = self.model.step_precision(np.diff(arc["time_s"][lo:hi]))
+        theta = arc["theta"][lo:hi]
+        first = last = np.zeros((self.settings.dof, self.settings.dof))
+        for _ in range(rounds):
+            h_mat, info, _ = _frame_quadratics(
+                theta, arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi], self.reference_mm,
+                self.settings.perspective_depth,
+            )
+            theta, first, last = _solve_window(h_mat, info, prior, step, boundary)
+        return theta, first, last
+
+    def _boundary_term(self, lo: int) -> tuple[FloatArray, FloatArray] | None:
+        """``(theta_prev, B)`` linking the window to the frame before it, or None at the arc's start."""
+        if lo == 0 or self._boundary is None:
+            return None
+        previous, covariance = self._boundary
+        dt = np.array([self._arc["time_s"][lo] - self._arc["time_s"][lo - 1]])
+        step = self.model.step_precision(dt)[0]
+        return previous, np.linalg.inv(np.diag(1.0 / step) + covariance)
+
+    def _solve(self, k: int) -> None:
+        arc = self._arc
+        lo = max(0, k + 1 - self.settings.lag_frames)
+        boundary = self._boundary_term(lo)
+        theta, first, last = self._solve_range(lo, k + 1, boundary)
+        arc.data["theta"][lo : k + 1] = theta
+        if self.settings.robust_threshold is not None:
+            arc.data["weights"][lo : k + 1] = self._window_weights(lo, k + 1)
+            theta, first, last = self._solve_range(lo, k + 1, boundary)
+            arc.data["theta"][lo : k + 1] = theta
+        noise2 = self.model.noise_mm**2
+        arc.data["causal"][k] = theta[-1]
+        arc.data["causal_var"][k] = noise2 * np.diagonal(last)
+        arc.data["lagged_var"][lo] = noise2 * np.diagonal(first)
+        arc.data["lagged_var"][k] = noise2 * np.diagonal(last)
+        arc.data["warm"][k] = self.model.warm
+        if k + 2 - self.settings.lag_frames > 0:  # frame lo leaves the window at the next update
+            self._boundary = (theta[0].copy(), first.copy())
+        self._learn(lo, k + 1)
+
+    def _learn(self, lo: int, hi: int) -> None:
+        arc = self._arc
+        h_mat, info, const = _frame_quadratics(
+            arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],
+            self.reference_mm, self.settings.perspective_depth,
+        )  # fmt: skip
+        arc.data["hessian"][lo:hi] = h_mat
+        arc.data["information"][lo:hi] = info
+        arc.data["constant"][lo:hi] = const
+        arc.data["detections"][lo:hi] = np.sum(arc["weights"][lo:hi] > 0, axis=1)
+        stats = FrameStats(arc["hessian"], arc["information"], arc["constant"], arc["detections"], arc["phi_deg"])
+        self.model.learn(stats, np.arange(lo, hi))
+
+    # ------------------------------------------------------------------ output
+    def _points(self, theta: FloatArray) -> FloatArray:
+        if theta.shape[-1] == 3:
+            return np.asarray(self.reference_mm[None] + theta[:, None, :], dtype=np.float64)
+        rot = _rotations(theta[:, 3:])
+        return np.asarray(np.einsum("kab,ib->kia", rot, self.reference_mm) + theta[:, None, :3], dtype=np.float64)
+
+    def _pose(self, k: int, latency_ms: float) -> OnlinePose:
+        arc = self._arc
+        arc.data["latency_ms"][k] = latency_ms
+        theta = arc["causal"][k]
+        sd = np.sqrt(arc["causal_var"][k])
+        rotation = np.eye(3) if theta.shape[0] == 3 else _rotations(theta[3:])
+        rot_sd = np.degrees(sd[3:]) if theta.shape[0] == 6 else np.zeros(3)
+        return OnlinePose(
+            frame=int(arc["frame"][k]), time_s=float(arc["time_s"][k]), gantry_deg=float(arc["gantry_deg"][k]),
+            translation_mm=theta[:3].copy(), rotation=rotation, translation_sd_mm=sd[:3].copy(), rotation_sd_deg=rot_sd,
+            points_mm=self._points(theta[None])[0], latency_ms=latency_ms, warm=bool(arc["warm"][k]),
+        )  # fmt: skip
+
+    def causal(self) -> OnlineTrajectory:
+        """Each frame's pose as it was known at its own time."""
+        arc = self._arc
+        return self._trajectory(arc["causal"], arc["causal_var"], "causal")
+
+    def lagged(self) -> OnlineTrajectory:
+        """Each frame's latest estimate: refined while it was in the fixed-lag window."""
+        return self._trajectory(self._arc["theta"], self._arc["lagged_var"], "fixed-lag")
+
+    def smoothed(self) -> OnlineTrajectory:
+        """The whole arc solved once with the final model and weights (a retrospective smoother)."""
+        if self.n_frames == 0:
+            raise InputError("no frame yet")
+        theta, _, _ = self._solve_range(0, self.n_frames, None)
+        var = np.broadcast_to(np.full(self.settings.dof, np.nan), theta.shape)
+        return self._trajectory(theta, var, "smoothed")
+
+    def _trajectory(self, theta: FloatArray, var: FloatArray, kind: str) -> OnlineTrajectory:
+        arc = self._arc
+        return OnlineTrajectory(
+            kind=kind, frame=arc["frame"].astype(np.int64), time_s=arc["time_s"].copy(),
+            gantry_deg=arc["gantry_deg"].copy(), theta=np.array(theta), std=np.sqrt(np.asarray(var)),
+            points_mm=self._points(np.asarray(theta)), latency_ms=arc["latency_ms"].copy(),
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class OnlineTrajectory:
+    """Poses of every frame of the arc so far, of one kind (causal, fixed-lag or smoothed).
+
+    Attributes
+    ----------
+    kind : str
+    frame : ndarray of int, shape (N,)
+    time_s, gantry_deg, latency_ms : ndarray, shape (N,)
+    theta : ndarray, shape (N, d)
+        ``(T, omega)``: translation (mm) and, with rotation, the rotation vector (rad).
+    std : ndarray, shape (N, d)
+        Standard deviations of ``theta`` (NaN where not computed).
+    points_mm : ndarray, shape (N, n, 3)
+    """
+
+    kind: str
+    frame: IntArray
+    time_s: FloatArray
+    gantry_deg: FloatArray
+    theta: FloatArray
+    std: FloatArray
+    points_mm: FloatArray
+    latency_ms: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def translations_mm(self) -> FloatArray:
+        return np.asarray(self.theta[:, :3], dtype=np.float64)
+
+    @property
+    def rotations(self) -> FloatArray:
+        """``R_k``, shape (N, 3, 3)."""
+        if self.theta.shape[1] == 3:
+            return np.broadcast_to(np.eye(3), (self.theta.shape[0], 3, 3)).copy()
+        return _rotations(self.theta[:, 3:])
+
+    def rotation_std_deg(self) -> FloatArray:
+        """Standard deviations of the rotation about lr, ap, si, degrees, shape (N, 3) (zeros without rotation)."""
+        if self.theta.shape[1] == 3:
+            return np.zeros((self.theta.shape[0], 3))
+        return np.asarray(np.degrees(self.std[:, 3:]), dtype=np.float64)
+
+
+def replay_problem(
+    problem: Any, settings: OnlineSettings | None = None, *, model: MotionModel | None = None
+) -> OnlineEstimator:
+    """Feed every frame of a :class:`~pm3opt.problem.Problem` to a new estimator, in time order."""
+    estimator = OnlineEstimator(problem.reference_mm, settings, geometry=problem.geometry, model=model)
+    for k in range(problem.n_frames):
+        phi = problem.kv_source_deg[k]
+        estimator.update(
+            float(problem.time_s[k]), problem.sources_mm[k], problem.directions[k], problem.mask[k],
+            frame=int(problem.frame[k]), gantry_deg=float(problem.gantry_deg[k]),
+            phi_deg=float(phi) if np.isfinite(phi) else None,
+        )  # fmt: skip
+    return estimator
+
+
+
+# ---------------------------------------------------------------------------- files
+#: Optional per-frame uncertainty columns of poses.csv (CONTRACT.md).
+POSE_SD_COLUMNS = ("t_lr_sd_mm", "t_ap_sd_mm", "t_si_sd_mm", "rot_lr_sd_deg", "rot_ap_sd_deg", "rot_si_sd_deg")
+
+
+def write_poses(path: Any, trajectory: OnlineTrajectory, *, latency: bool = False) -> None:
+    """Write ``poses.csv`` (contract columns, the standard deviations and, with ``latency``, ``latency_ms``)."""
+    from .io import POSES_COLUMNS, write_csv
+    from .rigid import angles_deg_from_matrix, quaternion_from_matrix
+
+    rotations = trajectory.rotations
+    angles, quats = angles_deg_from_matrix(rotations), quaternion_from_matrix(rotations)
+    sd = np.column_stack([trajectory.std[:, :3], trajectory.rotation_std_deg()])
+    columns = (*POSES_COLUMNS, *POSE_SD_COLUMNS, *(("latency_ms",) if latency else ()))
+    rows = (
+        (int(trajectory.frame[k]), trajectory.time_s[k], trajectory.gantry_deg[k], *trajectory.translations_mm[k],
+         *angles[k], *quats[k], *sd[k], *((trajectory.latency_ms[k],) if latency else ()))
+        for k in range(trajectory.frame.shape[0])
+    )  # fmt: skip
+    write_csv(path, columns, rows)
+
+
+def write_online(out_dir: Any, estimator: OnlineEstimator, summary: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write the causal files, the smoothed ones and ``summary.json`` of an online run into ``out_dir``.
+
+    ``trajectory_causal.csv`` and ``poses_causal.csv`` (with ``latency_ms``): each frame as it
+    was known at its own time; ``trajectory.csv`` and ``poses.csv``: the whole arc smoothed
+    with the final model (:meth:`OnlineEstimator.smoothed`). Every file is written
+    atomically. Returns the summary written.
+    """
+    from pathlib import Path
+
+    from .io import write_json, write_trajectory
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    causal, smoothed = estimator.causal(), estimator.smoothed()
+    for name, traj in (("trajectory_causal.csv", causal), ("trajectory.csv", smoothed)):
+        write_trajectory(out / name, traj.frame, traj.time_s, traj.gantry_deg, traj.points_mm)
+    write_poses(out / "poses_causal.csv", causal, latency=True)
+    write_poses(out / "poses.csv", smoothed)
+    latency = causal.latency_ms
+    info: dict[str, Any] = {
+        "solver": "online", "status": "converged", "objective": None, "iterations": estimator.n_frames,
+        "seconds": float(latency.sum() / 1000.0), "frames": estimator.n_frames, "points": estimator.n_points,
+        "settings": {k: getattr(estimator.settings, k) for k in estimator.settings.__dataclass_fields__},
+        "latency_ms_median": float(np.median(latency)) if latency.size else None,
+        "latency_ms_p99": float(np.percentile(latency, 99)) if latency.size else None,
+        "model_noise_mm": estimator.model.noise_mm, "model_warm": bool(estimator.model.warm),
+        "tol": None,
+    }  # fmt: skip
+    info.update(summary or {})
+    write_json(out / "summary.json", info)
+    return info
