@@ -195,7 +195,10 @@ def real_data_study(data: Path, causal_only: bool = False) -> int:
         "time, s (all cases): " + ", ".join(f"{k} {v:.1f}" for k, v in seconds.items()),
     )  # fmt: skip
     losses = [n for (n, _), w in zip(rows, wins) if not w]
-    print(f"{labels[best]} beats KIM on {int(np.sum(wins))} of {len(wins)} cases; not on: " + (", ".join(losses) or "none"))
+    print(
+        f"{labels[best]} beats KIM on {int(np.sum(wins))} of {len(wins)} cases; not on: "
+        + (", ".join(losses) or "none")
+    )
     causal = array[: len(names), labels.index("causal (LOO)")]
     causal_wins = causal < array[: len(names), 0]
     print(

@@ -143,9 +143,7 @@ class OnlineSettings:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
         if not (np.isfinite(self.warmup_deg) and self.warmup_deg >= 0):
             raise InputError(f"warmup_deg must be >= 0, got {self.warmup_deg!r}")
-        if self.robust_threshold is not None and not (
-            np.isfinite(self.robust_threshold) and self.robust_threshold > 0
-        ):
+        if self.robust_threshold is not None and not (np.isfinite(self.robust_threshold) and self.robust_threshold > 0):
             raise InputError(f"robust_threshold must be positive or None, got {self.robust_threshold!r}")
 
     @property
@@ -260,7 +258,7 @@ class RunningGaussianModel:
         if not self.warm:
             initial = self.settings.initial_std() ** 2
             return np.zeros(self.dof), np.diag(self._noise2 / initial)
-        return self.mean, self._noise2 * np.linalg.inv(self.covariance)
+        return self.mean, np.asarray(self._noise2 * np.linalg.inv(self.covariance), dtype=np.float64)
 
     def step_precision(self, dt_s: FloatArray) -> FloatArray:
         variance = np.diagonal(self.covariance).copy()
@@ -413,7 +411,11 @@ def _without_depth(
 
 
 def _frame_quadratics(
-    theta: FloatArray, sources: FloatArray, directions: FloatArray, weights: FloatArray, reference: FloatArray,
+    theta: FloatArray,
+    sources: FloatArray,
+    directions: FloatArray,
+    weights: FloatArray,
+    reference: FloatArray,
     perspective_depth: float = 1.0,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``(H, h, c)`` of each frame's data cost about ``theta`` (L, d): shapes (L, d, d), (L, d), (L,).
@@ -627,7 +629,9 @@ class OnlineEstimator:
         px = np.asarray(pixels, dtype=float)
         if px.shape != (self.n_points, 2):
             raise InputError(f"Expected pixels of shape ({self.n_points}, 2), got {px.shape}")
-        phi = float(kv_source_angle_deg(np.array([gantry_deg]), self.geometry.kv_offset_deg, np.array([kv_source_deg]))[0])
+        phi = float(
+            kv_source_angle_deg(np.array([gantry_deg]), self.geometry.kv_offset_deg, np.array([kv_source_deg]))[0]
+        )
         mask = np.all(np.isfinite(px), axis=-1)
         sources, directions = self.geometry.backproject(np.nan_to_num(px), np.full(self.n_points, phi))
         return self.update(
@@ -725,7 +729,11 @@ class OnlineEstimator:
         first = last = np.zeros((self.settings.dof, self.settings.dof))
         for _ in range(rounds):
             h_mat, info, _ = _frame_quadratics(
-                theta, arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi], self.reference_mm,
+                theta,
+                arc["sources"][lo:hi],
+                arc["directions"][lo:hi],
+                arc["weights"][lo:hi],
+                self.reference_mm,
                 self.settings.perspective_depth,
             )
             theta, first, last = _solve_window(h_mat, info, prior, step, boundary)
@@ -738,7 +746,7 @@ class OnlineEstimator:
         previous, covariance = self._boundary
         dt = np.array([self._arc["time_s"][lo] - self._arc["time_s"][lo - 1]])
         step = self.model.step_precision(dt)[0]
-        return previous, np.linalg.inv(np.diag(1.0 / step) + covariance)
+        return previous, np.asarray(np.linalg.inv(np.diag(1.0 / step) + covariance), dtype=np.float64)
 
     def _solve(self, k: int) -> None:
         arc = self._arc
@@ -875,7 +883,6 @@ def replay_problem(
             phi_deg=float(phi) if np.isfinite(phi) else None,
         )  # fmt: skip
     return estimator
-
 
 
 # ---------------------------------------------------------------------------- files

@@ -6,7 +6,7 @@ import argparse
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,8 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     model.add_argument("--six-dof", action="store_true", help="estimate the rotation too (default: translation)")
     model.add_argument("--lag-frames", type=int, default=OnlineSettings.lag_frames, metavar="L",
                        help=f"fixed-lag window (default {OnlineSettings.lag_frames})")  # fmt: skip
-    model.add_argument("--motion-time", type=float, default=OnlineSettings.motion_time_s, metavar="S",
-                       help=f"random walk reaching the model's spread in S seconds (default {OnlineSettings.motion_time_s:g})")  # fmt: skip
+    model.add_argument(
+        "--motion-time", type=float, default=OnlineSettings.motion_time_s, metavar="S",
+        help=f"random walk reaching the model spread in S s (default {OnlineSettings.motion_time_s:g})",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 

@@ -1,0 +1,175 @@
+"""The causal estimator and ``pm3opt track``: causality, replay equivalence, --follow, scenarios, errors."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pm3opt.cli import main
+from pm3opt.errors import InputError
+from pm3opt.io import read_detections, read_trajectory
+from pm3opt.online import OnlineEstimator, OnlineSettings, RunningGaussianModel, replay_problem
+from pm3opt.problem import Problem
+from pm3opt.simulate import simulate
+
+
+def _rms_mm(points_mm: np.ndarray, truth_mm: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((points_mm - truth_mm) ** 2, axis=-1))))
+
+
+def _read_poses(path: Path) -> tuple[list[str], np.ndarray]:
+    lines = path.read_text().splitlines()
+    return lines[0].split(","), np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+
+
+@pytest.fixture(scope="module")
+def breathing_arc(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 0.3 s arc with 0.388 mm of 2D noise and 10% of the detections missing, as contract files."""
+    out = tmp_path_factory.mktemp("arc")
+    simulate("TM-0.3s", noise_mm=0.388, seed=2, n_frames=150, missing_fraction=0.1).write(out)
+    return out
+
+
+def test_causal_pose_does_not_depend_on_later_frames() -> None:
+    """Frame k's causal pose is the same whether the arc stops at k or goes on (bitwise)."""
+    problem = simulate("TM-0.3s", noise_mm=0.388, seed=1, n_frames=60).problem
+    full = replay_problem(problem).causal()
+    k = 37
+    part = OnlineEstimator(problem.reference_mm)
+    for j in range(k + 1):
+        pose = part.update(problem.time_s[j], problem.sources_mm[j], problem.directions[j], problem.mask[j],
+                           frame=int(problem.frame[j]), phi_deg=float(problem.kv_source_deg[j]))  # fmt: skip
+    assert np.array_equal(pose.translation_mm, full.translations_mm[k])
+    assert np.array_equal(part.causal().points_mm, full.points_mm[: k + 1])
+
+
+def test_replay_command_equals_feeding_frames_through_the_api(breathing_arc: Path, tmp_path: Path) -> None:
+    """`pm3opt track --detections` writes the causal poses of update_pixels called frame by frame."""
+    out = tmp_path / "track"
+    code = main(["track", "--geometry", str(breathing_arc / "geometry.toml"), "--reference",
+                 str(breathing_arc / "reference.csv"), "--detections", str(breathing_arc / "detections.csv"),
+                 "--out", str(out)])  # fmt: skip
+    assert code == 0
+    problem = Problem.from_files(breathing_arc / "geometry.toml", breathing_arc / "reference.csv",
+                                 breathing_arc / "detections.csv")  # fmt: skip
+    det = read_detections(breathing_arc / "detections.csv", problem.n_points)
+    estimator = OnlineEstimator(problem.reference_mm, geometry=problem.geometry)
+    poses = [estimator.update_pixels(det.time_s[k], det.gantry_deg[k], det.pixels[k], frame=int(det.frame[k]))
+             for k in range(det.frame.shape[0])]  # fmt: skip
+    header, table = _read_poses(out / "poses_causal.csv")
+    assert header[-1] == "latency_ms" and "t_ap_sd_mm" in header
+    assert np.array_equal(table[:, 3:6], np.array([p.translation_mm for p in poses]))
+    assert np.array_equal(table[:, header.index("t_ap_sd_mm")], np.array([p.translation_sd_mm[1] for p in poses]))
+    causal = read_trajectory(out / "trajectory_causal.csv").points_mm
+    assert np.array_equal(causal, np.array([p.points_mm for p in poses]))
+    for name in ("trajectory.csv", "poses.csv", "summary.json"):
+        assert (out / name).is_file()
+
+
+def test_translating_arc_is_followed_and_smoothing_helps(breathing_arc: Path) -> None:
+    """TM-0.3s, sigma 0.388 mm: once the arc spans 100 degrees the causal error is a fraction of the
+    motion; the smoother is better than the causal estimate over the whole arc."""
+    problem = Problem.from_files(breathing_arc / "geometry.toml", breathing_arc / "reference.csv",
+                                 breathing_arc / "detections.csv")  # fmt: skip
+    truth = read_trajectory(breathing_arc / "truth.csv").points_mm
+    estimator = replay_problem(problem)
+    causal = estimator.causal().points_mm
+    smoothed = _rms_mm(estimator.smoothed().points_mm, truth)
+    late = slice(60, None)  # 1.8 degrees per frame: from 108 degrees of arc on
+    still = _rms_mm(np.broadcast_to(problem.reference_mm, truth[late].shape), truth[late])  # not moving at all
+    assert _rms_mm(causal[late], truth[late]) < 0.25 * still  # measured 0.36 mm against 3.9 mm
+    assert smoothed < _rms_mm(causal, truth)
+    assert estimator.model.warm
+
+
+def test_rotation_is_estimated_with_six_dof() -> None:
+    """RM-all without noise, 0.3 s apart: the 6-DoF causal rotation beats reporting no rotation."""
+    sim = simulate("RM-all", n_frames=200, interval_s=0.3)
+    estimator = replay_problem(sim.problem, OnlineSettings(six_dof=True))
+    rotations = estimator.causal().rotations
+    cos = (np.einsum("kab,kab->k", rotations, sim.truth_rotations) - 1.0) / 2.0
+    error_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    motion_deg = np.degrees(np.arccos(np.clip((np.trace(sim.truth_rotations, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert np.sqrt(np.mean(error_deg[50:] ** 2)) < 0.5 * np.sqrt(np.mean(motion_deg[50:] ** 2))
+    assert np.all(estimator.causal().rotation_std_deg() > 0)
+
+
+def test_model_learns_from_a_bounded_window() -> None:
+    """Past the model window the running sums hold exactly the window's frames."""
+    problem = simulate("TM-0.3s", noise_mm=0.2, seed=4, n_frames=120).problem
+    settings = OnlineSettings(model_window_frames=50, em_refresh_frames=10)
+    estimator = replay_problem(problem, settings)
+    model = estimator.model
+    assert isinstance(model, RunningGaussianModel)
+    assert int(np.sum(model._in_window)) == 50
+    assert np.all(~model._in_window[:70])
+
+
+def test_bad_inputs_raise_input_errors() -> None:
+    problem = simulate("TM", n_frames=5).problem
+    estimator = OnlineEstimator(problem.reference_mm)
+    with pytest.raises(InputError, match="directions"):
+        estimator.update(0.0, problem.sources_mm[0], problem.directions[0, :2], problem.mask[0])
+    estimator.update(1.0, problem.sources_mm[0], problem.directions[0], problem.mask[0])
+    with pytest.raises(InputError, match="time_s must increase"):
+        estimator.update(1.0, problem.sources_mm[1], problem.directions[1], problem.mask[1])
+    with pytest.raises(InputError, match="geometry"):
+        estimator.update_pixels(2.0, 0.0, np.zeros((4, 2)))
+    with pytest.raises(InputError, match="lag_frames"):
+        OnlineSettings(lag_frames=0)
+
+
+def test_track_command_errors(breathing_arc: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["track", "--geometry", str(breathing_arc / "geometry.toml"), "--reference",
+            str(breathing_arc / "reference.csv"), "--out", str(tmp_path / "o")]  # fmt: skip
+    assert main([*args, "--detections", str(breathing_arc / "detections.csv"), "--follow"]) == 2
+    assert "--follow watches an image folder" in capsys.readouterr().err
+    assert main([*args, "--images", str(tmp_path / "nowhere"), "--follow"]) == 2
+    assert "folder not found" in capsys.readouterr().err
+
+
+def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: Path) -> None:
+    """Images written one by one (in chunks, as a slow writer would) into a watched folder; SIGTERM ends it."""
+    staging = tmp_path / "arc"
+    assert main(["simulate", "--scenario", "TM-0.3s", "--frames", "8", "--images", "--out", str(staging)]) == 0
+    watched = tmp_path / "incoming"
+    watched.mkdir()
+    out = tmp_path / "live"
+    command = [sys.executable, "-m", "pm3opt", "track", "--geometry", str(staging / "geometry.toml"),
+               "--reference", str(staging / "reference.csv"), "--images", str(watched), "--follow",
+               "--poll", "0.05", "--idle-timeout", "120", "--out", str(out)]  # fmt: skip
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    try:
+        for image in sorted((staging / "images").iterdir()):
+            if image.suffix == ".csv":
+                continue
+            data = image.read_bytes()
+            with open(watched / image.name, "wb") as handle:  # written in two parts, 0.1 s apart
+                handle.write(data[: len(data) // 2])
+                handle.flush()
+                time.sleep(0.1)
+                handle.write(data[len(data) // 2 :])
+            time.sleep(0.05)
+        time.sleep(3.0)  # let the last images be processed
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, err
+    header, table = _read_poses(out / "poses_causal.csv")
+    assert table[:, 0].tolist() == list(range(8)), err
+    assert np.all(table[:, header.index("latency_ms")] > 0)
+    reference = tmp_path / "replayed"
+    assert main(["track", "--geometry", str(staging / "geometry.toml"), "--reference", str(staging / "reference.csv"),
+                 "--images", str(staging / "images"), "--out", str(reference)]) == 0  # fmt: skip
+    _, replayed = _read_poses(reference / "poses_causal.csv")
+    assert np.allclose(replayed[:, 3:6], table[:, 3:6], atol=1e-9)  # the same frames, the same poses
+    shutil.rmtree(watched)
