@@ -23,6 +23,7 @@ nav:
   - Identification: identification.md
   - Reproduction study: reproduce.md
   - Real data (KIM): kim.md
+  - Online mode: online.md
   - Command line: cli.md
   - API reference:
       - api/index.md

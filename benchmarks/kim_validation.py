@@ -209,8 +209,22 @@ def real_data_study(data: Path, causal_only: bool = False) -> int:
     return 0
 
 
+def online_result(problem: Problem, settings: object, kind: str) -> Result:
+    """The causal or smoothed trajectory of :mod:`pm3opt.online` as a Result (points and rotations)."""
+    from pm3opt.online import replay_problem
+
+    estimator = replay_problem(problem, settings)  # type: ignore[arg-type]
+    traj = estimator.causal() if kind == "causal" else estimator.smoothed()
+    return Result(
+        solver=f"online {kind}", points_mm=traj.points_mm, rotations=traj.rotations,
+        translations_mm=traj.translations_mm, objective=float("nan"), objective_history=np.zeros(1),
+        iterations=0, status="converged", converged=True, seconds=0.0,
+    )  # fmt: skip
+
+
 def simulated_study(seeds: int) -> int:
     from pm3opt.metrics import trajectory_errors
+    from pm3opt.online import OnlineSettings
     from pm3opt.simulate import PAPER_NOISE_MM, SCENARIOS, simulate
 
     rigid_name, rigid = paper_rigid_solver()
@@ -220,6 +234,10 @@ def simulated_study(seeds: int) -> int:
         f"6DoF rigid [{rigid_name}]": lambda p: rigid(p.with_options(**WEIGHT_READINGS["paper-rigid"])),
         "best (PM3)": lambda p: V.solve_real_data(p),
         "best 6DoF": lambda p: V.solve_real_data(p, six_dof=True),
+        "causal": lambda p: online_result(p, OnlineSettings(), "causal"),
+        "online smoothed": lambda p: online_result(p, OnlineSettings(), "smoothed"),
+        "causal 6DoF": lambda p: online_result(p, OnlineSettings(six_dof=True), "causal"),
+        "smoothed 6DoF": lambda p: online_result(p, OnlineSettings(six_dof=True), "smoothed"),
     }
     labels = [f"{m} {q}" for m in table for q in ("mm", "deg")]
     rows: list[tuple[str, list[float]]] = []

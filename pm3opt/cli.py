@@ -17,7 +17,9 @@ from collections.abc import Sequence
 from .errors import InputError, SolverError
 
 #: Command modules, in the order ``--help`` lists them.
-COMMANDS = ["simulate", "detect", "reconstruct", "track", "evaluate", "demo", "import-kim", "compare", "certify", "reproduce"]
+COMMANDS = [
+    "simulate", "detect", "reconstruct", "track", "evaluate", "demo", "import-kim", "compare", "certify", "reproduce",
+]  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

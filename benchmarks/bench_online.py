@@ -1,0 +1,82 @@
+"""Latency of the causal estimator: per update (detections in, pose out) and per image (read + detect + update).
+
+Per update: one simulated arc of 5,100 frames (TM-0.3s, 0.388 mm of 2D noise) per seed, fed
+frame by frame; the latency of the updates at arc lengths 10, 100, 1000 and 5000 is the
+time of updates ``[L, L + min(L, 100))`` over the seeds. Per image: a rendered arc (DICOM,
+the simulator's two-marker phantom) through ``pm3opt track``'s own path (read the file,
+identify the endpoints, update). Median and 99th percentile, ms. Nothing here is a test:
+the figures are printed, measured on the machine at hand (2 shared cores when written).
+
+Usage (from the repository root)::
+
+    python benchmarks/bench_online.py [--seeds 3] [--images 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pm3opt.online import OnlineEstimator, OnlineSettings, replay_problem
+from pm3opt.simulate import simulate
+
+ARC_LENGTHS = (10, 100, 1000, 5000)
+
+
+def update_latencies(seeds: int, settings: OnlineSettings) -> dict[int, np.ndarray]:
+    """Latency (ms) of the updates at each arc length, over ``seeds`` arcs."""
+    samples: dict[int, list[float]] = {n: [] for n in ARC_LENGTHS}
+    for seed in range(seeds):
+        problem = simulate("TM-0.3s", noise_mm=0.388, seed=seed, n_frames=max(ARC_LENGTHS) + 100).problem
+        latency = replay_problem(problem, settings).causal().latency_ms
+        for n in ARC_LENGTHS:
+            samples[n].extend(latency[n : n + min(n, 100)].tolist())
+    return {n: np.array(v) for n, v in samples.items()}
+
+
+def image_latencies(count: int) -> np.ndarray:
+    """Read + detect + update (ms) per projection of a rendered arc of ``count`` images."""
+    from pm3opt.commands.track import _process_image
+    from pm3opt.detect import DetectorSettings
+    from pm3opt.detect.readers import read_image_folder
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+
+    sim = simulate("TM-0.3s", noise_mm=0.0, n_frames=count, reference_mm=TWO_MARKER_REFERENCE_MM)
+    with tempfile.TemporaryDirectory() as tmp:
+        p = sim.problem
+        write_image_arc(Path(tmp), sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
+                        rotations=sim.truth_rotations, image_format="dicom")  # fmt: skip
+        frames, _ = read_image_folder(tmp, sim.geometry)
+        estimator = OnlineEstimator(p.reference_mm, geometry=sim.geometry)
+        settings = DetectorSettings()
+        for item in frames:
+            _process_image(estimator, item, settings)
+        return estimator.causal().latency_ms
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=3, help="arcs per arc-length figure (default 3)")
+    parser.add_argument("--images", type=int, default=200, help="projections of the image arc (default 200)")
+    parser.add_argument("--six-dof", action="store_true", help="time the 6-DoF form")
+    args = parser.parse_args(argv)
+    settings = OnlineSettings(six_dof=args.six_dof)
+    print(f"update latency ({'6-DoF' if args.six_dof else 'translation'}), ms:")
+    per_length = update_latencies(args.seeds, settings)
+    for n, v in per_length.items():
+        print(f"  arc length {n:5d}: median {np.median(v):6.3f}  p99 {np.percentile(v, 99):6.3f}  ({v.size} updates)")
+    ratio = np.median(per_length[5000]) / np.median(per_length[100])
+    print(f"  median at 5000 / median at 100: {ratio:.3f}")
+    if args.images > 0:
+        v = image_latencies(args.images)
+        print(f"read + detect + update per projection, ms: median {np.median(v):.2f}  p99 {np.percentile(v, 99):.2f}"
+              f"  ({v.size} projections)")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
