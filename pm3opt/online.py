@@ -21,7 +21,9 @@ window of the last ``lag_frames`` frames the estimator minimises, in the data te
 with the pose model of :class:`RunningGaussianModel`: ``theta ~ N(mu, Sigma)`` learnt from
 the arc by incremental expectation-maximisation (as KIM learns a 3D Gaussian of the
 target position; a model on the pose, not per point, so it does not invent rotation),
-``Lambda = sigma^2 Sigma^-1`` with ``sigma`` the detection noise learnt with it, and a
+``Lambda = sigma^2 (Sigma + Cov(mu))^-1`` with ``sigma`` the detection noise learnt with it
+and ``Cov(mu)`` the uncertainty of the learnt mean (large along the depth until the gantry
+has turned), and a
 random walk whose variance per second is ``Sigma / motion_time_s`` per component
 (``K_j = sigma^2 motion_time_s / (dt_j Sigma_aa)``). ``B`` carries the frame that left the
 window last (its estimate and covariance, plus one random-walk step). The normal equations
@@ -37,9 +39,15 @@ the window frames and of ``em_refresh_frames`` frames of its sliding model windo
 ``model_window_frames``) in turn, and keeps running sums, so an update costs the same at
 frame 100 as at frame 5000.
 
-Warm-up: until the arc spans ``warmup_deg`` of kV source angle and ``warmup_frames``
-frames, the stationary term is the broad ``N(0, initial_std_mm^2 I)`` (the planned
-position, a few centimetres of doubt), not the learnt model.
+Warm-up: the model starts from ``N(0, initial_std_mm^2 I)`` about the planned position;
+the uncertainty of the learnt mean keeps the stationary term weak where the arc has not
+yet told the depth; until the arc spans ``warmup_deg`` of kV source angle and
+``warmup_frames`` frames, the random walk of the translation takes the si spread for all
+three axes.
+
+Depth from one frame: one projection tells the depth only through the perspective of the
+marker layout, which a layout mismatch of a few tenths of a millimetre biases by
+millimetres; ``perspective_depth`` keeps only a fraction of that information.
 
 Each frame's pose as known at its own time is the causal estimate; it is refined while it
 stays in the window (fixed-lag smoothing, :meth:`OnlineEstimator.lagged`), and
@@ -97,10 +105,13 @@ class OnlineSettings:
     motion_time_s : float
         Random walk: the variance of the pose model is reached in this time.
     warmup_frames, warmup_deg : int, float
-        The learnt model is used once the arc has this many frames and spans this much kV
-        source angle.
+        Warm-up: until the arc has this many frames and spans this much kV source angle, the
+        random walk of the translation takes the si spread (observed in every frame) for all
+        three axes, and without ``mean_uncertainty`` the stationary term is the broad
+        initial model instead of the learnt one.
     initial_std_mm, initial_rotation_std_deg : float
-        The broad model of the warm-up, about the planned position (zero pose).
+        The initial model about the planned position (zero pose); also the prior of the
+        learnt mean.
     initial_noise_mm : float
         Detection noise assumed before it is learnt.
     robust_threshold : float or None
@@ -111,6 +122,15 @@ class OnlineSettings:
         Linearisations per update with ``six_dof``.
     min_std_mm, min_rotation_std_deg : float
         Floors on the model's standard deviations.
+    perspective_depth, model_perspective_depth : float
+        Fraction (0 to 1) of each frame's own information on its depth (from the perspective
+        of the marker layout, biased by a layout mismatch) kept in the window solve and in
+        the model's learning; the rest is marginalised out.
+    mean_uncertainty : bool
+        The stationary term is ``N(mu, Sigma + Cov(mu))`` with the uncertainty of the learnt
+        mean (from its Fisher information), and ``mu`` maximises the marginal likelihood
+        given ``Sigma`` (ECME); without it, ``N(mu, Sigma)`` after the warm-up and the plain
+        EM mean.
     """
 
     six_dof: bool = False
@@ -129,6 +149,8 @@ class OnlineSettings:
     min_std_mm: float = 0.5
     min_rotation_std_deg: float = 0.01
     perspective_depth: float = 0.3
+    mean_uncertainty: bool = True
+    model_perspective_depth: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("lag_frames", "model_window_frames", "em_refresh_frames", "gauss_newton_iterations"):
@@ -141,6 +163,9 @@ class OnlineSettings:
             value = float(getattr(self, name))
             if not (np.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("perspective_depth", "model_perspective_depth"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise InputError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not (np.isfinite(self.warmup_deg) and self.warmup_deg >= 0):
             raise InputError(f"warmup_deg must be >= 0, got {self.warmup_deg!r}")
         if self.robust_threshold is not None and not (np.isfinite(self.robust_threshold) and self.robust_threshold > 0):
@@ -237,6 +262,7 @@ class RunningGaussianModel:
         self._noise2 = settings.initial_noise_mm**2
         self._stats: dict[str, FloatArray] = {
             "s1": np.zeros((0, d)), "s2": np.zeros((0, d, d)), "cost": np.zeros(0), "directions": np.zeros(0),
+            "fisher": np.zeros((0, d, d)), "vector": np.zeros((0, d)),
         }  # fmt: skip
         self._total = {key: np.zeros(value.shape[1:]) for key, value in self._stats.items()}
         self._in_window = np.zeros(0, dtype=bool)
@@ -255,8 +281,11 @@ class RunningGaussianModel:
         return self._frames >= s.warmup_frames and self._span_deg >= s.warmup_deg
 
     def stationary(self) -> tuple[FloatArray, FloatArray]:
+        initial = self.settings.initial_std() ** 2
+        if self.settings.mean_uncertainty:  # N(mu, Sigma + Cov(mu)), Cov(mu) from the Fisher information
+            cov_mean = np.linalg.inv(np.diag(1.0 / initial) + self._total["fisher"])
+            return self.mean, np.asarray(self._noise2 * np.linalg.inv(self.covariance + cov_mean), dtype=np.float64)
         if not self.warm:
-            initial = self.settings.initial_std() ** 2
             return np.zeros(self.dof), np.diag(self._noise2 / initial)
         return self.mean, np.asarray(self._noise2 * np.linalg.inv(self.covariance), dtype=np.float64)
 
@@ -286,8 +315,13 @@ class RunningGaussianModel:
         m = np.einsum("kab,kb->ka", a_inv, rhs)
         cost = np.einsum("ka,kab,kb->k", m, h_mat, m) - 2.0 * np.einsum("ka,ka->k", stats.information[index], m)
         cost += stats.constant[index] + np.einsum("kab,kba->k", h_mat, a_inv)
+        # The frame's marginal likelihood of mu: information J = P - P A^-1 P (= (Sigma + (H / sigma^2)^-1)^-1)
+        # and vector j = P A^-1 h / sigma^2, with P = Sigma^-1.
+        fisher = prior_precision - prior_precision @ a_inv @ prior_precision
+        vector = np.einsum("ab,kbc,kc->ka", prior_precision, a_inv, stats.information[index] / self._noise2)
         return {"s1": m, "s2": a_inv + m[:, :, None] * m[:, None, :], "cost": cost,
-                "directions": 2.0 * stats.detections[index]}  # fmt: skip
+                "directions": 2.0 * stats.detections[index], "fisher": 0.5 * (fisher + fisher.transpose(0, 2, 1)),
+                "vector": vector}  # fmt: skip
 
     def _set(self, index: IntArray, values: dict[str, FloatArray] | None) -> None:
         """Replace the statistics of frames ``index`` (None: remove them from the sums)."""
@@ -324,8 +358,13 @@ class RunningGaussianModel:
         n = int(np.sum(self._in_window))
         if n == 0:
             return
-        mean = self._total["s1"] / n
-        cov = self._total["s2"] / n - np.outer(mean, mean)
+        m_mean = self._total["s1"] / n
+        if self.settings.mean_uncertainty:  # mu maximising the marginal likelihood given Sigma (ECME)
+            information = np.diag(1.0 / self.settings.initial_std() ** 2) + self._total["fisher"]
+            mean = np.linalg.solve(information, self._total["vector"])
+        else:  # the EM step
+            mean = m_mean
+        cov = self._total["s2"] / n - np.outer(mean, m_mean) - np.outer(m_mean, mean) + np.outer(mean, mean)
         floor = self.settings.model_floor()  # in units where every component's floor is 1 (mm and rad differ)
         w, v = np.linalg.eigh(0.5 * (cov + cov.T) / np.outer(floor, floor))
         self.covariance = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
@@ -772,7 +811,7 @@ class OnlineEstimator:
         arc = self._arc
         h_mat, info, const = _frame_quadratics(
             arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],
-            self.reference_mm, self.settings.perspective_depth,
+            self.reference_mm, self.settings.model_perspective_depth,
         )  # fmt: skip
         arc.data["hessian"][lo:hi] = h_mat
         arc.data["information"][lo:hi] = info

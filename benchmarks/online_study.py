@@ -1,0 +1,185 @@
+"""Choose the causal estimator's setting on simulated KIM-like arcs (not on the KIM cases).
+
+Each arc imitates what the KIM phantom logs hold, without using them: the fitted Varian
+geometry (``pm3opt/data/kim/geometry.toml``), about 5.5 projections per second over a
+full gantry turn (1,000 frames, 0.18 s apart, 0.36 deg per frame, random start angle),
+three markers at random positions within 12 mm of the isocentre, their true layout off the
+plan by 0.2 mm per coordinate (as a planning CT is), a constant placement offset of the
+phantom (0 to 10 mm), integer pixels after 0.25 px of detection noise, 0.5% of the
+detections thrown 5-40 px away (spikes), and one of three motions: static, Lujan
+breathing (period 3-6 s, peak-to-peak si 4-12 mm, ap and lr smaller) or breathing with
+pauses. The estimator sees the plan, not the true layout.
+
+``--grid`` runs every setting of :data:`GRID` on :data:`ARCS` arcs and prints the mean
+causal 3D RMS (mm) of each; the best one is :data:`CHOSEN`, the setting the KIM validation
+uses for its ``causal (sim)`` column.
+
+Usage (from the repository root)::
+
+    python benchmarks/online_study.py --grid [--arcs 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from pm3opt.geometry import Geometry
+from pm3opt.kim import KIM_GEOMETRY_PATH
+from pm3opt.online import OnlineSettings, replay_problem
+from pm3opt.problem import Problem
+from pm3opt.simulate.motion import lujan_breathing_mm
+
+#: Arcs per setting (seeds 0..ARCS-1; the motion kind cycles static, breathing, breathing with pauses).
+ARCS = 12
+#: Settings compared on the simulations.
+GRID: list[dict[str, float]] = [
+    {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t, "warmup_deg": w}
+    for f, s, t, w in itertools.product((0.1, 0.3, 1.0), (0.3, 0.5), (1.0, 3.0), (0.0, 20.0))
+]
+#: The setting chosen by ``--grid`` (lowest mean causal error on the simulated arcs).
+CHOSEN: dict[str, float] = {"perspective_depth": 0.3, "model_perspective_depth": 0.3, "min_std_mm": 0.5,
+                            "motion_time_s": 1.0}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Arc:
+    """One simulated arc: the problem (with the planned layout) and the true points."""
+
+    kind: str
+    problem: Problem
+    truth_mm: np.ndarray
+
+
+def kim_like_arc(seed: int, n_frames: int = 1000) -> Arc:
+    """A simulated arc of the kind of the KIM phantom logs (see the module notes)."""
+    rng = np.random.default_rng(1000 + seed)
+    geometry = Geometry.from_toml(KIM_GEOMETRY_PATH)
+    plan = rng.uniform(-12.0, 12.0, size=(3, 3))
+    layout = plan + rng.normal(0.0, 0.2, size=plan.shape)
+    time_s = np.arange(n_frames) * 0.18
+    gantry = (rng.uniform(0.0, 360.0) + 2.0 * time_s) % 360.0
+    kind = ("static", "breathing", "pauses")[seed % 3]
+    offset = rng.normal(0.0, 1.0, 3)
+    offset *= rng.uniform(0.0, 10.0) / np.linalg.norm(offset)
+    motion = np.zeros((n_frames, 3))
+    if kind != "static":
+        si = rng.uniform(4.0, 12.0)
+        span = np.array([rng.uniform(0.1, 0.4) * si, rng.uniform(0.2, 0.6) * si, si])
+        motion = lujan_breathing_mm(time_s, span, period_s=rng.uniform(3.0, 6.0), phase_s=rng.uniform(0, 0.3, 3))
+        motion -= motion.mean(axis=0)
+        if kind == "pauses":  # breath holds: the motion frozen over a few 5-15 s spans
+            for start in rng.uniform(0.0, time_s[-1], 4):
+                hold = (time_s >= start) & (time_s < start + rng.uniform(5.0, 15.0))
+                if hold.any():
+                    motion[hold] = motion[np.argmax(hold)]
+    truth = layout[None] + offset + motion[:, None, :]
+    pixels = geometry.project(truth, gantry[:, None])
+    pixels = np.round(pixels + rng.normal(0.0, 0.25, pixels.shape))
+    spikes = rng.random(pixels.shape[:2]) < 0.005
+    throw = rng.uniform(5.0, 40.0, pixels.shape[:2]) * np.sign(rng.normal(size=pixels.shape[:2]))
+    pixels[..., 1] += np.where(spikes, throw, 0.0)
+    problem = Problem.from_detections(geometry, plan, pixels, time_s, gantry)
+    return Arc(kind, problem, truth)
+
+
+def causal_rms_mm(arc: Arc, settings: OnlineSettings) -> tuple[float, float]:
+    """Causal and smoothed 3D RMS error (mm) of one arc."""
+    estimator = replay_problem(arc.problem, settings)
+    return tuple(
+        float(np.sqrt(np.mean(np.sum((t.points_mm - arc.truth_mm) ** 2, axis=-1))))
+        for t in (estimator.causal(), estimator.smoothed())
+    )  # type: ignore[return-value]
+
+
+def grid_study(arcs: int) -> int:
+    cases = [kim_like_arc(seed) for seed in range(arcs)]
+    print(f"{arcs} simulated KIM-like arcs ({', '.join(sorted({c.kind for c in cases}))}); 3D RMS, mm")
+    means = []
+    for setting in GRID:
+        values = np.array([causal_rms_mm(c, OnlineSettings(**setting)) for c in cases])
+        means.append(values[:, 0].mean())
+        print(f"  {setting}: causal {values[:, 0].mean():.3f} (worst {values[:, 0].max():.3f}), "
+              f"smoothed {values[:, 1].mean():.3f}", flush=True)  # fmt: skip
+    best = int(np.argmin(means))
+    print(f"best on the simulations: {GRID[best]} (causal {means[best]:.3f} mm)")
+    return 0
+
+
+def image_arc_study(frames: int, scenarios: tuple[str, ...] = ("TM-0.3s", "TRM")) -> int:
+    """Rendered arcs through detect and the estimator, frame by frame, against the retrospective solvers.
+
+    Each scenario is rendered (DICOM, two 10 mm markers, the phantom anatomy, 0.3 s apart)
+    and run through ``pm3opt track``'s path (read, identify, update); the retrospective
+    columns solve the same detections at once (``solve_real_data``, translation-only and
+    6-DoF). 3D RMS point error (mm) and RMS rotation error (deg) against the truth.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from pm3opt.commands.track import replay_images
+    from pm3opt.detect import detect_images
+    from pm3opt.online import OnlineEstimator
+    from pm3opt.simulate import simulate
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, Anatomy, write_image_arc
+    from pm3opt.variants import solve_real_data
+
+    print(f"image arcs ({frames} projections, 0.3 s apart, through detect): 3D RMS mm / RMS rotation deg")
+    for name in scenarios:
+        sim = simulate(name, n_frames=frames, interval_s=0.3, reference_mm=TWO_MARKER_REFERENCE_MM)
+        p = sim.problem
+        with tempfile.TemporaryDirectory() as tmp:
+            write_image_arc(
+                Path(tmp), sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
+                rotations=sim.truth_rotations, image_format="dicom", anatomy=Anatomy.phantom(0),
+            )  # fmt: skip
+            rows = {}
+            for six_dof in (False, True):
+                estimator = OnlineEstimator(p.reference_mm, OnlineSettings(**CHOSEN, six_dof=six_dof),
+                                            geometry=sim.geometry)  # fmt: skip
+                replay_images(estimator, Path(tmp), lambda message: None)
+                tag = "6DoF" if six_dof else "T"
+                rows[f"causal {tag}"] = (estimator.causal().points_mm, estimator.causal().rotations)
+                rows[f"smoothed {tag}"] = (estimator.smoothed().points_mm, estimator.smoothed().rotations)
+            run = detect_images(tmp, sim.geometry, p.reference_mm)
+        problem = Problem.from_detections(sim.geometry, p.reference_mm, run.pixels, run.time_s, run.gantry_deg)
+        for six_dof in (False, True):
+            result = solve_real_data(problem, six_dof=six_dof)
+            rows[f"retrospective {'6DoF' if six_dof else 'T'}"] = (result.points_mm, result.rotations)
+        cells = []
+        for label, (points, rotations) in rows.items():
+            mm = float(np.sqrt(np.mean(np.sum((points - sim.truth_points_mm) ** 2, axis=-1))))
+            cos = (np.einsum("kab,kab->k", rotations, sim.truth_rotations) - 1.0) / 2.0
+            deg = float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) ** 2)))
+            cells.append(f"{label} {mm:.3f} / {deg:.3f}")
+        print(f"  {name}: " + "; ".join(cells), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
+    parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
+    parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
+    parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
+    args = parser.parse_args(argv)
+    if args.images:
+        return image_arc_study(args.images)
+    if args.grid:
+        return grid_study(args.arcs)
+    cases = [kim_like_arc(seed) for seed in range(args.arcs)]
+    chosen = {**CHOSEN, **json.loads(args.setting)}
+    values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])
+    for c, (ca, sm) in zip(cases, values):
+        print(f"  {c.kind:9s} causal {ca:.3f} smoothed {sm:.3f}")
+    print(f"chosen setting {CHOSEN}: causal {values[:, 0].mean():.3f}, smoothed {values[:, 1].mean():.3f} mm")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
