@@ -368,7 +368,7 @@ class RunningGaussianModel:
         floor = self.settings.model_floor()  # in units where every component's floor is 1 (mm and rad differ)
         w, v = np.linalg.eigh(0.5 * (cov + cov.T) / np.outer(floor, floor))
         self.covariance = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
-        self.mean = mean
+        self.mean = np.asarray(mean, dtype=np.float64)
         if self._total["directions"] > 0:
             self._noise2 = max(float(self._total["cost"] / self._total["directions"]), 1e-12)
 
