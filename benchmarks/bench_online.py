@@ -38,10 +38,9 @@ def update_latencies(seeds: int, settings: OnlineSettings) -> dict[int, np.ndarr
     return {n: np.array(v) for n, v in samples.items()}
 
 
-def image_latencies(count: int) -> np.ndarray:
+def image_latencies(count: int, guided_roi_mm: float | None) -> np.ndarray:
     """Read + detect + update (ms) per projection of a rendered arc of ``count`` images."""
-    from pm3opt.commands.track import _process_image
-    from pm3opt.detect import DetectorSettings
+    from pm3opt.commands.track import ImageTracker
     from pm3opt.detect.readers import read_image_folder
     from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
 
@@ -51,11 +50,14 @@ def image_latencies(count: int) -> np.ndarray:
         write_image_arc(Path(tmp), sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
                         rotations=sim.truth_rotations, image_format="dicom")  # fmt: skip
         frames, _ = read_image_folder(tmp, sim.geometry)
-        estimator = OnlineEstimator(p.reference_mm, geometry=sim.geometry)
-        settings = DetectorSettings()
-        for item in frames:
-            _process_image(estimator, item, settings)
-        return estimator.causal().latency_ms
+        latencies = []
+        for guided in (None, guided_roi_mm):  # side by side: the full ROI in every frame, then guided
+            estimator = OnlineEstimator(p.reference_mm, geometry=sim.geometry)
+            tracker = ImageTracker(estimator, guided)
+            for item in frames:
+                tracker.process(item)
+            latencies.append(estimator.causal().latency_ms)
+        return np.array(latencies)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,9 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     ratio = np.median(per_length[5000]) / np.median(per_length[100])
     print(f"  median at 5000 / median at 100: {ratio:.3f}")
     if args.images > 0:
-        v = image_latencies(args.images)
-        print(f"read + detect + update per projection, ms: median {np.median(v):.2f}  p99 {np.percentile(v, 99):.2f}"
-              f"  ({v.size} projections)")  # fmt: skip
+        both = image_latencies(args.images, 10.0)
+        for label, v in zip(("full ROI every frame", "guided ROI (10 mm)"), both):
+            print(f"read + detect + update per projection, {label}, ms: median {np.median(v):.2f}  "
+                  f"p99 {np.percentile(v, 99):.2f}  ({v.size} projections)")  # fmt: skip
     return 0
 
 

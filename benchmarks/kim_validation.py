@@ -13,8 +13,10 @@ KIM's own estimate ``kim_trajectory.csv`` and the robot truth ``robot_truth.csv`
 
 - the causal estimator of :mod:`pm3opt.online` (our estimate at each frame from the
   frames up to it, as KIM's own is), its fixed-lag and its whole-arc smoothed
-  trajectories, with the setting chosen by leave-one-out over :data:`CAUSAL_GRID` (for
-  each case, the grid setting with the lowest mean causal error on the other cases);
+  trajectories, at its default setting, which was chosen on simulated KIM-like arcs
+  (``benchmarks/online_study.py --grid``), not on these cases; with ``--loo`` also with
+  the setting chosen by leave-one-out over the same grid (for each case, the grid setting
+  with the lowest mean causal error on the other cases);
 
 and print the 3D RMS error (mm, over points and frames) against the robot truth, with
 the per-axis mean error removed on the offset-flagged cases (README of the data:
@@ -52,9 +54,9 @@ from pm3opt.solvers import SOLVER_PATHS, get_solver
 OFFSET_CASES = ("Erratic", "Large_SI_AP", "Transient")
 #: Same acquisition as Large_SI.
 DUPLICATE_CASES = ("Dyn_Large_SI",)
-#: Settings of the causal estimator among which leave-one-out chooses, per case, on the other cases.
+#: Settings of the causal estimator among which leave-one-out chooses (those of online_study.py --grid).
 CAUSAL_GRID: list[dict[str, float]] = [
-    {"perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
+    {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
     for f in (0.1, 0.3, 1.0) for s in (0.3, 0.5) for t in (1.0, 3.0)
 ]  # fmt: skip
 
@@ -126,12 +128,12 @@ def methods(corr: np.ndarray) -> dict[str, Callable[[Problem], Result]]:
     }
 
 
-def causal_errors(case: Case) -> np.ndarray:
-    """Causal, fixed-lag and smoothed 3D RMS (mm) of every :data:`CAUSAL_GRID` setting, shape (G, 3)."""
+def causal_errors(case: Case, settings: list[dict[str, float]]) -> np.ndarray:
+    """Causal, fixed-lag and smoothed 3D RMS (mm) of each setting, shape (len(settings), 3)."""
     from pm3opt.online import OnlineSettings, replay_problem
 
     values = []
-    for setting in CAUSAL_GRID:
+    for setting in settings:
         estimator = replay_problem(case.problem, OnlineSettings(**setting))
         values.append([rms_3d_mm(t.points_mm, case.truth_mm, case.offset)
                        for t in (estimator.causal(), estimator.lagged(), estimator.smoothed())])  # fmt: skip
@@ -156,7 +158,7 @@ def print_table(title: str, labels: list[str], rows: list[tuple[str, list[float]
     print(note)
 
 
-def real_data_study(data: Path, causal_only: bool = False) -> int:
+def real_data_study(data: Path, causal_only: bool = False, loo: bool = False) -> int:
     folder = data / "varian"
     if not folder.is_dir():
         raise InputError(f"{folder}: not found; give --data, the kim-qa folder")
@@ -164,11 +166,11 @@ def real_data_study(data: Path, causal_only: bool = False) -> int:
     rows: list[tuple[str, list[float]]] = []
     seconds: dict[str, float] = {}
     labels: list[str] = []
-    grid: list[np.ndarray] = []
+    online: list[np.ndarray] = []
     for name in names:
         case = load_case(folder / name)
         table = {} if causal_only else methods(case.correlation)
-        labels = ["KIM", *table]
+        labels = ["KIM", *table, "causal", "fixed-lag", "online smoothed"]
         values = [rms_3d_mm(case.kim_mm, case.truth_mm, case.offset)]
         for label, solve in table.items():
             start = time.perf_counter()
@@ -176,37 +178,41 @@ def real_data_study(data: Path, causal_only: bool = False) -> int:
             seconds[label] = seconds.get(label, 0.0) + time.perf_counter() - start
             values.append(rms_3d_mm(result.points_mm, case.truth_mm, case.offset))
         start = time.perf_counter()
-        grid.append(causal_errors(case))
-        seconds["causal grid"] = seconds.get("causal grid", 0.0) + time.perf_counter() - start
+        values.extend(causal_errors(case, [{}])[0].tolist())
+        seconds["online"] = seconds.get("online", 0.0) + time.perf_counter() - start
+        if loo:
+            online.append(causal_errors(case, CAUSAL_GRID))
         rows.append((name + (" ‡" if case.offset else ""), values))
         print(f"  {name}: {case.problem.n_frames} frames done", file=sys.stderr, flush=True)
-    online, chosen = leave_one_out(np.array(grid))
-    labels += ["causal (LOO)", "fixed-lag", "online smoothed"]
-    rows = [(n, [*v, *online[j]]) for j, (n, v) in enumerate(rows)]
+    chosen: list[int] = []
+    if loo:
+        by_loo, chosen = leave_one_out(np.array(online))
+        labels.append("causal (LOO)")
+        rows = [(n, [*v, float(by_loo[j, 0])]) for j, (n, v) in enumerate(rows)]
     array = np.array([v for _, v in rows])
     plain = np.array([not n.endswith("‡") for n, _ in rows])
     rows.append(("mean, all 9", array.mean(axis=0).tolist()))
     rows.append(("mean, not offset-flagged", array[plain].mean(axis=0).tolist()))
-    best = labels.index("causal (LOO)" if causal_only else "best (PM3)")
-    wins = array[:, best] < array[:, 0]
     print_table(
         "3D RMS error vs robot truth, mm (‡: offset-flagged, per-axis mean error removed)",
         labels, rows,
         "time, s (all cases): " + ", ".join(f"{k} {v:.1f}" for k, v in seconds.items()),
     )  # fmt: skip
-    losses = [n for (n, _), w in zip(rows, wins) if not w]
-    print(
-        f"{labels[best]} beats KIM on {int(np.sum(wins))} of {len(wins)} cases; not on: "
-        + (", ".join(losses) or "none")
-    )
-    causal = array[: len(names), labels.index("causal (LOO)")]
-    causal_wins = causal < array[: len(names), 0]
-    print(
-        f"causal (LOO): lower than KIM on {int(np.sum(causal_wins))} of {len(names)} cases, mean "
-        f"{causal.mean():.3f} mm = {causal.mean() / array[: len(names), 0].mean():.3f} x KIM's; settings chosen: "
-        + "; ".join(f"{n.rstrip(' ‡')} {CAUSAL_GRID[g]}" for n, g in zip(names, chosen))
-    )
+    for label in [lbl for lbl in labels[1:] if lbl in ("best (PM3)", "causal", "causal (LOO)", "online smoothed")]:
+        _print_wins(label, array[:, labels.index(label)], array[:, 0], [n for n, _ in rows[: len(names)]])
+    if loo:
+        print("leave-one-out choices: " + "; ".join(f"{n} {CAUSAL_GRID[g]}" for n, g in zip(names, chosen)))
     return 0
+
+
+def _print_wins(label: str, ours: np.ndarray, kim: np.ndarray, names: list[str]) -> None:
+    """How often, and by how much on the mean, a column beats KIM."""
+    wins = ours < kim
+    losses = [n for n, w in zip(names, wins) if not w]
+    print(
+        f"{label}: lower than KIM on {int(np.sum(wins))} of {len(wins)} cases (not on: {', '.join(losses) or 'none'}); "
+        f"mean {ours.mean():.3f} mm = {ours.mean() / kim.mean():.3f} x KIM's {kim.mean():.3f} mm"
+    )
 
 
 def online_result(problem: Problem, settings: object, kind: str) -> Result:
@@ -268,11 +274,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--simulated", action="store_true", help="also run the simulated paper scenarios")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per simulated scenario (default 3)")
     parser.add_argument("--no-real", action="store_true", help="skip the real-data study")
-    parser.add_argument("--causal-only", action="store_true", help="real data: only KIM and the causal estimator")
+    parser.add_argument("--causal-only", action="store_true", help="real data: only KIM and the online estimator")
+    parser.add_argument("--loo", action="store_true", help="real data: also the causal setting chosen by leave-one-out")
     args = parser.parse_args(argv)
     try:
         if not args.no_real:
-            real_data_study(args.data, args.causal_only)
+            real_data_study(args.data, args.causal_only, args.loo)
         if args.simulated:
             simulated_study(args.seeds)
     except InputError as exc:

@@ -36,11 +36,11 @@ from pm3opt.problem import Problem
 from pm3opt.simulate.motion import lujan_breathing_mm
 
 #: Arcs per setting (seeds 0..ARCS-1; the motion kind cycles static, breathing, breathing with pauses).
-ARCS = 12
+ARCS = 6
 #: Settings compared on the simulations.
 GRID: list[dict[str, float]] = [
-    {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t, "warmup_deg": w}
-    for f, s, t, w in itertools.product((0.1, 0.3, 1.0), (0.3, 0.5), (1.0, 3.0), (0.0, 20.0))
+    {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
+    for f, s, t in itertools.product((0.1, 0.3, 1.0), (0.3, 0.5), (1.0, 3.0))
 ]
 #: The setting chosen by ``--grid`` (lowest mean causal error on the simulated arcs).
 CHOSEN: dict[str, float] = {"perspective_depth": 0.3, "model_perspective_depth": 0.3, "min_std_mm": 0.5,

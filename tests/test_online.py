@@ -173,3 +173,25 @@ def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: P
     _, replayed = _read_poses(reference / "poses_causal.csv")
     assert np.allclose(replayed[:, 3:6], table[:, 3:6], atol=1e-9)  # the same frames, the same poses
     shutil.rmtree(watched)
+
+
+def test_guided_region_finds_the_same_endpoints(tmp_path: Path) -> None:
+    """Once the model is warm, detection near the predicted markers gives the full region's poses."""
+    from pm3opt.commands.track import replay_images
+    from pm3opt.geometry import Geometry
+
+    arc = tmp_path / "arc"
+    assert main(["simulate", "--scenario", "TM-0.3s", "--frames", "26", "--images", "--out", str(arc)]) == 0
+    geometry = Geometry.from_toml(arc / "geometry.toml")
+    reference = np.loadtxt(arc / "reference.csv", delimiter=",", skiprows=1)[:, 1:]
+    poses = []
+    for guided in (None, 10.0):
+        estimator = OnlineEstimator(reference, geometry=geometry)
+        replay_images(estimator, arc / "images", lambda message: None, guided)
+        assert estimator.model.warm and estimator.n_frames == 26
+        poses.append(estimator.causal().translations_mm)
+    # the same frames before the warm-up; after it the threshold search sees a smaller region, which moves
+    # the refined endpoints by a small fraction of a pixel (measured: 3e-3 mm on the poses)
+    warm = 20
+    assert np.array_equal(poses[0][:warm], poses[1][:warm])
+    assert np.allclose(poses[0], poses[1], atol=0.05)

@@ -45,6 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
                    help="--follow: stop after S seconds without a new image (default 30)")  # fmt: skip
     p.add_argument("--poll", type=float, default=0.2, metavar="S", help="--follow: poll interval (default 0.2 s)")
+    p.add_argument(
+        "--guided-roi", type=float, default=10.0, metavar="MM",
+        help="images: once the model is learnt, look for the markers within MM of their predicted positions "
+        "(default 10; 0: the detector's full region around the planned positions in every frame)",
+    )  # fmt: skip
     model = p.add_argument_group("model (pm3opt.online.OnlineSettings)")
     model.add_argument("--six-dof", action="store_true", help="estimate the rotation too (default: translation)")
     model.add_argument("--lag-frames", type=int, default=OnlineSettings.lag_frames, metavar="L",
@@ -71,34 +76,60 @@ def replay_detections(estimator: OnlineEstimator, path: Path) -> int:
     return int(det.frame.shape[0])
 
 
-def _process_image(estimator: OnlineEstimator, item: Any, settings: Any) -> None:
-    """Read, identify and update with one projection (latency from the read on)."""
-    from ..detect import identify_endpoints
+class ImageTracker:
+    """Read, identify and update, one projection at a time (the latency counts from the read on).
 
-    start = time.perf_counter()
-    image = item.load()
-    geometry = estimator.geometry
-    assert geometry is not None
-    phi = item.phi_deg(geometry)
-    shift = item.pixel_shift(geometry)
-    det = identify_endpoints(image, geometry, estimator.reference_mm, phi, settings, pixel_shift=shift)
-    pixels = det.pixels if shift is None else det.pixels - shift
-    estimator.update_pixels(
-        item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
-    )
+    With ``guided_roi_mm``, once the model is warm and the previous projection had every
+    marker, the identification looks for the markers within ``guided_roi_mm`` of their
+    predicted positions (the last pose), instead of the planned positions with the
+    detector's full motion range: a smaller region, a faster detection.
+    """
+
+    def __init__(self, estimator: OnlineEstimator, guided_roi_mm: float | None = 10.0) -> None:
+        from dataclasses import replace
+
+        from ..detect import DetectorSettings
+
+        if estimator.geometry is None:
+            raise InputError("identification needs the imager geometry")
+        self.estimator = estimator
+        self.full = DetectorSettings()
+        self.guided = replace(self.full, motion_range_mm=guided_roi_mm) if guided_roi_mm else None
+        self._predicted: np.ndarray | None = None
+
+    def process(self, item: Any) -> None:
+        """One projection (an ImageFrame of the detector's readers) into the estimator."""
+        from ..detect import identify_endpoints
+
+        start = time.perf_counter()
+        estimator, geometry = self.estimator, self.estimator.geometry
+        assert geometry is not None
+        image = item.load()
+        phi = item.phi_deg(geometry)
+        shift = item.pixel_shift(geometry)
+        reference, settings = estimator.reference_mm, self.full
+        if self.guided is not None and self._predicted is not None and estimator.model.warm:
+            reference, settings = self._predicted, self.guided
+        det = identify_endpoints(image, geometry, reference, phi, settings, pixel_shift=shift)
+        pixels = det.pixels if shift is None else det.pixels - shift
+        pose = estimator.update_pixels(
+            item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
+        )
+        self._predicted = pose.points_mm if bool(np.all(det.found)) else None
 
 
-def replay_images(estimator: OnlineEstimator, folder: Path, report: Callable[[str], None]) -> int:
+def replay_images(
+    estimator: OnlineEstimator, folder: Path, report: Callable[[str], None], guided_roi_mm: float | None = 10.0
+) -> int:
     """Every projection of an image folder through detect and the estimator, in frame order."""
-    from ..detect import DetectorSettings
     from ..detect.readers import read_image_folder
 
     assert estimator.geometry is not None
     frames, failures = read_image_folder(folder, estimator.geometry)
-    settings = DetectorSettings()
+    tracker = ImageTracker(estimator, guided_roi_mm)
     for item in frames:
         try:
-            _process_image(estimator, item, settings)
+            tracker.process(item)
         except InputError as exc:
             failures.append((str(item.file), str(exc)))
     for _, message in failures:
@@ -174,15 +205,14 @@ def _new_frames(
 
 
 def follow_images(
-    estimator: OnlineEstimator, folder: Path, idle_timeout_s: float, poll_s: float, report: Callable[[str], None]
-) -> int:
+    estimator: OnlineEstimator, folder: Path, idle_timeout_s: float, poll_s: float, report: Callable[[str], None],
+    guided_roi_mm: float | None = 10.0,
+) -> int:  # fmt: skip
     """Watch ``folder``; process each new projection once completely written; stop on a signal or when idle."""
-    from ..detect import DetectorSettings
-
     if not folder.is_dir():
         raise InputError(f"{folder}: folder not found (--images with --follow)")
     assert estimator.geometry is not None
-    settings = DetectorSettings()
+    tracker = ImageTracker(estimator, guided_roi_mm)
     sizes: dict[str, tuple[int, int]] = {}
     done: set[str] = set()
     anchor: list[Path] = []
@@ -200,7 +230,7 @@ def follow_images(
                     report(f"{item.file}: frame {item.frame} arrived after a later frame; skipped")
                     continue
                 try:
-                    _process_image(estimator, item, settings)
+                    tracker.process(item)
                 except InputError as exc:
                     report(str(exc))
                 if stop.requested:
@@ -217,6 +247,8 @@ def run(args: argparse.Namespace) -> int:
     reference = read_reference(args.reference)
     if args.follow and args.images is None:
         raise InputError("--follow watches an image folder: give --images")
+    if args.guided_roi < 0:
+        raise InputError(f"--guided-roi must be >= 0, got {args.guided_roi:g}")
     for name in ("idle_timeout", "poll"):
         if not getattr(args, name) > 0:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name):g}")
@@ -232,9 +264,9 @@ def run(args: argparse.Namespace) -> int:
         replay_detections(estimator, args.detections)
     elif args.follow:
         console.print(f"following {args.images} (stop with Ctrl-C, or after {args.idle_timeout:g} s idle)")
-        follow_images(estimator, args.images, args.idle_timeout, args.poll, report)
+        follow_images(estimator, args.images, args.idle_timeout, args.poll, report, args.guided_roi)
     else:
-        replay_images(estimator, args.images, report)
+        replay_images(estimator, args.images, report, args.guided_roi)
     if estimator.n_frames == 0:
         raise InputError("no frame was processed; nothing written")
     info = write_online(out, estimator, {"source": str(args.detections or args.images), "follow": args.follow})
