@@ -42,8 +42,9 @@ GRID: list[dict[str, float]] = [
     {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
     for f, s, t in itertools.product((0.1, 0.3, 1.0), (0.3, 0.5), (1.0, 3.0))
 ]
-#: The setting chosen by ``--grid`` (lowest mean causal error on the simulated arcs).
-CHOSEN: dict[str, float] = {"perspective_depth": 0.3, "model_perspective_depth": 0.3, "min_std_mm": 0.5,
+#: The setting chosen by ``--grid`` (lowest mean causal error on the simulated arcs); the defaults of
+#: :class:`pm3opt.online.OnlineSettings` are set to it.
+CHOSEN: dict[str, float] = {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3,
                             "motion_time_s": 1.0}  # fmt: skip
 
 

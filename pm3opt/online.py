@@ -146,11 +146,11 @@ class OnlineSettings:
     robust_threshold: float | None = 3.0
     min_scale_mm: float = 0.1
     gauss_newton_iterations: int = 2
-    min_std_mm: float = 0.5
+    min_std_mm: float = 0.3
     min_rotation_std_deg: float = 0.01
-    perspective_depth: float = 0.3
+    perspective_depth: float = 1.0
     mean_uncertainty: bool = True
-    model_perspective_depth: float = 0.3
+    model_perspective_depth: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("lag_frames", "model_window_frames", "em_refresh_frames", "gauss_newton_iterations"):
@@ -465,24 +465,27 @@ def _frame_quadratics(
     d = theta.shape[1]
     projector = np.eye(3) - directions[..., :, None] * directions[..., None, :]  # (L, n, 3, 3)
     projector = weights[..., None, None] * projector
-    if d == 3:
-        fitted = reference[None] + theta[:, None, :]
-        jac = np.broadcast_to(np.eye(3), (*fitted.shape[:2], 3, 3))
+    if d == 3:  # y = x + T: the Jacobian is the identity
+        residual = reference[None] + theta[:, None, :] - sources[:, None, :]  # (L, n, 3)
+        p_residual = (projector @ residual[..., None])[..., 0]
+        hessian = projector.sum(axis=1)
+        gradient = p_residual.sum(axis=1)
+        cost = np.sum(residual * p_residual, axis=(1, 2))
     else:
         rot = _rotations(theta[:, 3:])
         rx = np.einsum("kab,ib->kia", rot, reference)  # R_k x_i
-        fitted = rx + theta[:, None, :3]
         rot_jac = -_cross(rx) @ _left_jacobian(theta[:, 3:])[:, None]  # d(R x)/d omega
         jac = np.concatenate([np.broadcast_to(np.eye(3), rot_jac.shape), rot_jac], axis=-1)
-    residual = fitted - sources[:, None, :]  # (L, n, 3)
-    pj = projector @ jac  # (L, n, 3, d)
-    hessian = np.einsum("kiad,kiae->kde", jac, pj)
-    gradient = np.einsum("kiad,kia->kd", pj, residual)
-    cost = np.einsum("kia,kiab,kib->k", residual, projector, residual)
+        residual = rx + theta[:, None, :3] - sources[:, None, :]  # (L, n, 3)
+        pj = projector @ jac  # (L, n, 3, d)
+        hessian = np.einsum("kiad,kiae->kde", jac, pj)
+        gradient = np.einsum("kiad,kia->kd", pj, residual)
+        cost = np.einsum("kia,kiab,kib->k", residual, projector, residual)
     if perspective_depth < 1.0:
         hessian, gradient, cost = _without_depth(hessian, gradient, cost, sources, 1.0 - perspective_depth)
-    information = np.einsum("kde,ke->kd", hessian, theta) - gradient
-    constant = cost - 2.0 * np.einsum("kd,kd->k", gradient, theta) + np.einsum("kd,kde,ke->k", theta, hessian, theta)
+    h_theta = (hessian @ theta[..., None])[..., 0]
+    information = h_theta - gradient
+    constant = cost + np.sum(theta * (h_theta - 2.0 * gradient), axis=1)
     return hessian, information, constant
 
 
@@ -626,6 +629,7 @@ class OnlineEstimator:
         self.model: MotionModel = model or RunningGaussianModel(self.settings)
         self._arc = _Arc(self.reference_mm.shape[0], self.settings.dof)
         self._boundary: tuple[FloatArray, FloatArray] | None = None  # (theta, covariance) of the last frame out
+        self._quadratics: tuple[FloatArray, FloatArray, FloatArray] = (np.zeros(0), np.zeros(0), np.zeros(0))
         self._last_phi = np.nan
 
     @property
@@ -767,7 +771,7 @@ class OnlineEstimator:
         theta = arc["theta"][lo:hi]
         first = last = np.zeros((self.settings.dof, self.settings.dof))
         for _ in range(rounds):
-            h_mat, info, _ = _frame_quadratics(
+            self._quadratics = _frame_quadratics(
                 theta,
                 arc["sources"][lo:hi],
                 arc["directions"][lo:hi],
@@ -775,7 +779,7 @@ class OnlineEstimator:
                 self.reference_mm,
                 self.settings.perspective_depth,
             )
-            theta, first, last = _solve_window(h_mat, info, prior, step, boundary)
+            theta, first, last = _solve_window(*self._quadratics[:2], prior, step, boundary)
         return theta, first, last
 
     def _boundary_term(self, lo: int) -> tuple[FloatArray, FloatArray] | None:
@@ -809,10 +813,14 @@ class OnlineEstimator:
 
     def _learn(self, lo: int, hi: int) -> None:
         arc = self._arc
-        h_mat, info, const = _frame_quadratics(
-            arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],
-            self.reference_mm, self.settings.model_perspective_depth,
-        )  # fmt: skip
+        s = self.settings
+        if not s.six_dof and s.model_perspective_depth == s.perspective_depth:
+            h_mat, info, const = self._quadratics  # exact in T and at the final weights: those of the last solve
+        else:
+            h_mat, info, const = _frame_quadratics(
+                arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],
+                self.reference_mm, s.model_perspective_depth,
+            )  # fmt: skip
         arc.data["hessian"][lo:hi] = h_mat
         arc.data["information"][lo:hi] = info
         arc.data["constant"][lo:hi] = const
