@@ -11,12 +11,15 @@ breathing (period 3-6 s, peak-to-peak si 4-12 mm, ap and lr smaller) or breathin
 pauses. The estimator sees the plan, not the true layout.
 
 ``--grid`` runs every setting of :data:`GRID` on :data:`ARCS` arcs and prints the mean
-causal 3D RMS (mm) of each; the best one is :data:`CHOSEN`, the setting the KIM validation
-uses for its ``causal (sim)`` column.
+causal 3D RMS (mm) of each; ``--grid --stage 2`` then :data:`GRID_2` about the best of
+those. The best of both is :data:`CHOSEN`, the default of
+:class:`pm3opt.online.OnlineSettings` and the setting of the KIM validation's ``causal``
+column. ``--images N`` runs rendered arcs through the detector and the estimator.
 
 Usage (from the repository root)::
 
-    python benchmarks/online_study.py --grid [--arcs 12]
+    python benchmarks/online_study.py --grid [--stage 2] [--arcs 6]
+    python benchmarks/online_study.py --images 150
 """
 
 from __future__ import annotations
@@ -42,10 +45,18 @@ GRID: list[dict[str, float]] = [
     {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
     for f, s, t in itertools.product((0.1, 0.3, 1.0), (0.3, 0.5), (1.0, 3.0))
 ]
-#: The setting chosen by ``--grid`` (lowest mean causal error on the simulated arcs); the defaults of
-#: :class:`pm3opt.online.OnlineSettings` are set to it.
+#: Second stage (``--grid --stage 2``), about the best of the first: robust loss constant, warm-up rule
+#: (off: ``warmup_deg = warmup_frames = 0``) and the initial model's spread.
+GRID_2: list[dict[str, float]] = [
+    {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3, "motion_time_s": 1.0,
+     "robust_threshold": r, "warmup_deg": w, "warmup_frames": 20 * (w > 0), "initial_std_mm": i}
+    for r, w, i in itertools.product((3.0, 5.0), (0.0, 20.0), (10.0, 20.0))
+]  # fmt: skip
+#: The setting chosen by the two stages of ``--grid`` (lowest mean causal error on the simulated arcs);
+#: the defaults of :class:`pm3opt.online.OnlineSettings` are set to it.
 CHOSEN: dict[str, float] = {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3,
-                            "motion_time_s": 1.0}  # fmt: skip
+                            "motion_time_s": 1.0, "robust_threshold": 5.0, "warmup_deg": 0.0,
+                            "warmup_frames": 0, "initial_std_mm": 10.0}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -98,17 +109,17 @@ def causal_rms_mm(arc: Arc, settings: OnlineSettings) -> tuple[float, float]:
     )  # type: ignore[return-value]
 
 
-def grid_study(arcs: int) -> int:
+def grid_study(arcs: int, grid: list[dict[str, float]]) -> int:
     cases = [kim_like_arc(seed) for seed in range(arcs)]
     print(f"{arcs} simulated KIM-like arcs ({', '.join(sorted({c.kind for c in cases}))}); 3D RMS, mm")
     means = []
-    for setting in GRID:
+    for setting in grid:
         values = np.array([causal_rms_mm(c, OnlineSettings(**setting)) for c in cases])
         means.append(values[:, 0].mean())
         print(f"  {setting}: causal {values[:, 0].mean():.3f} (worst {values[:, 0].max():.3f}), "
               f"smoothed {values[:, 1].mean():.3f}", flush=True)  # fmt: skip
     best = int(np.argmin(means))
-    print(f"best on the simulations: {GRID[best]} (causal {means[best]:.3f} mm)")
+    print(f"best on the simulations: {grid[best]} (causal {means[best]:.3f} mm)")
     return 0
 
 
@@ -167,12 +178,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
+    parser.add_argument("--stage", type=int, choices=(1, 2), default=1, help="--grid: GRID (1) or GRID_2 (2)")
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        return grid_study(args.arcs)
+        return grid_study(args.arcs, GRID if args.stage == 1 else GRID_2)
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}
     values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])

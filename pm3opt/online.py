@@ -138,12 +138,12 @@ class OnlineSettings:
     model_window_frames: int = 2000
     em_refresh_frames: int = 200
     motion_time_s: float = 1.0
-    warmup_frames: int = 20
-    warmup_deg: float = 20.0
-    initial_std_mm: float = 20.0
+    warmup_frames: int = 0
+    warmup_deg: float = 0.0
+    initial_std_mm: float = 10.0
     initial_rotation_std_deg: float = 5.0
     initial_noise_mm: float = 1.0
-    robust_threshold: float | None = 3.0
+    robust_threshold: float | None = 5.0
     min_scale_mm: float = 0.1
     gauss_newton_iterations: int = 2
     min_std_mm: float = 0.3
