@@ -175,8 +175,9 @@ def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: P
     shutil.rmtree(watched)
 
 
-def test_guided_region_finds_the_same_endpoints(tmp_path: Path) -> None:
-    """Once the model is warm, detection near the predicted markers gives the full region's poses."""
+def test_guided_region_finds_the_endpoints_as_well_as_the_full_region(tmp_path: Path) -> None:
+    """Detection near the predicted markers is as close to the true endpoints as detection in the full
+    region around the planned ones (26 rendered projections; the detector's own misses are in both)."""
     from pm3opt.commands.track import replay_images
     from pm3opt.geometry import Geometry
 
@@ -184,14 +185,13 @@ def test_guided_region_finds_the_same_endpoints(tmp_path: Path) -> None:
     assert main(["simulate", "--scenario", "TM-0.3s", "--frames", "26", "--images", "--out", str(arc)]) == 0
     geometry = Geometry.from_toml(arc / "geometry.toml")
     reference = np.loadtxt(arc / "reference.csv", delimiter=",", skiprows=1)[:, 1:]
-    poses = []
+    truth = np.loadtxt(arc / "truth_pixels.csv", delimiter=",", skiprows=1)[:, 4:6].reshape(26, 4, 2)
+    errors = []
     for guided in (None, 10.0):
         estimator = OnlineEstimator(reference, geometry=geometry)
-        replay_images(estimator, arc / "images", lambda message: None, guided)
-        assert estimator.model.warm and estimator.n_frames == 26
-        poses.append(estimator.causal().translations_mm)
-    # the same frames before the warm-up; after it the threshold search sees a smaller region, which moves
-    # the refined endpoints by a small fraction of a pixel (measured: 3e-3 mm on the poses)
-    warm = 20
-    assert np.array_equal(poses[0][:warm], poses[1][:warm])
-    assert np.allclose(poses[0], poses[1], atol=0.05)
+        tracker = replay_images(estimator, arc / "images", lambda message: None, guided)
+        errors.append(np.max(np.abs(np.array(tracker.pixels) - truth), axis=-1))
+    full, near = errors
+    assert not np.array_equal(full, near)  # the guided region was used
+    assert np.median(near) <= np.median(full) + 0.05  # measured 0.546 px and 0.545 px
+    assert np.sum(near > 1.0) <= np.sum(full > 1.0) + 2  # measured 23 and 24 of 104

@@ -96,6 +96,8 @@ class ImageTracker:
         self.full = DetectorSettings()
         self.guided = replace(self.full, motion_range_mm=guided_roi_mm) if guided_roi_mm else None
         self._predicted: np.ndarray | None = None
+        #: ``(col, row)`` per point of each projection processed, NaN where not found.
+        self.pixels: list[np.ndarray] = []
 
     def process(self, item: Any) -> None:
         """One projection (an ImageFrame of the detector's readers) into the estimator."""
@@ -112,6 +114,7 @@ class ImageTracker:
             reference, settings = self._predicted, self.guided
         det = identify_endpoints(image, geometry, reference, phi, settings, pixel_shift=shift)
         pixels = det.pixels if shift is None else det.pixels - shift
+        self.pixels.append(pixels)
         pose = estimator.update_pixels(
             item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
         )
@@ -120,7 +123,7 @@ class ImageTracker:
 
 def replay_images(
     estimator: OnlineEstimator, folder: Path, report: Callable[[str], None], guided_roi_mm: float | None = 10.0
-) -> int:
+) -> ImageTracker:
     """Every projection of an image folder through detect and the estimator, in frame order."""
     from ..detect.readers import read_image_folder
 
@@ -134,7 +137,7 @@ def replay_images(
             failures.append((str(item.file), str(exc)))
     for _, message in failures:
         report(message)
-    return len(frames)
+    return tracker
 
 
 class _Stop:
