@@ -76,7 +76,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import eigh
 
 from pm3opt.errors import InputError
-from pm3opt.fast import cross_matrix
+from pm3opt.so3 import hat as cross_matrix
 from pm3opt.problem import Problem
 from pm3opt.result import Result
 

@@ -12,7 +12,7 @@ from .metrics import rotation_errors, trajectory_errors
 from .pm3 import pm3_translations, solve_pm3
 from .problem import DEFAULT_TOLERANCE, WEIGHT_READINGS, Problem, objective, objective_terms
 from .result import Result
-from .rigid import angles_deg_from_matrix, horn_absolute_orientation, matrix_from_angles_deg
+from .so3 import angles_deg_from_matrix, horn_absolute_orientation, matrix_from_angles_deg
 from .ystep import YStep
 
 __version__ = "0.1.0"

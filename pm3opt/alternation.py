@@ -26,7 +26,7 @@ from .errors import InputError
 from .pm3 import PM3_TEMPORAL_WEIGHT, pm3_translations
 from .problem import DEFAULT_TOLERANCE, Problem, objective
 from .result import Result
-from .rigid import horn_absolute_orientation
+from .so3 import horn_absolute_orientation
 from .ystep import YStep
 
 __all__ = ["PM3_TEMPORAL_WEIGHT", "initial_pose", "relative_change", "solve_alternation"]

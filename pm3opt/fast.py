@@ -92,65 +92,32 @@ import time
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 
+from . import so3
 from .alternation import Initial, initial_pose, relative_change
+from .blocktridiag import inverse_cholesky_factor, solve_block_tridiagonal
 from .errors import InputError
+from .model import QuadraticModel, temporal_diagonal
 from .pm3 import PM3_TEMPORAL_WEIGHT
 from .problem import DEFAULT_TOLERANCE, Problem, objective
 from .result import Result
-from .rigid import horn_absolute_orientation
-from .ystep import YStep, ray_projectors, temporal_diagonal
+from .so3 import horn_absolute_orientation
+from .ystep import YStep
 
-__all__ = ["DEFAULT_FTOL", "JointHessian", "cross_matrix", "rotation_exp", "solve_fast"]
+__all__ = ["DEFAULT_FTOL", "JointHessian", "solve_fast"]
 
 FloatArray = NDArray[np.float64]
 
 #: Relative decrease of F below which a step counts as converged (see the module docstring).
 DEFAULT_FTOL = 1e-12
 
-#: Largest block inverted by one (augmented) batched Cholesky in
-#: :func:`inverse_cholesky_factor`.
-LEAF_SIZE = 6
-
-#: Systems of at most this many blocks are solved by one dense Cholesky in
-#: :func:`solve_block_tridiagonal` (the last levels of the reduction).
-DENSE_BLOCKS = 4
-
 #: ``lambda`` above which the solver gives up lowering F (status ``"stalled"``).
 MAX_DAMPING = 1e16
 
 #: ``lambda`` at or below which a predicted decrease is trusted for the stopping rule.
 TRUSTED_DAMPING = 1.0
-
-
-def cross_matrix(vectors: FloatArray) -> FloatArray:
-    """Cross-product matrices ``[a]_x`` with ``[a]_x b = a x b``, shape (..., 3) -> (..., 3, 3)."""
-    a = np.asarray(vectors, dtype=float)
-    out = np.zeros((*a.shape, 3))
-    out[..., 0, 1], out[..., 0, 2] = -a[..., 2], a[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = a[..., 2], -a[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -a[..., 1], a[..., 0]
-    return out
-
-
-def rotation_exp(rotation_vectors: FloatArray) -> FloatArray:
-    """``Exp(w)``: rotation matrices from rotation vectors (radians), shape (..., 3) -> (..., 3, 3).
-
-    Rodrigues' formula ``I + sin(t)/t [w]_x + (1 - cos t)/t^2 [w]_x^2`` with ``t = |w|``;
-    below ``t = 1e-4`` the coefficients are their Taylor series (exact to rounding).
-    """
-    w = np.asarray(rotation_vectors, dtype=float)
-    theta2 = np.einsum("...a,...a->...", w, w)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    k = cross_matrix(w)
-    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
 class JointHessian:
@@ -172,11 +139,13 @@ class JointHessian:
         n_frames, n = problem.n_frames, problem.n_points
         self.n_frames, self.n_points = n_frames, n
         self.block = m = 3 * n + 6
-        self._projectors = ray_projectors(problem)  # (N, n, 3, 3)
-        # Optional motion prior: Lambda_i (zero without a prior) on the y-y diagonal blocks.
-        prior = problem.motion_prior_precision
+        model = QuadraticModel.from_problem(problem)
+        self._projectors = model.projectors  # (N, n, 3, 3)
+        # Y-terms of the model (the motion prior): Lambda_i (zero without) on the y-y diagonal blocks.
+        prior = model.point_precision()
+        self._has_prior = prior is not None
         self._prior = np.zeros((n, 3, 3)) if prior is None else prior  # (n, 3, 3)
-        self._coupling = problem.temporal_coupling()  # (N-1, 3)
+        self._coupling = model.coupling  # (N-1, 3)
         w_r = problem.rigid_weight
         x = problem.reference_mm
         # The constant part of the diagonal blocks (N, m, m): everything except H_yw, H_wT, H_ww.
@@ -192,14 +161,12 @@ class JointHessian:
         const[:, t0:, t0:] = n * w_r * eye
         self._const = const
         self._gram = w_r * (np.sum(x**2) * eye - x.T @ x)  # sum_i [x_i]_x^T [x_i]_x, weighted
-        self._cross_x = w_r * cross_matrix(x)  # (n, 3, 3)
-        self._cross_sum = w_r * cross_matrix(x.sum(axis=0))
+        self._cross_x = w_r * so3.hat(x)  # (n, 3, 3)
+        self._cross_sum = w_r * so3.hat(x.sum(axis=0))
         self._upper = np.triu_indices(m)
         # Temporal coupling of y_{k,i,j} with y_{k+1,i,j}, m places off the diagonal.
         self._off = -np.tile(self._coupling, (1, n))  # (N-1, 3n)
-        self._data_rhs = np.einsum("kiab,kb->kia", self._projectors, problem.sources_mm)
-        if problem.motion_prior_mean_mm is not None:  # + Lambda_i mu_i
-            self._data_rhs = self._data_rhs + np.einsum("iab,ib->ia", self._prior, problem.motion_prior_mean_mm)[None]
+        self._data_rhs = model.point_rhs().transpose(1, 0, 2)  # m_ki P_ki s_k (+ Lambda_i mu_i), (N, n, 3)
         self._upper_points: FloatArray | None = None
 
     def gradient_and_blocks(
@@ -218,7 +185,7 @@ class JointHessian:
         y, rot, t = points_mm, rotations, translations_mm
         residual = y - np.einsum("kab,ib->kia", rot, x) - t[:, None, :]  # r_ki
         g_y = np.einsum("kiab,kib->kia", self._projectors, y) - self._data_rhs + w_r * residual
-        if p.motion_prior_precision is not None:
+        if self._has_prior:
             g_y += np.einsum("iab,kib->kia", self._prior, y)
         if self.n_frames > 1:
             flow = self._coupling[:, None, :] * np.diff(y, axis=0)  # (N-1, n, 3)
@@ -312,113 +279,6 @@ class JointHessian:
             return np.concatenate([d_y, d_p], axis=1)
         except LinAlgError:
             return None
-
-
-def _inverse_cholesky_augmented(blocks: FloatArray) -> FloatArray:
-    """``L^{-1}`` for SPD blocks ``A = L L^T`` from one Cholesky of ``[[A, I], [I, c I]]``.
-
-    The lower-left block of that factor is ``L^{-T}`` (a triangular solve inside the
-    factorisation); ``c`` only keeps the trailing block positive definite and is not used.
-    """
-    count, m = blocks.shape[:2]
-    augmented = np.zeros((count, 2 * m, 2 * m))
-    augmented[:, :m, :m] = blocks
-    idx = np.arange(m)
-    augmented[:, idx, m + idx] = 1.0
-    augmented[:, m + idx, idx] = 1.0
-    augmented[:, m + idx, m + idx] = 1e200
-    return np.linalg.cholesky(augmented)[:, m:, :m].transpose(0, 2, 1)
-
-
-def inverse_cholesky_factor(blocks: FloatArray) -> FloatArray:
-    """Inverse Cholesky factors ``L^{-1}`` of a batch of SPD matrices, shape (K, m, m).
-
-    Recursively split in halves,
-    ``L^{-1} = [[L11^{-1}, 0], [-L22^{-1} L21 L11^{-1}, L22^{-1}]]`` with
-    ``L21 = A21 L11^{-T}`` and ``L22`` the factor of the Schur complement
-    ``A22 - L21 L21^T``, down to blocks of at most :data:`LEAF_SIZE` that go to
-    :func:`_inverse_cholesky_augmented`. Batched Cholesky factorisations stay small
-    (LAPACK's fast unblocked path); everything else is batched matrix products.
-
-    Raises
-    ------
-    numpy.linalg.LinAlgError
-        If a block is not positive definite.
-    """
-    m = blocks.shape[1]
-    if m <= LEAF_SIZE:
-        return _inverse_cholesky_augmented(blocks)
-    h = m // 2
-    inv11 = inverse_cholesky_factor(blocks[:, :h, :h])
-    l21 = blocks[:, h:, :h] @ inv11.transpose(0, 2, 1)
-    inv22 = inverse_cholesky_factor(blocks[:, h:, h:] - l21 @ l21.transpose(0, 2, 1))
-    out = np.zeros_like(blocks)
-    out[:, :h, :h] = inv11
-    out[:, h:, h:] = inv22
-    out[:, h:, :h] = -(inv22 @ (l21 @ inv11))
-    return out
-
-
-def solve_block_tridiagonal(diagonal: FloatArray, upper: FloatArray, rhs: FloatArray) -> FloatArray:
-    """Solve a symmetric positive definite block-tridiagonal system by block cyclic reduction.
-
-    Parameters
-    ----------
-    diagonal : ndarray, shape (K, m, m)
-        Diagonal blocks ``A_k``.
-    upper : ndarray, shape (K - 1, m, m)
-        ``B_k``, the block in row k and column k + 1 (the one below the diagonal is ``B_k^T``).
-    rhs : ndarray, shape (K, m)
-
-    Returns
-    -------
-    x : ndarray, shape (K, m)
-
-    Raises
-    ------
-    numpy.linalg.LinAlgError
-        If the matrix is not positive definite.
-
-    Notes
-    -----
-    The odd blocks are eliminated in favour of the even ones, which leaves a
-    block-tridiagonal system of half the size with
-    ``A'_j = A_2j - B_2j A_2j+1^-1 B_2j^T - B_2j-1^T A_2j-1^-1 B_2j-1`` and
-    ``B'_j = -B_2j A_2j+1^-1 B_2j+1``; it is solved in the same way and the odd unknowns
-    follow by back-substitution. This is block Cholesky in the odd-even order, so the
-    pivots ``A_2j+1`` are all positive definite exactly when the matrix is (a failed
-    batched Cholesky says it is not). The work is O(K m^3) in about ``log2 K`` batched
-    passes, without a Python loop over blocks.
-    """
-    a, b, f = diagonal, upper, rhs
-    count, m = a.shape[:2]
-    if count <= max(DENSE_BLOCKS, 1):  # a few blocks left: one dense Cholesky
-        dense = np.zeros((count, m, count, m))
-        idx = np.arange(count)
-        dense[idx, :, idx, :] = a
-        dense[idx[:-1], :, idx[1:], :] = b
-        dense[idx[1:], :, idx[:-1], :] = b.transpose(0, 2, 1)
-        low = np.linalg.cholesky(dense.reshape(count * m, count * m))
-        return scipy.linalg.cho_solve((low, True), f.reshape(-1), check_finite=False).reshape(count, m)
-    inv = inverse_cholesky_factor(a[1::2])  # L_o^{-1}, odd blocks o = 2q + 1
-    b_left, b_right = b[0::2], b[1::2]  # B_{o-1} (always there), B_o (when o + 1 < K)
-    n_odd, n_right = inv.shape[0], b_right.shape[0]
-    w_left = inv @ b_left.transpose(0, 2, 1)  # L_o^{-1} B_{o-1}^T
-    w_right = inv[:n_right] @ b_right  # L_o^{-1} B_o
-    w_rhs = np.einsum("qab,qb->qa", inv, f[1::2])  # L_o^{-1} f_o
-    a_even, f_even = a[0::2].copy(), f[0::2].copy()
-    a_even[:n_odd] -= w_left.transpose(0, 2, 1) @ w_left
-    f_even[:n_odd] -= np.einsum("qba,qb->qa", w_left, w_rhs)
-    a_even[1:] -= w_right.transpose(0, 2, 1) @ w_right
-    f_even[1:] -= np.einsum("qba,qb->qa", w_right, w_rhs[:n_right])
-    b_even = -(w_left[:n_right].transpose(0, 2, 1) @ w_right)
-    x_even = solve_block_tridiagonal(a_even, b_even, f_even)
-    v = w_rhs - np.einsum("qab,qb->qa", w_left, x_even[:n_odd])
-    v[:n_right] -= np.einsum("qab,qb->qa", w_right, x_even[1 : n_right + 1])
-    x = np.empty_like(f)
-    x[0::2] = x_even
-    x[1::2] = np.einsum("qba,qb->qa", inv, v)  # L_o^{-T} v
-    return x
 
 
 def _split(step: FloatArray, n_points: int) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -521,7 +381,7 @@ def solve_fast(
         # Predicted decrease of F (twice that of F / 2): -g.d - 1/2 d.H.d with H d = -g - lambda D d.
         predicted = float(-np.vdot(grad, step) + lam * np.vdot(scale * step, step))
         d_y, w, d_t = _split(step, n)
-        new_rotations = rotations @ rotation_exp(w)
+        new_rotations = rotations @ so3.exp(w)
         new_translations = translations + d_t
         new_points = ystep.solve(new_rotations, new_translations) if eliminate_points else points + d_y
         new_value = objective(problem, new_points, new_rotations, new_translations)

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
-from .rigid import angles_deg_from_matrix
+from .so3 import angles_deg_from_matrix
 
 __all__ = ["THRESHOLDS_MM", "angle_differences_deg", "point_errors", "rotation_errors", "trajectory_errors"]
 

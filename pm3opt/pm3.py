@@ -20,9 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_solve_banded
 
+from .model import QuadraticModel, banded_block_tridiagonal, factor_banded
 from .problem import Problem, objective_terms
 from .result import Result
-from .ystep import banded_block_tridiagonal, factor_banded, ray_projectors, temporal_diagonal
 
 __all__ = ["PM3_TEMPORAL_WEIGHT", "pm3_translations", "solve_pm3"]
 
@@ -48,16 +48,7 @@ def pm3_translations(problem: Problem, temporal_weight: float | None = None) -> 
         default.
     """
     w_t = problem.temporal_weight if temporal_weight is None else float(temporal_weight)
-    projectors = ray_projectors(problem)  # (N, n, 3, 3)
-    n = problem.n_points
-    coupling = n * problem.with_weights(temporal_weight=w_t).temporal_coupling()  # (N-1, 3)
-    blocks = projectors.sum(axis=1) + temporal_diagonal(coupling, problem.n_frames)[:, :, None] * np.eye(3)
-    rel = problem.sources_mm[:, None, :] - problem.reference_mm[None, :, :]
-    rhs = np.einsum("kiab,kib->ka", projectors, rel)
-    if problem.motion_prior_precision is not None and problem.motion_prior_mean_mm is not None:
-        lam = problem.motion_prior_precision  # (n, 3, 3)
-        blocks = blocks + lam.sum(axis=0)
-        rhs = rhs + np.einsum("iab,ib->a", lam, problem.motion_prior_mean_mm - problem.reference_mm)
+    blocks, coupling, rhs = QuadraticModel.from_problem(problem).translation_system(w_t)
     factor = factor_banded(banded_block_tridiagonal(blocks[None], coupling), "translation-only PM3")
     return cho_solve_banded((factor, False), rhs.reshape(-1), check_finite=False).reshape(-1, 3)
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .rigid import angles_deg_from_matrix, quaternion_from_matrix
+from .so3 import angles_deg_from_matrix, quaternion_from_matrix
 
 __all__ = ["Result"]
 

@@ -57,7 +57,7 @@ def test_reconstruct_then_evaluate(arc, tmp_path, capsys):
 def test_trajectory_file_reproduces_the_objective(arc, tmp_path):
     """The written numbers are exact enough to recompute the objective from the files."""
     from pm3opt import Problem, objective
-    from pm3opt.rigid import matrix_from_quaternion
+    from pm3opt.so3 import matrix_from_quaternion
 
     out = tmp_path / "result"
     assert run_reconstruct(arc, out, "--weights", "paper-temporal") == 0

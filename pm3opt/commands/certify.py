@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import InputError
 from ..io import write_json
 from ..problem import Problem
-from ..rigid import matrix_from_quaternion
+from ..so3 import matrix_from_quaternion
 from ..solvers import get_solver, solver_names
 from ._common import add_weight_options, weights_from_args
 

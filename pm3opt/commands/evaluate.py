@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import InputError
 from ..io import read_reference, read_trajectory, write_json
 from ..metrics import rotation_errors, trajectory_errors
-from ..rigid import horn_absolute_orientation
+from ..so3 import horn_absolute_orientation
 
 HELP = "error metrics (RMS per axis and 3D, exceedance, rotation errors) as JSON"
 

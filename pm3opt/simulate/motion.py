@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputError
-from ..rigid import matrix_from_angles_deg
+from ..so3 import matrix_from_angles_deg
 
 __all__ = ["liver_trace_mm", "lujan_breathing_mm", "oscillation_angles_deg", "rotations_from_angles"]
 

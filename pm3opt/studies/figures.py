@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from ..figures import finish_figure, plot_trajectories
-from ..rigid import angles_deg_from_matrix
 from ..simulate import simulate
+from ..so3 import angles_deg_from_matrix
 from .cases import case_from_row
 
 __all__ = ["arrays_from_row", "plot_heatmaps", "plot_poses", "plot_study_figures"]
