@@ -41,7 +41,7 @@ from pm3opt.io import read_detections, read_trajectory
 from pm3opt.pm3 import solve_pm3
 from pm3opt.problem import WEIGHT_READINGS, Problem
 from pm3opt.result import Result
-from pm3opt.solvers import SOLVER_PATHS, get_solver
+from pm3opt.solvers import get_solver, solver_names
 
 #: Cases with the constant phantom placement offset: compared with the bias removed.
 OFFSET_CASES = ("Erratic", "Large_SI_AP", "Transient")
@@ -87,7 +87,7 @@ def rms_3d_mm(estimate_mm: np.ndarray, truth_mm: np.ndarray, remove_bias: bool) 
 
 def paper_rigid_solver() -> tuple[str, Callable[[Problem], Result]]:
     """The fast solver if registered (or importable), else the capped alternation."""
-    if "fast" in SOLVER_PATHS:
+    if "fast" in solver_names():
         return "fast", get_solver("fast")
     try:
         from pm3opt.fast import solve_fast

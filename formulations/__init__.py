@@ -2,9 +2,8 @@
 
 :data:`FORMULATIONS` maps a name to ``run(problem, **options) -> Result``. It holds
 
-- every production solver of :data:`pm3opt.solvers.SOLVER_PATHS` except ``"pm3"``
-  (translation only, a different problem), read from that registry each time it is
-  used, so a solver added there appears here too;
+- every production solver of the one registry, :mod:`pm3opt.solvers`, except ``"pm3"``
+  (translation only, a different problem), so a solver registered there appears here too;
 - ``"qp-alternation"``: the alternation with the Y-step solved as a cvxpy QP
   (:mod:`formulations.qp_ystep`);
 - ``"ipopt"``: the joint problem (Y, R, T) in casadi, solved by IPOPT
@@ -13,7 +12,9 @@
 All of them minimise the same F, with the problem's optional weights
 (``data_weights``, ``interval_weights``, ``temporal_axis_weights``), and return the core's
 :class:`~pm3opt.result.Result`. Modules are imported only when a formulation is run, so
-importing this package does not import cvxpy or casadi.
+importing this package does not import cvxpy or casadi. This package registers its
+solvers with the core through the ``pm3opt.solvers`` entry point
+(:func:`~formulations.registry.register_solvers`).
 
 Examples
 --------
@@ -24,22 +25,20 @@ True
 
 from .registry import (
     COMPARISON_COLUMNS,
-    CROSS_CHECKS,
-    EXCLUDED_SOLVERS,
     FORMULATIONS,
     Comparison,
     compare_formulations,
     formulation_names,
+    register_solvers,
     run_formulation,
 )
 
 __all__ = [
     "COMPARISON_COLUMNS",
-    "CROSS_CHECKS",
-    "EXCLUDED_SOLVERS",
     "FORMULATIONS",
     "Comparison",
     "compare_formulations",
     "formulation_names",
+    "register_solvers",
     "run_formulation",
 ]

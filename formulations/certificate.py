@@ -75,10 +75,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import eigh
 
+from pm3opt import so3
+from pm3opt.alternation import initial_pose
 from pm3opt.errors import InputError
+from pm3opt.problem import DEFAULT_TOLERANCE, Problem, objective
+from pm3opt.result import Result, build_result
 from pm3opt.so3 import hat as cross_matrix
-from pm3opt.problem import Problem
-from pm3opt.result import Result
 
 from .reduced import ReducedProblem, project_to_so3, reduced_problem, rotation_vector, rotations_from_vector
 from .sdp import dual_bound, relaxation_constraints
@@ -397,8 +399,6 @@ def polish(
     rotations : ndarray, shape (N, 3, 3)
     iterations : int
     """
-    from scipy.spatial.transform import Rotation
-
     rot = project_to_so3(np.asarray(rotations, dtype=float))
     n_frames = rot.shape[0]
     q = reduced.matrix
@@ -434,7 +434,7 @@ def polish(
             except np.linalg.LinAlgError:
                 damping *= 10.0
                 continue
-            trial = rot @ Rotation.from_rotvec(step.reshape(n_frames, 3)).as_matrix()
+            trial = rot @ so3.exp(step.reshape(n_frames, 3))
             trial_value = reduced.value(trial)
             if trial_value <= value:
                 rot, value, accepted = trial, trial_value, True
@@ -444,3 +444,31 @@ def polish(
         if not accepted:
             break
     return rot, iterations
+
+
+def solve_polish(
+    problem: Problem,
+    *,
+    initial: Any = None,
+    tol: float = DEFAULT_TOLERANCE,
+    max_iterations: int | None = None,
+    track_objective: bool = True,
+) -> Result:
+    """:func:`polish` as a registered solver: Riemannian Newton on ``r^T Q r`` from ``initial``.
+
+    The start's rotations come from :func:`~pm3opt.alternation.initial_pose` (identity
+    rotations for the default PM3 start); ``(Y, T)`` are the minimisers for the polished
+    rotations. ``tol`` is not used (the stopping rule is :func:`polish`'s gradient test)
+    and ``track_objective`` has nothing to track; ``max_iterations`` defaults to 100.
+    """
+    del tol, track_objective  # the contract's options that do not apply here
+    start = time.perf_counter()
+    rotations, _, start_name = initial_pose(problem, initial)
+    reduced = reduced_problem(problem)
+    polished, iterations = polish(reduced, rotations, max_iterations=100 if max_iterations is None else max_iterations)
+    points, translations = reduced.minimiser(polished)
+    value = objective(problem, points, polished, translations)
+    return build_result(
+        "polish", points, polished, translations, objective=value, iterations=iterations, started=start,
+        log=(f"start: {start_name}", f"Riemannian Newton on r^T Q r, {iterations} iterations"),
+    )  # fmt: skip

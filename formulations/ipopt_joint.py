@@ -35,10 +35,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pm3opt import so3
 from pm3opt.alternation import Initial, initial_pose
 from pm3opt.errors import InputError, SolverError
-from pm3opt.problem import Problem, objective
-from pm3opt.result import Result
+from pm3opt.problem import DEFAULT_TOLERANCE, Problem, objective
+from pm3opt.result import Result, build_result
 
 from .qp_ystep import ray_normal_bases
 
@@ -66,6 +67,9 @@ B_SERIES = (1 / 2, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800, -1 / 479001600)
 #: IPOPT's ``tol`` (its scaled optimality error) used by default; tight, because this is the
 #: accuracy baseline.
 IPOPT_TOLERANCE = 1e-12
+
+#: IPOPT's ``max_iter`` when ``max_iterations`` is None.
+MAX_ITERATIONS = 3000
 
 
 def rodrigues_coefficients(t: Any) -> tuple[Any, Any]:
@@ -168,8 +172,10 @@ def solve_ipopt(
     problem: Problem,
     *,
     initial: Initial = None,
-    tol: float = IPOPT_TOLERANCE,
-    max_iterations: int = 3000,
+    tol: float = DEFAULT_TOLERANCE,
+    max_iterations: int | None = None,
+    track_objective: bool = True,
+    ipopt_tol: float = IPOPT_TOLERANCE,
     ipopt_options: dict[str, Any] | None = None,
 ) -> Result:
     """Minimise F over (Y, R, T) jointly with IPOPT (exact Hessian).
@@ -181,9 +187,14 @@ def solve_ipopt(
         Starting pose; translation-only PM3 by default. The starting points are the given
         Result's points, or ``R_k x_i + T_k`` otherwise.
     tol : float
-        IPOPT's ``tol`` (its scaled NLP error; not the alternation's epsilon).
-    max_iterations : int
-        IPOPT's ``max_iter``.
+        The project's stopping tolerance of the solver contract. IPOPT stops by its own
+        criterion (``ipopt_tol``), so ``tol`` is only recorded in ``info``.
+    max_iterations : int, optional
+        IPOPT's ``max_iter`` (default :data:`MAX_ITERATIONS`).
+    track_objective : bool
+        Accepted for the contract; IPOPT records its objective per iteration anyway.
+    ipopt_tol : float
+        IPOPT's own ``tol``, its scaled NLP error (default :data:`IPOPT_TOLERANCE`).
     ipopt_options : dict, optional
         Further IPOPT options (names without the ``ipopt.`` prefix).
 
@@ -196,10 +207,12 @@ def solve_ipopt(
         iteration.
     """
     import casadi as ca
-    from scipy.spatial.transform import Rotation
 
     if not (np.isfinite(tol) and tol > 0):
         raise InputError(f"tol must be positive, got {tol!r}")
+    if not (np.isfinite(ipopt_tol) and ipopt_tol > 0):
+        raise InputError(f"ipopt_tol must be positive, got {ipopt_tol!r}")
+    max_iterations = MAX_ITERATIONS if max_iterations is None else max_iterations
     if max_iterations < 0:
         raise InputError(f"max_iterations must be >= 0, got {max_iterations!r}")
     start = time.perf_counter()
@@ -208,12 +221,12 @@ def solve_ipopt(
         points0 = np.asarray(initial.points_mm, dtype=float)
     else:
         points0 = np.einsum("kab,ib->kia", rotations, problem.reference_mm) + translations[:, None, :]
-    w0 = Rotation.from_matrix(rotations).as_rotvec()
+    w0 = so3.log(rotations)
     z0 = np.concatenate([points0.reshape(-1), w0.reshape(-1), translations.reshape(-1)])
 
     nlp, sizes = build_nlp(problem)
     options = {
-        "tol": tol,
+        "tol": ipopt_tol,
         "max_iter": int(max_iterations),
         "hessian_approximation": "exact",
         "print_level": 0,
@@ -231,31 +244,22 @@ def solve_ipopt(
     points = z[: sizes[0]].reshape(problem.n_frames, problem.n_points, 3)
     w = z[sizes[0] : sizes[0] + sizes[1]].reshape(-1, 3)
     translations = z[sizes[0] + sizes[1] :].reshape(-1, 3)
-    rotations = Rotation.from_rotvec(w).as_matrix()
+    rotations = so3.exp(w)
     value = objective(problem, points, rotations, translations)
     history = np.asarray(stats.get("iterations", {}).get("obj", [value]), dtype=float)
     status = str(stats["return_status"])
     iterations = int(stats["iter_count"])
-    seconds = time.perf_counter() - start
     info: dict[str, Any] = {
         "tol": tol,
+        "ipopt_tol": ipopt_tol,
         "max_iterations": int(max_iterations),
         "initial": start_name,
         "ipopt_objective": float(solution["f"]),
         "setup_seconds": built - start,
         "largest_rotation_deg": float(np.degrees(np.max(np.linalg.norm(w, axis=1)))),
     }
-    return Result(
-        solver="ipopt",
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=value,
-        objective_history=history,
-        iterations=iterations,
-        status=status,
-        converged=bool(stats["success"]),
-        seconds=seconds,
+    return build_result(
+        "ipopt", points, rotations, translations, objective=value, history=history, iterations=iterations,
+        status=status, converged=bool(stats["success"]), started=start, info=info,
         log=(f"start: {start_name}", f"IPOPT {status} after {iterations} iterations"),
-        info=info,
-    )
+    )  # fmt: skip

@@ -19,62 +19,46 @@ solver ``pm3opt.fast.solve_fast``; the latter two are used when their modules ar
 
 from __future__ import annotations
 
-import importlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from pm3opt import so3
+from pm3opt import solvers as registry
 from pm3opt.errors import InputError
 from pm3opt.pm3 import PM3_TEMPORAL_WEIGHT, pm3_translations
 from pm3opt.problem import Problem
-from pm3opt.result import Result
 
 from .certificate import Certificate, certify, polish
 from .reduced import ReducedProblem, reduced_problem
 
-__all__ = ["LOCAL_SOLVERS", "MultiStart", "available_solvers", "multistart", "random_rotations"]
+__all__ = ["MultiStart", "available_solvers", "multistart", "random_rotations"]
 
 FloatArray = NDArray[np.float64]
-
-#: Local solvers of the study by name: ``module:function`` taking ``(problem, initial=(R, T), **options)``.
-LOCAL_SOLVERS: dict[str, str] = {
-    "alternation": "pm3opt.alternation:solve_alternation",
-    "ipopt": "formulations.ipopt_joint:solve_ipopt",
-    "fast": "pm3opt.fast:solve_fast",
-}
 
 #: Relative tolerance on F within which a start counts as reaching the best minimum.
 DEFAULT_RELATIVE_TOLERANCE = 1e-6
 
 
 def available_solvers() -> list[str]:
-    """Names in :data:`LOCAL_SOLVERS` whose modules import."""
+    """The registry's multi-start solvers (:func:`pm3opt.solvers.solver_names` with ``local=True``) that import."""
     names = []
-    for name, path in LOCAL_SOLVERS.items():
+    for name in registry.solver_names(local=True):
         try:
-            importlib.import_module(path.partition(":")[0])
-        except ImportError:
+            registry.get_solver(name)
+        except InputError:
             continue
         names.append(name)
     return names
 
 
-def _solver(name: str) -> Callable[..., Result]:
-    if name not in LOCAL_SOLVERS:
-        raise InputError(f"unknown local solver {name!r}; choose from {', '.join(LOCAL_SOLVERS)}")
-    module, _, attribute = LOCAL_SOLVERS[name].partition(":")
-    return getattr(importlib.import_module(module), attribute)  # type: ignore[no-any-return]
-
-
 def random_rotations(n_frames: int, rng: np.random.Generator) -> FloatArray:
     """Rotations uniform on SO(3) (Haar measure), independent per frame, shape (N, 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.random(n_frames, random_state=rng).as_matrix()  # type: ignore[no-any-return]
+    return so3.random(n_frames, rng)
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,7 +129,7 @@ def multistart(
     ----------
     problem : Problem
     solvers : sequence of str, optional
-        Names from :data:`LOCAL_SOLVERS`; all available ones by default.
+        Names of the registry's multi-start solvers; all available ones by default.
     n_random : int
         Random starts (besides the PM3 start).
     seed : int
@@ -175,10 +159,12 @@ def multistart(
     seconds: dict[str, list[float]] = {}
     best_value, best_rotations = np.inf, identity
     for name in names:
-        solve = _solver(name)
+        local = registry.solver_names(local=True)
+        if name not in local:
+            raise InputError(f"unknown local solver {name!r}; choose from {', '.join(local)}")
         for rotations in starts:
             tic = time.perf_counter()
-            result = solve(problem, initial=(rotations, translations), **options.get(name, {}))
+            result = registry.run(name, problem, initial=(rotations, translations), **options.get(name, {}))
             seconds.setdefault(name, []).append(time.perf_counter() - tic)
             objectives.setdefault(name, []).append(float(result.objective))
             refined, _ = polish(red, result.rotations)

@@ -26,7 +26,6 @@ as :attr:`QPYStep.status` and :attr:`QPYStep.objective_value`.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -36,9 +35,13 @@ from numpy.typing import ArrayLike, NDArray
 from pm3opt.alternation import Initial, solve_alternation
 from pm3opt.errors import SolverError
 from pm3opt.problem import DEFAULT_TOLERANCE, Problem
-from pm3opt.result import Result
+from pm3opt.result import Result, rebuild
 
 __all__ = ["CLARABEL_SETTINGS", "QPYStep", "check_status", "ray_normal_bases", "solve_qp_alternation"]
+
+#: Iteration cap of the QP-based alternation when ``max_iterations`` is None: it runs the
+#: production iteration but pays a Clarabel solve per Y-step.
+MAX_ITERATIONS = 2000
 
 FloatArray = NDArray[np.float64]
 
@@ -210,7 +213,8 @@ def solve_qp_alternation(
     *,
     initial: Initial = None,
     tol: float = DEFAULT_TOLERANCE,
-    max_iterations: int = 20000,
+    max_iterations: int | None = None,
+    track_objective: bool = True,
     solver_settings: dict[str, Any] | None = None,
 ) -> Result:
     """The paper's alternation with the Y-step solved by the cvxpy QP (:class:`QPYStep`).
@@ -226,8 +230,11 @@ def solve_qp_alternation(
         Starting pose; translation-only PM3 by default.
     tol : float
         Stopping threshold on the relative change of Y.
-    max_iterations : int
-        Iteration cap (status ``"max_iterations"`` when reached).
+    max_iterations : int, optional
+        Iteration cap (status ``"max_iterations"`` when reached), default :data:`MAX_ITERATIONS`
+        (one Clarabel solve per iteration).
+    track_objective : bool
+        As for the alternation.
     solver_settings : dict, optional
         Clarabel settings for :class:`QPYStep`.
 
@@ -242,11 +249,11 @@ def solve_qp_alternation(
         steps.append(QPYStep(p, solver_settings))
         return steps[-1]
 
-    result = solve_alternation(problem, initial=initial, tol=tol, max_iterations=max_iterations, ystep_factory=factory)
-    qp = steps[0]
-    return replace(
-        result,
-        solver="qp-alternation",
-        log=(*result.log, f"{qp.solves} Clarabel solves"),
-        info={**result.info, "qp_status": qp.status, "clarabel_settings": qp.settings},
-    )
+    result = solve_alternation(
+        problem, initial=initial, tol=tol, max_iterations=MAX_ITERATIONS if max_iterations is None else max_iterations,
+        track_objective=track_objective, ystep_factory=factory,
+    )  # fmt: skip
+    return rebuild(
+        result, "qp-alternation", log=(*result.log, f"{steps[0].solves} Clarabel solves"),
+        info={**result.info, "qp_status": steps[0].status, "clarabel_settings": steps[0].settings},
+    )  # fmt: skip

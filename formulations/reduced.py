@@ -61,8 +61,10 @@ from scipy.linalg import cho_factor, cho_solve, cho_solve_banded
 from scipy.sparse import csr_matrix
 
 from pm3opt.errors import InputError, SolverError
+from pm3opt.model import ray_projectors
 from pm3opt.problem import Problem
-from pm3opt.ystep import YStep, ray_projectors
+from pm3opt.so3 import project as project_to_so3
+from pm3opt.ystep import YStep
 
 __all__ = ["ReducedProblem", "band_fraction", "project_to_so3", "reduced_problem", "rotation_vector"]
 
@@ -86,16 +88,6 @@ def rotations_from_vector(vector: ArrayLike) -> FloatArray:
     """Inverse of :func:`rotation_vector` (ignores the homogenising entry), shape (N, 3, 3)."""
     v = np.asarray(vector, dtype=float)
     return v[:-1].reshape(-1, 3, 3).transpose(0, 2, 1)
-
-
-def project_to_so3(matrices: ArrayLike) -> FloatArray:
-    """Nearest rotations (Frobenius norm) to 3x3 matrices, batched, shape (..., 3, 3)."""
-    m = np.asarray(matrices, dtype=float)
-    u, _, vt = np.linalg.svd(m)
-    sign = np.sign(np.linalg.det(u @ vt))
-    u = u.copy()
-    u[..., :, 2] *= sign[..., None]
-    return u @ vt
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,9 +1,13 @@
-"""The registry of formulations and the side-by-side comparison (see :mod:`formulations`)."""
+"""The cross-checks' registration with the core registry, and the side-by-side comparison.
+
+The formulations of this package register themselves with :mod:`pm3opt.solvers` through
+the ``pm3opt.solvers`` entry-point group (``pyproject.toml`` names
+:func:`register_solvers`), so the core never names them. :data:`FORMULATIONS` is a view
+of that one registry: every solver that minimises the full F.
+"""
 
 from __future__ import annotations
 
-import importlib
-import inspect
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -12,59 +16,51 @@ import numpy as np
 
 from pm3opt import solvers
 from pm3opt.errors import InputError
+from pm3opt.so3 import angle_between_deg
 
 __all__ = [
     "COMPARISON_COLUMNS",
-    "CROSS_CHECKS",
-    "EXCLUDED_SOLVERS",
     "FORMULATIONS",
     "Comparison",
     "compare_formulations",
     "formulation_names",
+    "register_solvers",
     "run_formulation",
 ]
 
-#: Formulations of this package, ``name -> "module:function"``.
-CROSS_CHECKS: dict[str, str] = {
-    "qp-alternation": "formulations.qp_ystep:solve_qp_alternation",
-    "ipopt": "formulations.ipopt_joint:solve_ipopt",
-}
 
-#: Production solvers that do not solve F over (Y, R, T) and so are not formulations.
-EXCLUDED_SOLVERS = frozenset({"pm3"})
-
-
-def _paths() -> dict[str, str]:
-    """Current ``name -> "module:function"``: production solvers first, then the cross-checks."""
-    production = solvers.SOLVER_PATHS.items()
-    paths = {name: path for name, path in production if name not in EXCLUDED_SOLVERS and name not in CROSS_CHECKS}
-    paths.update(CROSS_CHECKS)
-    return paths
-
-
-def _load(path: str) -> Callable[..., Any]:
-    module, _, attribute = path.partition(":")
-    function: Callable[..., Any] = getattr(importlib.import_module(module), attribute)
-    return function
+def register_solvers() -> None:
+    """Register this package's solvers with :mod:`pm3opt.solvers` (the entry point)."""
+    solvers.register(
+        "qp-alternation", "formulations.qp_ystep:solve_qp_alternation", local=False, options=("solver_settings",),
+        summary="the alternation with the Y-step as a cvxpy/Clarabel QP (cross-check)",
+    )  # fmt: skip
+    solvers.register(
+        "ipopt", "formulations.ipopt_joint:solve_ipopt", options=("ipopt_tol", "ipopt_options"),
+        summary="the joint problem (Y, R, T) in casadi, solved by IPOPT (cross-check)",
+    )  # fmt: skip
+    solvers.register(
+        "polish", "formulations.certificate:solve_polish", formulation=False, local=False,
+        summary="Riemannian Newton on the reduced problem r^T Q r from a start (certificate tool)",
+    )  # fmt: skip
 
 
 class _Registry(Mapping[str, Callable[..., Any]]):
-    """Read-only mapping ``name -> run``, recomputed from :data:`pm3opt.solvers.SOLVER_PATHS` on each use."""
+    """Read-only mapping ``name -> run`` over the formulations of :mod:`pm3opt.solvers`."""
 
     def __getitem__(self, name: str) -> Callable[..., Any]:
-        paths = _paths()
-        if name not in paths:
+        if name not in formulation_names():
             raise KeyError(name)
-        return _load(paths[name])
+        return solvers.get_solver(name)
 
     def __iter__(self) -> Iterator[str]:
-        return iter(_paths())
+        return iter(formulation_names())
 
     def __len__(self) -> int:
-        return len(_paths())
+        return len(formulation_names())
 
     def __repr__(self) -> str:
-        return f"FORMULATIONS({', '.join(_paths())})"
+        return f"FORMULATIONS({', '.join(formulation_names())})"
 
 
 #: Every formulation by name: ``run(problem, **options) -> Result``.
@@ -72,24 +68,15 @@ FORMULATIONS: Mapping[str, Callable[..., Any]] = _Registry()
 
 
 def formulation_names() -> list[str]:
-    """Names in :data:`FORMULATIONS`, production solvers first."""
-    return list(_paths())
+    """Names of the registered solvers that minimise F, production solvers first."""
+    return solvers.solver_names(formulation=True)
 
 
 def run_formulation(name: str, problem: Any, **options: Any) -> Any:
-    """Run one formulation, passing only the options its function accepts.
-
-    Options such as ``tol``, ``max_iterations`` or ``initial`` mean the same for every
-    solver that takes them; a solver without such a parameter (for example one added to
-    the production registry later) runs with its own default.
-    """
-    if name not in _paths():
-        raise InputError(f"unknown formulation {name!r}; choose one of {', '.join(_paths())}")
-    run = FORMULATIONS[name]
-    parameters = inspect.signature(run).parameters
-    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-        options = {key: value for key, value in options.items() if key in parameters}
-    return run(problem, **options)
+    """Run one formulation under the solver contract (:func:`pm3opt.solvers.run`)."""
+    if name not in formulation_names():
+        raise InputError(f"unknown formulation {name!r}; choose one of {', '.join(formulation_names())}")
+    return solvers.run(name, problem, **options)
 
 
 #: Columns of the comparison table (CSV header, JSON keys).
@@ -104,14 +91,6 @@ COMPARISON_COLUMNS = (
     "iterations",
     "seconds",
 )
-
-
-def rotation_difference_deg(rotations_a: Any, rotations_b: Any) -> Any:
-    """Angle of ``R_a^T R_b`` per frame, degrees, shape (N, 3, 3) x 2 -> (N,)."""
-    from scipy.spatial.transform import Rotation
-
-    relative = np.einsum("kba,kbc->kac", np.asarray(rotations_a, float), np.asarray(rotations_b, float))
-    return np.degrees(Rotation.from_matrix(relative).magnitude())
 
 
 @dataclass(frozen=True, eq=False)
@@ -157,9 +136,10 @@ def compare_formulations(
     options : mapping, optional
         ``name -> options`` for single formulations (win over ``common``).
     common : mapping, optional
-        Options passed to every formulation that accepts them (see :func:`run_formulation`).
+        Options for every formulation: the contract's common ones and any solver's own, each
+        solver taking the common ones and its own (:func:`pm3opt.solvers.run`).
     """
-    available = _paths()
+    available = formulation_names()
     chosen = list(available) if names is None else list(names)
     for name in [baseline, *chosen]:
         if name not in available:
@@ -181,7 +161,7 @@ def compare_formulations(
                 "objective": float(result.objective),
                 "objective_rel_diff": None if rel is None else float(rel),
                 "max_point_diff_mm": float(np.max(np.linalg.norm(result.points_mm - base.points_mm, axis=-1))),
-                "max_rotation_diff_deg": float(np.max(rotation_difference_deg(result.rotations, base.rotations))),
+                "max_rotation_diff_deg": float(np.max(angle_between_deg(result.rotations, base.rotations))),
                 "iterations": int(result.iterations),
                 "seconds": float(result.seconds),
             }

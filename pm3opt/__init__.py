@@ -17,12 +17,8 @@ from .ystep import YStep
 
 __version__ = "0.1.0"
 
-#: Solvers of the production path, by name: ``run(problem, **options) -> Result``.
-SOLVERS = {"alternation": solve_alternation, "pm3": solve_pm3}
-
 __all__ = [
     "DEFAULT_TOLERANCE",
-    "SOLVERS",
     "WEIGHT_READINGS",
     "Geometry",
     "InputError",

@@ -25,11 +25,21 @@ from numpy.typing import ArrayLike, NDArray
 from .errors import InputError
 from .pm3 import PM3_TEMPORAL_WEIGHT, pm3_translations
 from .problem import DEFAULT_TOLERANCE, Problem, objective
-from .result import Result
+from .result import Result, build_result
 from .so3 import horn_absolute_orientation
 from .ystep import YStep
 
-__all__ = ["PM3_TEMPORAL_WEIGHT", "initial_pose", "relative_change", "solve_alternation"]
+__all__ = [
+    "MAX_ITERATIONS",
+    "PM3_TEMPORAL_WEIGHT",
+    "check_stopping",
+    "initial_pose",
+    "relative_change",
+    "solve_alternation",
+]
+
+#: Iteration cap of the alternation when ``max_iterations`` is None.
+MAX_ITERATIONS = 20000
 
 FloatArray = NDArray[np.float64]
 
@@ -65,6 +75,16 @@ def initial_pose(
     return rotations.copy(), translations.copy(), "given"
 
 
+def check_stopping(tol: float, max_iterations: int | None, default_cap: int) -> int:
+    """Check the contract's ``tol`` and ``max_iterations``; the cap to use (``default_cap`` for None)."""
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputError(f"tol must be positive, got {tol!r}")
+    cap = default_cap if max_iterations is None else max_iterations
+    if cap < 1:
+        raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
+    return int(cap)
+
+
 def relative_change(new: FloatArray, old: FloatArray) -> float:
     """``max_ki |y_ki^t - y_ki^{t-1}| / max_ki |y_ki^t|`` (the stopping norm)."""
     delta = new - old
@@ -78,7 +98,7 @@ def solve_alternation(
     *,
     initial: Initial = None,
     tol: float = DEFAULT_TOLERANCE,
-    max_iterations: int = 20000,
+    max_iterations: int | None = None,
     track_objective: bool = True,
     pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
     ystep_factory: Callable[[Problem], Any] | None = None,
@@ -92,8 +112,8 @@ def solve_alternation(
         Starting pose; translation-only PM3 by default.
     tol : float
         Stopping threshold ``epsilon`` on :func:`relative_change`.
-    max_iterations : int
-        Iteration cap; reaching it gives status ``"max_iterations"``.
+    max_iterations : int, optional
+        Iteration cap (default :data:`MAX_ITERATIONS`); reaching it gives status ``"max_iterations"``.
     pm3_temporal_weight : float
         Temporal weight of the translation-only PM3 start (used when ``initial`` is PM3).
     ystep_factory : callable, optional
@@ -107,10 +127,7 @@ def solve_alternation(
     -------
     Result
     """
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be positive, got {tol!r}")
-    if max_iterations < 1:
-        raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
+    max_iterations = check_stopping(tol, max_iterations, MAX_ITERATIONS)
     start = time.perf_counter()
     rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
     ystep = (ystep_factory or YStep)(problem)
@@ -132,7 +149,6 @@ def solve_alternation(
     final = objective(problem, points, rotations, translations)
     if not track_objective:
         history.append(final)
-    seconds = time.perf_counter() - start
     info: dict[str, Any] = {
         "tol": tol,
         "max_iterations": max_iterations,
@@ -140,17 +156,8 @@ def solve_alternation(
         "final_relative_change": change,
         "stopping_norm": "max_ki |dy_ki| / max_ki |y_ki|",
     }
-    return Result(
-        solver="alternation",
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=final,
-        objective_history=np.asarray(history),
-        iterations=iterations,
-        status=status,
-        converged=status == "converged",
-        seconds=seconds,
+    return build_result(
+        "alternation", points, rotations, translations, objective=final, history=history,
+        iterations=iterations, status=status, started=start, info=info,
         log=(f"start: {start_name}", f"{status} after {iterations} iterations, relative change {change:.3g}"),
-        info=info,
-    )
+    )  # fmt: skip

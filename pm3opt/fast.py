@@ -2,8 +2,8 @@
 
 The alternation (:mod:`pm3opt.alternation`) is a block-coordinate method; when the depth
 of the points along the rays is weakly constrained it needs thousands of iterations.
-This module minimises the same objective (FORMULATION.md, with the problem's optional
-weight arrays)
+This module minimises the same objective (the docs' formulation page, with the problem's
+optional weight arrays)
 
     F(Y, R, T) =   sum_ki d_ki m_ki |P_ki (y_ki - s_k)|^2
                  + w_t sum_k c_k sum_ij a_j (y_{k+1,ij} - y_kij)^2
@@ -89,6 +89,7 @@ References
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -96,13 +97,13 @@ from numpy.typing import NDArray
 from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 
 from . import so3
-from .alternation import Initial, initial_pose, relative_change
+from .alternation import Initial, check_stopping, initial_pose, relative_change
 from .blocktridiag import inverse_cholesky_factor, solve_block_tridiagonal
 from .errors import InputError
 from .model import QuadraticModel, temporal_diagonal
 from .pm3 import PM3_TEMPORAL_WEIGHT
 from .problem import DEFAULT_TOLERANCE, Problem, objective
-from .result import Result
+from .result import Result, build_result
 from .so3 import horn_absolute_orientation
 from .ystep import YStep
 
@@ -112,6 +113,9 @@ FloatArray = NDArray[np.float64]
 
 #: Relative decrease of F below which a step counts as converged (see the module docstring).
 DEFAULT_FTOL = 1e-12
+
+#: Iteration cap (trial steps) when ``max_iterations`` is None.
+MAX_ITERATIONS = 1000
 
 #: ``lambda`` above which the solver gives up lowering F (status ``"stalled"``).
 MAX_DAMPING = 1e16
@@ -287,12 +291,113 @@ def _split(step: FloatArray, n_points: int) -> tuple[FloatArray, FloatArray, Flo
     return step[:, :w0].reshape(step.shape[0], n_points, 3), step[:, w0 : w0 + 3], step[:, w0 + 3 :]
 
 
+@dataclass
+class _Iterate:
+    """The Levenberg-Marquardt state of :func:`solve_fast` between steps."""
+
+    points: FloatArray
+    rotations: FloatArray
+    translations: FloatArray
+    value: float
+    history: list[float]
+    lam: float
+    nu: float = 2.0
+    iterations: int = 0
+    accepted: int = 0
+    decrease: float = np.inf
+    change: float = np.inf
+    status: str = "max_iterations"
+
+    def damp_more(self) -> bool:
+        """Raise lambda after a rejected or failed step; True when it is past :data:`MAX_DAMPING`."""
+        self.lam, self.nu = max(self.lam, 1e-12) * self.nu, 2.0 * self.nu
+        if self.lam > MAX_DAMPING:
+            self.status = "stalled"
+            return True
+        return False
+
+
+def _check_fast_options(tol: float, ftol: float, hessian: str, linear_solver: str, damping: float) -> None:
+    if not (np.isfinite(ftol) and ftol > 0):
+        raise InputError(f"ftol must be positive, got {ftol!r}")
+    if hessian not in ("exact", "gauss-newton"):
+        raise InputError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    if linear_solver not in ("cyclic-reduction", "banded"):
+        raise InputError(f"linear_solver must be 'cyclic-reduction' or 'banded', got {linear_solver!r}")
+    if not (np.isfinite(damping) and damping >= 0):
+        raise InputError(f"damping must be finite and >= 0, got {damping!r}")
+
+
+def _start(
+    problem: Problem, initial: Initial, pm3_temporal_weight: float, ystep: YStep, eliminate_points: bool
+) -> tuple[FloatArray, FloatArray, FloatArray, list[float], str]:
+    """The start pose, then one Y-step and one Horn step: ``(Y, R, T, [F_start, F], name)``."""
+    rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
+    x = problem.reference_mm
+    first = objective(
+        problem, np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :], rotations, translations
+    )
+    points = ystep.solve(rotations, translations)
+    rotations, translations = horn_absolute_orientation(x, points)
+    if eliminate_points:
+        points = ystep.solve(rotations, translations)
+    return points, rotations, translations, [first, objective(problem, points, rotations, translations)], start_name
+
+
+def _iterate(
+    problem: Problem, model: JointHessian, ystep: YStep, state: _Iterate, options: dict[str, Any]
+) -> None:
+    """Damped Newton steps from ``state`` until a stopping rule holds (module docstring)."""
+    tol, ftol, max_iterations = options["tol"], options["ftol"], options["max_iterations"]
+    eliminate_points, linear_solver = options["eliminate_points"], options["linear_solver"]
+    scale = model.gauss_newton_diagonal()
+    grad, blocks = model.gradient_and_blocks(state.points, state.rotations, state.translations)
+    while state.iterations < max_iterations:
+        state.iterations += 1
+        step = model.step(grad, blocks, state.lam * scale, linear_solver)
+        if step is None:  # H + lambda D not positive definite: damp more
+            state.history.append(state.value)
+            if state.damp_more():
+                return
+            continue
+        # Predicted decrease of F (twice that of F / 2): -g.d - 1/2 d.H.d with H d = -g - lambda D d.
+        predicted = float(-np.vdot(grad, step) + state.lam * np.vdot(scale * step, step))
+        d_y, w, d_t = _split(step, problem.n_points)
+        new_rotations = state.rotations @ so3.exp(w)
+        new_translations = state.translations + d_t
+        new_points = ystep.solve(new_rotations, new_translations) if eliminate_points else state.points + d_y
+        new_value = objective(problem, new_points, new_rotations, new_translations)
+        state.change = relative_change(new_points, state.points)
+        value = state.value
+        negligible = state.lam <= TRUSTED_DAMPING and predicted <= ftol * value and state.change <= tol
+        if new_value < value or (negligible and new_value <= value):
+            state.decrease = (value - new_value) / new_value if new_value > 0 else 0.0
+            rho = (value - new_value) / predicted if predicted > 0 else 1.0
+            state.points, state.rotations, state.translations = new_points, new_rotations, new_translations
+            state.value = new_value
+            state.accepted += 1
+            state.history.append(new_value)
+            state.lam, state.nu = state.lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
+            if negligible or (state.decrease <= ftol and state.change <= tol):
+                state.status = "converged"
+                return
+            grad, blocks = model.gradient_and_blocks(state.points, state.rotations, state.translations)
+        else:
+            state.history.append(value)
+            if negligible:
+                state.status = "converged"
+                return
+            if state.damp_more():
+                return
+
+
 def solve_fast(
     problem: Problem,
     *,
     initial: Initial = None,
     tol: float = DEFAULT_TOLERANCE,
-    max_iterations: int = 1000,
+    max_iterations: int | None = None,
+    track_objective: bool = True,
     ftol: float = DEFAULT_FTOL,
     hessian: str = "exact",
     damping: float = 1e-8,
@@ -310,8 +415,11 @@ def solve_fast(
         its closed-form optimum for that pose.
     tol : float
         Largest relative change of Y (the alternation's norm) of a converged step.
-    max_iterations : int
-        Cap on the number of trial steps (factorisations).
+    max_iterations : int, optional
+        Cap on the number of trial steps (factorisations), default :data:`MAX_ITERATIONS`.
+    track_objective : bool
+        Accepted for the solver contract; F is recorded at every step anyway (it decides
+        acceptance).
     ftol : float
         Largest relative decrease of F of a converged step.
     hessian : {"exact", "gauss-newton"}
@@ -335,108 +443,39 @@ def solve_fast(
     >>> result.status, result.iterations < 50
     ('converged', True)
     """
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be positive, got {tol!r}")
-    if not (np.isfinite(ftol) and ftol > 0):
-        raise InputError(f"ftol must be positive, got {ftol!r}")
-    if max_iterations < 1:
-        raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
-    if hessian not in ("exact", "gauss-newton"):
-        raise InputError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
-    if linear_solver not in ("cyclic-reduction", "banded"):
-        raise InputError(f"linear_solver must be 'cyclic-reduction' or 'banded', got {linear_solver!r}")
-    if not (np.isfinite(damping) and damping >= 0):
-        raise InputError(f"damping must be finite and >= 0, got {damping!r}")
+    cap = check_stopping(tol, max_iterations, MAX_ITERATIONS)
+    _check_fast_options(tol, ftol, hessian, linear_solver, damping)
     start = time.perf_counter()
-    rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
-    x = problem.reference_mm
-    first = objective(
-        problem, np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :], rotations, translations
-    )
     ystep = YStep(problem)
-    points = ystep.solve(rotations, translations)
-    rotations, translations = horn_absolute_orientation(x, points)
-    if eliminate_points:
-        points = ystep.solve(rotations, translations)
-    value = objective(problem, points, rotations, translations)
-    history = [first, value]
-
+    points, rotations, translations, history, start_name = _start(
+        problem, initial, pm3_temporal_weight, ystep, eliminate_points
+    )
     model = JointHessian(problem, exact=hessian == "exact")
-    n = problem.n_points
-    scale = model.gauss_newton_diagonal()
-    lam, nu = float(damping), 2.0
-    status, iterations, accepted = "max_iterations", 0, 0
-    decrease, change = np.inf, np.inf
-    grad, blocks = model.gradient_and_blocks(points, rotations, translations)
-    while iterations < max_iterations:
-        iterations += 1
-        step = model.step(grad, blocks, lam * scale, linear_solver)
-        if step is None:  # H + lambda D not positive definite: damp more
-            lam, nu = max(lam, 1e-12) * nu, 2.0 * nu
-            history.append(value)
-            if lam > MAX_DAMPING:
-                status = "stalled"
-                break
-            continue
-        # Predicted decrease of F (twice that of F / 2): -g.d - 1/2 d.H.d with H d = -g - lambda D d.
-        predicted = float(-np.vdot(grad, step) + lam * np.vdot(scale * step, step))
-        d_y, w, d_t = _split(step, n)
-        new_rotations = rotations @ so3.exp(w)
-        new_translations = translations + d_t
-        new_points = ystep.solve(new_rotations, new_translations) if eliminate_points else points + d_y
-        new_value = objective(problem, new_points, new_rotations, new_translations)
-        change = relative_change(new_points, points)
-        negligible = lam <= TRUSTED_DAMPING and predicted <= ftol * value and change <= tol
-        if new_value < value or (negligible and new_value <= value):
-            decrease = (value - new_value) / new_value if new_value > 0 else 0.0
-            rho = (value - new_value) / predicted if predicted > 0 else 1.0
-            points, rotations, translations, value = new_points, new_rotations, new_translations, new_value
-            accepted += 1
-            history.append(value)
-            lam, nu = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
-            if negligible or (decrease <= ftol and change <= tol):
-                status = "converged"
-                break
-            grad, blocks = model.gradient_and_blocks(points, rotations, translations)
-        else:
-            history.append(value)
-            if negligible:
-                status = "converged"
-                break
-            lam, nu = max(lam, 1e-12) * nu, 2.0 * nu
-            if lam > MAX_DAMPING:
-                status = "stalled"
-                break
-    grad, _ = model.gradient_and_blocks(points, rotations, translations)
-    seconds = time.perf_counter() - start
+    state = _Iterate(points, rotations, translations, history[-1], history, float(damping))
+    options = {"tol": tol, "ftol": ftol, "max_iterations": cap, "eliminate_points": eliminate_points,
+               "linear_solver": linear_solver}  # fmt: skip
+    _iterate(problem, model, ystep, state, options)
+    grad, _ = model.gradient_and_blocks(state.points, state.rotations, state.translations)
     info: dict[str, Any] = {
         "tol": tol,
         "ftol": ftol,
-        "max_iterations": max_iterations,
+        "max_iterations": cap,
         "initial": start_name,
         "hessian": hessian,
-        "accepted_steps": accepted,
-        "final_damping": lam,
-        "final_relative_decrease": float(decrease),
-        "final_relative_change": float(change),
+        "accepted_steps": state.accepted,
+        "final_damping": state.lam,
+        "final_relative_decrease": float(state.decrease),
+        "final_relative_change": float(state.change),
         "gradient_inf_norm": float(2.0 * np.max(np.abs(grad))),
         "stopping_norm": "max_ki |dy_ki| / max_ki |y_ki| <= tol and relative decrease of F <= ftol",
     }
-    return Result(
-        solver="fast",
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=value,
-        objective_history=np.asarray(history),
-        iterations=iterations,
-        status=status,
-        converged=status == "converged",
-        seconds=seconds,
+    status, iterations = state.status, state.iterations
+    return build_result(
+        "fast", state.points, state.rotations, state.translations, objective=state.value, history=state.history,
+        iterations=iterations, status=status, started=start, info=info,
         log=(
             f"start: {start_name}, then one Y-step and one Horn step",
-            f"{status} after {iterations} steps ({accepted} accepted), relative decrease {decrease:.3g}, "
-            f"relative change {change:.3g}",
+            f"{status} after {iterations} steps ({state.accepted} accepted), relative decrease "
+            f"{state.decrease:.3g}, relative change {state.change:.3g}",
         ),
-        info=info,
-    )
+    )  # fmt: skip

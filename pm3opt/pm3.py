@@ -1,4 +1,4 @@
-"""Translation-only PM3: the initial pose of the alternation (FORMULATION.md, step 1).
+"""Translation-only PM3: the initial pose of the alternation (docs: formulation, step 1).
 
 With ``R_k = I`` and ``y_ki = x_i + T_k``, the data and temporal terms of F become a
 linear least-squares problem in T:
@@ -15,14 +15,15 @@ to every frame's right-hand side.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_solve_banded
 
 from .model import QuadraticModel, banded_block_tridiagonal, factor_banded
-from .problem import Problem, objective_terms
-from .result import Result
+from .problem import DEFAULT_TOLERANCE, Problem, objective_terms
+from .result import Result, build_result
 
 __all__ = ["PM3_TEMPORAL_WEIGHT", "pm3_translations", "solve_pm3"]
 
@@ -53,28 +54,30 @@ def pm3_translations(problem: Problem, temporal_weight: float | None = None) -> 
     return cho_solve_banded((factor, False), rhs.reshape(-1), check_finite=False).reshape(-1, 3)
 
 
-def solve_pm3(problem: Problem, *, temporal_weight: float = PM3_TEMPORAL_WEIGHT) -> Result:
+def solve_pm3(
+    problem: Problem,
+    *,
+    initial: Any = None,
+    tol: float = DEFAULT_TOLERANCE,
+    max_iterations: int | None = None,
+    track_objective: bool = True,
+    pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
+) -> Result:
     """Translation-only PM3 as a solver: ``R_k = I``, ``y_ki = x_i + T_k``.
 
-    ``temporal_weight`` is PM3's own (default :data:`PM3_TEMPORAL_WEIGHT`), not the
-    6-DoF problem's.
+    One banded solve: the common options ``initial``, ``tol``, ``max_iterations`` and
+    ``track_objective`` of the solver contract (:mod:`pm3opt.solvers`) do not apply and
+    are ignored. ``pm3_temporal_weight`` is PM3's own temporal weight (default
+    :data:`PM3_TEMPORAL_WEIGHT`), not the 6-DoF problem's.
     The returned objective is the full F (with the rigid term, which is zero here).
     """
+    del initial, tol, max_iterations, track_objective  # one linear solve: nothing to start, stop or track
     start = time.perf_counter()
-    translations = pm3_translations(problem, temporal_weight)
+    translations = pm3_translations(problem, pm3_temporal_weight)
     rotations = np.broadcast_to(np.eye(3), (problem.n_frames, 3, 3)).copy()
     points = problem.reference_mm[None, :, :] + translations[:, None, :]
     value = objective_terms(problem, points, rotations, translations)["objective"]
-    return Result(
-        solver="pm3",
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=value,
-        objective_history=np.array([value]),
-        iterations=0,
-        status="converged",
-        converged=True,
-        seconds=time.perf_counter() - start,
+    return build_result(
+        "pm3", points, rotations, translations, objective=value, started=start,
         log=("translation-only PM3 (one banded solve)",),
-    )
+    )  # fmt: skip

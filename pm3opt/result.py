@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .so3 import angles_deg_from_matrix, quaternion_from_matrix
 
-__all__ = ["Result"]
+__all__ = ["Result", "build_result", "rebuild"]
 
 FloatArray = NDArray[np.float64]
 
@@ -131,3 +133,82 @@ class Result:
         if extra_summary:
             summary.update(extra_summary)
         write_json(out / "summary.json", summary)
+
+
+def build_result(
+    solver: str,
+    points_mm: ArrayLike,
+    rotations: ArrayLike,
+    translations_mm: ArrayLike,
+    *,
+    objective: float,
+    history: ArrayLike | None = None,
+    iterations: int = 0,
+    status: str = "converged",
+    started: float | None = None,
+    seconds: float | None = None,
+    converged: bool | None = None,
+    log: Sequence[str] = (),
+    info: dict[str, Any] | None = None,
+) -> Result:
+    """The one way every solver makes its :class:`Result`.
+
+    Parameters
+    ----------
+    solver : str
+        Registry name (a wrapper names itself after what it wraps, e.g. ``"robust(fast)"``).
+    points_mm, rotations, translations_mm : array_like, shapes (N, n, 3), (N, 3, 3), (N, 3)
+    objective : float
+        F at the returned point.
+    history : array_like, optional
+        F at the start and after each iteration; ``[objective]`` when not given.
+    iterations : int
+    status : str
+        ``"converged"``, ``"max_iterations"``, ``"stalled"`` or a modelling-language
+        solver's own status.
+    started : float, optional
+        :func:`time.perf_counter` at the start of the solve; ``seconds`` is measured from it.
+    seconds : float, optional
+        Wall-clock time, when not measured from ``started`` (0 when neither is given).
+    converged : bool, optional
+        The solver's own success flag; ``status == "converged"`` by default.
+    log : sequence of str
+    info : dict, optional
+    """
+    if seconds is None:
+        seconds = 0.0 if started is None else time.perf_counter() - started
+    return Result(
+        solver=solver,
+        points_mm=np.asarray(points_mm, dtype=float),
+        rotations=np.asarray(rotations, dtype=float),
+        translations_mm=np.asarray(translations_mm, dtype=float),
+        objective=float(objective),
+        objective_history=np.asarray([objective] if history is None else history, dtype=float),
+        iterations=int(iterations),
+        status=str(status),
+        converged=status == "converged" if converged is None else bool(converged),
+        seconds=float(seconds),
+        log=tuple(log),
+        info=dict(info or {}),
+    )
+
+
+def rebuild(
+    result: Result,
+    solver: str,
+    *,
+    log: Sequence[str] | None = None,
+    info: dict[str, Any] | None = None,
+    started: float | None = None,
+) -> Result:
+    """``result`` under another solver name (a wrapper's), through :func:`build_result`.
+
+    ``log`` and ``info`` replace the wrapped result's when given; ``started`` re-measures
+    the time from the wrapper's start (the wrapped result's seconds otherwise).
+    """
+    return build_result(
+        solver, result.points_mm, result.rotations, result.translations_mm, objective=result.objective,
+        history=result.objective_history, iterations=result.iterations, status=result.status,
+        started=started, seconds=None if started is not None else result.seconds, converged=result.converged,
+        log=result.log if log is None else log, info=result.info if info is None else info,
+    )  # fmt: skip

@@ -67,7 +67,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -75,10 +75,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from .alternation import solve_alternation
 from .errors import InputError
+from .model import ray_projectors
 from .pm3 import pm3_translations
 from .problem import DEFAULT_TOLERANCE, Problem, objective_terms
-from .result import Result
-from .ystep import YStep, ray_projectors
+from .result import Result, build_result, rebuild
+from .ystep import YStep
 
 __all__ = [
     "REAL_DATA_SETTING",
@@ -252,12 +253,9 @@ def robust_reweighting(
         robust_loss=loss, robust_threshold=threshold, robust_scale_mm=scale, robust_iterations=iterations,
         data_weights=weights, downweighted=int(np.sum(weights[problem.mask] < 0.5 * base[problem.mask])),
     )  # fmt: skip
-    return replace(
-        result,
-        solver=f"robust({result.solver})",
-        seconds=time.perf_counter() - start,
+    return rebuild(
+        result, f"robust({result.solver})", started=start, info=info,
         log=(*result.log, f"{loss} IRLS, {iterations} rounds, c = {threshold:g} x {scale:.3g} mm"),
-        info=info,
     )
 
 
@@ -502,24 +500,15 @@ def solve_motion_prior(
         "tol": tol,
     }
     name = "motion-prior" if six_dof else "pm3-motion-prior"
-    return Result(
-        solver=name,
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=terms["objective"],
-        objective_history=np.asarray(history),
-        iterations=iterations,
-        status=status,
-        converged=status == "converged",
-        seconds=time.perf_counter() - start,
+    return build_result(
+        name, points, rotations, translations, objective=terms["objective"], history=history,
+        iterations=iterations, status=status, started=start, info=info,
         log=(
             f"motion prior: mean std {np.round(prior.std_mm.mean(axis=0), 3).tolist()} mm, "
             f"noise {prior.noise_mm:.3f} mm",
             f"{status} after {iterations} iterations, relative change {change:.3g}",
         ),
-        info=info,
-    )
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- the recommended setting
@@ -569,7 +558,7 @@ def solve_real_data(problem: Problem, **overrides: Any) -> Result:
             return solve_motion_prior(q, six_dof=s["six_dof"])
         from .pm3 import solve_pm3
 
-        return solve_alternation(q) if s["six_dof"] else solve_pm3(q, temporal_weight=q.temporal_weight)
+        return solve_alternation(q) if s["six_dof"] else solve_pm3(q, pm3_temporal_weight=q.temporal_weight)
 
     if s["robust_loss"] is None or s["robust_iterations"] == 0:
         return solve(p)

@@ -209,36 +209,42 @@ def test_ipopt_starts_from_a_given_pose_pair():
 
 
 # ---------------------------------------------------------------------------- registry
-def test_registry_holds_production_and_cross_checks_and_reads_solver_paths_live(monkeypatch):
+def test_registry_holds_production_and_cross_checks_and_sees_new_registrations():
     names = formulation_names()
     assert names[0] == "alternation"
     assert {"alternation", "qp-alternation", "ipopt"} <= set(FORMULATIONS)
     assert "pm3" not in FORMULATIONS
     assert len(FORMULATIONS) == len(names) == len(set(names))
     assert FORMULATIONS["qp-alternation"] is solve_qp_alternation
-    monkeypatch.setitem(solvers.SOLVER_PATHS, "alternation-copy", "pm3opt.alternation:solve_alternation")
-    assert "alternation-copy" in FORMULATIONS and "alternation-copy" in formulation_names()
-    assert FORMULATIONS["alternation-copy"] is solve_alternation
+    solvers.register("alternation-copy", "pm3opt.alternation:solve_alternation")
+    try:
+        assert "alternation-copy" in FORMULATIONS and "alternation-copy" in formulation_names()
+        assert FORMULATIONS["alternation-copy"] is solve_alternation
+    finally:
+        solvers.unregister("alternation-copy")
+    assert "alternation-copy" not in FORMULATIONS
     with pytest.raises(KeyError):
         FORMULATIONS["pm3"]
     with pytest.raises(InputError, match="unknown formulation"):
         run_formulation("nope", None)
 
 
-def test_run_formulation_passes_only_accepted_options(monkeypatch):
+def test_run_passes_common_options_and_the_solvers_own_and_refuses_unknown_ones():
     seen = {}
 
-    def only_problem(problem):
-        seen["problem"] = problem
+    def fake(problem, *, initial=None, tol=None, max_iterations=None, track_objective=True, mine=0):
+        seen.update(problem=problem, initial=initial, tol=tol, mine=mine)
         return "ran"
 
-    import types
-
-    module = types.ModuleType("fake_formulation_module")
-    module.only_problem = only_problem  # type: ignore[attr-defined]
-    monkeypatch.setitem(__import__("sys").modules, "fake_formulation_module", module)
-    monkeypatch.setitem(solvers.SOLVER_PATHS, "fake", "fake_formulation_module:only_problem")
-    assert run_formulation("fake", "P", tol=1e-3, initial="pm3") == "ran" and seen["problem"] == "P"
+    solvers.register("fake", fake, options=("mine",))
+    try:
+        # ipopt_tol belongs to another registered solver: fake does not get it.
+        assert run_formulation("fake", "P", tol=1e-3, initial="pm3", mine=2, ipopt_tol=1e-9) == "ran"
+        assert seen == {"problem": "P", "initial": "pm3", "tol": 1e-3, "mine": 2}
+        with pytest.raises(InputError, match="unknown solver option"):
+            run_formulation("fake", "P", tolerance=1e-3)
+    finally:
+        solvers.unregister("fake")
 
 
 @pytest.fixture(scope="module")
@@ -256,7 +262,7 @@ def contract_problem() -> Problem:
 
 @pytest.fixture(scope="module")
 def contract_optimum(contract_problem) -> Result:
-    return solve_ipopt(contract_problem, tol=1e-12)
+    return solve_ipopt(contract_problem, ipopt_tol=1e-12)
 
 
 @pytest.mark.parametrize("name", formulation_names())
@@ -284,13 +290,13 @@ def test_the_optional_weights_change_the_optimum(contract_problem, contract_opti
         interval_weights=np.ones(contract_problem.n_frames - 1), temporal_axis_weights=np.ones(3),
     )  # fmt: skip
     assert plain.is_paper_objective and not contract_problem.is_paper_objective
-    other = solve_ipopt(plain, tol=1e-12)
+    other = solve_ipopt(plain, ipopt_tol=1e-12)
     assert np.max(np.linalg.norm(other.points_mm - contract_optimum.points_mm, axis=-1)) > 1e-2
 
 
 def test_compare_formulations_tabulates_against_the_baseline(contract_problem):
     comparison = compare_formulations(
-        contract_problem, ["ipopt", "alternation"], common={"tol": 1e-10}, options={"ipopt": {"tol": 1e-12}}
+        contract_problem, ["ipopt", "alternation"], common={"tol": 1e-10}, options={"ipopt": {"ipopt_tol": 1e-12}}
     )
     assert [row["formulation"] for row in comparison.rows] == ["alternation", "ipopt"]
     base, ipopt = comparison.rows

@@ -277,7 +277,7 @@ def prior_optimum(prior_problem) -> Result:
     pytest.importorskip("casadi")
     from formulations.ipopt_joint import solve_ipopt
 
-    return solve_ipopt(prior_problem, tol=1e-12)
+    return solve_ipopt(prior_problem, ipopt_tol=1e-12)
 
 
 @pytest.mark.parametrize("name", formulation_names())

@@ -165,7 +165,7 @@ def test_frame_without_any_detection_stays_in_the_chain(trm_sim):
 
 def test_pm3_is_translation_only_and_reaches_its_least_squares_optimum(trm_sim, rng):
     p = trm_sim.problem
-    result = solve_pm3(p, temporal_weight=p.temporal_weight)
+    result = solve_pm3(p, pm3_temporal_weight=p.temporal_weight)
     np.testing.assert_allclose(result.rotations, np.broadcast_to(np.eye(3), result.rotations.shape))
     # Perturbing the translations can only increase F (rigid term is zero by construction).
     base = objective(p, result.points_mm, result.rotations, result.translations_mm)

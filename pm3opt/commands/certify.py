@@ -16,7 +16,8 @@ from ..errors import InputError
 from ..io import write_json
 from ..problem import Problem
 from ..so3 import matrix_from_quaternion
-from ..solvers import get_solver, solver_names
+from ..solvers import run as run_solver
+from ..solvers import solver_names
 from ._common import add_weight_options, weights_from_args
 
 HELP = "global-optimality check of a solution: certificate, verdict, SDP bound"
@@ -43,7 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--solver", choices=solver_names(), default="alternation",
         help="rerun this solver when no --reconstruction is given (default alternation)",
     )  # fmt: skip
-    p.add_argument("--max-iterations", type=int, default=20000, metavar="K", help="alternation cap (default 20000)")
+    p.add_argument(
+        "--max-iterations", type=int, default=None, metavar="K",
+        help="iteration cap of the rerun solver (default: the solver's own, 20000 for the alternation)",
+    )  # fmt: skip
     p.add_argument(
         "--polish", action="store_true",
         help="first refine the rotations by Riemannian Newton on r^T Q r (for a solve stopped early)",
@@ -121,10 +125,7 @@ def run(args: argparse.Namespace) -> int:
         rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
         recorded, origin = _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
     else:
-        options: dict[str, Any] = {}
-        if args.solver != "pm3":
-            options = {"tol": args.tol, "max_iterations": args.max_iterations}
-        result = get_solver(args.solver)(problem, **options)
+        result = run_solver(args.solver, problem, tol=args.tol, max_iterations=args.max_iterations)
         rotations, recorded = result.rotations, float(result.objective)
         origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
     tic = time.perf_counter()

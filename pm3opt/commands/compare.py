@@ -14,11 +14,6 @@ from ._common import add_weight_options, check_out_dir, weights_from_args
 
 HELP = "same problem through every formulation (production, cvxpy QP alternation, IPOPT), side by side"
 
-#: Iteration cap of the QP-based alternation by default: it runs the same iteration as the
-#: production solver but pays a Clarabel solve per Y-step.
-QP_MAX_ITERATIONS = 2000
-
-
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "compare",
@@ -50,15 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
     p.add_argument(
-        "--max-iterations",
-        type=int,
-        default=20000,
-        metavar="K",
-        help="iteration cap of the alternations (default 20000)",
-    )
+        "--max-iterations", type=int, default=None, metavar="K",
+        help="iteration cap of every formulation (default: each one's own, 20000 for the alternation)",
+    )  # fmt: skip
     p.add_argument(
-        "--qp-max-iterations", type=int, default=QP_MAX_ITERATIONS, metavar="K",
-        help=f"iteration cap of qp-alternation (default {QP_MAX_ITERATIONS}; one Clarabel solve per iteration)",
+        "--qp-max-iterations", type=int, default=None, metavar="K",
+        help="iteration cap of qp-alternation alone (default: its own, 2000; one Clarabel solve per iteration)",
     )  # fmt: skip
     p.add_argument("--ipopt-tol", type=float, metavar="TOL", help="IPOPT's own tol (default: the formulation's)")
     p.add_argument("--out", type=Path, metavar="DIR", help="also write compare.csv and compare.json here")
@@ -97,7 +89,6 @@ def _format(value: Any, digits: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from formulations import COMPARISON_COLUMNS, compare_formulations, formulation_names
-    from formulations.ipopt_joint import IPOPT_TOLERANCE
 
     problem, source = problem_from_args(args)
     names = None
@@ -109,12 +100,12 @@ def run(args: argparse.Namespace) -> int:
                 f"--formulations: unknown {', '.join(unknown)}; choose from {', '.join(formulation_names())}"
             )
     out = None if args.out is None else check_out_dir(args.out)
-    common = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
-    options: dict[str, dict[str, Any]] = {
-        "qp-alternation": {"max_iterations": args.qp_max_iterations},
-        # IPOPT's tol is its own scaled optimality error, not the alternation's epsilon.
-        "ipopt": {"tol": IPOPT_TOLERANCE if args.ipopt_tol is None else args.ipopt_tol},
-    }
+    common: dict[str, Any] = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
+    if args.ipopt_tol is not None:  # IPOPT's own option: only IPOPT takes it
+        common["ipopt_tol"] = args.ipopt_tol
+    options: dict[str, dict[str, Any]] = {}
+    if args.qp_max_iterations is not None:
+        options["qp-alternation"] = {"max_iterations": args.qp_max_iterations}
     console = Console(stderr=True)
     with console.status(f"comparing formulations on {problem.n_frames} frames x {problem.n_points} points"):
         comparison = compare_formulations(problem, names, baseline=args.baseline, options=options, common=common)

@@ -9,7 +9,8 @@ from rich.console import Console
 
 from ..errors import InputError
 from ..problem import Problem
-from ..solvers import get_solver, solver_names
+from ..solvers import run as run_solver
+from ..solvers import solver_names
 from ._common import add_weight_options, check_out_dir, weights_from_args
 
 HELP = "6-DoF reconstruction: trajectory.csv, poses.csv and summary.json from contract files"
@@ -20,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "reconstruct",
         help=HELP,
         description=(
-            HELP + ". Reads geometry.toml, reference.csv and detections.csv (CONTRACT.md), solves "
+            HELP + ". Reads geometry.toml, reference.csv and detections.csv (docs: file formats), solves "
             "the 6-DoF PM3 problem and writes the reconstructed points, the poses and a summary."
         ),
     )
@@ -31,12 +32,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--solver", default="alternation", choices=solver_names(),
         help=(
-            "alternation: the paper's method (default); pm3: translation only; ipopt: the joint "
-            "problem in casadi/IPOPT (--tol is then IPOPT's own tol, --max-iterations its max_iter, at most 3000)"
+            "alternation: the paper's method (default); pm3: translation only; fast: damped Newton, the same "
+            "minimum; ipopt: the joint problem in casadi/IPOPT (its own stopping tolerance, 1e-12); "
+            "every solver takes the same --initial, --tol and --max-iterations"
         ),
     )  # fmt: skip
     p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
-    p.add_argument("--max-iterations", type=int, default=20000, metavar="K", help="iteration cap (default 20000)")
+    p.add_argument(
+        "--max-iterations", type=int, default=None, metavar="K",
+        help="iteration cap (default: the solver's own, 20000 for the alternation)",
+    )  # fmt: skip
     p.add_argument(
         "--min-confidence", type=float, default=None, metavar="C",
         help="leave out detections whose confidence column (written by pm3opt detect) is below C (default: use all)",
@@ -46,14 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def solver_options(args: argparse.Namespace) -> dict[str, object]:
-    """Options that the chosen solver accepts."""
-    if args.solver == "pm3":
-        return {}
-    if args.solver == "ipopt":
-        # IPOPT's tol is its scaled optimality error; its Newton steps converge quadratically,
-        # so the alternation's epsilon (5e-7 by default) already gives F to ~1e-15 relative.
-        return {"tol": args.tol, "max_iterations": min(args.max_iterations, 3000), "initial": args.initial}
-    return {"tol": args.tol, "max_iterations": args.max_iterations, "initial": args.initial}
+    """The solver contract's common options from the command line (the same for every solver)."""
+    return {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,9 +63,8 @@ def run(args: argparse.Namespace) -> int:
         args.geometry, args.reference, args.detections, min_confidence=args.min_confidence, **weights_from_args(args)
     )
     out = check_out_dir(args.out)
-    solve = get_solver(args.solver)
     with console.status(f"solving {problem.n_frames} frames x {problem.n_points} points with {args.solver}"):
-        result = solve(problem, **solver_options(args))
+        result = run_solver(args.solver, problem, **solver_options(args))
     extra = {"weights_reading": args.weights, "tol": args.tol, "min_confidence": args.min_confidence}
     result.write(out, problem, extra)
     console.print(

@@ -11,7 +11,6 @@ Simulations I-III and its parameter study.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import os
 import socket
@@ -25,6 +24,7 @@ from ..metrics import angle_differences_deg, rotation_errors, trajectory_errors
 from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
 from ..simulate import PAPER_NOISE_MM, simulate
 from ..solvers import get_solver
+from ..solvers import run as run_solver
 
 __all__ = [
     "FULL_SETTINGS",
@@ -70,7 +70,7 @@ class Case:
     initial : {"pm3", "identity"}
         Starting point: translation-only PM3, or the paper's trivial start R = I, T = 0.
     solver : str
-        Name in :data:`pm3opt.solvers.SOLVER_PATHS`.
+        Name in the solver registry (:func:`pm3opt.solvers.solver_names`).
     max_iterations : int or None
         Iteration cap passed to the solver (if it takes one); None leaves the solver's default.
     keep_arrays : bool
@@ -114,18 +114,9 @@ def case_from_row(row: dict[str, Any]) -> Case:
     return Case(**values)
 
 
-def _solver_options(function: Any, case: Case) -> dict[str, Any]:
-    """The options of ``case`` that ``function`` accepts by keyword."""
-    wanted = {
-        "initial": case.initial, "tol": case.tol, "max_iterations": case.max_iterations,
-        "track_objective": False,
-    }  # fmt: skip
-    if case.max_iterations is None:
-        del wanted["max_iterations"]
-    parameters = inspect.signature(function).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-        return wanted
-    return {k: v for k, v in wanted.items() if k in parameters}
+def _solver_options(case: Case) -> dict[str, Any]:
+    """The solver contract's common options of ``case`` (the same for every solver)."""
+    return {"initial": case.initial, "tol": case.tol, "max_iterations": case.max_iterations, "track_objective": False}
 
 
 def run_case(case: Case) -> dict[str, Any]:
@@ -147,8 +138,7 @@ def run_case(case: Case) -> dict[str, Any]:
         case.scenario, noise_mm=case.noise_mm, seed=case.seed,
         temporal_weight=case.temporal_weight, rigid_weight=case.rigid_weight,
     )  # fmt: skip
-    function = get_solver(case.solver)
-    result = function(sim.problem, **_solver_options(function, case))
+    result = run_solver(case.solver, sim.problem, **_solver_options(case))
     row: dict[str, Any] = case.parameters()
     row.update(
         {
