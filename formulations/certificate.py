@@ -85,7 +85,17 @@ from pm3opt.so3 import hat as cross_matrix
 from .reduced import ReducedProblem, project_to_so3, reduced_problem, rotation_vector, rotations_from_vector
 from .sdp import dual_bound, relaxation_constraints
 
-__all__ = ["DEFAULT_RELATIVE_GAP", "Certificate", "certify", "multipliers", "polish"]
+__all__ = [
+    "DEFAULT_RELATIVE_GAP",
+    "Certificate",
+    "SDPCheck",
+    "certify",
+    "certify_rotations",
+    "multipliers",
+    "polish",
+    "sdp_check",
+    "solve_polish",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -472,3 +482,80 @@ def solve_polish(
         "polish", points, polished, translations, objective=value, iterations=iterations, started=start,
         log=(f"start: {start_name}", f"Riemannian Newton on r^T Q r, {iterations} iterations"),
     )  # fmt: skip
+
+
+def certify_rotations(
+    problem: Problem, rotations: ArrayLike, *, polish_first: bool = False, relative_gap: float = DEFAULT_RELATIVE_GAP
+) -> tuple[Certificate, ReducedProblem, FloatArray, float]:
+    """Eliminate Y and T, optionally polish the rotations, and certify them (``pm3opt certify``).
+
+    Returns
+    -------
+    certificate : Certificate
+    reduced : ReducedProblem
+    rotations : ndarray, shape (N, 3, 3)
+        The certified rotations (polished when asked).
+    build_seconds : float
+        Time to build the reduced problem.
+    """
+    tic = time.perf_counter()
+    reduced = reduced_problem(problem)
+    build_seconds = time.perf_counter() - tic
+    rot = np.asarray(rotations, dtype=float)
+    if polish_first:
+        rot, _ = polish(reduced, rot)
+    return certify(reduced, rot, relative_gap=relative_gap), reduced, rot, build_seconds
+
+
+@dataclass(frozen=True, eq=False)
+class SDPCheck:
+    """The SDP bound on the first frames and the candidate's objective there (:func:`sdp_check`).
+
+    Attributes
+    ----------
+    frames : int
+    bound : SDPBound
+    candidate_objective : float
+        ``r^T Q r`` of the candidate cut to ``frames`` (polished there when cut).
+    gap : float
+        ``candidate_objective - bound.bound``.
+    cut : bool
+        Whether the problem was cut (fewer frames than it has).
+    """
+
+    frames: int
+    bound: Any
+    candidate_objective: float
+    gap: float
+    cut: bool
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON fields of ``pm3opt certify --sdp-frames``."""
+        b = self.bound
+        return {
+            "sdp_frames": self.frames,
+            "sdp_bound": b.bound,
+            "sdp_gap": self.gap,
+            "sdp_rank": b.rank,
+            "sdp_status": b.status,
+            "sdp_seconds": b.seconds,
+            "sdp_candidate_objective": self.candidate_objective,
+        }
+
+
+def sdp_check(problem: Problem, reduced: ReducedProblem, rotations: ArrayLike, frames: int) -> SDPCheck:
+    """Shor's relaxation on the first ``frames`` frames and the candidate's gap to its bound.
+
+    When the problem is cut, the candidate's rotations are cut too and polished there (the
+    cut problem's own local minimum near the candidate).
+    """
+    from .sdp import first_frames, sdp_bound
+
+    cut = frames < problem.n_frames
+    sub_reduced = reduced_problem(first_frames(problem, frames)) if cut else reduced
+    bound = sdp_bound(sub_reduced)
+    sub_rotations = np.asarray(rotations, dtype=float)[:frames]
+    if cut:
+        sub_rotations, _ = polish(sub_reduced, sub_rotations)
+    value = sub_reduced.value(sub_rotations)
+    return SDPCheck(frames, bound, value, value - bound.bound, cut)

@@ -23,6 +23,7 @@ LEAF_SIZE = 6
 #: :func:`solve_block_tridiagonal` (the last levels of the reduction).
 DENSE_BLOCKS = 4
 
+
 def _inverse_cholesky_augmented(blocks: FloatArray) -> FloatArray:
     """``L^{-1}`` for SPD blocks ``A = L L^T`` from one Cholesky of ``[[A, I], [I, c I]]``.
 

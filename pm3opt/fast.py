@@ -344,9 +344,7 @@ def _start(
     return points, rotations, translations, [first, objective(problem, points, rotations, translations)], start_name
 
 
-def _iterate(
-    problem: Problem, model: JointHessian, ystep: YStep, state: _Iterate, options: dict[str, Any]
-) -> None:
+def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterate, options: dict[str, Any]) -> None:
     """Damped Newton steps from ``state`` until a stopping rule holds (module docstring)."""
     tol, ftol, max_iterations = options["tol"], options["ftol"], options["max_iterations"]
     eliminate_points, linear_solver = options["eliminate_points"], options["linear_solver"]

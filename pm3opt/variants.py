@@ -254,7 +254,10 @@ def robust_reweighting(
         data_weights=weights, downweighted=int(np.sum(weights[problem.mask] < 0.5 * base[problem.mask])),
     )  # fmt: skip
     return rebuild(
-        result, f"robust({result.solver})", started=start, info=info,
+        result,
+        f"robust({result.solver})",
+        started=start,
+        info=info,
         log=(*result.log, f"{loss} IRLS, {iterations} rounds, c = {threshold:g} x {scale:.3g} mm"),
     )
 

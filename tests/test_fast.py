@@ -12,11 +12,11 @@ from scipy.spatial.transform import Rotation
 
 from pm3opt import WEIGHT_READINGS, objective
 from pm3opt.alternation import solve_alternation
-from pm3opt.errors import InputError
 from pm3opt.blocktridiag import inverse_cholesky_factor, solve_block_tridiagonal
+from pm3opt.errors import InputError
 from pm3opt.fast import JointHessian, solve_fast
-from pm3opt.so3 import exp as rotation_exp
 from pm3opt.simulate import simulate
+from pm3opt.so3 import exp as rotation_exp
 from pm3opt.solvers import get_solver
 
 

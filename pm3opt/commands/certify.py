@@ -111,42 +111,24 @@ def _recorded_objective(folder: Path, problem: Problem) -> float | None:
     return None if value is None else float(value)
 
 
-def run(args: argparse.Namespace) -> int:
-    from formulations.certificate import certify, polish
-    from formulations.reduced import reduced_problem
-    from formulations.sdp import first_frames, sdp_bound
-
-    start = time.perf_counter()
-    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
-    if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
-        raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
-    recorded: float | None
+def _candidate(args: argparse.Namespace, problem: Problem) -> tuple[np.ndarray, float | None, str]:
+    """Rotations to certify, the objective recorded with them, and where they come from."""
     if args.reconstruction is not None:
         rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
-        recorded, origin = _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
-    else:
-        result = run_solver(args.solver, problem, tol=args.tol, max_iterations=args.max_iterations)
-        rotations, recorded = result.rotations, float(result.objective)
-        origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
-    tic = time.perf_counter()
-    reduced = reduced_problem(problem)
-    build_seconds = time.perf_counter() - tic
-    if args.polish:
-        rotations, _ = polish(reduced, rotations)
-    cert = certify(reduced, rotations, relative_gap=args.relative_gap)
-    out: dict[str, Any] = {
-        "candidate": origin, "polished": bool(args.polish), "frames": problem.n_frames,
-        "recorded_objective": recorded, **cert.summary(), "build_seconds": build_seconds,
-    }  # fmt: skip
+        return rotations, _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
+    result = run_solver(args.solver, problem, tol=args.tol, max_iterations=args.max_iterations)
+    origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
+    return result.rotations, float(result.objective), origin
+
+
+def _certificate_lines(cert: Any, origin: str, polished: bool, recorded: float | None) -> list[str]:
     lines = [
-        f"candidate            {origin}{' (polished)' if args.polish else ''}",
+        f"candidate            {origin}{' (polished)' if polished else ''}",
         f"objective            {cert.objective:.9g}  (min over Y, T at the candidate's rotations)",
     ]
     if recorded is not None:
         lines.append(f"recorded objective   {recorded:.9g}")
-    lines += [
-        f"lambda_min(Q - L)    {cert.min_eigenvalue:.3e}  (rounding floor {cert.eigenvalue_floor:.1e})",
-    ]
+    lines.append(f"lambda_min(Q - L)    {cert.min_eigenvalue:.3e}  (rounding floor {cert.eigenvalue_floor:.1e})")
     if cert.redundant_iterations:
         lines.append(
             f"with redundant       {cert.redundant_min_eigenvalue:.3e}  (multipliers of rows, cross products; "
@@ -161,27 +143,41 @@ def run(args: argparse.Namespace) -> int:
             f"Newton improvement   {cert.improvement:.3e}  (two steps lower F by this much"
             f"{': not stationary, try --polish' if not cert.redundant_iterations else ''})"
         )
-    lines += [
-        f"verdict              {cert.verdict} (relative gap {cert.relative_gap:g})",
-        f"certificate seconds  {cert.seconds:.3f}  (building Q {build_seconds:.3f})",
+    lines.append(f"verdict              {cert.verdict} (relative gap {cert.relative_gap:g})")
+    return lines
+
+
+def _sdp_lines(check: Any) -> list[str]:
+    bound, value = check.bound, check.candidate_objective
+    cut = f"; candidate cut to {check.frames} frames and polished" if check.cut else ""
+    return [
+        f"SDP bound (N={check.frames:<3d})   {bound.bound:.9g}  ({bound.status}, rank {bound.rank}, "
+        f"{bound.seconds:.2f} s)",
+        f"SDP gap              {check.gap:.3e}  (relative {check.gap / abs(value) if value else check.gap:.2e}{cut})",
     ]
+
+
+def run(args: argparse.Namespace) -> int:
+    from formulations.certificate import certify_rotations, sdp_check
+
+    start = time.perf_counter()
+    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
+        raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
+    rotations, recorded, origin = _candidate(args, problem)
+    cert, reduced, rotations, build_seconds = certify_rotations(
+        problem, rotations, polish_first=args.polish, relative_gap=args.relative_gap
+    )
+    out: dict[str, Any] = {
+        "candidate": origin, "polished": bool(args.polish), "frames": problem.n_frames,
+        "recorded_objective": recorded, **cert.summary(), "build_seconds": build_seconds,
+    }  # fmt: skip
+    lines = _certificate_lines(cert, origin, args.polish, recorded)
+    lines.append(f"certificate seconds  {cert.seconds:.3f}  (building Q {build_seconds:.3f})")
     if args.sdp_frames:
-        sub = first_frames(problem, args.sdp_frames)
-        sub_reduced = reduced if args.sdp_frames == problem.n_frames else reduced_problem(sub)
-        bound = sdp_bound(sub_reduced)
-        sub_rotations = rotations[: args.sdp_frames]
-        if args.sdp_frames < problem.n_frames:  # the cut problem's own local minimum near the candidate
-            sub_rotations, _ = polish(sub_reduced, sub_rotations)
-        value = sub_reduced.value(sub_rotations)
-        cut = f"; candidate cut to {args.sdp_frames} frames and polished" if args.sdp_frames < problem.n_frames else ""
-        gap = value - bound.bound
-        out.update(sdp_frames=args.sdp_frames, sdp_bound=bound.bound, sdp_gap=gap, sdp_rank=bound.rank,
-                   sdp_status=bound.status, sdp_seconds=bound.seconds, sdp_candidate_objective=value)  # fmt: skip
-        lines += [
-            f"SDP bound (N={args.sdp_frames:<3d})   {bound.bound:.9g}  ({bound.status}, rank {bound.rank}, "
-            f"{bound.seconds:.2f} s)",
-            f"SDP gap              {gap:.3e}  (relative {gap / abs(value) if value else gap:.2e}{cut})",
-        ]
+        check = sdp_check(problem, reduced, rotations, args.sdp_frames)
+        out.update(check.summary())
+        lines += _sdp_lines(check)
     seconds = time.perf_counter() - start
     out["total_seconds"] = seconds
     lines.append(f"total seconds        {seconds:.3f}")

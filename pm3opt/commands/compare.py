@@ -14,6 +14,7 @@ from ._common import add_weight_options, check_out_dir, weights_from_args
 
 HELP = "same problem through every formulation (production, cvxpy QP alternation, IPOPT), side by side"
 
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "compare",

@@ -219,6 +219,29 @@ def run_study(
     return summary
 
 
+def _dask_client(scheduler: str | None, n_workers: int | None) -> tuple[Any, Any]:
+    """A client of ``scheduler``, or of a new local cluster (returned too, to close it)."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout=30), None
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    workers = n_workers or os.cpu_count() or 1
+    with warnings.catch_warnings():
+        # the scheduler's HTTP endpoint moves to a free port when 8787 is taken; no dashboard is used
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.CRITICAL,  # a case's failure is recorded in its row instead
+        )
+    return Client(cluster), cluster
+
+
 def _run_on_dask(
     todo: list[Case],
     store: CaseStore,
@@ -234,28 +257,10 @@ def _run_on_dask(
 
     ``cluster_info`` receives the scheduler's ``address`` and its number of ``workers``.
     """
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import as_completed
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    cluster = None
-    if scheduler:
-        try:
-            client = Client(scheduler, timeout=30)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
-    else:
-        workers = n_workers or os.cpu_count() or 1
-        with warnings.catch_warnings():
-            # the scheduler's HTTP endpoint moves to a free port when 8787 is taken; no dashboard is used
-            warnings.filterwarnings("ignore", message="Port .* is already in use")
-            cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.CRITICAL,  # a case's failure is recorded in its row instead
-            )
-        client = Client(cluster)
+    client, cluster = _dask_client(scheduler, n_workers)
     ran = failed = 0
     buffer: list[dict[str, Any]] = []
     last_flush = last_line = time.monotonic()
