@@ -1,4 +1,4 @@
-"""Global-optimality certificate of a candidate solution (FORMULATION.md, "Global versus local minima").
+"""Global-optimality certificate of a candidate solution (docs: certificate).
 
 With Y and T eliminated (:mod:`formulations.reduced`), F is ``r^T Q r`` over
 ``r = (vec R_1, ..., vec R_N, h)``, ``h = 1``, ``R_k in SO(3)``. Relax SO(3) to the

@@ -1,6 +1,6 @@
 """The Y-step as a cvxpy QP (Clarabel), and an alternation built on it.
 
-With the poses (R, T) fixed, F is a convex quadratic in Y (FORMULATION.md, production
+With the poses (R, T) fixed, F is a convex quadratic in Y (docs: formulation, production
 path step 2). Here it is written as a plain sum of squares, term by term as in
 :func:`pm3opt.problem.objective_terms`:
 

@@ -1,6 +1,6 @@
 """The reduced problem: F as a quadratic form in the rotations alone.
 
-For fixed rotations ``R_k`` the objective (FORMULATION.md, "Objective", with the
+For fixed rotations ``R_k`` the objective (docs: formulation, "The objective", with the
 problem's optional ``data_weights`` ``d_ki``, ``interval_weights`` ``c_k`` and
 ``temporal_axis_weights`` ``a_j``)
 
@@ -16,7 +16,7 @@ then over T in closed form leaves
 
 with a symmetric ``Q`` of size ``9N + 1`` (the last entry homogenises the linear and
 constant parts). The joint problem is then the QCQP ``min r^T Q r`` over
-``R_k in SO(3)`` (FORMULATION.md, "Global versus local minima").
+``R_k in SO(3)`` (docs: certificate).
 
 Construction
 ------------

@@ -1,4 +1,4 @@
-"""Contract files in and out (CONTRACT.md section 3).
+"""Contract files in and out (docs: coordinates, "Files").
 
 Readers validate as they go and raise :class:`~pm3opt.errors.InputError` naming the file,
 the row (1-based line number in the file, header = line 1) and the field. Writers are

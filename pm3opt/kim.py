@@ -8,7 +8,7 @@ Marker_<m>_X, Marker_<m>_Y, ..., Marker_<m>_Correlation, ..., Filename``
 
 (header names may carry trailing spaces). ``Marker_<m>_X/Y`` are the 2D detections
 (0-based pixel column and row of the kV image), ``Marker_<m>_LR/AP/SI`` KIM's own 3D
-estimate in mm, already in the contract's axes (lr, ap, si; CONTRACT.md section 1), and
+estimate in mm, already in the contract's axes (lr, ap, si; docs: coordinates, "The patient frame"), and
 ``Marker_<m>_Correlation`` KIM's template-match score (0 to 1). ``Gantry`` is the angle
 KIM used for the projection; with the fitted Varian geometry shipped in
 ``pm3opt/data/kim/geometry.toml`` (``kv_offset_deg = 0``) it is the kV source angle. The

@@ -1,4 +1,4 @@
-"""The paper's error measures (FORMULATION.md, "Evaluation").
+"""The paper's error measures (docs: reproduce).
 
 - RMS error per axis and 3D, over all points and frames;
 - percentage of (frame, point) samples whose 3D error exceeds 1.0, 1.5, 2.0 and 3.0 mm

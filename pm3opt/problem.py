@@ -1,4 +1,4 @@
-"""The validated 6-DoF PM3 problem (FORMULATION.md, "Data" and "Objective").
+"""The validated 6-DoF PM3 problem (docs: formulation, "Data and unknowns" and "The objective").
 
 A :class:`Problem` holds the data and weights of
 

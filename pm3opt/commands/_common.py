@@ -9,7 +9,7 @@ from typing import Any
 from ..errors import InputError
 from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
 
-#: Reading of the paper's weights used when none is given (see FORMULATION.md). Measured:
+#: Reading of the paper's weights used when none is given (docs: formulation, "The weights question"). Measured:
 #: "paper-rigid" reproduces the paper's noise-free Simulation I when solved exactly, but its
 #: minimiser drifts 15-56 mm along the rays once the 2D positions carry noise (simulated,
 #: sigma 0.22-0.776 mm) and is worse on the real KIM phantom data; "paper-temporal" is

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help=HELP,
         description=(
             HELP + ". IMAGES is a folder of DICOM RT Image files or of 16-bit TIFF/PNG images with "
-            "frames.csv (CONTRACT.md). The reference must hold two linear markers: points 0, 1 = "
+            "frames.csv (docs: Coordinates, Files). The reference must hold two linear markers: points 0, 1 = "
             "marker A, 2, 3 = marker B. Writes the contract's detections.csv with a confidence column; "
             "a marker not found is left out. Exit status 1 when some frames could not be read "
             "(the others are written), 2 when nothing could."

@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "reconstruct",
         help=HELP,
         description=(
-            HELP + ". Reads geometry.toml, reference.csv and detections.csv (docs: file formats), solves "
+            HELP + ". Reads geometry.toml, reference.csv and detections.csv (docs: Coordinates, Files), solves "
             "the 6-DoF PM3 problem and writes the reconstructed points, the poses and a summary."
         ),
     )

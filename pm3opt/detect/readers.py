@@ -1,4 +1,4 @@
-"""Image folders for ``pm3opt detect`` (CONTRACT.md section 3, "Images for detect").
+"""Image folders for ``pm3opt detect`` (docs: coordinates, "Files").
 
 Two layouts:
 

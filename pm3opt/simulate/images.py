@@ -1,6 +1,6 @@
 """Realistic kV projection images of two linear gold markers, with known ground truth.
 
-The renderer works in the contract geometry (CONTRACT.md section 2): every pixel is a ray
+The renderer works in the contract geometry (docs: coordinates, "The imager"): every pixel is a ray
 from the source ``s(phi)`` to its detector point, and the image is Beer-Lambert
 attenuation of the line integrals along those rays,
 

@@ -1,6 +1,6 @@
 """The paper's simulation scenarios by name, with ground truth.
 
-Scenario names (FORMULATION.md, "The paper's simulation protocol"):
+Scenario names (docs: reproduce, "What is run"):
 
 | name | motion |
 | --- | --- |

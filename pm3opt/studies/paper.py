@@ -109,5 +109,5 @@ TABLE3_SIMULATION_I_BOUND_DEG = 1e-3
 ROTATION_ERROR_READING = "mean ± std over frames of |estimated angle - true angle|, averaged over runs"
 
 #: The paper's reported best setting (Section 3.3): alpha = 1, beta = 1e-6, epsilon = 5e-7,
-#: from the PM3 start; which weight is alpha is the weights question (FORMULATION.md).
+#: from the PM3 start; which weight is alpha is the weights question (docs: formulation, "The weights question").
 PAPER_PARAMETERS = {"alpha": 1.0, "beta": 1e-6, "epsilon": 5e-7, "initial": "pm3"}
