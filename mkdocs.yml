@@ -24,6 +24,7 @@ nav:
   - Reproduction study: reproduce.md
   - Real data (KIM): kim.md
   - Command line: cli.md
+  - Architecture: architecture.md
   - API reference:
       - api/index.md
       - Geometry: api/geometry.md

@@ -6,9 +6,12 @@
   pages become plain text, so ``mkdocs build --strict`` never fails on a page that is
   not there. A missing page that is *not* optional still fails the strict build.
 - Generated pages: ``cli.md`` is rendered from ``pm3opt.cli.build_parser()`` (see
-  ``gen_cli.py``), and the coordinate figures ``img/coordinates-*.png`` are drawn from
+  ``gen_cli.py``), ``architecture.md`` (the module map) from the source
+  (``architecture.py``), and the coordinate figures ``img/coordinates-*.png`` are drawn from
   :class:`pm3opt.geometry.Geometry` (see ``figures.py``) at every build. Neither is
   stored in the repository.
+- Equations: LaTeX between ``$$`` lines (display) or ``$...$`` (inline) is rendered to
+  MathML at build time, offline (``mathml.py``).
 - Sphinx-style roles in docstrings (``:class:`Problem```, ``:func:`~pm3opt.x.y```)
   become cross-references to the API pages (plain code when the target is not
   documented).
@@ -44,7 +47,7 @@ OPTIONAL_PAGES = (
 )
 
 #: Pages generated at build time (not stored in the repository).
-GENERATED_PAGES = ("cli.md", "api/more.md")
+GENERATED_PAGES = ("cli.md", "api/more.md", "architecture.md")
 
 #: Generated figures: site path -> name of the drawing function in ``figures.py``.
 FIGURES = {
@@ -152,6 +155,7 @@ def on_files(files: Files, config: Any) -> Files:
     gen_cli = _load("gen_cli")
     files.append(File.generated(config, "cli.md", content=gen_cli.render_cli_reference()))
     files.append(File.generated(config, "api/more.md", content=render_more_modules(Path(config["docs_dir"]))))
+    files.append(File.generated(config, "architecture.md", content=_load("architecture").render_architecture()))
     figures = _load("figures")
     for path, function in FIGURES.items():
         files.append(File.generated(config, path, content=getattr(figures, function)()))
@@ -162,6 +166,8 @@ _LINK = re.compile(r"\[(?P<text>[^\]]+)\]\((?P<target>[^)#\s]+)(?P<anchor>#[^)\s
 
 
 def on_page_markdown(markdown: str, page: Any, config: Any, files: Files) -> str:
+    if "$" in markdown:
+        markdown = _load("mathml").render_math(markdown)
     missing = set(config["extra"].get("pm3opt_missing_pages", ()))
     if not missing:
         return markdown

@@ -23,6 +23,7 @@ import io
 import pkgutil
 import re
 import shlex
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -393,3 +394,36 @@ def test_weights_tables_in_the_formulation_page_are_reproduced(solver: str, tabl
         return row.split("|")[1:-2]
 
     assert [without_time(r) for r in stored] == [without_time(r) for r in fresh]
+
+
+# ---------------------------------------------------------------------------- equations
+def test_the_formulation_page_has_its_equations_in_latex_rendered_to_mathml() -> None:
+    mathml = _load_docs_module("mathml")
+    source = (DOCS / "formulation.md").read_text(encoding="utf-8")
+    assert source.count("$$") >= 4, "the objective and the Y-step are display equations"
+    rendered = mathml.render_math(source)
+    assert rendered.count("<math") >= 5 and "$$" not in rendered
+    assert '<math xmlns="http://www.w3.org/1998/Math/MathML" display="block">' in rendered
+    # Code is left alone: a dollar inside inline code or a fenced block is not math.
+    assert mathml.render_math("`echo $HOME` and $x$") == "`echo $HOME` and " + mathml.to_mathml("x", False)
+    assert mathml.render_math("```sh\necho $a$\n```") == "```sh\necho $a$\n```"
+    with pytest.raises(ValueError, match="unclosed"):
+        mathml.render_math("$$\nx")
+
+
+def test_a_site_built_with_the_hooks_draws_the_math_offline(tmp_path: Path) -> None:
+    """A small site through the project's hooks: the HTML carries MathML, no script or CDN."""
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "index.md").write_text("# Page\n\n$$\nF = \\sum_k \\|y_k - s_k\\|^2\n$$\n\nInline $w_t$.\n")
+    config = tmp_path / "mkdocs.yml"
+    config.write_text(
+        f"site_name: t\ndocs_dir: docs\nsite_dir: site\nhooks:\n  - {DOCS / 'hooks.py'}\n"
+        "nav:\n  - index.md\nvalidation:\n  omitted_files: ignore\n  not_in_nav: ignore\n"
+    )
+    subprocess.run([sys.executable, "-m", "mkdocs", "build", "-q", "-f", str(config)], check=True, cwd=tmp_path)
+    html = (tmp_path / "site" / "index.html").read_text(encoding="utf-8")
+    assert html.count("<math") == 2 and 'display="block"' in html and "<msub>" in html
+    assert "mathjax" not in html.lower() and "katex" not in html.lower()
+    architecture = (tmp_path / "site" / "architecture" / "index.html").read_text(encoding="utf-8")
+    assert "pm3opt.solvers" in architecture and "imports no module of" in architecture
