@@ -57,6 +57,9 @@ class YStep:
     Parameters
     ----------
     problem : Problem
+    model : QuadraticModel, optional
+        The quadratic model to solve, :meth:`QuadraticModel.from_problem` of ``problem`` by
+        default (pass one with more terms to try a new term; see CONTRIBUTING.md).
 
     Attributes
     ----------
@@ -76,9 +79,9 @@ class YStep:
     (40, 4, 3)
     """
 
-    def __init__(self, problem: Problem) -> None:
+    def __init__(self, problem: Problem, model: QuadraticModel | None = None) -> None:
         self.problem = problem
-        model = QuadraticModel.from_problem(problem)
+        model = QuadraticModel.from_problem(problem) if model is None else model
         self.factor = model.point_factor()
         # Constant part of b: m_ki P_ki s_k (+ Lambda_i mu_i), ordered (i, k, axis).
         self.data_rhs = model.point_rhs()

@@ -36,7 +36,7 @@ from pm3opt.cli import COMMANDS, build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PAGES = [ROOT / "README.md", *sorted(DOCS.rglob("*.md"))]
+PAGES = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted(DOCS.rglob("*.md"))]
 SHELL_LANGUAGES = {"bash", "sh", "shell", "console"}
 SHELL_STOPS = {"&&", "||", "|", ";", ">", ">>", "2>", "2>&1", "&"}
 
@@ -158,6 +158,7 @@ def test_python_examples_run(page: Path, tmp_path: Path, monkeypatch: pytest.Mon
 def test_every_page_has_been_scanned() -> None:
     """The scanner sees the fenced blocks of this project's own pages (not an empty walk)."""
     assert ROOT / "README.md" in SHELL_PAGES
+    assert ROOT / "CONTRIBUTING.md" in PYTHON_PAGES  # the worked examples of a new solver and a new term
     assert DOCS / "formulation.md" in PYTHON_PAGES and DOCS / "coordinates.md" in PYTHON_PAGES
 
 
