@@ -236,6 +236,34 @@ def multipliers(reduced: ReducedProblem, rotations: ArrayLike) -> tuple[FloatArr
     return lam, float(qr[-1]), qr
 
 
+def _reduced_of(problem: Problem | ReducedProblem) -> tuple[ReducedProblem, float]:
+    """The reduced problem (built unless given) and the seconds its build took."""
+    if isinstance(problem, ReducedProblem):
+        return problem, 0.0
+    build = time.perf_counter()
+    reduced = reduced_problem(problem)
+    return reduced, time.perf_counter() - build
+
+
+def _certificate_matrix(reduced: ReducedProblem, lam: FloatArray, mu: float) -> FloatArray:
+    """``S = Q - blockdiag(Lambda_k kron I_3, mu)``, the certificate matrix."""
+    n_frames = reduced.n_frames
+    s = reduced.matrix.copy()
+    diag = np.zeros_like(s)
+    blocks = np.kron(lam, np.eye(3))  # (N, 9, 9): Lambda_k kron I_3
+    idx = np.arange(9 * n_frames).reshape(n_frames, 9)
+    diag[idx[:, :, None], idx[:, None, :]] = blocks
+    diag[-1, -1] = mu
+    s -= diag
+    return s
+
+
+def _smallest_eigenvalue(s: FloatArray) -> tuple[float, float]:
+    """``lambda_min(S)`` and its rounding floor ``m eps |S|_F``."""
+    lam_min = float(eigh(s, eigvals_only=True, subset_by_index=[0, 0], check_finite=False)[0])
+    return lam_min, float(s.shape[0] * np.finfo(float).eps * np.linalg.norm(s))
+
+
 def certify(
     problem: Problem | ReducedProblem,
     candidate: Result | ArrayLike,
@@ -265,24 +293,13 @@ def certify(
     """
     if not (np.isfinite(relative_gap) and relative_gap >= 0):
         raise InputError(f"relative_gap must be >= 0, got {relative_gap!r}")
-    build = time.perf_counter()
-    reduced = problem if isinstance(problem, ReducedProblem) else reduced_problem(problem)
-    build_seconds = time.perf_counter() - build if not isinstance(problem, ReducedProblem) else 0.0
+    reduced, build_seconds = _reduced_of(problem)
     start = time.perf_counter()
     n_frames = reduced.n_frames
     rot, candidate_value = _candidate_rotations(candidate, n_frames)
     r = rotation_vector(rot)
     lam, mu, qr = multipliers(reduced, rot)
-    s = reduced.matrix.copy()
-    diag = np.zeros_like(s)
-    blocks = np.kron(lam, np.eye(3))  # (N, 9, 9): Lambda_k kron I_3
-    idx = np.arange(9 * n_frames).reshape(n_frames, 9)
-    diag[idx[:, :, None], idx[:, None, :]] = blocks
-    diag[-1, -1] = mu
-    s -= diag
-    m = s.shape[0]
-    lam_min = float(eigh(s, eigvals_only=True, subset_by_index=[0, 0], check_finite=False)[0])
-    floor = float(m * np.finfo(float).eps * np.linalg.norm(s))
+    lam_min, floor = _smallest_eigenvalue(_certificate_matrix(reduced, lam, mu))
     value = float(r @ qr)
     n_norm = 3 * n_frames + 1  # |r'|^2 for every feasible r'
     lower = value + n_norm * min(0.0, lam_min)

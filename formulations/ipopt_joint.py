@@ -168,6 +168,36 @@ def build_nlp(problem: Problem) -> tuple[dict[str, Any], tuple[int, int, int]]:
     return {"x": z, "f": f}, sizes
 
 
+def _check_options(tol: float, ipopt_tol: float, max_iterations: int | None) -> int:
+    """Check the contract's and IPOPT's tolerances; IPOPT's ``max_iter``."""
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputError(f"tol must be positive, got {tol!r}")
+    if not (np.isfinite(ipopt_tol) and ipopt_tol > 0):
+        raise InputError(f"ipopt_tol must be positive, got {ipopt_tol!r}")
+    cap = MAX_ITERATIONS if max_iterations is None else max_iterations
+    if cap < 0:
+        raise InputError(f"max_iterations must be >= 0, got {max_iterations!r}")
+    return int(cap)
+
+
+def _start_vector(problem: Problem, initial: Initial) -> tuple[FloatArray, str]:
+    """IPOPT's start ``z0 = (Y, w, T)`` and the start's name; Y from a Result, else ``R x + T``."""
+    rotations, translations, start_name = initial_pose(problem, initial)
+    if isinstance(initial, Result):
+        points0 = np.asarray(initial.points_mm, dtype=float)
+    else:
+        points0 = np.einsum("kab,ib->kia", rotations, problem.reference_mm) + translations[:, None, :]
+    w0 = so3.log(rotations)
+    return np.concatenate([points0.reshape(-1), w0.reshape(-1), translations.reshape(-1)]), start_name
+
+
+def _unpack(problem: Problem, z: FloatArray, sizes: tuple[int, int, int]) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(Y (N, n, 3), w (N, 3), T (N, 3))`` from IPOPT's solution vector."""
+    points = z[: sizes[0]].reshape(problem.n_frames, problem.n_points, 3)
+    w = z[sizes[0] : sizes[0] + sizes[1]].reshape(-1, 3)
+    return points, w, z[sizes[0] + sizes[1] :].reshape(-1, 3)
+
+
 def solve_ipopt(
     problem: Problem,
     *,
@@ -208,22 +238,9 @@ def solve_ipopt(
     """
     import casadi as ca
 
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be positive, got {tol!r}")
-    if not (np.isfinite(ipopt_tol) and ipopt_tol > 0):
-        raise InputError(f"ipopt_tol must be positive, got {ipopt_tol!r}")
-    max_iterations = MAX_ITERATIONS if max_iterations is None else max_iterations
-    if max_iterations < 0:
-        raise InputError(f"max_iterations must be >= 0, got {max_iterations!r}")
+    max_iterations = _check_options(tol, ipopt_tol, max_iterations)
     start = time.perf_counter()
-    rotations, translations, start_name = initial_pose(problem, initial)
-    if isinstance(initial, Result):
-        points0 = np.asarray(initial.points_mm, dtype=float)
-    else:
-        points0 = np.einsum("kab,ib->kia", rotations, problem.reference_mm) + translations[:, None, :]
-    w0 = so3.log(rotations)
-    z0 = np.concatenate([points0.reshape(-1), w0.reshape(-1), translations.reshape(-1)])
-
+    z0, start_name = _start_vector(problem, initial)
     nlp, sizes = build_nlp(problem)
     options = {
         "tol": ipopt_tol,
@@ -240,10 +257,7 @@ def solve_ipopt(
     except RuntimeError as exc:  # pragma: no cover - casadi raises only on internal failures
         raise SolverError(f"IPOPT failed: {exc}") from None
     stats = solver.stats()
-    z = np.asarray(solution["x"], dtype=float).reshape(-1)
-    points = z[: sizes[0]].reshape(problem.n_frames, problem.n_points, 3)
-    w = z[sizes[0] : sizes[0] + sizes[1]].reshape(-1, 3)
-    translations = z[sizes[0] + sizes[1] :].reshape(-1, 3)
+    points, w, translations = _unpack(problem, np.asarray(solution["x"], dtype=float).reshape(-1), sizes)
     rotations = so3.exp(w)
     value = objective(problem, points, rotations, translations)
     history = np.asarray(stats.get("iterations", {}).get("obj", [value]), dtype=float)

@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pm3opt import so3
 from pm3opt import solvers as registry
 from pm3opt.errors import InputError
 from pm3opt.pm3 import PM3_TEMPORAL_WEIGHT, pm3_translations
 from pm3opt.problem import Problem
+from pm3opt.so3 import random as random_rotations
 
 from .certificate import Certificate, certify, polish
 from .reduced import ReducedProblem, reduced_problem
@@ -54,11 +54,6 @@ def available_solvers() -> list[str]:
             continue
         names.append(name)
     return names
-
-
-def random_rotations(n_frames: int, rng: np.random.Generator) -> FloatArray:
-    """Rotations uniform on SO(3) (Haar measure), independent per frame, shape (N, 3, 3)."""
-    return so3.random(n_frames, rng)
 
 
 @dataclass(frozen=True, eq=False)

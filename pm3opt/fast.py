@@ -389,6 +389,18 @@ def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterat
                 return
 
 
+def _state_info(state: _Iterate, grad: FloatArray) -> dict[str, Any]:
+    """The ``info`` entries of the final state (see :func:`solve_fast`)."""
+    return {
+        "accepted_steps": state.accepted,
+        "final_damping": state.lam,
+        "final_relative_decrease": float(state.decrease),
+        "final_relative_change": float(state.change),
+        "gradient_inf_norm": float(2.0 * np.max(np.abs(grad))),
+        "stopping_norm": "max_ki |dy_ki| / max_ki |y_ki| <= tol and relative decrease of F <= ftol",
+    }
+
+
 def solve_fast(
     problem: Problem,
     *,
@@ -450,23 +462,11 @@ def solve_fast(
     )
     model = JointHessian(problem, exact=hessian == "exact")
     state = _Iterate(points, rotations, translations, history[-1], history, float(damping))
-    options = {"tol": tol, "ftol": ftol, "max_iterations": cap, "eliminate_points": eliminate_points,
-               "linear_solver": linear_solver}  # fmt: skip
-    _iterate(problem, model, ystep, state, options)
+    options: dict[str, Any] = {"tol": tol, "ftol": ftol, "max_iterations": cap}
+    _iterate(problem, model, ystep, state, {**options, "eliminate_points": eliminate_points,
+                                             "linear_solver": linear_solver})  # fmt: skip
     grad, _ = model.gradient_and_blocks(state.points, state.rotations, state.translations)
-    info: dict[str, Any] = {
-        "tol": tol,
-        "ftol": ftol,
-        "max_iterations": cap,
-        "initial": start_name,
-        "hessian": hessian,
-        "accepted_steps": state.accepted,
-        "final_damping": state.lam,
-        "final_relative_decrease": float(state.decrease),
-        "final_relative_change": float(state.change),
-        "gradient_inf_norm": float(2.0 * np.max(np.abs(grad))),
-        "stopping_norm": "max_ki |dy_ki| / max_ki |y_ki| <= tol and relative decrease of F <= ftol",
-    }
+    info = {**options, "initial": start_name, "hessian": hessian, **_state_info(state, grad)}
     status, iterations = state.status, state.iterations
     return build_result(
         "fast", state.points, state.rotations, state.translations, objective=state.value, history=state.history,

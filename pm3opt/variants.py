@@ -311,6 +311,27 @@ class MotionPrior:
         return np.sqrt(np.diagonal(self.covariance_mm2, axis1=1, axis2=2))
 
 
+def _m_step(m: FloatArray, a_inv: FloatArray, shared: bool, floor: float) -> tuple[FloatArray, FloatArray]:
+    """EM's M-step: ``mu_i = mean_k m_ki``, ``Sigma_i = mean_k (A_ki^-1 + dev dev^T)``, eigenvalues floored."""
+    new_mu = m.mean(axis=0)
+    dev = m - new_mu[None]
+    new_cov = (a_inv + dev[..., :, None] * dev[..., None, :]).mean(axis=0)
+    if shared:
+        new_cov = np.broadcast_to(new_cov.mean(axis=0), new_cov.shape).copy()
+    w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.transpose(0, 2, 1)))
+    return new_mu, np.einsum("iab,ib,icb->iac", v, np.maximum(w, floor), v)
+
+
+def _noise_variance(
+    m: FloatArray, a_inv: FloatArray, projectors: FloatArray, sources: FloatArray, n_directions: float
+) -> float:
+    """``sigma^2``: E sum d |P (y - s)|^2 = |P (m - s)|^2_d + tr(d P A^-1), per direction."""
+    rel = m - sources
+    expected = float(np.einsum("kia,kiab,kib->", rel, projectors, rel))
+    expected += float(np.einsum("kiab,kiba->", projectors, a_inv))
+    return max(expected / n_directions, 1e-12)
+
+
 def estimate_motion_prior(
     problem: Problem,
     *,
@@ -376,18 +397,9 @@ def estimate_motion_prior(
         prior_precision = np.linalg.inv(cov)  # (n, 3, 3)
         a_inv = np.linalg.inv(projectors / noise2 + prior_precision[None])  # (N, n, 3, 3)
         m = np.einsum("kiab,kib->kia", a_inv, data_rhs / noise2 + np.einsum("iab,ib->ia", prior_precision, mu)[None])
-        new_mu = m.mean(axis=0)
-        dev = m - new_mu[None]
-        new_cov = (a_inv + dev[..., :, None] * dev[..., None, :]).mean(axis=0)
-        if shared_covariance:
-            new_cov = np.broadcast_to(new_cov.mean(axis=0), new_cov.shape).copy()
-        w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.transpose(0, 2, 1)))
-        new_cov = np.einsum("iab,ib,icb->iac", v, np.maximum(w, floor), v)
-        if noise_mm is None:  # E sum d |P (y - s)|^2 = |P (m - s)|^2_d + tr(d P A^-1), per direction
-            rel = m - sources
-            expected = float(np.einsum("kia,kiab,kib->", rel, projectors, rel))
-            expected += float(np.einsum("kiab,kiba->", projectors, a_inv))
-            noise2 = max(expected / n_directions, 1e-12)
+        new_mu, new_cov = _m_step(m, a_inv, shared_covariance, floor)
+        if noise_mm is None:
+            noise2 = _noise_variance(m, a_inv, projectors, sources, n_directions)
         change = max(float(np.max(np.abs(new_mu - mu))), float(np.max(np.abs(new_cov - cov))))
         change /= 1.0 + float(np.max(np.abs(new_cov)))
         mu, cov = new_mu, new_cov

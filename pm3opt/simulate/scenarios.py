@@ -150,6 +150,38 @@ class Simulation:
         write_json(out / "simulation.json", {"scenario": self.scenario.name, **self.settings})
 
 
+def _check_settings(
+    sc: Scenario, noise_mm: float, missing_fraction: float, trace: str, n_frames: int | None, interval_s: float | None
+) -> tuple[int, float]:
+    """Check :func:`simulate`'s settings; the number of frames and the interval (s) to use."""
+    if noise_mm < 0 or not np.isfinite(noise_mm):
+        raise InputError(f"noise_mm must be >= 0, got {noise_mm!r}")
+    if not 0 <= missing_fraction < 1:
+        raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
+    if trace not in ("lujan", "liver"):
+        raise InputError(f"trace must be 'lujan' or 'liver', got {trace!r}")
+    n = sc.n_frames if n_frames is None else int(n_frames)
+    dt = sc.interval_s if interval_s is None else float(interval_s)
+    if n < 2:
+        raise InputError(f"need at least 2 frames, got {n}")
+    if dt <= 0:
+        raise InputError(f"interval_s must be positive, got {dt!r}")
+    return n, dt
+
+
+def _true_motion(sc: Scenario, time_s: NDArray[Any], trace: str) -> tuple[FloatArray, FloatArray]:
+    """The scenario's true translations (N, 3) and rotations (N, 3, 3) at ``time_s``."""
+    n = time_s.shape[0]
+    if sc.translation:
+        translations = (
+            lujan_breathing_mm(time_s, sc.range_mm) if trace == "lujan" else liver_trace_mm(time_s, sc.range_mm)
+        )
+    else:
+        translations = np.zeros((n, 3))
+    # The rotation steps are per projection (the paper's 2 deg per frame).
+    return translations, rotations_from_angles(oscillation_angles_deg(n, sc.rotation_amplitude_deg))
+
+
 def simulate(
     name: str = "TRM",
     *,
@@ -198,31 +230,12 @@ def simulate(
         the true points ``(N, n, 3)``, rotations ``(N, 3, 3)`` and translations ``(N, 3)``.
     """
     sc = scenario(name)
-    if noise_mm < 0 or not np.isfinite(noise_mm):
-        raise InputError(f"noise_mm must be >= 0, got {noise_mm!r}")
-    if not 0 <= missing_fraction < 1:
-        raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
-    if trace not in ("lujan", "liver"):
-        raise InputError(f"trace must be 'lujan' or 'liver', got {trace!r}")
+    n, dt = _check_settings(sc, noise_mm, missing_fraction, trace, n_frames, interval_s)
     geometry = geometry or Geometry()
-    n = sc.n_frames if n_frames is None else int(n_frames)
-    dt = sc.interval_s if interval_s is None else float(interval_s)
-    if n < 2:
-        raise InputError(f"need at least 2 frames, got {n}")
-    if dt <= 0:
-        raise InputError(f"interval_s must be positive, got {dt!r}")
     x = PAPER_REFERENCE_MM if reference_mm is None else np.asarray(reference_mm, float)
     time_s = np.arange(n) * dt
     gantry = (gantry_start_deg + gantry_speed_deg_s * time_s) % 360.0
-    if sc.translation:
-        translations = (
-            lujan_breathing_mm(time_s, sc.range_mm) if trace == "lujan" else liver_trace_mm(time_s, sc.range_mm)
-        )
-    else:
-        translations = np.zeros((n, 3))
-    # The rotation steps are per projection (the paper's 2 deg per frame).
-    angles = oscillation_angles_deg(n, sc.rotation_amplitude_deg)
-    rotations = rotations_from_angles(angles)
+    translations, rotations = _true_motion(sc, time_s, trace)
     truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
     phi = gantry + geometry.kv_offset_deg
     uv = geometry.project_to_detector_mm(truth, phi[:, None])

@@ -190,10 +190,7 @@ def run_study(
         from rich.console import Console
 
         console = Console(stderr=True)
-    console.print(f"study: {len(cases)} cases, {len(skipped)} already stored (skipped), {len(todo)} to run")
-    if skipped:
-        groups = Counter(f"{c.study} {c.reading}" for c in cases if c.case_id in done)
-        console.print("skipped: " + ", ".join(f"{name} x{count}" for name, count in sorted(groups.items())))
+    _announce(console, cases, skipped, done, len(todo))
     try:
         if todo:
             ran, failed = _run_on_dask(
@@ -213,10 +210,23 @@ def run_study(
             interrupted=interrupted,
         )  # fmt: skip
         if history is not None:
-            entry = {"finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), **summary.as_dict()}
-            with open(history, "a", encoding="utf-8") as handle:
-                handle.write(json.dumps(entry) + "\n")
+            _append_history(history, summary)
     return summary
+
+
+def _append_history(history: str | Path, summary: RunSummary) -> None:
+    """Append one JSON line with the run's summary and its finishing time to ``history``."""
+    entry = {"finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), **summary.as_dict()}
+    with open(history, "a", encoding="utf-8") as handle:
+        handle.write(json.dumps(entry) + "\n")
+
+
+def _announce(console: Any, cases: Sequence[Case], skipped: tuple[str, ...], done: set[str], todo: int) -> None:
+    """Print what the study will run and what it skips."""
+    console.print(f"study: {len(cases)} cases, {len(skipped)} already stored (skipped), {todo} to run")
+    if skipped:
+        groups = Counter(f"{c.study} {c.reading}" for c in cases if c.case_id in done)
+        console.print("skipped: " + ", ".join(f"{name} x{count}" for name, count in sorted(groups.items())))
 
 
 def _dask_client(scheduler: str | None, n_workers: int | None) -> tuple[Any, Any]:
