@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pm3opt import so3
-from pm3opt.alternation import Initial, initial_pose
+from pm3opt.alternation import Initial, check_tolerance, initial_pose
 from pm3opt.errors import InputError, SolverError
 from pm3opt.problem import DEFAULT_TOLERANCE, Problem, objective
 from pm3opt.result import Result, build_result
@@ -170,10 +170,8 @@ def build_nlp(problem: Problem) -> tuple[dict[str, Any], tuple[int, int, int]]:
 
 def _check_options(tol: float, ipopt_tol: float, max_iterations: int | None) -> int:
     """Check the contract's and IPOPT's tolerances; IPOPT's ``max_iter``."""
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be positive, got {tol!r}")
-    if not (np.isfinite(ipopt_tol) and ipopt_tol > 0):
-        raise InputError(f"ipopt_tol must be positive, got {ipopt_tol!r}")
+    check_tolerance(tol)
+    check_tolerance(ipopt_tol, "ipopt_tol")
     cap = MAX_ITERATIONS if max_iterations is None else max_iterations
     if cap < 0:
         raise InputError(f"max_iterations must be >= 0, got {max_iterations!r}")

@@ -33,6 +33,7 @@ __all__ = [
     "MAX_ITERATIONS",
     "PM3_TEMPORAL_WEIGHT",
     "check_stopping",
+    "check_tolerance",
     "initial_pose",
     "relative_change",
     "solve_alternation",
@@ -75,10 +76,15 @@ def initial_pose(
     return rotations.copy(), translations.copy(), "given"
 
 
+def check_tolerance(tol: float, name: str = "tol") -> None:
+    """An InputError unless ``tol`` is finite and positive."""
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputError(f"{name} must be positive, got {tol!r}")
+
+
 def check_stopping(tol: float, max_iterations: int | None, default_cap: int) -> int:
     """Check the contract's ``tol`` and ``max_iterations``; the cap to use (``default_cap`` for None)."""
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be positive, got {tol!r}")
+    check_tolerance(tol)
     cap = default_cap if max_iterations is None else max_iterations
     if cap < 1:
         raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")

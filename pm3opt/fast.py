@@ -97,7 +97,7 @@ from numpy.typing import NDArray
 from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 
 from . import so3
-from .alternation import Initial, check_stopping, initial_pose, relative_change
+from .alternation import Initial, check_stopping, check_tolerance, initial_pose, relative_change
 from .blocktridiag import inverse_cholesky_factor, solve_block_tridiagonal
 from .errors import InputError
 from .model import QuadraticModel, temporal_diagonal
@@ -317,9 +317,8 @@ class _Iterate:
         return False
 
 
-def _check_fast_options(tol: float, ftol: float, hessian: str, linear_solver: str, damping: float) -> None:
-    if not (np.isfinite(ftol) and ftol > 0):
-        raise InputError(f"ftol must be positive, got {ftol!r}")
+def _check_fast_options(ftol: float, hessian: str, linear_solver: str, damping: float) -> None:
+    check_tolerance(ftol, "ftol")
     if hessian not in ("exact", "gauss-newton"):
         raise InputError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
     if linear_solver not in ("cyclic-reduction", "banded"):
@@ -454,7 +453,7 @@ def solve_fast(
     ('converged', True)
     """
     cap = check_stopping(tol, max_iterations, MAX_ITERATIONS)
-    _check_fast_options(tol, ftol, hessian, linear_solver, damping)
+    _check_fast_options(ftol, hessian, linear_solver, damping)
     start = time.perf_counter()
     ystep = YStep(problem)
     points, rotations, translations, history, start_name = _start(

@@ -204,25 +204,22 @@ class QuadraticModel:
         """The extra terms acting on ``variable`` ("Y", "T" or "R")."""
         return tuple(term for term in self.terms if term.variable == variable)
 
-    def point_precision(self) -> FloatArray | None:
-        """Sum of the Y-terms' precisions, shape (n, 3, 3), or None without Y-terms."""
+    def _sum_over_y_terms(self, part: str) -> FloatArray | None:
         terms = self.terms_on("Y")
         if not terms:
             return None
-        total = terms[0].precision
+        total: FloatArray = getattr(terms[0], part)
         for term in terms[1:]:
-            total = total + term.precision
+            total = total + getattr(term, part)
         return total
+
+    def point_precision(self) -> FloatArray | None:
+        """Sum of the Y-terms' precisions, shape (n, 3, 3), or None without Y-terms."""
+        return self._sum_over_y_terms("precision")
 
     def point_term_rhs(self) -> FloatArray | None:
         """Sum of the Y-terms' ``Lambda_i mu_i``, shape (n, 3), or None without Y-terms."""
-        terms = self.terms_on("Y")
-        if not terms:
-            return None
-        total = terms[0].rhs
-        for term in terms[1:]:
-            total = total + term.rhs
-        return total
+        return self._sum_over_y_terms("rhs")
 
     def point_blocks(self) -> FloatArray:
         """Diagonal blocks of the Y-system, shape (n, N, 3, 3), ordered (point, frame).
