@@ -125,6 +125,14 @@ def render_architecture() -> str:
             else "Imports from the core into `formulations`: " + ", ".join(core_to_formulations) + "."
         ),
         "",
+        "## Layers",
+        "",
+        "![Imports between the layers](img/architecture-layers.png)",
+        "",
+        "Each cell counts the module imports from a layer (row) into another (column). Below the diagonal "
+        "a layer uses earlier ones, the direction data flows; a red count above it is an earlier layer "
+        "reaching a later one (each is listed in the module map below).",
+        "",
         "## Module map",
         "",
         "Who imports whom (module level and inside functions), by layer.",
@@ -139,3 +147,48 @@ def render_architecture() -> str:
             used = ", ".join(f"`{t}`" for t in sorted(importers[name])) or "-"
             lines.append(f"| `{name}` | {uses} | {used} |")
     return "\n".join(lines) + "\n"
+
+
+def layer_edges(graph: dict[str, list[str]]) -> dict[tuple[str, str], int]:
+    """``(importing layer, imported layer) -> number of module imports`` between different layers."""
+    edges: dict[tuple[str, str], int] = {}
+    for name, targets in graph.items():
+        for target in targets:
+            pair = (layer_of(name), layer_of(target))
+            if pair[0] != pair[1] and "other" not in pair:
+                edges[pair] = edges.get(pair, 0) + 1
+    return edges
+
+
+def layers_png() -> bytes:
+    """PNG of the imports between layers: importing layer (rows) x imported layer (columns)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    graph = module_map()
+    titles = [title for title, _ in LAYERS]
+    counts = np.zeros((len(titles), len(titles)))
+    for (a, b), n in layer_edges(graph).items():
+        counts[titles.index(a), titles.index(b)] = n
+    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    ax.imshow(np.where(counts > 0, counts, np.nan), cmap="Blues", vmin=0)
+    for (row, col), n in np.ndenumerate(counts):
+        if n:
+            ax.text(col, row, f"{int(n)}", ha="center", va="center", fontsize=9,
+                    color="tab:red" if col > row else "black")  # fmt: skip
+    sizes = [sum(1 for m in graph if layer_of(m) == t) for t in titles]
+    ax.set_xticks(range(len(titles)), titles, rotation=35, ha="right", fontsize=8)
+    ax.set_yticks(range(len(titles)), [f"{t} ({k})" for t, k in zip(titles, sizes, strict=True)], fontsize=8)
+    ax.set_xlabel("imported layer")
+    ax.set_ylabel("importing layer (modules)")
+    ax.set_title("Module imports between layers, in pipeline order\n"
+                 "below the diagonal: towards earlier layers; red, above: towards later ones", fontsize=9)  # fmt: skip
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buffer.getvalue()

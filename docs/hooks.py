@@ -155,7 +155,9 @@ def on_files(files: Files, config: Any) -> Files:
     gen_cli = _load("gen_cli")
     files.append(File.generated(config, "cli.md", content=gen_cli.render_cli_reference()))
     files.append(File.generated(config, "api/more.md", content=render_more_modules(Path(config["docs_dir"]))))
-    files.append(File.generated(config, "architecture.md", content=_load("architecture").render_architecture()))
+    architecture = _load("architecture")
+    files.append(File.generated(config, "architecture.md", content=architecture.render_architecture()))
+    files.append(File.generated(config, "img/architecture-layers.png", content=architecture.layers_png()))
     figures = _load("figures")
     for path, function in FIGURES.items():
         files.append(File.generated(config, path, content=getattr(figures, function)()))
