@@ -25,6 +25,7 @@ nav:
   - Real data (KIM): kim.md
   - Online mode: online.md
   - Command line: cli.md
+  - Architecture: architecture.md
   - API reference:
       - api/index.md
       - Geometry: api/geometry.md

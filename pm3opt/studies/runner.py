@@ -190,10 +190,7 @@ def run_study(
         from rich.console import Console
 
         console = Console(stderr=True)
-    console.print(f"study: {len(cases)} cases, {len(skipped)} already stored (skipped), {len(todo)} to run")
-    if skipped:
-        groups = Counter(f"{c.study} {c.reading}" for c in cases if c.case_id in done)
-        console.print("skipped: " + ", ".join(f"{name} x{count}" for name, count in sorted(groups.items())))
+    _announce(console, cases, skipped, done, len(todo))
     try:
         if todo:
             ran, failed = _run_on_dask(
@@ -213,10 +210,46 @@ def run_study(
             interrupted=interrupted,
         )  # fmt: skip
         if history is not None:
-            entry = {"finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), **summary.as_dict()}
-            with open(history, "a", encoding="utf-8") as handle:
-                handle.write(json.dumps(entry) + "\n")
+            _append_history(history, summary)
     return summary
+
+
+def _append_history(history: str | Path, summary: RunSummary) -> None:
+    """Append one JSON line with the run's summary and its finishing time to ``history``."""
+    entry = {"finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), **summary.as_dict()}
+    with open(history, "a", encoding="utf-8") as handle:
+        handle.write(json.dumps(entry) + "\n")
+
+
+def _announce(console: Any, cases: Sequence[Case], skipped: tuple[str, ...], done: set[str], todo: int) -> None:
+    """Print what the study will run and what it skips."""
+    console.print(f"study: {len(cases)} cases, {len(skipped)} already stored (skipped), {todo} to run")
+    if skipped:
+        groups = Counter(f"{c.study} {c.reading}" for c in cases if c.case_id in done)
+        console.print("skipped: " + ", ".join(f"{name} x{count}" for name, count in sorted(groups.items())))
+
+
+def _dask_client(scheduler: str | None, n_workers: int | None) -> tuple[Any, Any]:
+    """A client of ``scheduler``, or of a new local cluster (returned too, to close it)."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout=30), None
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    workers = n_workers or os.cpu_count() or 1
+    with warnings.catch_warnings():
+        # the scheduler's HTTP endpoint moves to a free port when 8787 is taken; no dashboard is used
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.CRITICAL,  # a case's failure is recorded in its row instead
+        )
+    return Client(cluster), cluster
 
 
 def _run_on_dask(
@@ -234,28 +267,10 @@ def _run_on_dask(
 
     ``cluster_info`` receives the scheduler's ``address`` and its number of ``workers``.
     """
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import as_completed
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    cluster = None
-    if scheduler:
-        try:
-            client = Client(scheduler, timeout=30)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
-    else:
-        workers = n_workers or os.cpu_count() or 1
-        with warnings.catch_warnings():
-            # the scheduler's HTTP endpoint moves to a free port when 8787 is taken; no dashboard is used
-            warnings.filterwarnings("ignore", message="Port .* is already in use")
-            cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.CRITICAL,  # a case's failure is recorded in its row instead
-            )
-        client = Client(cluster)
+    client, cluster = _dask_client(scheduler, n_workers)
     ran = failed = 0
     buffer: list[dict[str, Any]] = []
     last_flush = last_line = time.monotonic()
