@@ -70,8 +70,10 @@ from scipy.linalg import cho_solve_banded
 
 from .errors import InputError
 from .geometry import Geometry, kv_source_angle_deg
+from .model import factor_banded
 from .problem import check_reference_points
-from .ystep import factor_banded
+from .so3 import exp as so3_exp
+from .so3 import hat
 
 __all__ = [
     "FrameStats",
@@ -374,27 +376,10 @@ class RunningGaussianModel:
 
 
 # ---------------------------------------------------------------------------- rotations
-def _cross(v: FloatArray) -> FloatArray:
-    """``[v]_x`` for v of shape (..., 3)."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
-         np.stack([-v[..., 1], v[..., 0], z], -1)], -2,
-    )  # fmt: skip
-
-
-def _rotations(rotvec: FloatArray) -> FloatArray:
-    """``exp([omega]_x)``, shape (..., 3) -> (..., 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
-    flat = rotvec.reshape(-1, 3)
-    return np.asarray(Rotation.from_rotvec(flat).as_matrix().reshape((*rotvec.shape[:-1], 3, 3)))
-
-
 def _left_jacobian(rotvec: FloatArray) -> FloatArray:
     """``J_l(omega)``: ``exp([omega + d]_x) ~ exp([J_l d]_x) exp([omega]_x)``, shape (..., 3, 3)."""
     theta = np.linalg.norm(rotvec, axis=-1)[..., None, None]
-    k = _cross(rotvec)
+    k = hat(rotvec)
     small = theta < 1e-6
     t = np.where(small, 1.0, theta)
     a = np.where(small, 0.5, (1.0 - np.cos(t)) / t**2)
@@ -472,9 +457,9 @@ def _frame_quadratics(
         gradient = p_residual.sum(axis=1)
         cost = np.sum(residual * p_residual, axis=(1, 2))
     else:
-        rot = _rotations(theta[:, 3:])
+        rot = so3_exp(theta[:, 3:])
         rx = np.einsum("kab,ib->kia", rot, reference)  # R_k x_i
-        rot_jac = -_cross(rx) @ _left_jacobian(theta[:, 3:])[:, None]  # d(R x)/d omega
+        rot_jac = -hat(rx) @ _left_jacobian(theta[:, 3:])[:, None]  # d(R x)/d omega
         jac = np.concatenate([np.broadcast_to(np.eye(3), rot_jac.shape), rot_jac], axis=-1)
         residual = rx + theta[:, None, :3] - sources[:, None, :]  # (L, n, 3)
         pj = projector @ jac  # (L, n, 3, d)
@@ -832,7 +817,7 @@ class OnlineEstimator:
     def _points(self, theta: FloatArray) -> FloatArray:
         if theta.shape[-1] == 3:
             return np.asarray(self.reference_mm[None] + theta[:, None, :], dtype=np.float64)
-        rot = _rotations(theta[:, 3:])
+        rot = so3_exp(theta[:, 3:])
         return np.asarray(np.einsum("kab,ib->kia", rot, self.reference_mm) + theta[:, None, :3], dtype=np.float64)
 
     def _pose(self, k: int, latency_ms: float) -> OnlinePose:
@@ -840,7 +825,7 @@ class OnlineEstimator:
         arc.data["latency_ms"][k] = latency_ms
         theta = arc["causal"][k]
         sd = np.sqrt(arc["causal_var"][k])
-        rotation = np.eye(3) if theta.shape[0] == 3 else _rotations(theta[3:])
+        rotation = np.eye(3) if theta.shape[0] == 3 else so3_exp(theta[3:])
         rot_sd = np.degrees(sd[3:]) if theta.shape[0] == 6 else np.zeros(3)
         return OnlinePose(
             frame=int(arc["frame"][k]), time_s=float(arc["time_s"][k]), gantry_deg=float(arc["gantry_deg"][k]),
@@ -908,7 +893,7 @@ class OnlineTrajectory:
         """``R_k``, shape (N, 3, 3)."""
         if self.theta.shape[1] == 3:
             return np.broadcast_to(np.eye(3), (self.theta.shape[0], 3, 3)).copy()
-        return _rotations(self.theta[:, 3:])
+        return so3_exp(self.theta[:, 3:])
 
     def rotation_std_deg(self) -> FloatArray:
         """Standard deviations of the rotation about lr, ap, si, degrees, shape (N, 3) (zeros without rotation)."""
@@ -940,7 +925,7 @@ POSE_SD_COLUMNS = ("t_lr_sd_mm", "t_ap_sd_mm", "t_si_sd_mm", "rot_lr_sd_deg", "r
 def write_poses(path: Any, trajectory: OnlineTrajectory, *, latency: bool = False) -> None:
     """Write ``poses.csv`` (contract columns, the standard deviations and, with ``latency``, ``latency_ms``)."""
     from .io import POSES_COLUMNS, write_csv
-    from .rigid import angles_deg_from_matrix, quaternion_from_matrix
+    from .so3 import angles_deg_from_matrix, quaternion_from_matrix
 
     rotations = trajectory.rotations
     angles, quats = angles_deg_from_matrix(rotations), quaternion_from_matrix(rotations)
