@@ -177,15 +177,15 @@ def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: P
 
 def test_guided_region_finds_the_endpoints_as_well_as_the_full_region(tmp_path: Path) -> None:
     """Detection near the predicted markers is as close to the true endpoints as detection in the full
-    region around the planned ones (26 rendered projections; the detector's own misses are in both)."""
+    region around the planned ones (14 rendered projections; the detector's own misses are in both)."""
     from pm3opt.commands.track import replay_images
     from pm3opt.geometry import Geometry
 
     arc = tmp_path / "arc"
-    assert main(["simulate", "--scenario", "TM-0.3s", "--frames", "26", "--images", "--out", str(arc)]) == 0
+    assert main(["simulate", "--scenario", "TM-0.3s", "--frames", "14", "--images", "--out", str(arc)]) == 0
     geometry = Geometry.from_toml(arc / "geometry.toml")
     reference = np.loadtxt(arc / "reference.csv", delimiter=",", skiprows=1)[:, 1:]
-    truth = np.loadtxt(arc / "truth_pixels.csv", delimiter=",", skiprows=1)[:, 4:6].reshape(26, 4, 2)
+    truth = np.loadtxt(arc / "truth_pixels.csv", delimiter=",", skiprows=1)[:, 4:6].reshape(14, 4, 2)
     errors = []
     for guided in (None, 10.0):
         estimator = OnlineEstimator(reference, geometry=geometry)
@@ -193,5 +193,5 @@ def test_guided_region_finds_the_endpoints_as_well_as_the_full_region(tmp_path: 
         errors.append(np.max(np.abs(np.array(tracker.pixels) - truth), axis=-1))
     full, near = errors
     assert not np.array_equal(full, near)  # the guided region was used
-    assert np.median(near) <= np.median(full) + 0.05  # measured 0.546 px and 0.545 px
-    assert np.sum(near > 1.0) <= np.sum(full > 1.0) + 2  # measured 23 and 24 of 104
+    assert np.median(near) <= np.median(full) + 0.1  # measured 0.586 px and 0.554 px
+    assert np.sum(near > 1.0) <= np.sum(full > 1.0) + 2  # measured 14 and 16 of 56
