@@ -41,13 +41,16 @@ frame 100 as at frame 5000.
 
 Warm-up: the model starts from ``N(0, initial_std_mm^2 I)`` about the planned position;
 the uncertainty of the learnt mean keeps the stationary term weak where the arc has not
-yet told the depth; until the arc spans ``warmup_deg`` of kV source angle and
-``warmup_frames`` frames, the random walk of the translation takes the si spread for all
-three axes.
+yet told the depth. An optional rule (off by default, ``warmup_deg = warmup_frames = 0``):
+until the arc spans ``warmup_deg`` of kV source angle and ``warmup_frames`` frames, the
+random walk of the translation takes the si spread for all three axes.
 
 Depth from one frame: one projection tells the depth only through the perspective of the
 marker layout, which a layout mismatch of a few tenths of a millimetre biases by
-millimetres; ``perspective_depth`` keeps only a fraction of that information.
+millimetres; ``perspective_depth`` can keep only a fraction of that information.
+
+The defaults of :class:`OnlineSettings` were chosen on simulated KIM-like arcs
+(``benchmarks/online_study.py --grid``), not on the KIM cases.
 
 Each frame's pose as known at its own time is the causal estimate; it is refined while it
 stays in the window (fixed-lag smoothing, :meth:`OnlineEstimator.lagged`), and
