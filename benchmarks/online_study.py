@@ -12,7 +12,7 @@ pauses. The estimator sees the plan, not the true layout.
 
 ``--grid`` runs every setting of :data:`GRID` on :data:`ARCS` arcs and prints the mean
 causal 3D RMS (mm) of each; ``--grid --stage 2`` then :data:`GRID_2` about the best of
-those. The best of both is :data:`CHOSEN`, the default of
+those, and ``--stage 3`` :data:`GRID_3` about the best of stage 2. The best of all is :data:`CHOSEN`, the default of
 :class:`pm3opt.online.OnlineSettings` and the setting of the KIM validation's ``causal``
 column. ``--images N`` runs rendered arcs through the detector and the estimator.
 
@@ -52,11 +52,18 @@ GRID_2: list[dict[str, float]] = [
      "robust_threshold": r, "warmup_deg": w, "warmup_frames": 20 * (w > 0), "initial_std_mm": i}
     for r, w, i in itertools.product((3.0, 5.0), (0.0, 20.0), (10.0, 20.0))
 ]  # fmt: skip
-#: The setting chosen by the two stages of ``--grid`` (lowest mean causal error on the simulated arcs);
+#: Third stage (``--grid --stage 3``), about the best of the second: the initial model's spread and the
+#: random walk's time.
+GRID_3: list[dict[str, float]] = [
+    {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3, "motion_time_s": t,
+     "robust_threshold": 5.0, "warmup_deg": 0.0, "warmup_frames": 0, "initial_std_mm": i}
+    for i, t in itertools.product((3.0, 5.0, 10.0), (0.5, 1.0))
+]  # fmt: skip
+#: The setting chosen by the three stages of ``--grid`` (lowest mean causal error on the simulated arcs);
 #: the defaults of :class:`pm3opt.online.OnlineSettings` are set to it.
 CHOSEN: dict[str, float] = {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3,
-                            "motion_time_s": 1.0, "robust_threshold": 5.0, "warmup_deg": 0.0,
-                            "warmup_frames": 0, "initial_std_mm": 10.0}  # fmt: skip
+                            "motion_time_s": 0.5, "robust_threshold": 5.0, "warmup_deg": 0.0,
+                            "warmup_frames": 0, "initial_std_mm": 3.0}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -178,19 +185,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
-    parser.add_argument("--stage", type=int, choices=(1, 2), default=1, help="--grid: GRID (1) or GRID_2 (2)")
+    parser.add_argument(
+        "--stage", type=int, choices=(1, 2, 3), default=1, help="--grid: GRID (1), GRID_2 (2) or GRID_3 (3)"
+    )
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        return grid_study(args.arcs, GRID if args.stage == 1 else GRID_2)
+        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3}[args.stage])
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}
     values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])
     for c, (ca, sm) in zip(cases, values):
         print(f"  {c.kind:9s} causal {ca:.3f} smoothed {sm:.3f}")
-    print(f"chosen setting {CHOSEN}: causal {values[:, 0].mean():.3f}, smoothed {values[:, 1].mean():.3f} mm")
+    print(f"setting {chosen}: causal {values[:, 0].mean():.3f}, smoothed {values[:, 1].mean():.3f} mm")
     return 0
 
 

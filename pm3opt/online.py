@@ -142,10 +142,10 @@ class OnlineSettings:
     lag_frames: int = 20
     model_window_frames: int = 2000
     em_refresh_frames: int = 200
-    motion_time_s: float = 1.0
+    motion_time_s: float = 0.5
     warmup_frames: int = 0
     warmup_deg: float = 0.0
-    initial_std_mm: float = 10.0
+    initial_std_mm: float = 3.0
     initial_rotation_std_deg: float = 5.0
     initial_noise_mm: float = 1.0
     robust_threshold: float | None = 5.0
