@@ -84,7 +84,7 @@ def test_translating_arc_is_followed_and_smoothing_helps(breathing_arc: Path) ->
     smoothed = _rms_mm(estimator.smoothed().points_mm, truth)
     late = slice(60, None)  # 1.8 degrees per frame: from 108 degrees of arc on
     still = _rms_mm(np.broadcast_to(problem.reference_mm, truth[late].shape), truth[late])  # not moving at all
-    assert _rms_mm(causal[late], truth[late]) < 0.25 * still  # measured 0.36 mm against 3.9 mm
+    assert _rms_mm(causal[late], truth[late]) < 0.25 * still  # measured 0.29 mm against 3.86 mm
     assert smoothed < _rms_mm(causal, truth)
     assert estimator.model.warm
 
