@@ -141,7 +141,7 @@ class OnlineSettings:
     six_dof: bool = False
     lag_frames: int = 20
     model_window_frames: int = 2000
-    em_refresh_frames: int = 200
+    em_refresh_frames: int = 100
     motion_time_s: float = 0.5
     warmup_frames: int = 0
     warmup_deg: float = 0.0
@@ -275,6 +275,8 @@ class RunningGaussianModel:
         self._cursor = 0
         self._frames = 0
         self._span_deg = 0.0
+        self._phi_range = (np.inf, -np.inf)  # running min and max of the kV source angle
+        self._count = 0  # frames in the running sums
 
     @property
     def noise_mm(self) -> float:
@@ -331,6 +333,7 @@ class RunningGaussianModel:
     def _set(self, index: IntArray, values: dict[str, FloatArray] | None) -> None:
         """Replace the statistics of frames ``index`` (None: remove them from the sums)."""
         old = self._in_window[index]
+        self._count += (0 if values is None else index.size) - int(np.sum(old))
         for key, table in self._stats.items():
             self._total[key] = self._total[key] - table[index][old].sum(axis=0)
             if values is None:
@@ -343,8 +346,11 @@ class RunningGaussianModel:
     def learn(self, stats: FrameStats, changed: IntArray) -> None:
         count = stats.constant.shape[0]
         self._grow(count)
+        new = stats.phi_deg[self._frames : count]  # the frames not seen before (one per update)
+        if new.size:
+            self._phi_range = (min(self._phi_range[0], float(new.min())), max(self._phi_range[1], float(new.max())))
+            self._span_deg = self._phi_range[1] - self._phi_range[0]
         self._frames = count
-        self._span_deg = float(np.ptp(stats.phi_deg)) if count else 0.0
         start = max(0, count - self.settings.model_window_frames)
         if start > self._start:
             self._set(np.arange(self._start, start), None)
@@ -360,7 +366,7 @@ class RunningGaussianModel:
         self._m_step()
 
     def _m_step(self) -> None:
-        n = int(np.sum(self._in_window))
+        n = self._count
         if n == 0:
             return
         m_mean = self._total["s1"] / n

@@ -108,7 +108,7 @@ def test_model_learns_from_a_bounded_window() -> None:
     estimator = replay_problem(problem, settings)
     model = estimator.model
     assert isinstance(model, RunningGaussianModel)
-    assert int(np.sum(model._in_window)) == 50
+    assert int(np.sum(model._in_window)) == 50 == model._count
     assert np.all(~model._in_window[:70])
 
 
