@@ -136,7 +136,8 @@ def test_track_command_errors(breathing_arc: Path, tmp_path: Path, capsys: pytes
 
 
 def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: Path) -> None:
-    """Images written one by one (in chunks, as a slow writer would) into a watched folder; SIGTERM ends it."""
+    """Images written one by one (in two parts with a pause longer than --settle, so the first read of a
+    half-written file fails and is retried) into a watched folder; SIGTERM ends it."""
     staging = tmp_path / "arc"
     assert main(["simulate", "--scenario", "TM-0.3s", "--frames", "8", "--images", "--out", str(staging)]) == 0
     watched = tmp_path / "incoming"
@@ -144,17 +145,17 @@ def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: P
     out = tmp_path / "live"
     command = [sys.executable, "-m", "pm3opt", "track", "--geometry", str(staging / "geometry.toml"),
                "--reference", str(staging / "reference.csv"), "--images", str(watched), "--follow",
-               "--poll", "0.05", "--idle-timeout", "120", "--out", str(out)]  # fmt: skip
+               "--poll", "0.05", "--settle", "0.2", "--idle-timeout", "120", "--out", str(out)]  # fmt: skip
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
     try:
         for image in sorted((staging / "images").iterdir()):
             if image.suffix == ".csv":
                 continue
             data = image.read_bytes()
-            with open(watched / image.name, "wb") as handle:  # written in two parts, 0.1 s apart
+            with open(watched / image.name, "wb") as handle:  # in two parts, a pause longer than --settle
                 handle.write(data[: len(data) // 2])
                 handle.flush()
-                time.sleep(0.1)
+                time.sleep(0.3)
                 handle.write(data[len(data) // 2 :])
             time.sleep(0.05)
         time.sleep(3.0)  # let the last images be processed

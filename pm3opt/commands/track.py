@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "the time from detections in, or from the image read, to pose out). After the last frame the "
             "whole arc is smoothed with the learnt model (trajectory.csv, poses.csv, summary.json). "
             "--follow watches an image folder and processes each new image once it is completely "
-            "written (its size unchanged for one poll), until SIGINT/SIGTERM or --idle-timeout; the "
+            "written (unchanged for --settle seconds), until SIGINT/SIGTERM or --idle-timeout; the "
             "files are then written complete."
         ),
     )
@@ -45,6 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
                    help="--follow: stop after S seconds without a new image (default 30)")  # fmt: skip
     p.add_argument("--poll", type=float, default=0.2, metavar="S", help="--follow: poll interval (default 0.2 s)")
+    p.add_argument(
+        "--settle", type=float, default=0.5, metavar="S",
+        help="--follow: an image is taken once unchanged for S seconds (default 0.5); one that cannot be read "
+        "yet is tried again until unchanged for 10 S",
+    )  # fmt: skip
     p.add_argument(
         "--guided-roi", type=float, default=10.0, metavar="MM",
         help="images: once the model is learnt, look for the markers within MM of their predicted positions "
@@ -164,20 +169,44 @@ class _Stop:
 _NOT_IMAGES = (".csv", ".json", ".toml", ".txt", ".md", ".tmp")
 
 
-def _stable_files(folder: Path, sizes: dict[str, tuple[int, int]], done: set[str]) -> list[Path]:
-    """New files whose size and modification time did not change since the previous poll."""
-    stable = []
-    current: dict[str, tuple[int, int]] = {}
-    for path in folder.iterdir():
-        if path.name.startswith(".") or path.suffix.lower() in _NOT_IMAGES or path.name in done or not path.is_file():
-            continue
-        stat = path.stat()
-        current[path.name] = (stat.st_size, stat.st_mtime_ns)
-        if stat.st_size > 0 and sizes.get(path.name) == current[path.name]:
-            stable.append(path)
-    sizes.clear()
-    sizes.update(current)
-    return sorted(stable)
+class _FolderWatch:
+    """The files of a watched folder: which are new and completely written, which are done.
+
+    A file is taken once its size and modification time have not changed for ``settle_s``;
+    a file that then cannot be read is tried again at the next polls (a writer may pause
+    longer than that) until it has been unchanged for ``10 * settle_s``, and only then
+    reported as unusable.
+    """
+
+    def __init__(self, folder: Path, settle_s: float) -> None:
+        self.folder, self.settle_s = folder, settle_s
+        self.done: set[str] = set()
+        self._seen: dict[str, tuple[int, int, float]] = {}  # name -> (size, mtime, since)
+
+    def stable(self) -> list[Path]:
+        """New files unchanged for ``settle_s``, by name."""
+        now = time.monotonic()
+        current: dict[str, tuple[int, int, float]] = {}
+        for path in self.folder.iterdir():
+            name = path.name
+            if name.startswith(".") or path.suffix.lower() in _NOT_IMAGES or name in self.done or not path.is_file():
+                continue
+            stat = path.stat()
+            previous = self._seen.get(name)
+            same = previous is not None and previous[:2] == (stat.st_size, stat.st_mtime_ns)
+            current[name] = (stat.st_size, stat.st_mtime_ns, previous[2] if same and previous else now)
+        self._seen = current
+        return sorted(
+            self.folder / n for n, (size, _, since) in current.items() if size > 0 and now - since >= self.settle_s
+        )
+
+    def failed(self, file: str | Path) -> bool:
+        """A file could not be read: True (give it up) once it has been unchanged for ``10 * settle_s``."""
+        entry = self._seen.get(Path(file).name)
+        give_up = entry is None or time.monotonic() - entry[2] >= 10.0 * self.settle_s
+        if give_up:
+            self.done.add(Path(file).name)
+        return give_up
 
 
 def _new_frames(
@@ -209,37 +238,38 @@ def _new_frames(
 
 def follow_images(
     estimator: OnlineEstimator, folder: Path, idle_timeout_s: float, poll_s: float, report: Callable[[str], None],
-    guided_roi_mm: float | None = 10.0,
+    guided_roi_mm: float | None = 10.0, settle_s: float = 0.5,
 ) -> int:  # fmt: skip
     """Watch ``folder``; process each new projection once completely written; stop on a signal or when idle."""
     if not folder.is_dir():
         raise InputError(f"{folder}: folder not found (--images with --follow)")
     assert estimator.geometry is not None
     tracker = ImageTracker(estimator, guided_roi_mm)
-    sizes: dict[str, tuple[int, int]] = {}
-    done: set[str] = set()
+    watch = _FolderWatch(folder, settle_s)
     anchor: list[Path] = []
-    last_new = time.monotonic()
+    last_new, last_frame = time.monotonic(), None
     with _Stop() as stop:
         while not stop.requested and time.monotonic() - last_new < idle_timeout_s:
-            files = _stable_files(folder, sizes, done)
+            files = watch.stable()
             frames, failures = _new_frames(folder, estimator.geometry, files, anchor) if files else ([], [])
             for file, message in failures:
-                done.add(Path(file).name)
-                report(message)
+                if watch.failed(file):
+                    report(message)
             for item in frames:
-                done.add(item.file.name)
-                if estimator.n_frames and item.frame <= estimator.causal().frame[-1]:
+                if last_frame is not None and item.frame <= last_frame:
+                    watch.done.add(item.file.name)
                     report(f"{item.file}: frame {item.frame} arrived after a later frame; skipped")
                     continue
                 try:
                     tracker.process(item)
                 except InputError as exc:
-                    report(str(exc))
+                    if watch.failed(item.file):
+                        report(str(exc))
+                    break  # keep the time order: this frame is tried again first
+                watch.done.add(item.file.name)
+                last_frame, last_new = item.frame, time.monotonic()
                 if stop.requested:
                     break
-            if frames or failures:
-                last_new = time.monotonic()
             time.sleep(poll_s)
     return estimator.n_frames
 
@@ -252,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--follow watches an image folder: give --images")
     if args.guided_roi < 0:
         raise InputError(f"--guided-roi must be >= 0, got {args.guided_roi:g}")
-    for name in ("idle_timeout", "poll"):
+    for name in ("idle_timeout", "poll", "settle"):
         if not getattr(args, name) > 0:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name):g}")
     estimator = OnlineEstimator(reference.points_mm, _settings(args), geometry=geometry)
@@ -267,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
         replay_detections(estimator, args.detections)
     elif args.follow:
         console.print(f"following {args.images} (stop with Ctrl-C, or after {args.idle_timeout:g} s idle)")
-        follow_images(estimator, args.images, args.idle_timeout, args.poll, report, args.guided_roi)
+        follow_images(estimator, args.images, args.idle_timeout, args.poll, report, args.guided_roi, args.settle)
     else:
         replay_images(estimator, args.images, report, args.guided_roi)
     if estimator.n_frames == 0:
