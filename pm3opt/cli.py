@@ -4,7 +4,10 @@ Each command lives in its own module ``pm3opt.commands.<name>`` with a function
 ``register(subparsers)`` that adds its parser and sets ``func`` (called with the parsed
 arguments, returning an exit status). Errors of the package (:class:`InputError`,
 :class:`SolverError`) are printed as one line, exit status 2, no traceback unless
-``--debug``.
+``--debug``; so are operating-system errors (exit status 2) and, as "internal error",
+any other exception (exit status 3). Python warnings raised during a command are collected
+and printed after it as one line each (at most :data:`MAX_WARNINGS`), and not at all beside
+an error.
 """
 
 from __future__ import annotations
@@ -12,7 +15,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 
 from .errors import InputError, SolverError
 
@@ -51,16 +55,65 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    caught: list[str] = []
+    with warnings.catch_warnings():
+        warnings.showwarning = _collector(caught)
+        code = _run(args)
+    if code == 0:  # beside an error, only the error line(s)
+        _print_warnings(args.command, caught)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Run the command; every failure becomes one line on stderr and a non-zero status."""
     try:
         return int(args.func(args) or 0)
     except (InputError, SolverError) as exc:
         if args.debug:
             raise
-        print(f"pm3opt {args.command}: error: {exc}", file=sys.stderr)
+        print(f"pm3opt {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"pm3opt {args.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        if args.debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"pm3opt {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a defect of pm3opt: still one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(
+            f"pm3opt {args.command}: internal error: {type(exc).__name__}: {_one_line(exc)} "
+            "(please report it; --debug shows the traceback)",
+            file=sys.stderr,
+        )
+        return 3
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _collector(caught: list[str]) -> Callable[..., None]:
+    def collect(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> None:
+        caught.append(f"{category.__name__}: {_one_line(message) if isinstance(message, Warning) else message}")
+
+    return collect
+
+
+#: Distinct warnings printed after a successful command (one line each); more are counted.
+MAX_WARNINGS = 5
+
+
+def _print_warnings(command: str, caught: list[str]) -> None:
+    distinct = list(dict.fromkeys(" ".join(w.split()) for w in caught))
+    for text in distinct[:MAX_WARNINGS]:
+        print(f"pm3opt {command}: warning: {text}", file=sys.stderr)
+    if len(distinct) > MAX_WARNINGS:
+        print(f"pm3opt {command}: warning: {len(distinct) - MAX_WARNINGS} more distinct warning(s)", file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -72,7 +72,8 @@ decrease of an accepted step, ``(F_old - F_new) <= ftol F_new``, or the decrease
 quadratic model predicts for an almost undamped step (``lambda <= 1``),
 ``pred <= ftol F``, which covers a step below the rounding of F (then it is taken only
 if it does not raise F). It stops with ``"stalled"`` when ``lambda`` exceeds 1e16
-without an accepted step (F cannot be lowered further in floating point) and with
+without an accepted step (F cannot be lowered further in floating point; "converged" when
+F is then at most 1e-14 of its value at the start, that is zero to rounding) and with
 ``"max_iterations"`` at the cap. An iteration is one factorisation and trial step,
 accepted or not.
 
@@ -121,6 +122,10 @@ DENSE_BLOCKS = 4
 
 #: ``lambda`` above which the solver gives up lowering F (status ``"stalled"``).
 MAX_DAMPING = 1e16
+
+#: F at or below this fraction of F at the start counts as zero (noise-free data, one frame):
+#: a stop without an accepted step is then "converged", not "stalled".
+ZERO_OBJECTIVE = 1e-14
 
 #: ``lambda`` at or below which a predicted decrease is trusted for the stopping rule.
 TRUSTED_DAMPING = 1.0
@@ -547,6 +552,8 @@ def solve_fast(
             if lam > MAX_DAMPING:
                 status = "stalled"
                 break
+    if status == "stalled" and value <= ZERO_OBJECTIVE * max(first, 1.0):
+        status = "converged"  # F is zero to rounding (exact data): nothing is left to lower
     grad, _ = model.gradient_and_blocks(points, rotations, translations)
     seconds = time.perf_counter() - start
     info: dict[str, Any] = {

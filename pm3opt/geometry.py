@@ -17,6 +17,7 @@ points of shape ``(..., 3)`` or pixels of shape ``(..., 2)``.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import asdict, dataclass, fields
@@ -93,6 +94,39 @@ def kv_source_angle_deg(
     return phi
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _checked_field(source: str, name: str, kind: str, value: Any, *, strict: bool = False) -> Any:
+    """One geometry value of type ``kind`` ("float", "int", "bool" or "str"), coerced.
+
+    ``strict`` (values read from a file) refuses a bool or a string where a number goes
+    (TOML ``sad_mm = true`` or ``sad_mm = "1000"``).
+    """
+    if kind == "float":
+        if isinstance(value, bool) or (strict and not isinstance(value, (int, float))):
+            raise InputError(f"{source}: {name} must be a number, got {value!r}")
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"{source}: {name} must be a number, got {value!r}") from None
+        if not math.isfinite(number):
+            raise InputError(f"{source}: {name} must be finite, got {value!r}")
+        return number
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise InputError(f"{source}: {name} must be an integer, got {value!r}")
+        if not (math.isfinite(float(value)) and float(value).is_integer()):
+            raise InputError(f"{source}: {name} must be an integer, got {value!r}")
+        return int(value)
+    if kind == "bool" and not isinstance(value, bool):
+        raise InputError(f"{source}: {name} must be true or false, got {value!r}")
+    if kind == "str" and not isinstance(value, str):
+        raise InputError(f"{source}: {name} must be a string, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class Geometry:
     """Geometry of one kV imager (the contents of ``geometry.toml``).
@@ -142,23 +176,8 @@ class Geometry:
     # ------------------------------------------------------------------ construction
     def _validate(self, source: str) -> None:
         for f in fields(self):
-            value = getattr(self, f.name)
-            if f.type in ("float", float):
-                try:
-                    number = float(value)
-                except (TypeError, ValueError):
-                    raise InputError(f"{source}: {f.name} must be a number, got {value!r}") from None
-                if not math.isfinite(number):
-                    raise InputError(f"{source}: {f.name} must be finite, got {value!r}")
-                object.__setattr__(self, f.name, number)
-            elif f.type in ("int", int):
-                if isinstance(value, bool) or not float(value).is_integer():
-                    raise InputError(f"{source}: {f.name} must be an integer, got {value!r}")
-                object.__setattr__(self, f.name, int(value))
-            elif f.type in ("bool", bool):
-                if not isinstance(value, bool):
-                    raise InputError(f"{source}: {f.name} must be true or false, got {value!r}")
-        for name in ("sad_mm", "sid_mm", "pixel_mm"):
+            object.__setattr__(self, f.name, _checked_field(source, f.name, str(f.type), getattr(self, f.name)))
+        for name in ("sad_mm", "sid_mm", "pixel_mm", "columns", "rows"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{source}: {name} must be positive, got {getattr(self, name)!r}")
         if self.sid_mm <= self.sad_mm:
@@ -166,21 +185,25 @@ class Geometry:
                 f"{source}: sid_mm must exceed sad_mm (the imager is behind the isocentre), "
                 f"got sid_mm={self.sid_mm!r} <= sad_mm={self.sad_mm!r}"
             )
-        for name in ("columns", "rows"):
-            if getattr(self, name) <= 0:
-                raise InputError(f"{source}: {name} must be positive, got {getattr(self, name)!r}")
         if self.marker_polarity not in ("dark", "bright"):
             raise InputError(f"{source}: marker_polarity must be 'dark' or 'bright', got {self.marker_polarity!r}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "geometry") -> Geometry:
-        """Build from a mapping of contract keys (keys the contract does not know are ignored)."""
-        known = {f.name for f in fields(cls)}
-        values = {k: v for k, v in values.items() if k in known}
+        """Build from a mapping of contract keys; a key the contract does not know is an error
+        (a misspelled key would otherwise do nothing), with the nearest known key suggested."""
+        known = [f.name for f in fields(cls)]
+        for key in values:
+            if key not in known:
+                near = difflib.get_close_matches(key, known, n=1)
+                hint = f" (did you mean {near[0]}?)" if near else f"; known keys: {', '.join(known)}"
+                raise InputError(f"{source}: unknown key {key!r}{hint}")
         required = ("sad_mm", "sid_mm", "pixel_mm", "columns", "rows", "center_col", "center_row")
         missing = [k for k in required if k not in values]
         if missing:
             raise InputError(f"{source}: missing key(s) {', '.join(missing)}")
+        for key, value in values.items():
+            _checked_field(source, key, str(cls.__dataclass_fields__[key].type), value, strict=True)
         try:
             return cls(**values)
         except InputError as exc:
@@ -188,18 +211,15 @@ class Geometry:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Geometry:
-        """Read and validate a ``geometry.toml`` file."""
+        """Read and validate a ``geometry.toml`` file (UTF-8; every key must be a contract key)."""
+        from .io import read_text
+
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InputError(f"{path}: file not found") from None
-        except OSError as exc:
-            raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+        text = read_text(path, "a geometry.toml file")
         try:
             values = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise InputError(f"{path}: not valid TOML ({exc})") from None
+            raise InputError(f"{path}: not valid TOML ({_one_line(exc)})") from None
         return cls.from_dict(values, source=str(path))
 
     def to_toml(self) -> str:

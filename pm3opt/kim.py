@@ -40,7 +40,19 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .geometry import Geometry
-from .io import atomic_writer, write_csv, write_json, write_reference, write_trajectory
+from .io import (
+    ResultFolder,
+    atomic_writer,
+    parse_integer,
+    parse_number,
+    read_table,
+    read_text,
+    write_csv,
+    write_json,
+    write_reference,
+    write_trajectory,
+)
+from .validate import check_reference_points
 
 __all__ = [
     "KIM_GEOMETRY_PATH",
@@ -100,30 +112,35 @@ class KimLog:
         return int(self.pixels.shape[1])
 
 
-def _read_text(path: Path, what: str) -> str:
-    try:
-        return path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found ({what})") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, expected {what}") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text file ({what})") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+def _log_columns(path: Path, header: list[str]) -> tuple[dict[str, int], int]:
+    """Column index by name and the number of markers of a log header."""
+    missing = [c for c in _FIXED_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)}: not a KIM MarkerLocationsGA log")
+    markers = 0
+    while f"Marker_{markers}_X" in header:
+        markers += 1
+    if markers < 3:
+        raise InputError(f"{path}: found {markers} marker column group(s) Marker_<m>_X; need at least 3")
+    needed = [f"Marker_{m}_{field}" for m in range(markers) for field in ("Y", "LR", "AP", "SI")]
+    missing = [c for c in needed if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+    return {name: j for j, name in enumerate(header)}, markers
 
 
-def _float(path: Path, line: int, column: str, text: str, *, allow_empty: bool = False) -> float:
-    text = text.strip()
-    if text == "" and allow_empty:
-        return math.nan
-    try:
-        value = float(text)
-    except ValueError:
-        raise InputError(f"{path}: row {line}: column {column!r} is not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise InputError(f"{path}: row {line}: column {column!r} is not finite: {text!r}")
-    return value
+def _log_row(path: Path, line: int, row: dict[str, str], markers: int) -> tuple[Any, ...]:
+    """Frame, time, gantry, pixels (n, 2), correlation (n,), KIM points (n, 3) of one data row."""
+    frame = parse_integer(path, line, row, "Frame No")
+
+    def cell(name: str) -> float:
+        return parse_number(path, line, row, name, allow_empty=True) if name in row else math.nan
+
+    pixels = [[cell(f"Marker_{m}_X"), cell(f"Marker_{m}_Y")] for m in range(markers)]
+    correlation = [cell(f"Marker_{m}_Correlation") for m in range(markers)]
+    points = [[cell(f"Marker_{m}_{a}") for a in ("LR", "AP", "SI")] for m in range(markers)]
+    time_s = parse_number(path, line, row, "Time (sec)")
+    return frame, time_s, parse_number(path, line, row, "Gantry"), pixels, correlation, points
 
 
 def read_kim_log(path: str | Path, segment: int = 0) -> KimLog:
@@ -132,7 +149,8 @@ def read_kim_log(path: str | Path, segment: int = 0) -> KimLog:
     Parameters
     ----------
     path : path
-        The log (comma-separated, header row first).
+        The log (comma-separated, header row first). Every data row must have as many
+        fields as the header (a row with one more or one fewer would shift the columns).
     segment : int
         Couch-shift segment index recorded for its frames.
 
@@ -142,59 +160,23 @@ def read_kim_log(path: str | Path, segment: int = 0) -> KimLog:
         Frames in the order of the log, which must be strictly increasing in time.
     """
     path = Path(path)
-    lines = _read_text(path, "a KIM MarkerLocationsGA log").splitlines()
-    if not lines or not lines[0].strip():
-        raise InputError(f"{path}: empty file, expected a KIM log header ({', '.join(_FIXED_COLUMNS)}, ...)")
-    header = [h.strip() for h in lines[0].split(",")]
-    missing = [c for c in _FIXED_COLUMNS if c not in header]
-    if missing:
-        raise InputError(f"{path}: missing column(s) {', '.join(missing)}: not a KIM MarkerLocationsGA log")
-    markers = 0
-    while f"Marker_{markers}_X" in header:
-        markers += 1
-    if markers < 3:
-        raise InputError(f"{path}: found {markers} marker column group(s) Marker_<m>_X; need at least 3")
-    col = {name: j for j, name in enumerate(header)}
-    needed = [f"Marker_{m}_{field}" for m in range(markers) for field in ("Y", "LR", "AP", "SI")]
-    missing = [c for c in needed if c not in col]
-    if missing:
-        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
-    frames, times, gantry, pixels, corr, points = [], [], [], [], [], []
-    for line_no, text in enumerate(lines[1:], start=2):
-        if not text.strip():
-            continue
-        cells = text.split(",")
-        if len(cells) < len(header) - 1:  # the trailing Filename may be absent
-            raise InputError(f"{path}: row {line_no}: {len(cells)} fields, the header has {len(header)}")
-
-        def cell(name: str, allow_empty: bool = False, cells: list[str] = cells, line: int = line_no) -> float:
-            j = col[name]
-            return _float(path, line, name, cells[j] if j < len(cells) else "", allow_empty=allow_empty)
-
-        frame = cell("Frame No")
-        if not frame.is_integer():
-            raise InputError(f"{path}: row {line_no}: column 'Frame No' must be an integer, got {frame!r}")
-        frames.append(int(frame))
-        times.append(cell("Time (sec)"))
-        gantry.append(cell("Gantry"))
-        pixels.append([[cell(f"Marker_{m}_X", True), cell(f"Marker_{m}_Y", True)] for m in range(markers)])
-        corr.append(
-            [cell(f"Marker_{m}_Correlation", True) if f"Marker_{m}_Correlation" in col else math.nan
-             for m in range(markers)]
-        )  # fmt: skip
-        points.append([[cell(f"Marker_{m}_{a}", True) for a in ("LR", "AP", "SI")] for m in range(markers)])
-    if not frames:
+    table = read_table(path, (), strict_fields=True)
+    _, markers = _log_columns(path, table.header)
+    rows = [_log_row(path, line, row, markers) for line, row in table.rows]
+    if not rows:
         raise InputError(f"{path}: no frames (the log has only a header)")
-    t = np.asarray(times)
+    frames, times, gantry, pixels, corr, points = (list(c) for c in zip(*rows))
+    t = np.asarray(times, dtype=float)
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         raise InputError(
-            f"{path}: row {bad[0] + 3}: Time (sec) {t[bad[0] + 1]:g} is not after the previous row's {t[bad[0]]:g}"
+            f"{path}: row {table.rows[bad[0] + 1][0]}: Time (sec) {t[bad[0] + 1]:g} is not after the previous "
+            f"row's {t[bad[0]]:g}"
         )
     return KimLog(
         kim_frame=np.asarray(frames, dtype=np.int64),
         time_s=t,
-        gantry_deg=np.asarray(gantry),
+        gantry_deg=np.asarray(gantry, dtype=float),
         pixels=np.asarray(pixels, dtype=float),
         correlation=np.asarray(corr, dtype=float),
         kim_points_mm=np.asarray(points, dtype=float),
@@ -239,13 +221,13 @@ def read_kim_coords(path: str | Path) -> FloatArray:
     """
     path = Path(path)
     rows = []
-    for line_no, text in enumerate(_read_text(path, "KIM co-ords.txt").splitlines(), start=1):
+    for line_no, text in enumerate(read_text(path, "KIM co-ords.txt").splitlines(), start=1):
         parts = text.replace(",", " ").split()
         if not parts:
             continue
         if len(parts) != 3:
             raise InputError(f"{path}: row {line_no}: expected 3 numbers x y z (cm), got {len(parts)}")
-        rows.append([_float(path, line_no, "xyz"[j], p) for j, p in enumerate(parts)])
+        rows.append([parse_number(path, line_no, dict(zip("xyz", parts)), c) for c in "xyz"])
     if len(rows) < 4:
         raise InputError(f"{path}: expected at least 3 marker rows and a last isocentre row, got {len(rows)} row(s)")
     cm = np.asarray(rows)
@@ -302,11 +284,40 @@ class KimImport:
     summary: dict[str, Any]
 
 
+#: Largest difference (mm) between a planned and a KIM inter-marker distance that
+#: :func:`import_kim` accepts without ``force``. The real cases shipped with pm3opt differ by
+#: 0.38 and 0.41 mm; co-ords in mm instead of cm, or a wrong plan, differ by tens to hundreds.
+MAX_SHAPE_MISMATCH_MM = 2.0
+
+#: The files :func:`import_kim` writes (one result set).
+KIM_IMPORT_FILES = ("geometry.toml", "reference.csv", "detections.csv", "kim_trajectory.csv", "kim_import.json")
+
+
+def check_marker_plan(planned_mm: FloatArray, coords: str | Path, mismatch_mm: float, *, force: bool = False) -> None:
+    """Refuse a marker plan that cannot be this patient's: coincident or collinear markers, or
+    a layout that differs from KIM's by more than :data:`MAX_SHAPE_MISMATCH_MM` (unless ``force``)."""
+    try:
+        check_reference_points(planned_mm)
+    except InputError as exc:
+        raise InputError(f"{coords}: planned markers: {exc}") from None
+    gaps = np.linalg.norm(planned_mm[:, None] - planned_mm[None], axis=-1)[np.triu_indices(len(planned_mm), 1)]
+    if np.min(gaps) < 1.0:
+        raise InputError(f"{coords}: two planned markers are {np.min(gaps):.3g} mm apart (less than 1 mm)")
+    if mismatch_mm > MAX_SHAPE_MISMATCH_MM and not force:
+        raise InputError(
+            f"{coords}: the planned marker layout differs from KIM's by {mismatch_mm:.3g} mm (inter-marker "
+            f"distance), more than {MAX_SHAPE_MISMATCH_MM:g} mm: wrong plan or units (co-ords are cm)? "
+            "--force imports it anyway"
+        )
+
+
 def import_kim(
     logs: Sequence[str | Path],
     coords: str | Path,
     out_dir: str | Path,
     geometry: str | Path | Geometry | None = None,
+    *,
+    force: bool = False,
 ) -> KimImport:
     """Convert KIM logs and ``co-ords.txt`` into contract files.
 
@@ -317,15 +328,20 @@ def import_kim(
     coords : path
         ``co-ords.txt``.
     out_dir : path
-        Output folder (created): ``geometry.toml``, ``reference.csv``, ``detections.csv``,
-        ``kim_trajectory.csv``, ``kim_import.json``.
+        Output folder (created), written as one set (:class:`~pm3opt.io.ResultFolder`):
+        ``geometry.toml``, ``reference.csv``, ``detections.csv``, ``kim_trajectory.csv``,
+        ``kim_import.json``.
     geometry : path or Geometry, optional
         The machine's kV geometry; the fitted Varian KIM geometry by default.
+    force : bool
+        Import a plan whose layout differs from KIM's by more than
+        :data:`MAX_SHAPE_MISMATCH_MM` (coincident or collinear markers are always refused).
 
     Returns
     -------
     KimImport
     """
+    folder = ResultFolder(out_dir, KIM_IMPORT_FILES)
     if geometry is None:
         geometry = KIM_GEOMETRY_PATH
     geo = geometry if isinstance(geometry, Geometry) else Geometry.from_toml(geometry)
@@ -333,11 +349,25 @@ def import_kim(
     merged = merge_kim_logs([read_kim_log(p, segment=j) for j, p in enumerate(paths)], [str(p) for p in paths])
     planned = read_kim_coords(coords)
     order, mismatch = match_markers(planned, merged.kim_points_mm)
+    check_marker_plan(planned, coords, mismatch, force=force)
     reference = planned[order]
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {
+        "logs": [p.name for p in paths],
+        "coords": Path(coords).name,
+        "frames": merged.n_frames,
+        "markers": merged.n_markers,
+        "detections": int(np.sum(np.all(np.isfinite(merged.pixels), axis=-1))),
+        "marker_order": order.tolist(),
+        "shape_mismatch_mm": round(mismatch, 4),
+        "forced": bool(force and mismatch > MAX_SHAPE_MISMATCH_MM),
+        "time_span_s": [float(merged.time_s[0]), float(merged.time_s[-1])],
+    }
+    with folder.writing() as out:
+        _write_import(out, geo, merged, reference, summary)
+    return KimImport(log=merged, reference_mm=reference, marker_order=order, summary=summary)
+
+
+def _write_import(out: Path, geo: Geometry, merged: KimLog, reference: FloatArray, summary: dict[str, Any]) -> None:
     with atomic_writer(out / "geometry.toml") as handle:
         handle.write(geo.to_toml())
     write_reference(out / "reference.csv", reference)
@@ -362,15 +392,4 @@ def import_kim(
         detection_rows(),
     )  # fmt: skip
     write_trajectory(out / "kim_trajectory.csv", frames, merged.time_s, merged.gantry_deg, merged.kim_points_mm)
-    summary: dict[str, Any] = {
-        "logs": [p.name for p in paths],
-        "coords": Path(coords).name,
-        "frames": merged.n_frames,
-        "markers": merged.n_markers,
-        "detections": int(np.sum(np.all(np.isfinite(merged.pixels), axis=-1))),
-        "marker_order": order.tolist(),
-        "shape_mismatch_mm": round(mismatch, 4),
-        "time_span_s": [float(merged.time_s[0]), float(merged.time_s[-1])],
-    }
     write_json(out / "kim_import.json", summary)
-    return KimImport(log=merged, reference_mm=reference, marker_order=order, summary=summary)

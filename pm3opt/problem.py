@@ -30,6 +30,7 @@ A problem is validated once at construction; every solver trusts it. Build one w
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
 from .geometry import Geometry, kv_source_angle_deg
+from .validate import (
+    WEAK_ANGULAR_SPAN_DEG,
+    check_angular_span,
+    check_motion_prior,
+    check_nonnegative,
+    check_reference_points,
+    check_shape,
+    check_strictly_increasing,
+)
 
 __all__ = [
     "DEFAULT_TOLERANCE",
@@ -66,58 +76,22 @@ WEIGHT_READINGS: dict[str, dict[str, float]] = {
 DEFAULT_TOLERANCE = 5e-7
 
 
-def check_reference_points(points_mm: ArrayLike) -> FloatArray:
-    """Validate reference points: shape (n, 3), n >= 3, finite, not collinear.
-
-    Collinear means every point lies within 1e-6 of the spread of the points from the
-    line through them (relative to that spread), which leaves the rotation about that line
-    undetermined.
-    """
-    x = np.asarray(points_mm, dtype=float)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise InputError(f"Expected reference points of shape (n, 3), got {x.shape}")
-    if x.shape[0] < 3:
-        raise InputError(f"need at least 3 reference points, got {x.shape[0]}")
-    if not np.all(np.isfinite(x)):
-        raise InputError("reference points must be finite")
-    centred = x - x.mean(axis=0)
-    singular = np.linalg.svd(centred, compute_uv=False)
-    if singular[0] == 0 or singular[1] <= 1e-6 * singular[0]:
-        raise InputError("reference points are collinear: the rotation about their line is undetermined")
-    return x
+class DepthWarning(UserWarning):
+    """The projections' angles leave the depth of the points along the beam poorly determined."""
 
 
-def _check_motion_prior(mean: Any, precision: Any, n_points: int) -> tuple[FloatArray, FloatArray] | None:
-    """Validated ``(mu (n, 3), Lambda (n, 3, 3))`` of the motion-prior term, or None when absent.
-
-    ``Lambda`` must be symmetric to 1e-9 of its largest entry (it is then symmetrised) and
-    positive semi-definite to 1e-12 of its largest eigenvalue.
-    """
-    if mean is None and precision is None:
-        return None
-    if mean is None or precision is None:
-        raise InputError("motion_prior_mean_mm and motion_prior_precision must be given together")
-    mu = np.asarray(mean, dtype=float)
-    lam = np.asarray(precision, dtype=float)
-    if mu.shape != (n_points, 3):
-        raise InputError(f"Expected motion_prior_mean_mm of shape ({n_points}, 3), got {mu.shape}")
-    if lam.shape != (n_points, 3, 3):
-        raise InputError(f"Expected motion_prior_precision of shape ({n_points}, 3, 3), got {lam.shape}")
-    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(lam))):
-        raise InputError("motion_prior_mean_mm and motion_prior_precision must be finite")
-    scale = float(np.max(np.abs(lam)))
-    asymmetry = float(np.max(np.abs(lam - lam.transpose(0, 2, 1))))
-    if asymmetry > 1e-9 * scale:
-        raise InputError(f"motion_prior_precision must be symmetric; largest |L - L^T| is {asymmetry:.3g}")
-    lam = 0.5 * (lam + lam.transpose(0, 2, 1))
-    eigenvalues = np.linalg.eigvalsh(lam)
-    if np.min(eigenvalues) < -1e-12 * max(float(np.max(eigenvalues)), 0.0):
-        i = int(np.argmin(np.min(eigenvalues, axis=1)))
-        raise InputError(
-            f"motion_prior_precision must be positive semi-definite; point {i} has eigenvalue "
-            f"{float(np.min(eigenvalues[i])):.3g}"
+def warn_weak_depth(phi_deg: ArrayLike, source: str) -> None:
+    """Refuse an angular span below :data:`~pm3opt.validate.MIN_ANGULAR_SPAN_DEG`; warn below
+    :data:`~pm3opt.validate.WEAK_ANGULAR_SPAN_DEG`, with the factor by which a 2D error grows
+    along the beam (``1 / sin(span)``)."""
+    span = check_angular_span(phi_deg, source)
+    if span < WEAK_ANGULAR_SPAN_DEG:
+        warnings.warn(
+            f"{source}: the kV source angles span only {span:.3g} deg: the depth along the beam is poorly "
+            f"determined (a 2D error grows about {1.0 / np.sin(np.deg2rad(span)):.0f}-fold along the beam)",
+            DepthWarning,
+            stacklevel=2,
         )
-    return mu, lam
 
 
 def _frozen(array: NDArray[Any]) -> NDArray[Any]:
@@ -185,18 +159,35 @@ class Problem:
     motion_prior_precision: FloatArray | None = None
 
     def __post_init__(self) -> None:
-        set_ = object.__setattr__
         x = check_reference_points(self.reference_mm)
-        n = x.shape[0]
+        s, e, m = self._checked_rays(x.shape[0])
+        N, n = m.shape
+        t = check_strictly_increasing("time_s", self.time_s, N)
+        w_t, w_r = float(self.temporal_weight), float(self.rigid_weight)
+        if not (np.isfinite(w_t) and w_t >= 0):
+            raise InputError(f"temporal_weight must be finite and >= 0, got {self.temporal_weight!r}")
+        if not (np.isfinite(w_r) and w_r > 0):
+            raise InputError(f"rigid_weight must be finite and > 0, got {self.rigid_weight!r}")
+        self._set_labels(N, n)
+        self._set_weight_arrays(m)
+        prior = check_motion_prior(self.motion_prior_mean_mm, self.motion_prior_precision, n)
+        set_ = object.__setattr__
+        set_(self, "motion_prior_mean_mm", None if prior is None else _frozen(prior[0]))
+        set_(self, "motion_prior_precision", None if prior is None else _frozen(prior[1]))
+        for name, value in (("reference_mm", x), ("sources_mm", s), ("directions", e), ("mask", m), ("time_s", t)):
+            set_(self, name, _frozen(value))
+        set_(self, "temporal_weight", w_t)
+        set_(self, "rigid_weight", w_r)
+
+    def _checked_rays(self, n: int) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Sources (N, 3), unit directions (N, n, 3) zeroed where not detected, mask (N, n)."""
         s = np.asarray(self.sources_mm, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3:
             raise InputError(f"Expected sources_mm of shape (N, 3), got {s.shape}")
         N = s.shape[0]
         if N < 1:
             raise InputError("need at least one frame")
-        e = np.asarray(self.directions, dtype=float)
-        if e.shape != (N, n, 3):
-            raise InputError(f"Expected directions of shape ({N}, {n}, 3), got {e.shape}")
+        e = check_shape("directions", self.directions, (N, n, 3))
         m = np.asarray(self.mask)
         if m.shape != (N, n):
             raise InputError(f"Expected mask of shape ({N}, {n}), got {m.shape}")
@@ -214,19 +205,10 @@ class Problem:
             )
         if not m.any():
             raise InputError("no point is detected in any frame")
-        t = np.asarray(self.time_s, dtype=float)
-        if t.shape != (N,):
-            raise InputError(f"Expected time_s of shape ({N},), got {t.shape}")
-        if not np.all(np.isfinite(t)):
-            raise InputError("time_s must be finite")
-        if N > 1 and np.any(np.diff(t) <= 0):
-            k = int(np.flatnonzero(np.diff(t) <= 0)[0])
-            raise InputError(f"time_s must increase strictly; frame index {k + 1} is not after {k}")
-        w_t, w_r = float(self.temporal_weight), float(self.rigid_weight)
-        if not (np.isfinite(w_t) and w_t >= 0):
-            raise InputError(f"temporal_weight must be finite and >= 0, got {self.temporal_weight!r}")
-        if not (np.isfinite(w_r) and w_r > 0):
-            raise InputError(f"rigid_weight must be finite and > 0, got {self.rigid_weight!r}")
+        return s, e, m
+
+    def _set_labels(self, N: int, n: int) -> None:
+        """Frame numbers, gantry and kV angles, pixels: checked and frozen."""
         frame = np.arange(N) if self.frame is None else np.asarray(self.frame)
         if frame.shape != (N,) or (N > 1 and np.any(np.diff(frame) <= 0)):
             raise InputError(f"frame must be {N} increasing integers")
@@ -235,37 +217,23 @@ class Problem:
         if gantry.shape != (N,) or kv.shape != (N,):
             raise InputError(f"gantry_deg and kv_source_deg must have shape ({N},)")
         if self.pixels is not None:
-            px = np.asarray(self.pixels, dtype=float)
-            if px.shape != (N, n, 2):
-                raise InputError(f"Expected pixels of shape ({N}, {n}, 2), got {px.shape}")
-            set_(self, "pixels", _frozen(px))
-        d = np.ones((N, n)) if self.data_weights is None else np.asarray(self.data_weights, float)
-        c = np.ones(max(N - 1, 0)) if self.interval_weights is None else np.asarray(self.interval_weights, float)
-        a = np.ones(3) if self.temporal_axis_weights is None else np.asarray(self.temporal_axis_weights, float)
-        for name, value, shape in (
-            ("data_weights", d, (N, n)), ("interval_weights", c, (max(N - 1, 0),)),
-            ("temporal_axis_weights", a, (3,)),
-        ):  # fmt: skip
-            if value.shape != shape:
-                raise InputError(f"Expected {name} of shape {shape}, got {value.shape}")
-            if not np.all(np.isfinite(value)) or np.any(value < 0):
-                raise InputError(f"{name} must be finite and >= 0")
-        set_(self, "data_weights", _frozen(np.where(m, d, 0.0)))
-        set_(self, "interval_weights", _frozen(c))
-        set_(self, "temporal_axis_weights", _frozen(a))
-        prior = _check_motion_prior(self.motion_prior_mean_mm, self.motion_prior_precision, n)
-        set_(self, "motion_prior_mean_mm", None if prior is None else _frozen(prior[0]))
-        set_(self, "motion_prior_precision", None if prior is None else _frozen(prior[1]))
-        set_(self, "reference_mm", _frozen(x))
-        set_(self, "sources_mm", _frozen(s))
-        set_(self, "directions", _frozen(e))
-        set_(self, "mask", _frozen(m))
-        set_(self, "time_s", _frozen(t))
-        set_(self, "temporal_weight", w_t)
-        set_(self, "rigid_weight", w_r)
-        set_(self, "frame", _frozen(frame.astype(np.int64)))
-        set_(self, "gantry_deg", _frozen(gantry))
-        set_(self, "kv_source_deg", _frozen(kv))
+            object.__setattr__(self, "pixels", _frozen(check_shape("pixels", self.pixels, (N, n, 2))))
+        object.__setattr__(self, "frame", _frozen(frame.astype(np.int64)))
+        object.__setattr__(self, "gantry_deg", _frozen(gantry))
+        object.__setattr__(self, "kv_source_deg", _frozen(kv))
+
+    def _set_weight_arrays(self, m: NDArray[np.bool_]) -> None:
+        """``data_weights`` (zero where not detected), ``interval_weights``, ``temporal_axis_weights``."""
+        N, n = m.shape
+        d = np.ones((N, n)) if self.data_weights is None else self.data_weights
+        c = np.ones(max(N - 1, 0)) if self.interval_weights is None else self.interval_weights
+        a = np.ones(3) if self.temporal_axis_weights is None else self.temporal_axis_weights
+        d = check_nonnegative("data_weights", d, (N, n))
+        object.__setattr__(self, "data_weights", _frozen(np.where(m, d, 0.0)))
+        object.__setattr__(
+            self, "interval_weights", _frozen(check_nonnegative("interval_weights", c, (max(N - 1, 0),)))
+        )
+        object.__setattr__(self, "temporal_axis_weights", _frozen(check_nonnegative("temporal_axis_weights", a, (3,))))
 
     # ------------------------------------------------------------------ shape
     @property
@@ -485,6 +453,8 @@ class Problem:
                 raise InputError(f"{detections}: no detection has a confidence of at least {min_confidence:g}")
         if not det.mask.any():
             raise InputError(f"{detections}: no point is detected in any frame")
+        phi = kv_source_angle_deg(det.gantry_deg, geo.kv_offset_deg, det.kv_source_deg)
+        warn_weak_depth(phi[np.isfinite(pixels).all(axis=-1).any(axis=-1)], str(detections))
         return cls.from_detections(
             geo,
             ref.points_mm,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -84,50 +83,3 @@ class Result:
             "log": list(self.log),
             **self.info,
         }
-
-    def write(self, out_dir: str | Path, problem: Any, extra_summary: dict[str, Any] | None = None) -> None:
-        """Write ``trajectory.csv``, ``poses.csv`` and ``summary.json`` into ``out_dir``.
-
-        Each file is written atomically.
-
-        Parameters
-        ----------
-        out_dir : str or Path
-            Output folder, created if missing.
-        problem : Problem
-            The problem this result solves (frames, times, angles and weights for the files).
-        extra_summary : dict, optional
-            More entries for ``summary.json`` (for example the weights reading).
-        """
-        from .io import POSES_COLUMNS, write_csv, write_json, write_trajectory
-
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        write_trajectory(out / "trajectory.csv", problem.frame, problem.time_s, problem.gantry_deg, self.points_mm)
-        angles, quats = self.angles_deg, self.quaternions
-        rows = (
-            (
-                int(problem.frame[k]),
-                problem.time_s[k],
-                problem.gantry_deg[k],
-                *self.translations_mm[k],
-                *angles[k],
-                *quats[k],
-            )
-            for k in range(problem.n_frames)
-        )
-        write_csv(out / "poses.csv", POSES_COLUMNS, rows)
-        summary = self.summary()
-        summary.update(
-            {
-                "temporal_weight": problem.temporal_weight,
-                "rigid_weight": problem.rigid_weight,
-                "frames": problem.n_frames,
-                "points": problem.n_points,
-                "detections": int(problem.mask.sum()),
-                "frames_without_detection": problem.frames_without_detection,
-            }
-        )
-        if extra_summary:
-            summary.update(extra_summary)
-        write_json(out / "summary.json", summary)

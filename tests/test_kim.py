@@ -103,7 +103,7 @@ def test_log_errors_name_file_and_row(tmp_path: Path) -> None:
         read_kim_log(_write_log(tmp_path / "bad.txt", [rows[0], rows[0]]))
     broken = rows[1].split(",")
     broken[13] = " abc"
-    with pytest.raises(InputError, match=r"nan\.txt: row 3: column 'Marker_0_Y' is not a number"):
+    with pytest.raises(InputError, match=r"nan\.txt: row 3: column Marker_0_Y is not a number"):
         read_kim_log(_write_log(tmp_path / "nan.txt", [rows[0], ",".join(broken)]))
     (tmp_path / "other.txt").write_text("a, b, c\n1, 2, 3\n")
     with pytest.raises(InputError, match=r"missing column.*Frame No"):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -13,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import write_json
+from ..io import parse_integer, parse_number, read_table, read_text, write_json
 from ..problem import Problem
 from ..rigid import matrix_from_quaternion
 from ..solvers import get_solver, solver_names
@@ -61,38 +60,49 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+#: Largest difference of a frame's time between poses.csv and the detections (s).
+TIME_TOLERANCE_S = 1e-6
+
+
 def read_pose_rotations(path: Path, problem: Problem) -> np.ndarray:
-    """Rotations of ``poses.csv`` (its quaternions), matched to the problem's frames, shape (N, 3, 3)."""
-    if not path.is_file():
-        raise InputError(f"{path}: not found (expected poses.csv written by pm3opt reconstruct)")
-    columns = ("frame", "qw", "qx", "qy", "qz")
-    quaternions: dict[int, list[float]] = {}
-    with open(path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in columns if c not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
-        for line, row in enumerate(reader, start=2):
-            try:
-                quaternions[int(row["frame"])] = [float(row[c]) for c in columns[1:]]
-            except (TypeError, ValueError):
-                raise InputError(f"{path}: row {line}: frame and qw, qx, qy, qz must be numbers") from None
-    absent = [int(f) for f in problem.frame if int(f) not in quaternions]
-    if absent:
-        raise InputError(f"{path}: no pose for frame {absent[0]} of the detections")
-    q = np.array([quaternions[int(f)] for f in problem.frame])
-    if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=1) == 0):
-        raise InputError(f"{path}: quaternions must be finite and non-zero")
-    return matrix_from_quaternion(q)
+    """Rotations of ``poses.csv`` (its quaternions), shape (N, 3, 3); the file must hold exactly
+    the problem's frames, at the problem's times."""
+    table = read_table(path, ("frame", "time_s", "qw", "qx", "qy", "qz"))
+    poses: dict[int, tuple[int, float, list[float]]] = {}
+    for line, row in table.rows:
+        frame = parse_integer(table.path, line, row, "frame")
+        if frame in poses:
+            raise InputError(f"{table.path}: row {line}: duplicate frame {frame}")
+        q = [parse_number(table.path, line, row, c) for c in ("qw", "qx", "qy", "qz")]
+        poses[frame] = (line, parse_number(table.path, line, row, "time_s"), q)
+    frames = set(int(f) for f in problem.frame)
+    absent = sorted(frames - set(poses))
+    extra = sorted(set(poses) - frames)
+    if absent or extra:
+        what = f"no pose for frame {absent[0]}" if absent else f"frame {extra[0]} is not in the detections"
+        raise InputError(
+            f"{table.path}: {what} ({len(poses)} poses, {problem.n_frames} frames): "
+            "not a reconstruction of this problem"
+        )
+    for k, f in enumerate(problem.frame.tolist()):
+        line, time_s, _ = poses[f]
+        if abs(time_s - problem.time_s[k]) > TIME_TOLERANCE_S:
+            raise InputError(
+                f"{table.path}: row {line}: frame {f} at time_s {time_s:g}, the detections' at {problem.time_s[k]:g}"
+            )
+    quaternions = np.array([poses[f][2] for f in problem.frame.tolist()])
+    if np.any(np.linalg.norm(quaternions, axis=1) == 0):
+        raise InputError(f"{table.path}: quaternions must be non-zero")
+    return matrix_from_quaternion(quaternions)
 
 
 def _recorded_objective(folder: Path, problem: Problem) -> float | None:
-    """The objective in the reconstruction's summary.json, after checking its weights match."""
+    """The objective in the reconstruction's summary.json, after checking its weights, frames and points match."""
     summary = folder / "summary.json"
     if not summary.is_file():
         return None
     try:
-        data = json.loads(summary.read_text())
+        data = json.loads(read_text(summary, "summary.json of pm3opt reconstruct"))
         value = data.get("objective")
     except (json.JSONDecodeError, AttributeError):
         raise InputError(f"{summary}: not a JSON object") from None
@@ -104,7 +114,19 @@ def _recorded_objective(folder: Path, problem: Problem) -> float | None:
                 f"rigid_weight={data.get('rigid_weight')}; certify it with the same weights "
                 f"(--temporal-weight, --rigid-weight), not {problem.temporal_weight:g}, {problem.rigid_weight:g}"
             )
+    for key, mine in (("frames", problem.n_frames), ("points", problem.n_points), ("detections", problem.mask.sum())):
+        if data.get(key) is not None and int(data[key]) != int(mine):
+            raise InputError(f"{summary}: the reconstruction has {key} = {data[key]}, the problem {int(mine)}")
     return None if value is None else float(value)
+
+
+def check_recorded_objective(folder: Path, recorded: float | None, objective: float) -> None:
+    """The minimum over Y, T at the recorded rotations can only be at or below the recorded F."""
+    if recorded is not None and objective > recorded * (1.0 + 1e-6) + 1e-9:
+        raise InputError(
+            f"{folder / 'summary.json'}: recorded objective {recorded:.9g} is below the minimum {objective:.9g} "
+            "over Y and T at its rotations: the reconstruction is not of this problem"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,7 +139,13 @@ def run(args: argparse.Namespace) -> int:
     if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
         raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
     recorded: float | None
+    if args.json is not None and args.json.is_dir():
+        raise InputError(f"{args.json}: is a folder, expected the JSON file to write")
     if args.reconstruction is not None:
+        if not (args.reconstruction / "poses.csv").is_file():
+            raise InputError(
+                f"{args.reconstruction / 'poses.csv'}: not found (expected poses.csv written by pm3opt reconstruct)"
+            )
         rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
         recorded, origin = _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
     else:
@@ -133,6 +161,8 @@ def run(args: argparse.Namespace) -> int:
     if args.polish:
         rotations, _ = polish(reduced, rotations)
     cert = certify(reduced, rotations, relative_gap=args.relative_gap)
+    if args.reconstruction is not None and not args.polish:
+        check_recorded_objective(args.reconstruction, recorded, cert.objective)
     out: dict[str, Any] = {
         "candidate": origin, "polished": bool(args.polish), "frames": problem.n_frames,
         "recorded_objective": recorded, **cert.summary(), "build_seconds": build_seconds,

@@ -9,8 +9,9 @@ from typing import Any
 from rich.console import Console
 
 from ..errors import InputError
+from ..io import ResultFolder, write_csv, write_json
 from ..problem import Problem
-from ._common import add_weight_options, check_out_dir, weights_from_args
+from ._common import add_weight_options, weights_from_args
 
 HELP = "same problem through every formulation (production, cvxpy QP alternation, IPOPT), side by side"
 
@@ -96,7 +97,7 @@ def _format(value: Any, digits: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from formulations import COMPARISON_COLUMNS, compare_formulations, formulation_names
+    from formulations import compare_formulations, formulation_names
     from formulations.ipopt_joint import IPOPT_TOLERANCE
 
     problem, source = problem_from_args(args)
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(
                 f"--formulations: unknown {', '.join(unknown)}; choose from {', '.join(formulation_names())}"
             )
-    out = None if args.out is None else check_out_dir(args.out)
+    folder = None if args.out is None else ResultFolder(args.out, ("compare.csv", "compare.json"))
     common = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
     options: dict[str, dict[str, Any]] = {
         "qp-alternation": {"max_iterations": args.qp_max_iterations},
@@ -135,25 +136,31 @@ def run(args: argparse.Namespace) -> int:
             f"{row['seconds']:.3f}",
         )  # fmt: skip
     Console(width=max(Console().width, 120)).print(table)
-    if out is not None:
-        from ..io import write_csv, write_json
-
-        write_csv(
-            out / "compare.csv", COMPARISON_COLUMNS, ([row[c] for c in COMPARISON_COLUMNS] for row in comparison.rows)
-        )
-        write_json(
-            out / "compare.json",
-            {
-                "baseline": comparison.baseline,
-                "problem": {
-                    **source, "frames": problem.n_frames, "points": problem.n_points,
-                    "detections": int(problem.mask.sum()), "temporal_weight": problem.temporal_weight,
-                    "rigid_weight": problem.rigid_weight, "paper_objective": problem.is_paper_objective,
-                },
-                "options": {"common": common, **options},
-                "rows": comparison.rows,
-                "results": {name: result.summary() for name, result in comparison.results.items()},
-            },
-        )  # fmt: skip
-        console.print(f"-> {out / 'compare.csv'}, {out / 'compare.json'}")
+    if folder is not None:
+        with folder.writing() as tmp:
+            _write_comparison(tmp, comparison, problem, source, {"common": common, **options})
+        console.print(f"-> {args.out / 'compare.csv'}, {args.out / 'compare.json'}")
     return 0
+
+
+def _write_comparison(out: Path, comparison: Any, problem: Problem, source: dict[str, Any], options: Any) -> None:
+    """``compare.csv`` (one row per formulation) and ``compare.json`` into ``out``."""
+    from formulations import COMPARISON_COLUMNS
+
+    write_csv(
+        out / "compare.csv", COMPARISON_COLUMNS, ([row[c] for c in COMPARISON_COLUMNS] for row in comparison.rows)
+    )
+    write_json(
+        out / "compare.json",
+        {
+            "baseline": comparison.baseline,
+            "problem": {
+                **source, "frames": problem.n_frames, "points": problem.n_points,
+                "detections": int(problem.mask.sum()), "temporal_weight": problem.temporal_weight,
+                "rigid_weight": problem.rigid_weight, "paper_objective": problem.is_paper_objective,
+            },
+            "options": options,
+            "rows": comparison.rows,
+            "results": {name: result.summary() for name, result in comparison.results.items()},
+        },
+    )  # fmt: skip

@@ -12,12 +12,12 @@ from rich.console import Console
 from ..alternation import solve_alternation
 from ..fast import solve_fast
 from ..figures import plot_trajectories
-from ..io import write_json
+from ..io import ResultFolder, write_json, write_result
 from ..metrics import rotation_errors, trajectory_errors
 from ..pm3 import solve_pm3
 from ..problem import WEIGHT_READINGS
 from ..simulate import simulate
-from ._common import DEFAULT_READING, check_out_dir, metrics_table
+from ._common import DEFAULT_READING, metrics_table
 
 HELP = "end-to-end demo on built-in data: simulate, reconstruct, evaluate, plot"
 
@@ -51,9 +51,26 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+#: What the demo writes into its folder (one result set).
+DEMO_FILES = ("metrics.json", "identification.json", "trajectories.png")
+DEMO_FOLDERS = ("input", "reconstruction", "images-input")
+
+
 def run(args: argparse.Namespace) -> int:
+    folder = ResultFolder(args.out, DEMO_FILES, DEMO_FOLDERS)
+    with folder.writing() as tmp:
+        _demo(tmp, args)
     console = Console(width=max(Console().width, 132))
-    out = check_out_dir(args.out)
+    console.print(
+        f"inputs: {args.out / 'input'}; reconstruction: {args.out / 'reconstruction'}; "
+        f"figure: {args.out / 'trajectories.png'}"
+    )
+    return 0
+
+
+def _demo(out: Path, args: argparse.Namespace) -> None:
+    """Everything the demo writes, into ``out``."""
+    console = Console(width=max(Console().width, 132))
     weights = WEIGHT_READINGS[args.weights]
     sim = simulate(
         args.scenario,
@@ -71,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         # The other reading of the paper's weights, solved to its optimum by the fast solver
         # (the alternation needs thousands of iterations under paper-rigid).
         other_result = solve_fast(problem.with_weights(**WEIGHT_READINGS[other]))
-    result.write(out / "reconstruction", problem, {"weights_reading": args.weights})
+    write_result(out / "reconstruction", result, problem, {"weights_reading": args.weights})
     rows = []
     metrics = {}
     for name, res in (("PM3 (T only)", pm3), ("6-DoF PM3", result), (f"6-DoF, {other} (fast)", other_result)):
@@ -82,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     if not getattr(args, "no_images", False):
         rows += _image_pipeline(out, args, weights, metrics, console)
     write_json(out / "metrics.json", metrics)
-    figure = plot_trajectories(
+    plot_trajectories(
         out / "trajectories.png", problem.time_s, result.points_mm, sim.truth_points_mm,
         title=f"{sim.scenario.name}, noise {args.noise_mm} mm, weights {args.weights}",
     )  # fmt: skip
@@ -92,8 +109,6 @@ def run(args: argparse.Namespace) -> int:
         f"{result.seconds:.2f} s, objective {result.objective:.6g}; {other} (fast solver): {other_result.status} "
         f"after {other_result.iterations} steps in {other_result.seconds:.2f} s"
     )
-    console.print(f"inputs: {out / 'input'}; reconstruction: {out / 'reconstruction'}; figure: {figure}")
-    return 0
 
 
 def _image_pipeline(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -57,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     from ..detect import DetectorSettings, detect_images, write_detections
 
     console = Console(stderr=True)
+    if not (math.isfinite(args.motion_range_mm) and args.motion_range_mm > 0):
+        raise InputError(f"--motion-range-mm must be a positive number, got {args.motion_range_mm!r}")
     geometry = Geometry.from_toml(args.geometry)
     reference = read_reference(args.reference)
     if reference.points_mm.shape[0] != 4:

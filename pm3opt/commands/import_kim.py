@@ -7,8 +7,7 @@ from pathlib import Path
 
 from rich.console import Console
 
-from ..kim import import_kim
-from ._common import check_out_dir
+from ..kim import MAX_SHAPE_MISMATCH_MM, import_kim
 
 HELP = "convert KIM MarkerLocationsGA logs and co-ords.txt into contract files"
 
@@ -33,12 +32,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="geometry.toml of the machine (default: the fitted Varian KIM geometry shipped with pm3opt)",
     )  # fmt: skip
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--force", action="store_true",
+        help=f"import a marker plan whose layout differs from KIM's by more than {MAX_SHAPE_MISMATCH_MM:g} mm",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    out = check_out_dir(args.out)
-    result = import_kim(args.log, args.coords, out, geometry=args.geometry)
+    out = args.out
+    result = import_kim(args.log, args.coords, out, geometry=args.geometry, force=args.force)
     s = result.summary
     Console(stderr=True).print(
         f"{s['frames']} frames, {s['markers']} markers, {s['detections']} detections from {len(s['logs'])} log(s); "

@@ -8,9 +8,10 @@ from pathlib import Path
 from rich.console import Console
 
 from ..errors import InputError
+from ..io import RECONSTRUCTION_FILES, ResultFolder, write_result
 from ..problem import Problem
 from ..solvers import get_solver, solver_names
-from ._common import add_weight_options, check_out_dir, weights_from_args
+from ._common import add_weight_options, weights_from_args
 
 HELP = "6-DoF reconstruction: trajectory.csv, poses.csv and summary.json from contract files"
 
@@ -21,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help=HELP,
         description=(
             HELP + ". Reads geometry.toml, reference.csv and detections.csv (CONTRACT.md), solves "
-            "the 6-DoF PM3 problem and writes the reconstructed points, the poses and a summary."
+            "the 6-DoF PM3 problem and writes the reconstructed points, the poses and a summary. The three "
+            "files are written as one set: DIR holds the old complete result or the new one, never a mix."
         ),
     )
     p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
@@ -63,15 +65,16 @@ def run(args: argparse.Namespace) -> int:
     problem = Problem.from_files(
         args.geometry, args.reference, args.detections, min_confidence=args.min_confidence, **weights_from_args(args)
     )
-    out = check_out_dir(args.out)
+    folder = ResultFolder(args.out, RECONSTRUCTION_FILES)
     solve = get_solver(args.solver)
     with console.status(f"solving {problem.n_frames} frames x {problem.n_points} points with {args.solver}"):
         result = solve(problem, **solver_options(args))
     extra = {"weights_reading": args.weights, "tol": args.tol, "min_confidence": args.min_confidence}
-    result.write(out, problem, extra)
+    with folder.writing() as tmp:
+        write_result(tmp, result, problem, extra)
     console.print(
         f"{args.solver}: {result.status} after {result.iterations} iterations, objective {result.objective:.6g}, "
         f"{result.seconds:.3f} s; {problem.n_frames} frames ({problem.frames_without_detection} without "
-        f"detections), {int(problem.mask.sum())} detections -> {out}"
+        f"detections), {int(problem.mask.sum())} detections -> {args.out}"
     )
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 from pathlib import Path
@@ -56,6 +57,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+#: A dask scheduler address: protocol, host and port.
+SCHEDULER_ADDRESS = re.compile(r"^(tcp|tls|ws|wss|ucx)://[^\s/:]+:\d{1,5}$")
+
+
 def _terminate(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
@@ -69,6 +74,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--solver: unknown solver {args.solver!r}; choose one of {', '.join(solver_names())}")
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is not None and not SCHEDULER_ADDRESS.match(args.scheduler):
+        raise InputError(f"--scheduler: expected an address like tcp://host:port, got {args.scheduler!r}")
+    if args.max_iterations is not None and args.max_iterations < 1:
+        raise InputError(f"--max-iterations must be >= 1, got {args.max_iterations}")
+    if args.report_only and not any((args.out / "cases").glob("*.parquet")):
+        raise InputError(f"{args.out / 'cases'}: no stored cases to report (--report-only runs nothing)")
     out = check_out_dir(args.out)
     plan = paper_study(
         QUICK_SETTINGS if args.quick else FULL_SETTINGS, solver=args.solver,

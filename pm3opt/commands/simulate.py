@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 
+from ..io import ResultFolder
 from ..simulate import SCENARIOS, simulate
-from ._common import check_out_dir
+
+#: The files of a simulated arc (with --images also the folder images/).
+SIMULATION_FILES = ("geometry.toml", "reference.csv", "detections.csv", "truth.csv", "simulation.json")
 
 HELP = "synthetic arc of a paper scenario: geometry, reference, detections and truth"
 
@@ -52,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
         from ..simulate.images import TWO_MARKER_REFERENCE_MM
 
         reference = TWO_MARKER_REFERENCE_MM
+    folder = ResultFolder(args.out, SIMULATION_FILES, folders=("images",))
     sim = simulate(
         args.scenario,
         noise_mm=args.noise_mm,
@@ -62,26 +67,32 @@ def run(args: argparse.Namespace) -> int:
         missing_fraction=args.missing_fraction,
         reference_mm=reference,
     )
-    out = check_out_dir(args.out)
-    sim.write(out)
-    if reference is not None:
-        from dataclasses import replace
-
-        from ..simulate.images import Anatomy, ImageSettings, write_image_arc
-
-        settings = replace(ImageSettings(), bend_mm=args.bend_mm)
-        if args.i0_quanta is not None:
-            settings = replace(settings, i0_quanta=args.i0_quanta)
-        p = sim.problem
-        with Console(stderr=True).status(f"rendering {p.n_frames} projections"):
-            write_image_arc(
-                out / "images", sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
-                rotations=sim.truth_rotations, image_format=args.image_format, settings=settings, seed=args.seed,
-                anatomy=Anatomy.phantom(args.seed) if args.anatomy == "phantom" else None,
-            )  # fmt: skip
+    with folder.writing() as tmp:
+        sim.write(tmp)
+        if reference is not None:
+            _render(tmp / "images", sim, args)
+    out = args.out
     Console(stderr=True).print(
         f"{sim.scenario.name}: {sim.problem.n_frames} projections, {int(sim.problem.mask.sum())} detections "
         f"-> {out} (geometry.toml, reference.csv, detections.csv, truth.csv"
         + (f", images/ as {args.image_format} with truth_pixels.csv)" if reference is not None else ")")
     )
     return 0
+
+
+def _render(folder: Path, sim: Any, args: argparse.Namespace) -> None:
+    """The kV projections of the arc into ``folder``."""
+    from dataclasses import replace
+
+    from ..simulate.images import Anatomy, ImageSettings, write_image_arc
+
+    settings = replace(ImageSettings(), bend_mm=args.bend_mm)
+    if args.i0_quanta is not None:
+        settings = replace(settings, i0_quanta=args.i0_quanta)
+    p = sim.problem
+    with Console(stderr=True).status(f"rendering {p.n_frames} projections"):
+        write_image_arc(
+            folder, sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
+            rotations=sim.truth_rotations, image_format=args.image_format, settings=settings, seed=args.seed,
+            anatomy=Anatomy.phantom(args.seed) if args.anatomy == "phantom" else None,
+        )  # fmt: skip

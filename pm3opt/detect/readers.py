@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
@@ -35,6 +37,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError
 from ..geometry import Geometry, kv_source_angle_deg
+from ..io import Table, parse_integer, parse_number, read_table
 
 __all__ = ["ImageFrame", "read_image_folder"]
 
@@ -138,19 +141,19 @@ def _close(a: float, b: float) -> bool:
     return abs(a - b) <= _RTOL * max(abs(a), abs(b), 1e-12)
 
 
-def _check_dicom_header(
-    path: Path, ds: Any, geometry: Geometry
-) -> tuple[int, float, float, tuple[float, float] | None, int]:
-    """Checked (instance number, time, gantry angle, piercing point, intensity sign)."""
-    number = getattr(ds, "InstanceNumber", None)
-    if number is None or str(number).strip() == "":
-        raise InputError(f"{path}: DICOM without InstanceNumber (0020,0013), cannot order the frame")
-    gantry = getattr(ds, "GantryAngle", None)
-    if gantry is None or str(gantry).strip() == "":
-        raise InputError(f"{path}: DICOM without GantryAngle (300A,011E)")
-    time_s = _dicom_time_s(ds)
-    if time_s is None:
-        raise InputError(f"{path}: DICOM without AcquisitionDateTime (0008,002A) or AcquisitionTime (0008,0032)")
+def _dicom_number(path: Path, ds: Any, keyword: str, tag: str) -> float:
+    """A finite number from a DICOM attribute, or an InputError naming it."""
+    value = getattr(ds, keyword, None)
+    if value is None or str(value).strip() == "":
+        raise InputError(f"{path}: DICOM without {keyword} {tag}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise InputError(f"{path}: DICOM {keyword} {tag} is not finite: {str(value)!r}")
+    return number
+
+
+def _check_dicom_sizes(path: Path, ds: Any, geometry: Geometry) -> None:
+    """Image size, pixel spacing, SID and SAD against the geometry."""
     rows, cols = int(getattr(ds, "Rows", 0)), int(getattr(ds, "Columns", 0))
     if (rows, cols) != (geometry.rows, geometry.columns):
         raise InputError(f"{path}: image is {cols} x {rows} pixels, geometry says {geometry.columns} x {geometry.rows}")
@@ -171,12 +174,28 @@ def _check_dicom_header(
             raise InputError(
                 f"{path}: {keyword} {tag} = {float(value)} mm disagrees with {name} = {expected} of the geometry"
             )
+
+
+def _check_dicom_header(
+    path: Path, ds: Any, geometry: Geometry
+) -> tuple[int, float, float, tuple[float, float] | None, int]:
+    """Checked (instance number, time, gantry angle, piercing point, intensity sign)."""
+    number = getattr(ds, "InstanceNumber", None)
+    if number is None or str(number).strip() == "":
+        raise InputError(f"{path}: DICOM without InstanceNumber (0020,0013), cannot order the frame")
+    gantry = _dicom_number(path, ds, "GantryAngle", "(300A,011E)")
+    time_s = _dicom_time_s(ds)
+    if time_s is None:
+        raise InputError(f"{path}: DICOM without AcquisitionDateTime (0008,002A) or AcquisitionTime (0008,0032)")
+    _check_dicom_sizes(path, ds, geometry)
     piercing = None
     translation = getattr(ds, "XRayImageReceptorTranslation", None)
     if translation is not None and len(translation) >= 2:
         piercing = (float(translation[0]), float(translation[1]))
+        if not all(math.isfinite(v) for v in piercing):
+            raise InputError(f"{path}: DICOM XRayImageReceptorTranslation (3002,000D) is not finite")
     sign = int(getattr(ds, "PixelIntensityRelationshipSign", 1) or 1)
-    return int(number), float(time_s), float(gantry), piercing, sign
+    return int(number), float(time_s), gantry, piercing, sign
 
 
 def _dicom_loader(path: Path, geometry: Geometry, sign: int) -> Callable[[], NDArray[Any]]:
@@ -234,6 +253,13 @@ def _read_dicom_folder(
     for a, b in pairwise(numbers):
         if a == b:
             raise InputError(f"{folder}: two DICOM files with InstanceNumber {a}")
+    for first, second in pairwise(headers):
+        if second[1] <= first[1]:
+            raise InputError(
+                f"{second[5]}: acquisition time {second[1] - headers[0][1]:g} s is not after that of InstanceNumber "
+                f"{first[0]} ({first[5].name}, {first[1] - headers[0][1]:g} s): frames must be in time order by "
+                "InstanceNumber"
+            )
     t0 = headers[0][1]
     frames = [
         ImageFrame(number, time_s - t0, gantry, math.nan, path, piercing, _dicom_loader(path, geometry, sign))
@@ -249,52 +275,69 @@ def _image_loader(path: Path, geometry: Geometry) -> Callable[[], NDArray[Any]]:
 
         if not path.exists():
             raise InputError(f"{path}: file not found (named in frames.csv)")
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        with quiet_stderr():  # libpng/libtiff print warnings on the process's stderr
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise InputError(f"{path}: not a readable TIFF/PNG image")
         if image.ndim != 2:
             raise InputError(f"{path}: expected a single-channel (grey) image, got shape {image.shape}")
-        if image.dtype not in (np.uint16, np.uint8, np.float32):
-            raise InputError(f"{path}: expected 16-bit (or 8-bit) grey values, got {image.dtype}")
+        if image.dtype != np.uint16:
+            bits = {np.dtype(np.uint8): "8-bit", np.dtype(np.float32): "32-bit float"}.get(
+                image.dtype, str(image.dtype)
+            )
+            raise InputError(f"{path}: expected 16-bit grey values (CONTRACT.md), got {bits}")
         if image.shape != (geometry.rows, geometry.columns):
             raise InputError(
                 f"{path}: image is {image.shape[1]} x {image.shape[0]} pixels, geometry says "
                 f"{geometry.columns} x {geometry.rows}"
             )
         if geometry.marker_polarity == "bright":
-            top = 65535.0 if image.dtype == np.uint16 else (255.0 if image.dtype == np.uint8 else float(image.max()))
-            return top - image.astype(np.float64)
+            return 65535.0 - image.astype(np.float64)
         return image
 
     return load
 
 
-def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
-    from ..io import _integer, _number, _open_table
+def _inside(folder: Path, table: Path, line: int, name: str) -> Path:
+    """The image named in frames.csv; it must lie inside the image folder (no absolute
+    path, no ``..`` or link leading out of it)."""
+    path = folder / name
+    if Path(name).is_absolute() or not path.resolve().is_relative_to(folder.resolve()):
+        raise InputError(f"{table}: row {line}: file {name!r} is outside the image folder {folder}")
+    return path
 
-    path, header, rows = _open_table(folder / "frames.csv", ("frame", "time_s", "file"))
-    has_gantry, has_kv = "gantry_deg" in header, "kv_source_deg" in header
-    if not (has_gantry or has_kv):
+
+def _frames_csv_row(
+    folder: Path, table: Table, line: int, row: dict[str, str]
+) -> tuple[int, float, float, float, Path]:
+    has_gantry, has_kv = "gantry_deg" in table.header, "kv_source_deg" in table.header
+    frame = parse_integer(table.path, line, row, "frame")
+    time_s = parse_number(table.path, line, row, "time_s")
+    gantry = parse_number(table.path, line, row, "gantry_deg", allow_empty=has_kv) if has_gantry else math.nan
+    kv = parse_number(table.path, line, row, "kv_source_deg", allow_empty=True) if has_kv else math.nan
+    if math.isnan(gantry) and math.isnan(kv):
+        raise InputError(f"{table.path}: row {line}: gantry_deg and kv_source_deg are both empty")
+    name = row.get("file", "")
+    if not name:
+        raise InputError(f"{table.path}: row {line}: column file is empty")
+    return frame, time_s, gantry, kv, _inside(folder, table.path, line, name)
+
+
+def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
+    table = read_table(folder / "frames.csv", ("frame", "time_s", "file"))
+    path = table.path
+    if not ("gantry_deg" in table.header or "kv_source_deg" in table.header):
         raise InputError(f"{path}: missing column gantry_deg (or kv_source_deg)")
-    if not rows:
+    if not table.rows:
         raise InputError(f"{path}: no frames (the table has only a header)")
     frames: list[ImageFrame] = []
     failures: list[tuple[str, str]] = []
     seen: dict[int, int] = {}
-    for line, row in rows:
-        frame = _integer(path, line, row, "frame")
+    for line, row in table.rows:
+        frame, time_s, gantry, kv, image_path = _frames_csv_row(folder, table, line, row)
         if frame in seen:
             raise InputError(f"{path}: row {line}: duplicate frame {frame} (first at row {seen[frame]})")
         seen[frame] = line
-        time_s = _number(path, line, row, "time_s")
-        gantry = _number(path, line, row, "gantry_deg", allow_empty=has_kv) if has_gantry else math.nan
-        kv = _number(path, line, row, "kv_source_deg", allow_empty=True) if has_kv else math.nan
-        if math.isnan(gantry) and math.isnan(kv):
-            raise InputError(f"{path}: row {line}: gantry_deg and kv_source_deg are both empty")
-        name = row.get("file", "")
-        if not name:
-            raise InputError(f"{path}: row {line}: column file is empty")
-        image_path = (folder / name) if not Path(name).is_absolute() else Path(name)
         if not image_path.is_file():
             failures.append((str(image_path), f"{image_path}: file not found (frames.csv row {line})"))
             continue
@@ -304,5 +347,23 @@ def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame]
         if b.time_s <= a.time_s:
             raise InputError(f"{path}: time_s must increase with frame, frame {b.frame} is not after frame {a.frame}")
     if not frames:
-        raise InputError(f"{path}: none of the {len(rows)} image file(s) named exists (first: {failures[0][1]})")
+        raise InputError(f"{path}: none of the {len(table.rows)} image file(s) named exists (first: {failures[0][1]})")
     return frames, failures
+
+
+@contextmanager
+def quiet_stderr() -> Iterator[None]:
+    """Silence the process's stderr (file descriptor 2) for a C library call that prints
+    warnings there (libpng, libtiff); Python's own ``sys.stderr`` is untouched."""
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)

@@ -150,6 +150,10 @@ class Simulation:
         write_json(out / "simulation.json", {"scenario": self.scenario.name, **self.settings})
 
 
+#: Largest number of projections :func:`simulate` makes (a sanity limit, 10 times a long arc).
+MAX_FRAMES = 100_000
+
+
 def simulate(
     name: str = "TRM",
     *,
@@ -200,7 +204,7 @@ def simulate(
     sc = scenario(name)
     if noise_mm < 0 or not np.isfinite(noise_mm):
         raise InputError(f"noise_mm must be >= 0, got {noise_mm!r}")
-    if not 0 <= missing_fraction < 1:
+    if not (np.isfinite(missing_fraction) and 0 <= missing_fraction < 1):
         raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
     if trace not in ("lujan", "liver"):
         raise InputError(f"trace must be 'lujan' or 'liver', got {trace!r}")
@@ -209,8 +213,10 @@ def simulate(
     dt = sc.interval_s if interval_s is None else float(interval_s)
     if n < 2:
         raise InputError(f"need at least 2 frames, got {n}")
-    if dt <= 0:
-        raise InputError(f"interval_s must be positive, got {dt!r}")
+    if n > MAX_FRAMES:
+        raise InputError(f"at most {MAX_FRAMES} frames, got {n}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise InputError(f"interval_s must be a positive number, got {dt!r}")
     x = PAPER_REFERENCE_MM if reference_mm is None else np.asarray(reference_mm, float)
     time_s = np.arange(n) * dt
     gantry = (gantry_start_deg + gantry_speed_deg_s * time_s) % 360.0

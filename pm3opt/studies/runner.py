@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 import warnings
 from collections import Counter
@@ -219,6 +220,34 @@ def run_study(
     return summary
 
 
+#: Seconds to wait for a dask scheduler to answer (connection and handshake).
+SCHEDULER_TIMEOUT_S = 30.0
+
+
+def connect_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> Any:
+    """A dask Client of the scheduler at ``address``, or an InputError within ``timeout_s``
+    (a listener that accepts the connection and never answers would otherwise hang dask)."""
+    from dask.distributed import Client
+
+    outcome: dict[str, Any] = {}
+
+    def connect() -> None:
+        try:
+            outcome["client"] = Client(address, timeout=timeout_s)
+        except BaseException as exc:  # handed to the caller's thread below
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=connect, name="pm3opt-connect", daemon=True)
+    thread.start()
+    thread.join(timeout_s + 5.0)
+    if thread.is_alive():
+        raise InputError(f"--scheduler {address}: no answer within {timeout_s:g} s (is it a dask scheduler?)")
+    if "error" in outcome:
+        exc = outcome["error"]
+        raise InputError(f"--scheduler {address}: cannot connect ({type(exc).__name__}: {exc})") from None
+    return outcome["client"]
+
+
 def _run_on_dask(
     todo: list[Case],
     store: CaseStore,
@@ -239,10 +268,7 @@ def _run_on_dask(
 
     cluster = None
     if scheduler:
-        try:
-            client = Client(scheduler, timeout=30)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+        client = connect_scheduler(scheduler)
     else:
         workers = n_workers or os.cpu_count() or 1
         with warnings.catch_warnings():
