@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -56,9 +57,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     caught: list[str] = []
-    with warnings.catch_warnings():
-        warnings.showwarning = _collector(caught)
-        code = _run(args)
+    handler = _LogCollector(caught)
+    logging.getLogger().addHandler(handler)  # library log records (pydicom) are not printed as they come
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _collector(caught)
+            code = _run(args)
+    finally:
+        logging.getLogger().removeHandler(handler)
     if code == 0:  # beside an error, only the error line(s)
         _print_warnings(args.command, caught)
     return code
@@ -97,6 +103,17 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
+class _LogCollector(logging.Handler):
+    """Collects library log records of level WARNING and above instead of printing them."""
+
+    def __init__(self, caught: list[str]) -> None:
+        super().__init__(logging.WARNING)
+        self.caught = caught
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.caught.append(f"{record.name}: {_one_line(Exception(record.getMessage()))}")
+
+
 def _collector(caught: list[str]) -> Callable[..., None]:
     def collect(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> None:
         caught.append(f"{category.__name__}: {_one_line(message) if isinstance(message, Warning) else message}")
@@ -109,7 +126,10 @@ MAX_WARNINGS = 5
 
 
 def _print_warnings(command: str, caught: list[str]) -> None:
-    distinct = list(dict.fromkeys(" ".join(w.split()) for w in caught))
+    by_text: dict[str, str] = {}  # one line per message, whether it came as a warning or a log record
+    for line in caught:
+        by_text.setdefault(line.split(": ", 1)[-1], line)
+    distinct = list(by_text.values())
     for text in distinct[:MAX_WARNINGS]:
         print(f"pm3opt {command}: warning: {text}", file=sys.stderr)
     if len(distinct) > MAX_WARNINGS:
