@@ -448,11 +448,10 @@ def test_no_library_warning_beside_the_one_line_error(tmp_path, capfd):
     dicom = tmp_path / "dicom"
     image = np.full((SMALL.rows, SMALL.columns), 30000, np.uint16)
     write_dicom(dicom / "a.dcm", image, SMALL, instance_number=1, time_s=0.0, gantry_deg=12.5)
-    text = str(pydicom.dcmread(str(dicom / "a.dcm")).GantryAngle).encode()
-    data = (dicom / "a.dcm").read_bytes()
-    assert data.count(text) == 1
-    broken = b"1" * (len(text) - 2) + b".."  # an invalid DS: pydicom warns and logs while reading it
-    (dicom / "a.dcm").write_bytes(data.replace(text, broken))
+    ds = pydicom.dcmread(str(dicom / "a.dcm"))
+    with pytest.warns(UserWarning, match="Invalid value for VR DS"):
+        ds.GantryAngle = "NaN"  # pydicom warns and logs about it again while reading it
+    ds.save_as(str(dicom / "a.dcm"))
     # in a separate process: pytest itself captures warnings and log records
     run = subprocess.run(
         [sys.executable, "-m", "pm3opt", "detect", "--geometry", str(folder / "geometry.toml"), "--reference",
