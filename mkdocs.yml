@@ -23,6 +23,7 @@ nav:
   - Identification: identification.md
   - Reproduction study: reproduce.md
   - Real data (KIM): kim.md
+  - What pm3opt refuses, and why: refusals.md
   - Command line: cli.md
   - API reference:
       - api/index.md

@@ -18,6 +18,7 @@ import logging
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 from .errors import InputError, SolverError
 
@@ -25,9 +26,16 @@ from .errors import InputError, SolverError
 COMMANDS = ["simulate", "detect", "reconstruct", "evaluate", "demo", "import-kim", "compare", "certify", "reproduce"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line too (the usage is in ``--help``)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (also used to generate the docs' command reference)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="pm3opt",
         description=(
             "6-DoF Projection Marker Matching: reconstruct tumour translation and rotation "

@@ -94,6 +94,13 @@ def kv_source_angle_deg(
     return phi
 
 
+#: Largest magnitude of a length (mm) or angle (degrees) in a geometry: 1e6 mm is a kilometre.
+MAX_GEOMETRY_VALUE = 1e6
+
+#: Largest image side in pixels.
+MAX_PIXELS = 100_000
+
+
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
@@ -113,12 +120,16 @@ def _checked_field(source: str, name: str, kind: str, value: Any, *, strict: boo
             raise InputError(f"{source}: {name} must be a number, got {value!r}") from None
         if not math.isfinite(number):
             raise InputError(f"{source}: {name} must be finite, got {value!r}")
+        if abs(number) > MAX_GEOMETRY_VALUE:
+            raise InputError(f"{source}: {name} is out of range (|x| <= {MAX_GEOMETRY_VALUE:g}), got {value!r}")
         return number
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
             raise InputError(f"{source}: {name} must be an integer, got {value!r}")
         if not (math.isfinite(float(value)) and float(value).is_integer()):
             raise InputError(f"{source}: {name} must be an integer, got {value!r}")
+        if abs(value) > MAX_PIXELS:
+            raise InputError(f"{source}: {name} is out of range (at most {MAX_PIXELS} pixels), got {value!r}")
         return int(value)
     if kind == "bool" and not isinstance(value, bool):
         raise InputError(f"{source}: {name} must be true or false, got {value!r}")

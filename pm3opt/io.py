@@ -78,6 +78,13 @@ RECONSTRUCTION_FILES = ("trajectory.csv", "poses.csv", "summary.json")
 
 _TEMP_TAG = ".pm3opt-"
 
+#: Largest magnitude of any number read from a file (mm, degrees, seconds, pixels): far beyond
+#: any physical value here (1e12 mm is 1000 km), far below where squares overflow float64.
+MAX_MAGNITUDE = 1e12
+
+#: Largest integer (frame, point) a table may hold: every integer up to 2^53 is exact in float64.
+MAX_INTEGER = 2**53
+
 
 # ---------------------------------------------------------------------------- permissions, temporaries
 def _umask() -> int:
@@ -400,6 +407,8 @@ def parse_number(path: Path, line: int, row: dict[str, str], column: str, *, all
         raise InputError(f"{path}: row {line}: column {column} is not a number: {text!r}") from None
     if not math.isfinite(value):
         raise InputError(f"{path}: row {line}: column {column} is not finite: {text!r}")
+    if abs(value) > MAX_MAGNITUDE:
+        raise InputError(f"{path}: row {line}: column {column} is out of range (|x| <= {MAX_MAGNITUDE:g}): {text!r}")
     return value
 
 
@@ -408,6 +417,8 @@ def parse_integer(path: Path, line: int, row: dict[str, str], column: str) -> in
     value = parse_number(path, line, row, column)
     if not value.is_integer():
         raise InputError(f"{path}: row {line}: column {column} must be an integer, got {row[column]!r}")
+    if abs(value) > MAX_INTEGER:  # (not reached while MAX_MAGNITUDE < 2^53; kept for the rule)
+        raise InputError(f"{path}: row {line}: column {column} is out of range (|n| <= 2^53), got {row[column]!r}")
     return int(value)
 
 
@@ -471,6 +482,49 @@ class Detections:
         return np.all(np.isfinite(self.pixels), axis=-1)
 
 
+def _frame_fields(table: Table, line: int, row: dict[str, str]) -> tuple[int, float, float, float]:
+    """``(frame, time_s, gantry_deg, kv_source_deg)`` of a detections row (NaN where not given)."""
+    has_gantry, has_kv = "gantry_deg" in table.header, "kv_source_deg" in table.header
+    path = table.path
+    frame = parse_integer(path, line, row, "frame")
+    time_s = parse_number(path, line, row, "time_s")
+    gantry = parse_number(path, line, row, "gantry_deg", allow_empty=has_kv) if has_gantry else math.nan
+    kv = parse_number(path, line, row, "kv_source_deg", allow_empty=has_gantry) if has_kv else math.nan
+    if math.isnan(gantry) and math.isnan(kv):
+        raise InputError(f"{path}: row {line}: gantry_deg and kv_source_deg are both empty")
+    return frame, time_s, gantry, kv
+
+
+def _same_frame(
+    path: Path, line: int, frame: int, fields: tuple[float, float], previous: tuple[int, float, float]
+) -> None:
+    p_line, p_time, p_gantry = previous
+    time_s, gantry = fields
+    if p_time != time_s or not (p_gantry == gantry or (math.isnan(p_gantry) and math.isnan(gantry))):
+        raise InputError(f"{path}: row {line}: frame {frame} has time_s/gantry_deg different from row {p_line}")
+
+
+def _extras(row: dict[str, str], names: Sequence[str]) -> dict[str, float]:
+    """Numeric extra columns of a row (non-numeric text is allowed and ignored)."""
+    extras = {}
+    for name in names:
+        try:
+            extras[name] = float(row.get(name, "") or "nan")
+        except ValueError:
+            continue
+    return extras
+
+
+def _check_frame_times(path: Path, frames: NDArray[np.int64], times: FloatArray, lines: dict[int, int]) -> None:
+    bad = np.flatnonzero(np.diff(times) <= 0)
+    if bad.size:
+        f0, f1 = frames[bad[0]], frames[bad[0] + 1]
+        raise InputError(
+            f"{path}: row {lines[int(f1)]}: time_s must increase with frame, "
+            f"but frame {f1} has time {times[bad[0] + 1]:g} s after frame {f0} at {times[bad[0]]:g} s"
+        )
+
+
 def read_detections(path: str | Path, n_points: int) -> Detections:
     """Read ``detections.csv`` for a reference of ``n_points`` points.
 
@@ -478,33 +532,21 @@ def read_detections(path: str | Path, n_points: int) -> Detections:
     was found in it: it stays in the result with all points masked out.
     """
     table = read_table(path, ("frame", "time_s", "point", "col_px", "row_px"))
-    path, header, rows = table.path, table.header, table.rows
-    has_gantry = "gantry_deg" in header
-    has_kv = "kv_source_deg" in header
-    if not (has_gantry or has_kv):
+    path = table.path
+    if not ("gantry_deg" in table.header or "kv_source_deg" in table.header):
         raise InputError(f"{path}: missing column gantry_deg (or kv_source_deg)")
-    if not rows:
+    if not table.rows:
         raise InputError(f"{path}: no detections (the table has only a header)")
-    extra_names = [c for c in header if c not in DETECTIONS_COLUMNS and c not in ("kv_source_deg", "")]
+    extra_names = [c for c in table.header if c not in DETECTIONS_COLUMNS and c not in ("kv_source_deg", "")]
     per_frame: dict[int, tuple[int, float, float, float]] = {}
     seen: dict[tuple[int, int], int] = {}
     entries: list[tuple[int, int, float, float, dict[str, float]]] = []
-    for line, row in rows:
-        frame = parse_integer(path, line, row, "frame")
-        time_s = parse_number(path, line, row, "time_s")
-        gantry = parse_number(path, line, row, "gantry_deg", allow_empty=has_kv) if has_gantry else math.nan
-        kv = parse_number(path, line, row, "kv_source_deg", allow_empty=has_gantry) if has_kv else math.nan
-        if math.isnan(gantry) and math.isnan(kv):
-            raise InputError(f"{path}: row {line}: gantry_deg and kv_source_deg are both empty")
-        previous = per_frame.get(frame)
-        if previous is None:
-            per_frame[frame] = (line, time_s, gantry, kv)
-        else:
-            p_line, p_time, p_gantry, _p_kv = previous
-            if p_time != time_s or not (p_gantry == gantry or (math.isnan(p_gantry) and math.isnan(gantry))):
-                raise InputError(f"{path}: row {line}: frame {frame} has time_s/gantry_deg different from row {p_line}")
-        col_text, row_text = row.get("col_px", ""), row.get("row_px", "")
-        if col_text == "" and row_text == "":
+    for line, row in table.rows:
+        frame, time_s, gantry, kv = _frame_fields(table, line, row)
+        if frame in per_frame:
+            _same_frame(path, line, frame, (time_s, gantry), per_frame[frame][:3])
+        per_frame.setdefault(frame, (line, time_s, gantry, kv))
+        if row.get("col_px", "") == "" and row.get("row_px", "") == "":
             continue  # a frame with no marker found at this point (or at all)
         point = parse_integer(path, line, row, "point")
         if not 0 <= point < n_points:
@@ -515,40 +557,25 @@ def read_detections(path: str | Path, n_points: int) -> Detections:
                 f"(first at row {seen[(frame, point)]})"
             )
         seen[(frame, point)] = line
-        col = parse_number(path, line, row, "col_px")
-        rowpx = parse_number(path, line, row, "row_px")
-        extras = {}
-        for name in extra_names:
-            try:
-                extras[name] = float(row.get(name, "") or "nan")
-            except ValueError:
-                continue  # non-numeric extra columns are allowed and ignored
-        entries.append((frame, point, col, rowpx, extras))
+        col, rowpx = parse_number(path, line, row, "col_px"), parse_number(path, line, row, "row_px")
+        entries.append((frame, point, col, rowpx, _extras(row, extra_names)))
     frames = np.array(sorted(per_frame), dtype=np.int64)
     times = np.array([per_frame[f][1] for f in frames.tolist()])
-    bad = np.flatnonzero(np.diff(times) <= 0)
-    if bad.size:
-        f0, f1 = frames[bad[0]], frames[bad[0] + 1]
-        raise InputError(
-            f"{path}: row {per_frame[int(f1)][0]}: time_s must increase with frame, "
-            f"but frame {f1} has time {times[bad[0] + 1]:g} s after frame {f0} at {times[bad[0]]:g} s"
-        )
+    _check_frame_times(path, frames, times, {f: v[0] for f, v in per_frame.items()})
     index = {int(f): k for k, f in enumerate(frames.tolist())}
     pixels = np.full((len(frames), n_points, 2), np.nan)
     extra = {name: np.full((len(frames), n_points), np.nan) for name in extra_names}
     for frame, point, col, rowpx, extras in entries:
-        k = index[frame]
-        pixels[k, point] = (col, rowpx)
+        pixels[index[frame], point] = (col, rowpx)
         for name, value in extras.items():
-            extra[name][k, point] = value
-    extra = {name: values for name, values in extra.items() if np.isfinite(values).any()}
+            extra[name][index[frame], point] = value
     return Detections(
         frame=frames,
         time_s=times,
         gantry_deg=np.array([per_frame[f][2] for f in frames.tolist()]),
         kv_source_deg=np.array([per_frame[f][3] for f in frames.tolist()]),
         pixels=pixels,
-        extra=extra,
+        extra={name: values for name, values in extra.items() if np.isfinite(values).any()},
     )
 
 

@@ -72,6 +72,14 @@ WEIGHT_READINGS: dict[str, dict[str, float]] = {
     "paper-rigid": {"temporal_weight": 1e-6, "rigid_weight": 1.0},
 }
 
+#: Largest weight of the temporal or rigid term: the data term is of order 1 mm^2 per
+#: detection, and a weight beyond 1e12 overflows the scale of the banded system in float64.
+MAX_WEIGHT = 1e12
+
+#: Smallest rigid weight (> 0 keeps the Y-system positive definite; below 1e-12 it is
+#: singular to rounding).
+MIN_RIGID_WEIGHT = 1e-12
+
 #: The paper's stopping threshold epsilon.
 DEFAULT_TOLERANCE = 5e-7
 
@@ -164,10 +172,12 @@ class Problem:
         N, n = m.shape
         t = check_strictly_increasing("time_s", self.time_s, N)
         w_t, w_r = float(self.temporal_weight), float(self.rigid_weight)
-        if not (np.isfinite(w_t) and w_t >= 0):
-            raise InputError(f"temporal_weight must be finite and >= 0, got {self.temporal_weight!r}")
-        if not (np.isfinite(w_r) and w_r > 0):
-            raise InputError(f"rigid_weight must be finite and > 0, got {self.rigid_weight!r}")
+        if not (np.isfinite(w_t) and 0 <= w_t <= MAX_WEIGHT):
+            raise InputError(f"temporal_weight must be in [0, {MAX_WEIGHT:g}], got {self.temporal_weight!r}")
+        if not (np.isfinite(w_r) and MIN_RIGID_WEIGHT <= w_r <= MAX_WEIGHT):
+            raise InputError(
+                f"rigid_weight must be in [{MIN_RIGID_WEIGHT:g}, {MAX_WEIGHT:g}], got {self.rigid_weight!r}"
+            )
         self._set_labels(N, n)
         self._set_weight_arrays(m)
         prior = check_motion_prior(self.motion_prior_mean_mm, self.motion_prior_precision, n)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
+from ..problem import DEFAULT_TOLERANCE, MAX_WEIGHT, MIN_RIGID_WEIGHT, WEIGHT_READINGS
 
 #: Reading of the paper's weights used when none is given (see FORMULATION.md). Measured:
 #: "paper-rigid" reproduces the paper's noise-free Simulation I when solved exactly, but its
@@ -42,6 +43,16 @@ def add_weight_options(parser: argparse.ArgumentParser) -> None:
 
 def weights_from_args(args: argparse.Namespace) -> dict[str, float]:
     """The weights chosen by ``--weights`` and the explicit overrides."""
+    for option, value, low, high in (
+        ("--temporal-weight", args.temporal_weight, 0.0, MAX_WEIGHT),
+        ("--rigid-weight", args.rigid_weight, MIN_RIGID_WEIGHT, MAX_WEIGHT),
+        ("--tol", args.tol, 0.0, 1.0),
+    ):
+        if value is not None and not (
+            math.isfinite(value) and low <= value <= high and (option != "--tol" or value > 0)
+        ):
+            interval = "(0, 1]" if option == "--tol" else f"[{low:g}, {high:g}]"
+            raise InputError(f"{option} must be a number in {interval}, got {value!r}")
     weights = dict(WEIGHT_READINGS[args.weights])
     if args.temporal_weight is not None:
         weights["temporal_weight"] = args.temporal_weight

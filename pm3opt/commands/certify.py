@@ -129,32 +129,57 @@ def check_recorded_objective(folder: Path, recorded: float | None, objective: fl
         )
 
 
-def run(args: argparse.Namespace) -> int:
-    from formulations.certificate import certify, polish
-    from formulations.reduced import reduced_problem
-    from formulations.sdp import first_frames, sdp_bound
-
-    start = time.perf_counter()
-    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
-    if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
-        raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
-    recorded: float | None
-    if args.json is not None and args.json.is_dir():
-        raise InputError(f"{args.json}: is a folder, expected the JSON file to write")
+def _candidate(args: argparse.Namespace, problem: Problem) -> tuple[np.ndarray, float | None, str]:
+    """Rotations to certify, the objective recorded with them and where they came from."""
     if args.reconstruction is not None:
         if not (args.reconstruction / "poses.csv").is_file():
             raise InputError(
                 f"{args.reconstruction / 'poses.csv'}: not found (expected poses.csv written by pm3opt reconstruct)"
             )
         rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
-        recorded, origin = _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
-    else:
-        options: dict[str, Any] = {}
-        if args.solver != "pm3":
-            options = {"tol": args.tol, "max_iterations": args.max_iterations}
-        result = get_solver(args.solver)(problem, **options)
-        rotations, recorded = result.rotations, float(result.objective)
-        origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
+        return rotations, _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
+    options: dict[str, Any] = {}
+    if args.solver != "pm3":
+        options = {"tol": args.tol, "max_iterations": args.max_iterations}
+    result = get_solver(args.solver)(problem, **options)
+    origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
+    return result.rotations, float(result.objective), origin
+
+
+def _sdp_lines(frames: int, problem: Problem, reduced: Any, rotations: np.ndarray, out: dict[str, Any]) -> list[str]:
+    """The SDP bound on the first ``frames`` frames: printed lines; figures added to ``out``."""
+    from formulations.certificate import polish
+    from formulations.reduced import reduced_problem
+    from formulations.sdp import first_frames, sdp_bound
+
+    sub = first_frames(problem, frames)
+    sub_reduced = reduced if frames == problem.n_frames else reduced_problem(sub)
+    bound = sdp_bound(sub_reduced)
+    sub_rotations = rotations[:frames]
+    if frames < problem.n_frames:  # the cut problem's own local minimum near the candidate
+        sub_rotations, _ = polish(sub_reduced, sub_rotations)
+    value = sub_reduced.value(sub_rotations)
+    cut = f"; candidate cut to {frames} frames and polished" if frames < problem.n_frames else ""
+    gap = value - bound.bound
+    out.update(sdp_frames=frames, sdp_bound=bound.bound, sdp_gap=gap, sdp_rank=bound.rank,
+               sdp_status=bound.status, sdp_seconds=bound.seconds, sdp_candidate_objective=value)  # fmt: skip
+    return [
+        f"SDP bound (N={frames:<3d})   {bound.bound:.9g}  ({bound.status}, rank {bound.rank}, {bound.seconds:.2f} s)",
+        f"SDP gap              {gap:.3e}  (relative {gap / abs(value) if value else gap:.2e}{cut})",
+    ]
+
+
+def run(args: argparse.Namespace) -> int:
+    from formulations.certificate import certify, polish
+    from formulations.reduced import reduced_problem
+
+    start = time.perf_counter()
+    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
+        raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
+    if args.json is not None and args.json.is_dir():
+        raise InputError(f"{args.json}: is a folder, expected the JSON file to write")
+    rotations, recorded, origin = _candidate(args, problem)
     tic = time.perf_counter()
     reduced = reduced_problem(problem)
     build_seconds = time.perf_counter() - tic
@@ -195,22 +220,7 @@ def run(args: argparse.Namespace) -> int:
         f"certificate seconds  {cert.seconds:.3f}  (building Q {build_seconds:.3f})",
     ]
     if args.sdp_frames:
-        sub = first_frames(problem, args.sdp_frames)
-        sub_reduced = reduced if args.sdp_frames == problem.n_frames else reduced_problem(sub)
-        bound = sdp_bound(sub_reduced)
-        sub_rotations = rotations[: args.sdp_frames]
-        if args.sdp_frames < problem.n_frames:  # the cut problem's own local minimum near the candidate
-            sub_rotations, _ = polish(sub_reduced, sub_rotations)
-        value = sub_reduced.value(sub_rotations)
-        cut = f"; candidate cut to {args.sdp_frames} frames and polished" if args.sdp_frames < problem.n_frames else ""
-        gap = value - bound.bound
-        out.update(sdp_frames=args.sdp_frames, sdp_bound=bound.bound, sdp_gap=gap, sdp_rank=bound.rank,
-                   sdp_status=bound.status, sdp_seconds=bound.seconds, sdp_candidate_objective=value)  # fmt: skip
-        lines += [
-            f"SDP bound (N={args.sdp_frames:<3d})   {bound.bound:.9g}  ({bound.status}, rank {bound.rank}, "
-            f"{bound.seconds:.2f} s)",
-            f"SDP gap              {gap:.3e}  (relative {gap / abs(value) if value else gap:.2e}{cut})",
-        ]
+        lines += _sdp_lines(args.sdp_frames, problem, reduced, rotations, out)
     seconds = time.perf_counter() - start
     out["total_seconds"] = seconds
     lines.append(f"total seconds        {seconds:.3f}")

@@ -75,10 +75,11 @@ def run(args: argparse.Namespace) -> int:
             args.images, geometry, reference.points_mm, settings,
             figures_dir=args.figures, figure_frames=args.figure_frames,
         )  # fmt: skip
+    if not run_.detections:
+        first = f"; first: {run_.failures[0][1]}" if run_.failures else ""
+        raise InputError(f"{args.images}: no frame could be read ({len(run_.failures)} failed{first})")
     for _, message in run_.failures:
         print(f"pm3opt detect: error: {message}", file=sys.stderr)
-    if not run_.detections:
-        raise InputError(f"{args.images}: no frame could be read ({len(run_.failures)} failed)")
     rows = write_detections(args.out, run_)
     n = len(run_.detections)
     markers = sum(int(d.found.sum()) for d in run_.detections)

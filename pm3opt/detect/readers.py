@@ -147,8 +147,8 @@ def _dicom_number(path: Path, ds: Any, keyword: str, tag: str) -> float:
     if value is None or str(value).strip() == "":
         raise InputError(f"{path}: DICOM without {keyword} {tag}")
     number = float(value)
-    if not math.isfinite(number):
-        raise InputError(f"{path}: DICOM {keyword} {tag} is not finite: {str(value)!r}")
+    if not (math.isfinite(number) and abs(number) <= 1e6):
+        raise InputError(f"{path}: DICOM {keyword} {tag} is not finite (or beyond 1e6): {str(value)!r}")
     return number
 
 
@@ -219,29 +219,45 @@ def _dicom_loader(path: Path, geometry: Geometry, sign: int) -> Callable[[], NDA
     return load
 
 
+def _dicom_header(path: Path, geometry: Geometry) -> tuple[Any, ...]:
+    """The checked header of one DICOM file, or an InputError naming it."""
+    import pydicom
+
+    try:
+        ds = pydicom.dcmread(str(path), stop_before_pixels=True)
+    except Exception as exc:  # pydicom raises many types for broken files
+        raise InputError(f"{path}: not a readable DICOM file ({type(exc).__name__})") from None
+    try:
+        return (*_check_dicom_header(path, ds, geometry), path)
+    except (TypeError, ValueError, OverflowError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"{path}: malformed DICOM value ({exc})") from None
+
+
+def _check_dicom_order(folder: Path, headers: list[tuple[Any, ...]]) -> None:
+    """InstanceNumbers distinct, acquisition times increasing with them."""
+    for first, second in pairwise(headers):
+        if first[0] == second[0]:
+            raise InputError(f"{folder}: two DICOM files with InstanceNumber {first[0]}")
+        if second[1] <= first[1]:
+            raise InputError(
+                f"{second[5]}: acquisition time {second[1] - headers[0][1]:g} s is not after that of InstanceNumber "
+                f"{first[0]} ({first[5].name}, {first[1] - headers[0][1]:g} s): frames must be in time order by "
+                "InstanceNumber"
+            )
+
+
 def _read_dicom_folder(
     folder: Path, files: list[Path], geometry: Geometry
 ) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
-    import pydicom
-    from pydicom.errors import InvalidDicomError
-
     headers = []
     failures: list[tuple[str, str]] = []
     for path in files:
         try:
-            ds = pydicom.dcmread(str(path), stop_before_pixels=True)
-        except (InvalidDicomError, OSError, ValueError, AttributeError, EOFError) as exc:
-            failures.append((str(path), f"{path}: not a readable DICOM file ({type(exc).__name__})"))
-            continue
-        try:
-            number, time_s, gantry, piercing, sign = _check_dicom_header(path, ds, geometry)
+            headers.append(_dicom_header(path, geometry))
         except InputError as exc:
             failures.append((str(path), str(exc)))
-            continue
-        except (TypeError, ValueError) as exc:
-            failures.append((str(path), f"{path}: malformed DICOM value ({exc})"))
-            continue
-        headers.append((number, time_s, gantry, piercing, sign, path))
     if not headers:
         if failures:
             raise InputError(
@@ -249,17 +265,7 @@ def _read_dicom_folder(
             )
         raise InputError(f"{folder}: no DICOM image found")
     headers.sort(key=lambda h: h[0])
-    numbers = [h[0] for h in headers]
-    for a, b in pairwise(numbers):
-        if a == b:
-            raise InputError(f"{folder}: two DICOM files with InstanceNumber {a}")
-    for first, second in pairwise(headers):
-        if second[1] <= first[1]:
-            raise InputError(
-                f"{second[5]}: acquisition time {second[1] - headers[0][1]:g} s is not after that of InstanceNumber "
-                f"{first[0]} ({first[5].name}, {first[1] - headers[0][1]:g} s): frames must be in time order by "
-                "InstanceNumber"
-            )
+    _check_dicom_order(folder, headers)
     t0 = headers[0][1]
     frames = [
         ImageFrame(number, time_s - t0, gantry, math.nan, path, piercing, _dicom_loader(path, geometry, sign))

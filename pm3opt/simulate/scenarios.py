@@ -150,6 +150,10 @@ class Simulation:
         write_json(out / "simulation.json", {"scenario": self.scenario.name, **self.settings})
 
 
+#: Largest 2D noise (mm on the detector) :func:`simulate` adds: beyond it the projections
+#: leave the detector (about 400 mm wide) and the numbers overflow.
+MAX_NOISE_MM = 50.0
+
 #: Largest number of projections :func:`simulate` makes (a sanity limit, 10 times a long arc).
 MAX_FRAMES = 100_000
 
@@ -202,8 +206,8 @@ def simulate(
         the true points ``(N, n, 3)``, rotations ``(N, 3, 3)`` and translations ``(N, 3)``.
     """
     sc = scenario(name)
-    if noise_mm < 0 or not np.isfinite(noise_mm):
-        raise InputError(f"noise_mm must be >= 0, got {noise_mm!r}")
+    if not (np.isfinite(noise_mm) and 0 <= noise_mm <= MAX_NOISE_MM):
+        raise InputError(f"noise_mm must be in [0, {MAX_NOISE_MM:g}] mm, got {noise_mm!r}")
     if not (np.isfinite(missing_fraction) and 0 <= missing_fraction < 1):
         raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
     if trace not in ("lujan", "liver"):
@@ -212,9 +216,9 @@ def simulate(
     n = sc.n_frames if n_frames is None else int(n_frames)
     dt = sc.interval_s if interval_s is None else float(interval_s)
     if n < 2:
-        raise InputError(f"need at least 2 frames, got {n}")
+        raise InputError(f"n_frames: need at least 2 frames, got {n}")
     if n > MAX_FRAMES:
-        raise InputError(f"at most {MAX_FRAMES} frames, got {n}")
+        raise InputError(f"n_frames: at most {MAX_FRAMES} frames, got {n}")
     if not (np.isfinite(dt) and dt > 0):
         raise InputError(f"interval_s must be a positive number, got {dt!r}")
     x = PAPER_REFERENCE_MM if reference_mm is None else np.asarray(reference_mm, float)
