@@ -128,7 +128,7 @@ def _checked_field(source: str, name: str, kind: str, value: Any, *, strict: boo
             raise InputError(f"{source}: {name} must be an integer, got {value!r}")
         if not (math.isfinite(float(value)) and float(value).is_integer()):
             raise InputError(f"{source}: {name} must be an integer, got {value!r}")
-        if abs(value) > MAX_PIXELS:
+        if abs(float(value)) > MAX_PIXELS:
             raise InputError(f"{source}: {name} is out of range (at most {MAX_PIXELS} pixels), got {value!r}")
         return int(value)
     if kind == "bool" and not isinstance(value, bool):

@@ -277,7 +277,9 @@ class ResultFolder:
         links). A folder where one of ``files`` goes (or a file where one of ``folders``
         goes) is refused at construction, before any work.
 
-    Use ``with result.writing() as tmp:`` and write the set into ``tmp``; on success the
+    Notes
+    -----
+    Write the set inside ``with folder.writing() as tmp:``, into ``tmp``; on success the
     temporary folder takes the place of ``out`` atomically, on error it is removed.
     """
 
