@@ -21,6 +21,7 @@ import json
 import re
 import shutil
 import tempfile
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -140,6 +141,17 @@ NAMES_SOMETHING = re.compile(r"/|--[a-z]|\b[a-z0-9]+_[a-z0-9_]+\b|'[^']*'")
 
 def snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+#: Exit statuses seen, per command (printed at the end of the module with ``pytest -s``).
+OUTCOMES: Counter[tuple[str, int]] = Counter()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report_outcomes():
+    yield
+    for (command, code), count in sorted(OUTCOMES.items()):
+        print(f"fuzz {command}: exit {code} x {count}")
 
 
 def run_and_check(capfd, args: list[str], out: Path, outputs: tuple[str, ...], scratch: Path) -> int:
