@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import sys
 import tempfile
 from collections import Counter
 from collections.abc import Callable
@@ -151,7 +152,7 @@ OUTCOMES: Counter[tuple[str, int]] = Counter()
 def _report_outcomes():
     yield
     for (command, code), count in sorted(OUTCOMES.items()):
-        print(f"fuzz {command}: exit {code} x {count}")
+        sys.__stderr__.write(f"fuzz {command}: exit {code} x {count}\n")
 
 
 def run_and_check(capfd, args: list[str], out: Path, outputs: tuple[str, ...], scratch: Path) -> int:
@@ -162,7 +163,8 @@ def run_and_check(capfd, args: list[str], out: Path, outputs: tuple[str, ...], s
         code = main(args)
     except SystemExit as exc:  # a usage error of argparse
         code = int(exc.code or 0)
-    _stdout, err = capfd.readouterr()
+    _, err = capfd.readouterr()
+    OUTCOMES[(args[0], code)] += 1
     assert "Traceback" not in err and "internal error" not in err, err
     lines = [line for line in err.splitlines() if line.strip()]
     if code == 0:
@@ -479,3 +481,74 @@ def test_fuzz_detect(capfd, folder_spec, motion):
 @given(folder_spec=image_folder(), motion=st.sampled_from([None, None, "nan", "-5", "0", "inf", "1e-9"]))
 def test_fuzz_detect_full(capfd, folder_spec, motion):
     _detect(capfd, folder_spec, motion)
+
+
+# ---------------------------------------------------------------------------- detect: DICOM folders
+DICOM_CHANGES = [
+    ("good", None), ("good", None), ("GantryAngle", "NaN"), ("GantryAngle", "inf"), ("GantryAngle", "abc"),
+    ("GantryAngle", "1e7"), ("GantryAngle", None), ("InstanceNumber", None), ("InstanceNumber", "1"),
+    ("AcquisitionTime", "xx"), ("AcquisitionTime", "000000"), ("AcquisitionDateTime", None),
+    ("ImagePlanePixelSpacing", None), ("ImagePlanePixelSpacing", [3.0, 2.0]), ("Rows", 50),
+    ("RTImageSID", "NaN"), ("XRayImageReceptorTranslation", ["nan", "0", "0"]),
+    ("PixelIntensityRelationshipSign", -1), ("junk", None), ("cut", None),
+]  # fmt: skip
+
+
+def _write_dicom(path: Path, k: int, change: tuple[str, object]) -> None:
+    import warnings
+
+    import pydicom
+
+    from pm3opt.geometry import Geometry
+    from pm3opt.simulate.images import write_dicom
+
+    small = Geometry(columns=128, rows=96, center_col=63.5, center_row=47.5, pixel_mm=3.0)
+    write_dicom(path, np.full((96, 128), 30000, np.uint16), small, instance_number=k + 1, time_s=1.0 * k,
+                gantry_deg=10.0 * k)  # fmt: skip
+    key, value = change
+    if key == "junk":
+        path.write_bytes(b"DICM" + b"\x07" * 40)
+    elif key == "cut":
+        path.write_bytes(path.read_bytes()[:300])
+    elif key != "good":
+        ds = pydicom.dcmread(str(path))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                if value is None:
+                    delattr(ds, key)
+                else:
+                    setattr(ds, key, value)
+                ds.save_as(str(path))
+            except (ValueError, TypeError, AttributeError, OverflowError):
+                path.write_bytes(b"not written")
+
+
+def _detect_dicom(capfd, changes: list[tuple[str, object]]) -> None:
+    from pm3opt.io import write_reference
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
+
+    with tempfile.TemporaryDirectory() as name:
+        scratch = Path(name)
+        images = scratch / "dicom"
+        images.mkdir()
+        for k, change in enumerate(changes):
+            _write_dicom(images / f"f{k}.dcm", k, change)
+        (scratch / "geometry.toml").write_text(SMALL_TOML)
+        write_reference(scratch / "reference.csv", TWO_MARKER_REFERENCE_MM)
+        args = ["detect", "--geometry", str(scratch / "geometry.toml"), "--reference", str(scratch / "reference.csv"),
+                "--images", str(images), "--out", str(scratch / "out" / "d.csv")]  # fmt: skip
+        run_and_check(capfd, args, scratch / "out", ("d.csv",), scratch)
+
+
+@fuzz(FAST)
+@given(changes=st.lists(st.sampled_from(DICOM_CHANGES), min_size=1, max_size=4))
+def test_fuzz_detect_dicom(capfd, changes):
+    _detect_dicom(capfd, changes)
+
+
+@pytest.mark.slow
+@fuzz(FULL)
+@given(changes=st.lists(st.sampled_from(DICOM_CHANGES), min_size=1, max_size=4))
+def test_fuzz_detect_dicom_full(capfd, changes):
+    _detect_dicom(capfd, changes)

@@ -478,3 +478,26 @@ def _tiff_folder(tmp_path: Path, n: int = 3) -> Path:
     (folder / "geometry.toml").write_text(SMALL.to_toml())
     write_reference(folder / "reference.csv", TWO_MARKER_REFERENCE_MM)
     return folder
+
+
+def test_no_libpng_warning_beside_the_one_line_error(tmp_path):
+    import struct
+    import zlib
+
+    import cv2
+
+    folder = _tiff_folder(tmp_path, n=1)
+    cv2.imwrite(str(folder / "a.png"), np.full((50, 60), 30000, np.uint16))  # the wrong size: refused
+    data = (folder / "a.png").read_bytes()
+    body = b"tEXtComment\x00hello"  # an ancillary chunk with a wrong CRC: libpng warns on fd 2
+    chunk = struct.pack(">I", len(body) - 4) + body + struct.pack(">I", (zlib.crc32(body) ^ 1) & 0xFFFFFFFF)
+    end = data.rfind(b"IEND") - 4
+    (folder / "a.png").write_bytes(data[:end] + chunk + data[end:])
+    (folder / "frames.csv").write_text("frame,time_s,gantry_deg,file\n0,0.0,0.0,a.png\n")
+    run = subprocess.run(
+        [sys.executable, "-m", "pm3opt", "detect", "--geometry", str(folder / "geometry.toml"), "--reference",
+         str(folder / "reference.csv"), "--images", str(folder), "--out", str(tmp_path / "d.csv")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert_one_line_error(run.returncode, run.stderr, "a.png", "pixels")
+    assert "libpng warning" not in run.stderr
