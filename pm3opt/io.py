@@ -217,6 +217,10 @@ def write_json(path: str | Path, data: Any) -> None:
 
 
 # ---------------------------------------------------------------------------- writing a result set
+#: Most entries of an output folder, besides the result set, that a new result carries over
+#: (as hard links): beyond it the folder is not a result folder (a home folder, say).
+MAX_CARRIED = 10_000
+
 _AT_FDCWD = -100
 _RENAME_EXCHANGE = 2
 
@@ -294,6 +298,29 @@ class ResultFolder:
         for name in self.folders:
             if (self.out / name).exists() and not (self.out / name).is_dir():
                 raise InputError(f"{self.out / name}: is a file where pm3opt writes its {name} folder; move it away")
+        if self.out.is_dir():
+            self._check_dedicated()
+
+    def _check_dedicated(self) -> None:
+        """The folder is replaced as a whole: it may not be a file-system root, a mount point,
+        the current folder (or hold it), nor hold more than :data:`MAX_CARRIED` other entries."""
+        resolved = self.out.resolve()
+        if os.path.ismount(resolved) or Path.cwd().resolve().is_relative_to(resolved):
+            raise InputError(
+                f"{self.out}: is a mount point or the current folder (or holds it); "
+                "give a folder of its own for the result"
+            )
+        owned = set(self.files) | set(self.folders)
+        count = 0
+        for root, dirs, names in os.walk(resolved):
+            if Path(root) == resolved:
+                dirs[:] = [d for d in dirs if d not in owned]
+                names = [n for n in names if n not in owned]
+            count += len(dirs) + len(names)
+            if count > MAX_CARRIED:
+                raise InputError(
+                    f"{self.out}: holds more than {MAX_CARRIED} entries besides the result; give a folder of its own"
+                )
 
     @contextmanager
     def writing(self) -> Iterator[Path]:

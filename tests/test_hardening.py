@@ -76,6 +76,15 @@ def test_A_fast_solver_on_the_noise_free_arc_writes_every_file(tmp_path, capfd):
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == ["poses.csv", "summary.json", "trajectory.csv"]
 
 
+def test_A_compare_with_the_fast_solver_writes_both_files(tmp_path, capfd):
+    code, _, err = cli(capfd, "compare", "--scenario", "TRM", "--formulations", "alternation,fast", "--out",
+                       tmp_path / "cmp")  # fmt: skip
+    assert code == 0, err
+    data = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert {row["formulation"] for row in data["rows"]} == {"alternation", "fast"}
+    assert (tmp_path / "cmp" / "compare.csv").read_text().count("\n") == 3
+
+
 def test_A_a_single_exact_frame_is_converged_not_stalled():
     from pm3opt.fast import solve_fast
     from pm3opt.problem import Problem
@@ -501,3 +510,20 @@ def test_no_libpng_warning_beside_the_one_line_error(tmp_path):
     )  # fmt: skip
     assert_one_line_error(run.returncode, run.stderr, "a.png", "pixels")
     assert "libpng warning" not in run.stderr
+
+
+def test_C_the_current_folder_or_a_crowded_one_is_not_replaced(tmp_path, capfd, monkeypatch):
+    import pm3opt.io as io
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.txt").write_text("x")
+    code, _, err = cli(capfd, "simulate", "--scenario", "TM", "--out", ".")
+    assert_one_line_error(code, err, "current folder")
+    crowded = tmp_path / "crowded"
+    crowded.mkdir()
+    for k in range(5):
+        (crowded / f"{k}.txt").write_text("x")
+    monkeypatch.setattr(io, "MAX_CARRIED", 3)
+    code, _, err = cli(capfd, "simulate", "--scenario", "TM", "--out", crowded)
+    assert_one_line_error(code, err, "holds more than 3 entries")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["crowded", "mine.txt"]
