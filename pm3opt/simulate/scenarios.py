@@ -154,6 +154,9 @@ class Simulation:
 #: leave the detector (about 400 mm wide) and the numbers overflow.
 MAX_NOISE_MM = 50.0
 
+#: Longest time between projections (s) :func:`simulate` accepts (an hour; a kV arc takes about a minute).
+MAX_INTERVAL_S = 3600.0
+
 #: Largest number of projections :func:`simulate` makes (a sanity limit, 10 times a long arc).
 MAX_FRAMES = 100_000
 
@@ -219,8 +222,8 @@ def simulate(
         raise InputError(f"n_frames: need at least 2 frames, got {n}")
     if n > MAX_FRAMES:
         raise InputError(f"n_frames: at most {MAX_FRAMES} frames, got {n}")
-    if not (np.isfinite(dt) and dt > 0):
-        raise InputError(f"interval_s must be a positive number, got {dt!r}")
+    if not (np.isfinite(dt) and 0 < dt <= MAX_INTERVAL_S):
+        raise InputError(f"interval_s must be in (0, {MAX_INTERVAL_S:g}] s, got {dt!r}")
     x = PAPER_REFERENCE_MM if reference_mm is None else np.asarray(reference_mm, float)
     time_s = np.arange(n) * dt
     gantry = (gantry_start_deg + gantry_speed_deg_s * time_s) % 360.0
