@@ -105,6 +105,30 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
+def _checked_float(source: str, name: str, value: Any, strict: bool) -> float:
+    if isinstance(value, bool) or (strict and not isinstance(value, (int, float))):
+        raise InputError(f"{source}: {name} must be a number, got {value!r}")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{source}: {name} must be a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise InputError(f"{source}: {name} must be finite, got {value!r}")
+    if abs(number) > MAX_GEOMETRY_VALUE:
+        raise InputError(f"{source}: {name} is out of range (|x| <= {MAX_GEOMETRY_VALUE:g}), got {value!r}")
+    return number
+
+
+def _checked_int(source: str, name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{source}: {name} must be an integer, got {value!r}")
+    if not (math.isfinite(float(value)) and float(value).is_integer()):
+        raise InputError(f"{source}: {name} must be an integer, got {value!r}")
+    if abs(float(value)) > MAX_PIXELS:
+        raise InputError(f"{source}: {name} is out of range (at most {MAX_PIXELS} pixels), got {value!r}")
+    return int(value)
+
+
 def _checked_field(source: str, name: str, kind: str, value: Any, *, strict: bool = False) -> Any:
     """One geometry value of type ``kind`` ("float", "int", "bool" or "str"), coerced.
 
@@ -112,25 +136,9 @@ def _checked_field(source: str, name: str, kind: str, value: Any, *, strict: boo
     (TOML ``sad_mm = true`` or ``sad_mm = "1000"``).
     """
     if kind == "float":
-        if isinstance(value, bool) or (strict and not isinstance(value, (int, float))):
-            raise InputError(f"{source}: {name} must be a number, got {value!r}")
-        try:
-            number = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"{source}: {name} must be a number, got {value!r}") from None
-        if not math.isfinite(number):
-            raise InputError(f"{source}: {name} must be finite, got {value!r}")
-        if abs(number) > MAX_GEOMETRY_VALUE:
-            raise InputError(f"{source}: {name} is out of range (|x| <= {MAX_GEOMETRY_VALUE:g}), got {value!r}")
-        return number
+        return _checked_float(source, name, value, strict)
     if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise InputError(f"{source}: {name} must be an integer, got {value!r}")
-        if not (math.isfinite(float(value)) and float(value).is_integer()):
-            raise InputError(f"{source}: {name} must be an integer, got {value!r}")
-        if abs(float(value)) > MAX_PIXELS:
-            raise InputError(f"{source}: {name} is out of range (at most {MAX_PIXELS} pixels), got {value!r}")
-        return int(value)
+        return _checked_int(source, name, value)
     if kind == "bool" and not isinstance(value, bool):
         raise InputError(f"{source}: {name} must be true or false, got {value!r}")
     if kind == "str" and not isinstance(value, str):

@@ -206,6 +206,8 @@ INPUTS = ("geometry.toml", "reference.csv", "detections.csv")
 @st.composite
 def broken_inputs(draw: st.DrawFn, arc: Path) -> dict[str, bytes]:
     """Replacement bytes for one to three of the contract files (possibly none: a valid run)."""
+    if draw(st.integers(0, 4)) == 0:
+        return {}  # valid files: the run must succeed with complete outputs
     chosen = draw(st.sets(st.sampled_from([*INPUTS, "truth.csv"]), max_size=2))
     out = {}
     for name in chosen:
