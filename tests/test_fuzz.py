@@ -229,7 +229,8 @@ def contract_args(folder: Path) -> list[str]:
 
 
 WEIGHTS = st.one_of(st.just([]), st.tuples(st.sampled_from(["--temporal-weight", "--rigid-weight", "--tol"]),
-                                           st.sampled_from([*HOSTILE_NUMBERS, "1", "1e-6"])).map(list))  # fmt: skip
+                                           st.sampled_from([*HOSTILE_NUMBERS, "1", "1e-6", "0.1", "0.5", "2", "10"]))
+                    .map(list))  # fmt: skip
 
 
 def fuzz(examples: int) -> Callable[..., object]:
