@@ -25,6 +25,7 @@ nav:
   - Real data (KIM): kim.md
   - What pm3opt refuses, and why: refusals.md
   - Command line: cli.md
+  - Architecture: architecture.md
   - API reference:
       - api/index.md
       - Geometry: api/geometry.md

@@ -1,6 +1,6 @@
 """The paper's simulation scenarios by name, with ground truth.
 
-Scenario names (FORMULATION.md, "The paper's simulation protocol"):
+Scenario names (docs: reproduce, "What is run"):
 
 | name | motion |
 | --- | --- |
@@ -161,6 +161,40 @@ MAX_INTERVAL_S = 3600.0
 MAX_FRAMES = 100_000
 
 
+def _check_settings(
+    sc: Scenario, noise_mm: float, missing_fraction: float, trace: str, n_frames: int | None, interval_s: float | None
+) -> tuple[int, float]:
+    """Check :func:`simulate`'s settings; the number of frames and the interval (s) to use."""
+    if not (np.isfinite(noise_mm) and 0 <= noise_mm <= MAX_NOISE_MM):
+        raise InputError(f"noise_mm must be in [0, {MAX_NOISE_MM:g}] mm, got {noise_mm!r}")
+    if not (np.isfinite(missing_fraction) and 0 <= missing_fraction < 1):
+        raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
+    if trace not in ("lujan", "liver"):
+        raise InputError(f"trace must be 'lujan' or 'liver', got {trace!r}")
+    n = sc.n_frames if n_frames is None else int(n_frames)
+    dt = sc.interval_s if interval_s is None else float(interval_s)
+    if n < 2:
+        raise InputError(f"n_frames: need at least 2 frames, got {n}")
+    if n > MAX_FRAMES:
+        raise InputError(f"n_frames: at most {MAX_FRAMES} frames, got {n}")
+    if not (np.isfinite(dt) and 0 < dt <= MAX_INTERVAL_S):
+        raise InputError(f"interval_s must be in (0, {MAX_INTERVAL_S:g}] s, got {dt!r}")
+    return n, dt
+
+
+def _true_motion(sc: Scenario, time_s: NDArray[Any], trace: str) -> tuple[FloatArray, FloatArray]:
+    """The scenario's true translations (N, 3) and rotations (N, 3, 3) at ``time_s``."""
+    n = time_s.shape[0]
+    if sc.translation:
+        translations = (
+            lujan_breathing_mm(time_s, sc.range_mm) if trace == "lujan" else liver_trace_mm(time_s, sc.range_mm)
+        )
+    else:
+        translations = np.zeros((n, 3))
+    # The rotation steps are per projection (the paper's 2 deg per frame).
+    return translations, rotations_from_angles(oscillation_angles_deg(n, sc.rotation_amplitude_deg))
+
+
 def simulate(
     name: str = "TRM",
     *,
@@ -209,33 +243,12 @@ def simulate(
         the true points ``(N, n, 3)``, rotations ``(N, 3, 3)`` and translations ``(N, 3)``.
     """
     sc = scenario(name)
-    if not (np.isfinite(noise_mm) and 0 <= noise_mm <= MAX_NOISE_MM):
-        raise InputError(f"noise_mm must be in [0, {MAX_NOISE_MM:g}] mm, got {noise_mm!r}")
-    if not (np.isfinite(missing_fraction) and 0 <= missing_fraction < 1):
-        raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
-    if trace not in ("lujan", "liver"):
-        raise InputError(f"trace must be 'lujan' or 'liver', got {trace!r}")
+    n, dt = _check_settings(sc, noise_mm, missing_fraction, trace, n_frames, interval_s)
     geometry = geometry or Geometry()
-    n = sc.n_frames if n_frames is None else int(n_frames)
-    dt = sc.interval_s if interval_s is None else float(interval_s)
-    if n < 2:
-        raise InputError(f"n_frames: need at least 2 frames, got {n}")
-    if n > MAX_FRAMES:
-        raise InputError(f"n_frames: at most {MAX_FRAMES} frames, got {n}")
-    if not (np.isfinite(dt) and 0 < dt <= MAX_INTERVAL_S):
-        raise InputError(f"interval_s must be in (0, {MAX_INTERVAL_S:g}] s, got {dt!r}")
     x = PAPER_REFERENCE_MM if reference_mm is None else np.asarray(reference_mm, float)
     time_s = np.arange(n) * dt
     gantry = (gantry_start_deg + gantry_speed_deg_s * time_s) % 360.0
-    if sc.translation:
-        translations = (
-            lujan_breathing_mm(time_s, sc.range_mm) if trace == "lujan" else liver_trace_mm(time_s, sc.range_mm)
-        )
-    else:
-        translations = np.zeros((n, 3))
-    # The rotation steps are per projection (the paper's 2 deg per frame).
-    angles = oscillation_angles_deg(n, sc.rotation_amplitude_deg)
-    rotations = rotations_from_angles(angles)
+    translations, rotations = _true_motion(sc, time_s, trace)
     truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
     phi = gantry + geometry.kv_offset_deg
     uv = geometry.project_to_detector_mm(truth, phi[:, None])
