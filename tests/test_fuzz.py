@@ -277,6 +277,14 @@ def _certify(capfd, arc: Path, replaced: dict[str, bytes], extra: list[str]) -> 
                       scratch)  # fmt: skip
 
 
+#: certify's own options (its weights must be the reconstruction's, so valid runs vary these).
+CERTIFY_OPTIONS = st.one_of(
+    st.just([]), st.just(["--polish"]),
+    st.tuples(st.just("--relative-gap"), st.sampled_from([*HOSTILE_NUMBERS, "1e-6", "1e-3", "0.1", "1e-9"])).map(list),
+    st.tuples(st.just("--sdp-frames"), st.sampled_from(["0", "2", "-1", "13", "x"])).map(list),
+)  # fmt: skip
+EXTRA = {"certify": CERTIFY_OPTIONS}
+
 COMMANDS = {"reconstruct": _reconstruct, "evaluate": _evaluate, "compare": _compare, "certify": _certify}
 
 
@@ -284,7 +292,9 @@ COMMANDS = {"reconstruct": _reconstruct, "evaluate": _evaluate, "compare": _comp
 @fuzz(FAST)
 @given(data=st.data())
 def test_fuzz_contract_files(command, arc, capfd, data):
-    COMMANDS[command](capfd, arc, data.draw(broken_inputs(arc)), data.draw(WEIGHTS))
+    replaced = data.draw(broken_inputs(arc))
+    extra = data.draw(EXTRA.get(command, WEIGHTS))
+    COMMANDS[command](capfd, arc, replaced, extra)
 
 
 @pytest.mark.slow
@@ -292,7 +302,9 @@ def test_fuzz_contract_files(command, arc, capfd, data):
 @fuzz(FULL)
 @given(data=st.data())
 def test_fuzz_contract_files_full(command, arc, capfd, data):
-    COMMANDS[command](capfd, arc, data.draw(broken_inputs(arc)), data.draw(WEIGHTS))
+    replaced = data.draw(broken_inputs(arc))
+    extra = data.draw(EXTRA.get(command, WEIGHTS))
+    COMMANDS[command](capfd, arc, replaced, extra)
 
 
 # ---------------------------------------------------------------------------- simulate, demo, reproduce: options
