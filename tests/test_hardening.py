@@ -392,7 +392,7 @@ def test_N_a_scheduler_that_never_answers_times_out():
     thread = threading.Thread(target=accept, daemon=True)
     thread.start()
     try:
-        with pytest.raises(InputError, match="no answer within 1 s|cannot connect"):  # dask may give up first
+        with pytest.raises(InputError, match=r"no answer within 1 s|cannot connect"):  # dask may give up first
             connect_scheduler(f"tcp://127.0.0.1:{server.getsockname()[1]}", timeout_s=1.0)
     finally:
         stop.set()
