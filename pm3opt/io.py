@@ -292,6 +292,11 @@ class ResultFolder:
         self.files, self.folders = tuple(files), tuple(folders)
         if self.out.exists() and not self.out.is_dir():
             raise InputError(f"{self.out}: exists and is not a folder")
+        for parent in self.out.absolute().parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise InputError(f"{self.out}: cannot be made, {parent} is a file")
+                break
         for name in self.files:
             if (self.out / name).is_dir():
                 raise InputError(f"{self.out / name}: is a folder where pm3opt writes its {name} file; move it away")

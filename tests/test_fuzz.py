@@ -238,11 +238,30 @@ def fuzz(examples: int) -> Callable[..., object]:
 
 
 # ---------------------------------------------------------------------------- the commands
-def _reconstruct(capfd, arc: Path, replaced: dict[str, bytes], extra: list[str]) -> None:
+#: Output places: a folder with a previous result, a new folder named with spaces and
+#: non-ASCII, a file, a path under a file, a folder where summary.json goes, a folder in /proc.
+OUT_KINDS = ["previous", "previous", "previous", "unicode", "file", "under-file", "summary-dir", "procfs"]
+
+
+def _out_place(folder: Path, kind: str) -> Path:
+    if kind == "unicode":
+        return folder / "résultat à 2"
+    if kind in ("file", "under-file"):
+        (folder / "plain").write_text("x")
+        return folder / "plain" if kind == "file" else folder / "plain" / "rec"
+    if kind == "summary-dir":
+        (folder / "rec2" / "summary.json").mkdir(parents=True)
+        return folder / "rec2"
+    if kind == "procfs":
+        return Path("/proc/pm3opt-fuzz/rec")
+    return folder / "rec"  # holds a previous result
+
+
+def _reconstruct(capfd, arc: Path, replaced: dict[str, bytes], extra: list[str], kind: str = "previous") -> None:
     with tempfile.TemporaryDirectory() as name:
         scratch = Path(name)
         folder = with_files(arc, scratch, replaced)
-        out = folder / "rec"  # holds a previous result
+        out = _out_place(folder, kind)
         run_and_check(capfd, ["reconstruct", *contract_args(folder), "--out", str(out), *extra], out,
                       ("trajectory.csv", "poses.csv", "summary.json"), scratch)  # fmt: skip
 
@@ -284,6 +303,20 @@ CERTIFY_OPTIONS = st.one_of(
     st.tuples(st.just("--sdp-frames"), st.sampled_from(["0", "2", "-1", "13", "x"])).map(list),
 )  # fmt: skip
 EXTRA = {"certify": CERTIFY_OPTIONS}
+
+
+@fuzz(FAST)
+@given(data=st.data(), kind=st.sampled_from(OUT_KINDS))
+def test_fuzz_reconstruct_output_places(arc, capfd, data, kind):
+    _reconstruct(capfd, arc, {}, data.draw(WEIGHTS), kind)
+
+
+@pytest.mark.slow
+@fuzz(FULL)
+@given(data=st.data(), kind=st.sampled_from(OUT_KINDS))
+def test_fuzz_reconstruct_output_places_full(arc, capfd, data, kind):
+    _reconstruct(capfd, arc, data.draw(broken_inputs(arc)), data.draw(WEIGHTS), kind)
+
 
 COMMANDS = {"reconstruct": _reconstruct, "evaluate": _evaluate, "compare": _compare, "certify": _certify}
 
