@@ -85,6 +85,12 @@ def test_A_compare_with_the_fast_solver_writes_both_files(tmp_path, capfd):
     assert (tmp_path / "cmp" / "compare.csv").read_text().count("\n") == 3
 
 
+def test_fuzz_finding_a_negative_seed_is_one_line(tmp_path, capfd):
+    code, _, err = cli(capfd, "demo", "--no-images", "--seed", "-1", "--out", tmp_path / "demo")
+    assert_one_line_error(code, err, "seed")
+    assert not (tmp_path / "demo").exists()
+
+
 def test_A_a_single_exact_frame_is_converged_not_stalled():
     from pm3opt.fast import solve_fast
     from pm3opt.problem import Problem

@@ -253,6 +253,8 @@ def simulate(
     phi = gantry + geometry.kv_offset_deg
     uv = geometry.project_to_detector_mm(truth, phi[:, None])
     pixels_exact = geometry.detector_mm_to_pixels(uv)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise InputError(f"seed must be an integer in [0, 2^63), got {seed!r}")
     rng = np.random.default_rng(seed)
     if noise_mm > 0:
         uv = uv + rng.normal(0.0, noise_mm, size=uv.shape)
