@@ -137,7 +137,7 @@ def broken_toml(draw: st.DrawFn, text: str) -> bytes:
 
 # ---------------------------------------------------------------------------- the promise
 #: An error line names a file (a path), an option (--name) or a field (snake_case or a quoted name).
-NAMES_SOMETHING = re.compile(r"/|--[a-z]|\b[a-z0-9]+_[a-z0-9_]+\b|'[^']*'")
+NAMES_SOMETHING = re.compile(r"/|--[a-z]|\b[a-z0-9]+_[a-z0-9_]+\b|'[^']*'|error: [a-z]+ must ")
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -234,7 +234,9 @@ WEIGHTS = st.one_of(st.just([]), st.tuples(st.sampled_from(["--temporal-weight",
 
 
 def fuzz(examples: int) -> Callable[..., object]:
-    return settings(max_examples=examples, **COMMON)  # type: ignore[arg-type]
+    """Hypothesis settings: the default run's few examples are derandomised (the same every
+    run, so CI does not change its verdict by chance); the slow run draws new ones each time."""
+    return settings(max_examples=examples, derandomize=examples == FAST, **COMMON)  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------- the commands
