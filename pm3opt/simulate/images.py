@@ -53,6 +53,7 @@ __all__ = [
     "iter_arc_images",
     "marker_polylines",
     "marker_separation_px",
+    "random_marker_pair",
     "render_projection",
     "write_dicom",
     "write_image",
@@ -216,6 +217,35 @@ class Anatomy:
             blobs=blobs,
         )
 
+    @classmethod
+    def near_markers(cls, seed: int = 0) -> Anatomy:
+        """The abdomen of :meth:`random` plus a bone edge and a gas pocket next to the
+        markers: a hollow rib-like bone cylinder whose outer surface passes 3-15 mm from the
+        isocentre, and a gas sphere (radius 8-15 mm) whose surface lies 4-15 mm from it. The
+        harder scene of the identification study."""
+        base = cls.random(seed)
+        rng = np.random.default_rng(10_000 + seed)
+        axis = np.array([rng.normal(), rng.normal() * 0.5, rng.uniform(0.3, 1.0)])
+        axis /= np.linalg.norm(axis)
+        side = rng.normal(size=3)
+        side -= (side @ axis) * axis
+        side /= np.linalg.norm(side)
+        outer = float(rng.uniform(5.0, 9.0))
+        point = side * (outer + rng.uniform(3.0, 15.0))
+        bone = [[*point, *axis, outer, 0.035], [*point, *axis, outer - 2.0, -0.025]]
+        radius = float(rng.uniform(8.0, 15.0))
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        gas = [[*(direction * (radius + rng.uniform(4.0, 15.0))), radius, -0.019]]
+        return cls(
+            body_semi_axes_mm=base.body_semi_axes_mm,
+            body_centre_mm=base.body_centre_mm,
+            mu_water_per_mm=base.mu_water_per_mm,
+            cylinders=np.vstack([base.cylinders, np.array(bone)]),
+            spheres=np.vstack([base.spheres, np.array(gas)]),
+            blobs=base.blobs,
+        )
+
     def line_integrals(self, source_mm: FloatArray, directions: FloatArray) -> FloatArray:
         """Line integral of the attenuation along rays (dimensionless).
 
@@ -271,6 +301,33 @@ def _cylinder_chord(offset: FloatArray, d: FloatArray, axis: FloatArray, radius:
 
 
 # ---------------------------------------------------------------------------- markers
+def random_marker_pair(
+    rng: np.random.Generator,
+    *,
+    length_mm: float = MARKER_LENGTH_MM,
+    separation_mm: tuple[float, float] = (3.0, 12.0),
+    max_si_offset_mm: float = 3.0,
+) -> FloatArray:
+    """A random reference of two linear markers for the harder studies, shape (4, 3).
+
+    Each marker's axis is uniform on the sphere (every inclination, so that a marker lying
+    near a transverse plane is seen end-on at some gantry angles); the centres are
+    ``separation_mm`` apart, mostly in the transverse plane (si offset at most
+    ``max_si_offset_mm``), so that the projections touch or cross at some angles. Points
+    0, 1 are marker A (the superior end first), 2, 3 marker B.
+    """
+    axes = rng.normal(size=(2, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    axes *= np.where(axes[:, 2:3] < 0, -1.0, 1.0)  # superior end first
+    heading = rng.uniform(0, 2 * np.pi)
+    distance = rng.uniform(*separation_mm)
+    offset = np.array([distance * np.cos(heading), distance * np.sin(heading), rng.uniform(-1, 1) * max_si_offset_mm])
+    centre = rng.uniform(-3.0, 3.0, 3)
+    centres = np.stack([centre + 0.5 * offset, centre - 0.5 * offset])
+    half = 0.5 * length_mm * axes
+    return np.array([centres[0] + half[0], centres[0] - half[0], centres[1] + half[1], centres[1] - half[1]])
+
+
 def marker_polylines(
     endpoints_mm: ArrayLike, bend_mm: float = 0.0, bend_directions: ArrayLike | None = None, pieces: int = 8
 ) -> FloatArray:
