@@ -298,7 +298,13 @@ def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame]
         if not image_path.is_file():
             failures.append((str(image_path), f"{image_path}: file not found (frames.csv row {line})"))
             continue
-        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, _image_loader(image_path, geometry)))
+        if image_path.suffix.lower() == ".xim":
+            from .xim import xim_loader
+
+            loader = xim_loader(image_path, geometry, gantry)
+        else:
+            loader = _image_loader(image_path, geometry)
+        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, loader))
     frames.sort(key=lambda f: f.frame)
     for a, b in pairwise(frames):
         if b.time_s <= a.time_s:

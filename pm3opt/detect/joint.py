@@ -1,0 +1,220 @@
+"""A two-marker image model fitted to the projection: both markers at once, with end
+positions and their uncertainties.
+
+Each marker is a blurred bar on the background-removed attenuation image (the white
+top-hat of ``-log I``, :func:`~.filters.ridge_image`): between its ends ``p0, p1`` (box
+pixels, ``(col, row)``) and along a parabolic centre line of sagitta ``b`` (bent markers),
+
+    m(x) = A exp(-o^2 / (2 s^2)) [Phi(t / s) - Phi((t - L) / s)]
+
+with ``t`` the position along ``p0 -> p1``, ``L = |p1 - p0|``, ``o`` the offset across
+from the centre line, ``A`` the ridge height and ``s`` the blur. The image model is a
+constant plus the two markers (their attenuations add where they touch or cross), fitted
+by least squares (:func:`scipy.optimize.least_squares`, Levenberg-Marquardt) to the
+pixels within ``reach_px`` of either starting segment. The uncertainty of the ends is the
+Gauss-Newton covariance ``sigma^2 (J^T J)^-1`` at the solution, ``sigma`` the robust
+(1.4826 MAD) residual level.
+
+Before the fit, each marker is moved by the best whole-pixel shift (within
+``search_px``) of its model template over the image, one marker at a time with the other
+subtracted: the narrow ridge gives the least-squares fit a basin of only about 2 px
+across the marker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["PairFit", "fit_marker_pair", "marker_model"]
+
+FloatArray = NDArray[np.float64]
+_N_MARKER = 7  # x0, y0, x1, y1, bend, log amplitude, log blur
+
+
+@dataclass(frozen=True)
+class PairFit:
+    """The fitted two-marker model (box pixel coordinates).
+
+    Attributes
+    ----------
+    ends_px : ndarray, shape (2, 2, 2)
+        ``[marker, end, (col, row)]``.
+    sd_px : ndarray, shape (2, 2, 2)
+        Standard deviations of the ends, same layout.
+    amplitude, blur_px, bend_px : ndarray, shape (2,)
+    noise : float
+        Robust residual level of the fit.
+    snr : ndarray, shape (2,)
+        Each marker's amplitude over ``noise``.
+    ok : bool
+        False when the fit failed (degenerate or non-finite).
+    """
+
+    ends_px: FloatArray
+    sd_px: FloatArray
+    amplitude: FloatArray
+    blur_px: FloatArray
+    bend_px: FloatArray
+    noise: float
+    snr: FloatArray
+    ok: bool
+
+
+def marker_model(params: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray:
+    """One marker's model at pixels ``(x, y)`` (module notes), params of length 7:
+    ``x0, y0, x1, y1, bend, log A, log s``."""
+    from scipy.special import ndtr
+
+    x0, y0, x1, y1, bend, log_a, log_s = params
+    dx, dy = x1 - x0, y1 - y0
+    length = max(float(np.hypot(dx, dy)), 1e-6)
+    ax, ay = dx / length, dy / length
+    rx, ry = x - x0, y - y0
+    t = rx * ax + ry * ay
+    n = -rx * ay + ry * ax
+    u = t / length
+    off = n - 4.0 * bend * u * (1.0 - u)
+    s = float(np.exp(log_s))
+    return float(np.exp(log_a)) * np.exp(-0.5 * (off / s) ** 2) * (ndtr(t / s) - ndtr((t - length) / s))
+
+
+def _pixels_near(ends: FloatArray, shape: tuple[int, int], reach_px: float) -> tuple[FloatArray, FloatArray]:
+    """Pixel centres within ``reach_px`` of either segment, clipped to the image."""
+    from ..geometry import segment_distance_px
+
+    h, w = shape
+    lo = np.floor(ends.reshape(-1, 2).min(axis=0) - reach_px).astype(int)
+    hi = np.ceil(ends.reshape(-1, 2).max(axis=0) + reach_px).astype(int)
+    c0, r0 = max(lo[0], 0), max(lo[1], 0)
+    c1, r1 = min(hi[0], w - 1), min(hi[1], h - 1)
+    if c1 < c0 or r1 < r0:
+        return np.zeros(0), np.zeros(0)
+    yy, xx = np.mgrid[r0 : r1 + 1, c0 : c1 + 1].astype(float)
+    pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    near = np.zeros(pts.shape[0], dtype=bool)
+    for seg in ends:
+        d = segment_distance_px(np.repeat(pts[:, None, :], 2, axis=1), np.broadcast_to(seg, (pts.shape[0], 2, 2)))
+        near |= d <= reach_px
+    return pts[near, 0], pts[near, 1]
+
+
+def _best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -> FloatArray:
+    """The whole-pixel shift (within ``search_px``) that best matches the marker's template."""
+    import cv2
+
+    ends = params[:4].reshape(2, 2)
+    h, w = image.shape
+    lo = np.floor(ends.min(axis=0) - 3).astype(int)
+    hi = np.ceil(ends.max(axis=0) + 3).astype(int)
+    c0, r0, c1, r1 = lo[0] - search_px, lo[1] - search_px, hi[0] + search_px, hi[1] + search_px
+    if c0 < 0 or r0 < 0 or c1 >= w or r1 >= h:
+        return params
+    yy, xx = np.mgrid[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1].astype(float)
+    local = params.copy()
+    local[5] = 0.0
+    template = marker_model(local, xx, yy).astype(np.float32)
+    if float(template.std()) <= 0:
+        return params
+    region = np.ascontiguousarray(image[r0 : r1 + 1, c0 : c1 + 1])
+    score = cv2.matchTemplate(region, template, cv2.TM_CCORR)
+    iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
+    out = params.copy()
+    out[[0, 2]] += ix - search_px
+    out[[1, 3]] += iy - search_px
+    return out
+
+
+def fit_marker_pair(
+    image: NDArray[np.float32],
+    start_px: FloatArray,
+    *,
+    reach_px: float = 4.0,
+    search_px: int = 0,
+    blur_px: float = 1.0,
+) -> PairFit:
+    """Fit the two-marker model (module notes) from starting ends ``start_px`` (2, 2, 2).
+
+    Parameters
+    ----------
+    image : ndarray of float32, shape (h, w)
+        Background-removed attenuation image (box coordinates).
+    start_px : ndarray, shape (2, 2, 2)
+        Starting ends ``[marker, end, (col, row)]``.
+    reach_px : float
+        Pixels within this distance of a starting segment enter the fit.
+    search_px : int
+        Whole-pixel shift search of each marker before the fit (0: none).
+    blur_px : float
+        Starting blur ``s``.
+    """
+    from scipy.optimize import least_squares
+
+    start = np.asarray(start_px, dtype=float).reshape(2, 2, 2)
+    params = []
+    for j in range(2):
+        height = _height_along(image, start[j])
+        params.append(np.r_[start[j].ravel(), 0.0, np.log(max(height, 1e-4)), np.log(blur_px)])
+    if search_px > 0:
+        for _ in range(2):
+            for j in range(2):
+                other = params[1 - j]
+                ends_o = other[:4].reshape(2, 2)
+                clean = image
+                if np.linalg.norm(ends_o[1] - ends_o[0]) > 0:
+                    clean = _subtract(image, other, reach_px + 2)
+                params[j] = _best_shift(clean, params[j], search_px)
+    p0 = np.r_[params[0], params[1], 0.0]
+    ends_now = p0[[0, 1, 2, 3, 7, 8, 9, 10]].reshape(2, 2, 2)
+    x, y = _pixels_near(ends_now, image.shape, reach_px + 1.0)
+    failed = PairFit(start, np.full((2, 2, 2), np.inf), np.zeros(2), np.zeros(2), np.zeros(2), np.nan, np.zeros(2), False)
+    if x.size < 2 * p0.size:
+        return failed
+    data = image[y.astype(int), x.astype(int)].astype(float)
+
+    def residual(p: FloatArray) -> FloatArray:
+        return marker_model(p[:7], x, y) + marker_model(p[7:14], x, y) + p[14] - data
+
+    try:
+        sol = least_squares(residual, p0, method="lm", x_scale="jac", max_nfev=60 * p0.size)
+    except (ValueError, np.linalg.LinAlgError):
+        return failed
+    p = sol.x
+    if not np.all(np.isfinite(p)):
+        return failed
+    r = sol.fun
+    noise = 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9
+    jac = sol.jac
+    try:
+        cov = noise**2 * np.linalg.pinv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return failed
+    ends = p[[0, 1, 2, 3, 7, 8, 9, 10]].reshape(2, 2, 2)
+    sd = np.sqrt(np.maximum(np.diag(cov)[[0, 1, 2, 3, 7, 8, 9, 10]], 0.0)).reshape(2, 2, 2)
+    amplitude = np.exp(p[[5, 12]])
+    return PairFit(
+        ends_px=ends, sd_px=sd, amplitude=amplitude, blur_px=np.exp(p[[6, 13]]), bend_px=p[[4, 11]],
+        noise=noise, snr=amplitude / noise, ok=bool(sol.success or sol.status > 0),
+    )  # fmt: skip
+
+
+def _height_along(image: NDArray[np.float32], ends: FloatArray) -> float:
+    """Median image value on the segment (a starting amplitude)."""
+    t = np.linspace(0.2, 0.8, 7)
+    pts = ends[0][None, :] + t[:, None] * (ends[1] - ends[0])[None, :]
+    h, w = image.shape
+    c = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
+    r = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
+    return float(np.median(image[r, c]))
+
+
+def _subtract(image: NDArray[np.float32], params: FloatArray, reach_px: float) -> NDArray[np.float32]:
+    """``image`` minus one marker's model near it."""
+    ends = params[:4].reshape(1, 2, 2)
+    x, y = _pixels_near(np.concatenate([ends, ends]), image.shape, reach_px)
+    out = image.copy()
+    if x.size:
+        out[y.astype(int), x.astype(int)] -= marker_model(params, x, y).astype(np.float32)
+    return out
