@@ -36,7 +36,7 @@ def test_xim_agrees_with_pylinac_when_installed(tmp_path):
 
 def test_bad_xim_files_give_one_line_errors(tmp_path):
     (tmp_path / "junk.xim").write_bytes(b"not an xim file at all")
-    with pytest.raises(InputError, match="junk.xim: not a .xim file"):
+    with pytest.raises(InputError, match=r"junk\.xim: not a \.xim file"):
         read_xim(tmp_path / "junk.xim")
     write_xim(tmp_path / "cut.xim", np.ones((10, 10), dtype=int))
     data = (tmp_path / "cut.xim").read_bytes()

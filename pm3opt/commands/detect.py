@@ -50,6 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--no-refine", action="store_true", help="keep the paper's pixel endpoints (no sub-pixel refinement)"
     )
+    p.add_argument(
+        "--second-pass", action="store_true",
+        help="tracking-aided second pass: reconstruct the first pass, predict every frame's endpoints and "
+        "identify each frame again around them (writes col_sd_px,row_sd_px and a calibrated confidence); "
+        "without it every frame is read on its own",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -70,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     with console.status("identifying marker endpoints"):
         run_ = detect_images(
             args.images, geometry, reference.points_mm, settings,
-            figures_dir=args.figures, figure_frames=args.figure_frames,
+            figures_dir=args.figures, figure_frames=args.figure_frames, second_pass=args.second_pass,
         )  # fmt: skip
     for _, message in run_.failures:
         print(f"pm3opt detect: error: {message}", file=sys.stderr)

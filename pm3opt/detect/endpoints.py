@@ -61,6 +61,7 @@ __all__ = [
     "MarkerFit",
     "assign_markers",
     "coarse_endpoints",
+    "order_ends",
     "refine_endpoints",
     "refine_endpoints_profile",
     "subtract_marker",
@@ -334,6 +335,18 @@ def order_by_v(endpoints_px: FloatArray, predicted_px: FloatArray, v_sign: float
     if (v_found[0] >= v_found[1]) == (v_pred[0] >= v_pred[1]):
         return endpoints_px
     return endpoints_px[::-1]
+
+
+def order_ends(endpoints_px: FloatArray, predicted_px: FloatArray, v_sign: float) -> FloatArray:
+    """Step 6, part 2, for markers at any inclination: the ends in the order of the
+    reference endpoints whose planned projection points the same way (the sign of the dot
+    product of the found and the planned vector from end 0 to end 1); the paper's v rule
+    (:func:`order_by_v`) where the planned projection is shorter than 2 px."""
+    found = endpoints_px[1] - endpoints_px[0]
+    planned = predicted_px[1] - predicted_px[0]
+    if float(np.linalg.norm(planned)) < 2.0:
+        return order_by_v(endpoints_px, predicted_px, v_sign)
+    return endpoints_px if float(found @ planned) >= 0 else endpoints_px[::-1]
 
 
 def _centre_curve(t: FloatArray, offset: FloatArray, weight: FloatArray, quadratic: bool) -> FloatArray:

@@ -28,7 +28,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["PairFit", "fit_marker_pair", "marker_model"]
+__all__ = [
+    "PairFit",
+    "best_shift",
+    "end_uncertainty",
+    "fit_marker_pair",
+    "marker_model",
+    "ridge_height",
+    "subtract_model",
+]
 
 FloatArray = NDArray[np.float64]
 _N_MARKER = 7  # x0, y0, x1, y1, bend, log amplitude, log blur
@@ -101,8 +109,9 @@ def _pixels_near(ends: FloatArray, shape: tuple[int, int], reach_px: float) -> t
     return pts[near, 0], pts[near, 1]
 
 
-def _best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -> FloatArray:
-    """The whole-pixel shift (within ``search_px``) that best matches the marker's template."""
+def best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -> FloatArray:
+    """A marker's params (:func:`marker_model`) moved by the whole-pixel shift (within
+    ``search_px``) that best matches its template on the image."""
     import cv2
 
     ends = params[:4].reshape(2, 2)
@@ -155,7 +164,7 @@ def fit_marker_pair(
     start = np.asarray(start_px, dtype=float).reshape(2, 2, 2)
     params = []
     for j in range(2):
-        height = _height_along(image, start[j])
+        height = ridge_height(image, start[j])
         params.append(np.r_[start[j].ravel(), 0.0, np.log(max(height, 1e-4)), np.log(blur_px)])
     if search_px > 0:
         for _ in range(2):
@@ -164,12 +173,14 @@ def fit_marker_pair(
                 ends_o = other[:4].reshape(2, 2)
                 clean = image
                 if np.linalg.norm(ends_o[1] - ends_o[0]) > 0:
-                    clean = _subtract(image, other, reach_px + 2)
-                params[j] = _best_shift(clean, params[j], search_px)
+                    clean = subtract_model(image, other, reach_px + 2)
+                params[j] = best_shift(clean, params[j], search_px)
     p0 = np.r_[params[0], params[1], 0.0]
     ends_now = p0[[0, 1, 2, 3, 7, 8, 9, 10]].reshape(2, 2, 2)
     x, y = _pixels_near(ends_now, image.shape, reach_px + 1.0)
-    failed = PairFit(start, np.full((2, 2, 2), np.inf), np.zeros(2), np.zeros(2), np.zeros(2), np.nan, np.zeros(2), False)
+    failed = PairFit(
+        start, np.full((2, 2, 2), np.inf), np.zeros(2), np.zeros(2), np.zeros(2), np.nan, np.zeros(2), False
+    )
     if x.size < 2 * p0.size:
         return failed
     data = image[y.astype(int), x.astype(int)].astype(float)
@@ -200,7 +211,7 @@ def fit_marker_pair(
     )  # fmt: skip
 
 
-def _height_along(image: NDArray[np.float32], ends: FloatArray) -> float:
+def ridge_height(image: NDArray[np.float32], ends: FloatArray) -> float:
     """Median image value on the segment (a starting amplitude)."""
     t = np.linspace(0.2, 0.8, 7)
     pts = ends[0][None, :] + t[:, None] * (ends[1] - ends[0])[None, :]
@@ -210,7 +221,7 @@ def _height_along(image: NDArray[np.float32], ends: FloatArray) -> float:
     return float(np.median(image[r, c]))
 
 
-def _subtract(image: NDArray[np.float32], params: FloatArray, reach_px: float) -> NDArray[np.float32]:
+def subtract_model(image: NDArray[np.float32], params: FloatArray, reach_px: float) -> NDArray[np.float32]:
     """``image`` minus one marker's model near it."""
     ends = params[:4].reshape(1, 2, 2)
     x, y = _pixels_near(np.concatenate([ends, ends]), image.shape, reach_px)
@@ -218,3 +229,48 @@ def _subtract(image: NDArray[np.float32], params: FloatArray, reach_px: float) -
     if x.size:
         out[y.astype(int), x.astype(int)] -= marker_model(params, x, y).astype(np.float32)
     return out
+
+
+def end_uncertainty(
+    image: NDArray[np.float32], ends_px: FloatArray, reach_px: float = 4.0
+) -> tuple[FloatArray, FloatArray]:
+    """Standard deviations of given ends under the two-marker model, without refitting them.
+
+    The model's amplitudes, blur and offset are fitted with the ends held; the ends'
+    covariance is then ``sigma^2 (J^T J)^-1`` of the full model at that point (finite
+    differences), ``sigma`` the robust residual level.
+
+    Returns
+    -------
+    sd_px : ndarray, shape (2, 2, 2)
+        ``[marker, end, (col, row)]``.
+    snr : ndarray, shape (2,)
+        Each marker's fitted amplitude over ``sigma``.
+    """
+    from scipy.optimize import least_squares
+
+    ends = np.asarray(ends_px, dtype=float).reshape(2, 2, 2)
+    x, y = _pixels_near(ends, image.shape, reach_px)
+    if x.size < 30:
+        return np.full((2, 2, 2), np.inf), np.zeros(2)
+    data = image[y.astype(int), x.astype(int)].astype(float)
+    start = np.r_[[np.log(max(ridge_height(image, ends[j]), 1e-4)) for j in range(2)], 0.0, 0.0]
+
+    def full(shape_params: FloatArray, e: FloatArray) -> FloatArray:
+        a0, a1, log_s, offset = shape_params
+        return (marker_model(np.r_[e[0].ravel(), 0.0, a0, log_s], x, y)
+                + marker_model(np.r_[e[1].ravel(), 0.0, a1, log_s], x, y) + offset)  # fmt: skip
+
+    sol = least_squares(lambda p: full(p, ends) - data, start, method="lm", max_nfev=200)
+    base = full(sol.x, ends)
+    noise = 1.4826 * float(np.median(np.abs(sol.fun - np.median(sol.fun)))) + 1e-9
+    columns = []
+    for k in range(8):
+        step = np.zeros(8)
+        step[k] = 0.05
+        columns.append((full(sol.x, ends + step.reshape(2, 2, 2)) - base) / 0.05)
+    jac = np.column_stack([*columns, *(np.column_stack([
+        (full(sol.x + d, ends) - base) / 1e-3 for d in np.eye(4) * 1e-3]).T)])  # fmt: skip
+    cov = noise**2 * np.linalg.pinv(jac.T @ jac)
+    sd = np.sqrt(np.maximum(np.diag(cov)[:8], 0.0)).reshape(2, 2, 2)
+    return sd, np.exp(sol.x[:2]) / noise

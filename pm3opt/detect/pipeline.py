@@ -29,7 +29,7 @@ from .endpoints import (
     MarkerFit,
     assign_markers,
     coarse_endpoints,
-    order_by_v,
+    order_ends,
     refine_endpoints,
     refine_endpoints_profile,
     subtract_marker,
@@ -153,6 +153,8 @@ class FrameDetection:
     diagnostics : dict
         With ``keep_diagnostics``: the ROI, Laplacian, score, orientation and group
         images (box coordinates) and the box origin, for the Fig. 3 panels.
+    sd_px : ndarray, shape (2m, 2), or None
+        Standard deviations ``(col, row)`` of the ends (second pass), NaN where not found.
     """
 
     pixels: FloatArray
@@ -162,6 +164,7 @@ class FrameDetection:
     n_groups: int
     seconds: float
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    sd_px: FloatArray | None = None
 
 
 def identify_endpoints(
@@ -309,7 +312,7 @@ def identify_endpoints(
     for j, fit in enumerate(assigned):
         if fit is None:
             continue
-        pixels[2 * j : 2 * j + 2] = order_by_v(fit.endpoints_px, roi.endpoints_px[j], v_sign)
+        pixels[2 * j : 2 * j + 2] = order_ends(fit.endpoints_px, roi.endpoints_px[j], v_sign)
         confidence[2 * j : 2 * j + 2] = fit.confidence
         found[j] = True
     diagnostics: dict[str, Any] = {}
@@ -380,6 +383,9 @@ class DetectionRun:
     detections : list of FrameDetection, length N
     failures : list of (str, str)
         ``(file, message)`` of the frames that could not be read or checked.
+    first_pass, predicted : ndarray, shape (N, 4, 2), or None
+        With the second pass: the first pass's pixels and the endpoints predicted from
+        its reconstruction (the detections are then the second pass's).
     """
 
     frame: NDArray[np.int64]
@@ -388,6 +394,8 @@ class DetectionRun:
     kv_source_deg: FloatArray
     detections: list[FrameDetection]
     failures: list[tuple[str, str]]
+    first_pass: FloatArray | None = None
+    predicted: FloatArray | None = None
 
     @property
     def pixels(self) -> FloatArray:
@@ -408,6 +416,7 @@ def detect_images(
     figures_dir: str | Path | None = None,
     figure_frames: Sequence[int] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    second_pass: bool = False,
 ) -> DetectionRun:
     """Identify the endpoints in every projection of an image folder.
 
@@ -419,6 +428,10 @@ def detect_images(
 
     With ``figures_dir``, the Fig. 3 panels of ``figure_frames`` (default: the first
     frame) are written there as ``identification_frame_NNNNN.png``.
+
+    With ``second_pass``, the tracking-aided second pass (:mod:`.tracking`) follows: the
+    first pass is reconstructed, each frame's endpoints predicted, and every frame
+    identified again around its prediction (:func:`~.tracking.second_pass`).
     """
     from .readers import read_image_folder
 
@@ -452,7 +465,7 @@ def detect_images(
             object.__setattr__(det, "pixels", det.pixels - shift)
         kept.append(item)
         detections.append(det)
-    return DetectionRun(
+    run = DetectionRun(
         frame=np.array([f.frame for f in kept], dtype=np.int64),
         time_s=np.array([f.time_s for f in kept], dtype=float),
         gantry_deg=np.array([f.gantry_deg for f in kept], dtype=float),
@@ -460,16 +473,24 @@ def detect_images(
         detections=detections,
         failures=failures,
     )
+    if second_pass:
+        from .tracking import second_pass as run_second_pass
+
+        return run_second_pass(run, [item.load for item in kept], geometry, x,
+                               shifts=[item.pixel_shift(geometry) for item in kept])  # fmt: skip
+    return run
 
 
 def write_detections(path: str | Path, run: DetectionRun) -> int:
     """Write ``detections.csv`` (contract columns plus ``kv_source_deg`` when any frame
-    gives it, and ``confidence``); a frame with no marker found keeps one row with empty
-    pixel fields. Returns the number of endpoint rows written."""
+    gives it, ``confidence``, and ``col_sd_px, row_sd_px`` after the second pass); a
+    frame with no marker found keeps one row with empty pixel fields. Returns the number of endpoint rows written."""
     from ..io import DETECTIONS_COLUMNS, write_csv
 
     with_kv = bool(np.isfinite(run.kv_source_deg).any())
-    columns = (*DETECTIONS_COLUMNS, *(("kv_source_deg",) if with_kv else ()), "confidence")
+    with_sd = any(d.sd_px is not None for d in run.detections)
+    columns = (*DETECTIONS_COLUMNS, *(("kv_source_deg",) if with_kv else ()), "confidence",
+               *(("col_sd_px", "row_sd_px") if with_sd else ()))  # fmt: skip
     rows: list[tuple[Any, ...]] = []
     n = 0
     for k, det in enumerate(run.detections):
@@ -479,9 +500,18 @@ def write_detections(path: str | Path, run: DetectionRun) -> int:
             if np.all(np.isfinite(det.pixels[i])):
                 found = True
                 n += 1
+                sd = () if not with_sd else _sd_fields(det, i)
                 rows.append((int(run.frame[k]), run.time_s[k], run.gantry_deg[k], i, *det.pixels[i], *kv,
-                             round(float(det.confidence[i]), 6)))  # fmt: skip
+                             round(float(det.confidence[i]), 6), *sd))  # fmt: skip
         if not found:
-            rows.append((int(run.frame[k]), run.time_s[k], run.gantry_deg[k], "", None, None, *kv, None))
+            empty = (None, None) if with_sd else ()
+            rows.append((int(run.frame[k]), run.time_s[k], run.gantry_deg[k], "", None, None, *kv, None, *empty))
     write_csv(path, columns, rows)
     return n
+
+
+def _sd_fields(det: FrameDetection, i: int) -> tuple[float | None, float | None]:
+    """``col_sd_px, row_sd_px`` of point ``i`` (None where unknown)."""
+    if det.sd_px is None or not np.all(np.isfinite(det.sd_px[i])):
+        return None, None
+    return round(float(det.sd_px[i, 0]), 6), round(float(det.sd_px[i, 1]), 6)

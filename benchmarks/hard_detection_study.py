@@ -1,0 +1,209 @@
+"""The hardest identification study, on two independent scene generators (slow).
+
+Per arc: a random pair of 10 mm markers at any inclination (``random_marker_pair``: some
+arcs see a marker end-on, the projections touch or cross at some angles), scenario TRM
+motion (Lujan and real-liver breathing alternately), 100 projections over 360 deg (0.6 s
+apart), a random bend of 0-0.4 mm; the demo's photon noise on even arcs and 4x fewer
+photons on odd ones. ``--generator project``: the project's simulator with a bone edge and
+a gas pocket next to the markers (``Anatomy.near_markers``, ``I0`` 40000 / 10000);
+``--generator independent``: the independently written generator
+(:mod:`pm3opt.simulate.independent`, 700 / 175 quanta behind the patient).
+
+For the first pass (``identify_endpoints``) and the tracking-aided second pass (prediction
+from a reconstruction of the first pass, re-identification around it) it prints the
+percentage of endpoints within 1 px (u and v) where the markers are apart, touching or
+crossing (projected segments within 3 px) and end-on (projected length < 15 px), the
+endpoints beyond 3 px that are not flagged (confidence below ``--threshold``), the
+confidence threshold keeping 98 % and the fraction within 1 px of those kept; and the
+end-to-end 3D RMS and rotation error (fast solver, default weights) from the second pass's
+endpoints against the exact endpoints with 0.3 px Gaussian noise. Writes
+``hard_study.json`` and ``reliability.png`` (confidence vs fraction within 1 px).
+
+Run::
+
+    nice -n 10 python benchmarks/hard_detection_study.py --generator project --out hard-project
+    nice -n 10 python benchmarks/hard_detection_study.py --generator independent --out hard-independent
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pm3opt.detect import identify_endpoints
+from pm3opt.detect.tracking import end_confidence, predict_endpoints, reidentify_frame
+from pm3opt.fast import solve_fast
+from pm3opt.geometry import Geometry
+from pm3opt.metrics import rotation_errors, trajectory_errors
+from pm3opt.problem import Problem
+from pm3opt.simulate import simulate
+from pm3opt.simulate.images import (
+    Anatomy,
+    ImageSettings,
+    iter_arc_images,
+    marker_separation_px,
+    random_marker_pair,
+)
+from pm3opt.simulate.independent import IndependentScene, render_independent
+
+
+def arc_images(generator: str, geometry: Geometry, sim, arc: int, rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    """The images of one arc from the chosen generator (a generator of arrays)."""
+    phi = sim.problem.kv_source_deg
+    bend = float(rng.uniform(0, 0.4))
+    low_dose = arc % 2 == 1
+    if generator == "project":
+        settings = ImageSettings(i0_quanta=10000.0 if low_dose else 40000.0, bend_mm=bend)
+        yield from iter_arc_images(
+            geometry, sim.truth_points_mm, phi, rotations=sim.truth_rotations, settings=settings,
+            anatomy=Anatomy.near_markers(2000 + arc), seed=500 + arc,
+        )  # fmt: skip
+        return
+    scene = IndependentScene(seed=3000 + arc, quanta=175.0 if low_dose else 700.0, bend_mm=bend)
+    bends = rng.normal(size=(2, 3))
+    for k in range(len(phi)):
+        yield render_independent(geometry, sim.truth_points_mm[k], phi[k], scene, bend_directions=bends @ sim.truth_rotations[k].T)
+
+
+def within(err: np.ndarray, limit: float) -> np.ndarray:
+    return np.all(np.abs(err) <= limit, axis=-1)
+
+
+def summarise(err: np.ndarray, conf: np.ndarray, masks: dict[str, np.ndarray], threshold: float) -> dict:
+    found = np.all(np.isfinite(err), axis=-1)
+    out: dict = {}
+    for name, m in masks.items():
+        f = found & m
+        out[name] = {
+            "endpoints": int(m.sum()), "found_pct": 100 * float(f.sum() / max(m.sum(), 1)),
+            "within_1px_pct_of_all": 100 * float(np.sum(within(err[f], 1.0)) / max(m.sum(), 1)),
+            "within_3px_pct_of_all": 100 * float(np.sum(within(err[f], 3.0)) / max(m.sum(), 1)),
+        }  # fmt: skip
+    bad = found & ~within(np.nan_to_num(err, nan=99), 3.0)
+    flagged = ~np.isfinite(conf) | (conf < threshold)
+    out["beyond_3px_unflagged"] = int(np.sum(bad & ~flagged))
+    out["beyond_3px"] = int(bad.sum())
+    c = np.where(found & np.isfinite(conf), conf, -1.0)
+    t98 = float(np.quantile(c, 0.02))
+    kept = c >= t98
+    out["threshold_keeping_98pct"] = t98
+    out["kept_pct"] = 100 * float(kept.mean())
+    out["kept_within_1px_pct"] = 100 * float(np.mean(within(np.nan_to_num(err[kept], nan=99), 1.0)))
+    kept_t = c >= threshold
+    out[f"kept_at_{threshold:g}_pct"] = 100 * float(kept_t.mean())
+    out[f"kept_at_{threshold:g}_within_1px_pct"] = 100 * float(np.mean(within(np.nan_to_num(err[kept_t], nan=99), 1.0)))
+    return out
+
+
+def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pm3opt.figures import save_figure
+
+    fig, ax = plt.subplots(figsize=(5.5, 4.5), constrained_layout=True)
+    bins = np.linspace(0, 1, 11)
+    for name, (conf, ok) in curves.items():
+        keep = np.isfinite(conf)
+        idx = np.clip(np.digitize(conf[keep], bins) - 1, 0, 9)
+        frac = [ok[keep][idx == b].mean() if np.any(idx == b) else np.nan for b in range(10)]
+        ax.plot(0.5 * (bins[1:] + bins[:-1]), frac, "o-", label=name)
+    ax.plot([0, 1], [0, 1], color="0.5", ls="--", lw=0.8)
+    ax.set_xlabel("confidence (bin centre)")
+    ax.set_ylabel("fraction within 1 px (u and v)")
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--generator", choices=("project", "independent"), default="project")
+    parser.add_argument("--out", type=Path, default=Path("hard-study"))
+    parser.add_argument("--arcs", type=int, default=10)
+    parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threshold", type=float, default=0.5, help="confidence below this is flagged")
+    args = parser.parse_args()
+    geometry = Geometry()
+    rng = np.random.default_rng(args.seed + (0 if args.generator == "project" else 1))
+    rows = {k: [] for k in ("first", "second", "conf1", "conf2", "truth", "touch", "endon")}
+    e2e = {"detected": [], "noisy": []}
+    t_first, t_second = [], []
+    for arc in range(args.arcs):
+        ref = random_marker_pair(rng)
+        sim = simulate("TRM", reference_mm=ref, n_frames=args.frames, interval_s=360.0 / 6.0 / args.frames,
+                       gantry_start_deg=float(rng.uniform(0, 360)), trace="lujan" if arc % 2 == 0 else "liver")  # fmt: skip
+        phi = sim.problem.kv_source_deg
+        truth = sim.pixels_exact
+        images = list(arc_images(args.generator, geometry, sim, arc, rng))
+        first, conf1 = [], []
+        for k, image in enumerate(images):
+            det = identify_endpoints(image, geometry, ref, phi[k])
+            first.append(det.pixels)
+            conf1.append(det.confidence)
+            t_first.append(det.seconds)
+        first_a, conf1_a = np.array(first), np.array(conf1)
+        t0 = time.perf_counter()
+        pred = predict_endpoints(geometry, ref, first_a, sim.problem.time_s, sim.problem.gantry_deg, phi,
+                                 usable=np.isfinite(conf1_a))  # fmt: skip
+        t_predict = time.perf_counter() - t0
+        second, conf2 = [], []
+        for k, image in enumerate(images):
+            t0 = time.perf_counter()
+            px, sd, _, moved = reidentify_frame(image, pred[k])
+            t_second.append(time.perf_counter() - t0 + t_predict / len(images))
+            second.append(px)
+            conf2.append(end_confidence(sd, moved))
+        second_a = np.array(second)
+        sep = marker_separation_px(truth)
+        length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
+        for key, value in (("first", first_a), ("second", second_a), ("conf1", conf1_a), ("conf2", np.array(conf2)),
+                           ("truth", truth), ("touch", np.repeat(sep[:, None] < 3.0, 4, axis=1)),
+                           ("endon", np.repeat(length < 15.0, 2, axis=1))):  # fmt: skip
+            rows[key].append(value)
+        for name, px in (("detected", second_a),
+                         ("noisy", truth + np.random.default_rng(arc).normal(0, 0.3, truth.shape))):  # fmt: skip
+            problem = Problem.from_detections(geometry, ref, px, sim.problem.time_s, sim.problem.gantry_deg, phi)
+            res = solve_fast(problem)
+            e2e[name].append((res.points_mm, res.rotations, sim.truth_points_mm, sim.truth_rotations))
+        ok = within(second_a - truth, 1.0).mean()
+        print(f"arc {arc + 1}/{args.arcs}: second pass within 1 px {100 * ok:.1f}%, first "
+              f"{100 * np.nanmean(within(first_a - truth, 1.0)):.1f}%", flush=True)  # fmt: skip
+    cat = {k: np.concatenate(v) for k, v in rows.items()}
+    err1 = (cat["first"] - cat["truth"]).reshape(-1, 2)
+    err2 = (cat["second"] - cat["truth"]).reshape(-1, 2)
+    touch, endon = cat["touch"].ravel(), cat["endon"].ravel()
+    masks = {"all": np.ones_like(touch), "apart": ~touch, "touching_or_crossing": touch, "end_on": endon}
+    results = {
+        "first_pass": summarise(err1, cat["conf1"].ravel(), masks, args.threshold),
+        "second_pass": summarise(err2, cat["conf2"].ravel(), masks, args.threshold),
+    }
+    for name, items in e2e.items():
+        est = np.concatenate([i[0] for i in items])
+        tru = np.concatenate([i[2] for i in items])
+        rot = rotation_errors(np.concatenate([i[1] for i in items]), np.concatenate([i[3] for i in items]))
+        results[f"end_to_end_{name}"] = {"rms_3d_mm": trajectory_errors(est, tru)["rms_3d_mm"], "rotation": rot}
+    info = {
+        "generator": args.generator, "projections": int(len(err1) // 4), "threshold": args.threshold,
+        "touching_projections": int(touch.sum() // 4), "end_on_endpoints": int(endon.sum()),
+        "first_pass_ms_median": 1000 * float(np.median(t_first)),
+        "second_pass_ms_median": 1000 * float(np.median(t_second)), "results": results,
+    }  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "hard_study.json").write_text(json.dumps(info, indent=2, default=float) + "\n")
+    ok1 = within(np.nan_to_num(err1, nan=99), 1.0)
+    ok2 = within(np.nan_to_num(err2, nan=99), 1.0)
+    reliability_plot(args.out / "reliability.png",
+                     {"first pass": (cat["conf1"].ravel(), ok1), "second pass": (cat["conf2"].ravel(), ok2)})  # fmt: skip
+    print(json.dumps(info, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
