@@ -64,6 +64,7 @@ __all__ = [
     "order_ends",
     "refine_endpoints",
     "refine_endpoints_profile",
+    "refine_ends_local",
     "subtract_marker",
 ]
 
@@ -432,6 +433,77 @@ def _best_segment(
     return int(i[a, 0]), int(j[0, b])
 
 
+_ACROSS = np.arange(-3.0, 3.01, 0.5)
+_SIDES = np.array([-6.0, -5.0, -4.0, 4.0, 5.0, 6.0])
+_GAUSS_ACROSS = np.exp(-0.5 * (np.arange(-2.0, 2.01, 0.5) / 1.0) ** 2)
+_GAUSS_ACROSS /= _GAUSS_ACROSS.sum()
+
+
+def _smooth_along(p: FloatArray, step_px: float) -> FloatArray:
+    """A profile smoothed along the axis by a 1 px Gaussian (samples ``step_px`` apart)."""
+    sigma = 1.0 / step_px
+    taps = np.arange(-3 * int(sigma), 3 * int(sigma) + 1)
+    kernel = np.exp(-0.5 * (taps / sigma) ** 2)
+    kernel /= kernel.sum()
+    return np.convolve(np.pad(p, len(taps) // 2, mode="edge"), kernel, mode="valid")
+
+
+def _strip(
+    image: NDArray[np.float32],
+    centre: FloatArray,
+    axis: FloatArray,
+    normal: FloatArray,
+    t: FloatArray,
+    coeffs: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Samples across the centre curve ``c(t) = c0 + c1 t + c2 t^2`` (offsets :data:`_ACROSS`)
+    minus the median of the six side samples at +-4-6 px, and the curve's offsets."""
+    shift = coeffs[0] + coeffs[1] * t + coeffs[2] * t * t
+    base = centre[None, :] + t[:, None] * axis[None, :] + shift[:, None] * normal[None, :]
+    offs = np.r_[_ACROSS, _SIDES]
+    pts = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
+    values = _sample(image, pts[..., 0], pts[..., 1])
+    background = np.sort(values[:, _ACROSS.size :], axis=1)[:, 2:4].mean(axis=1)  # median of the six
+    return values[:, : _ACROSS.size] - background[:, None], shift
+
+
+def _ridge_offsets(ridge: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Sub-pixel peak across the axis per sample (parabola through the top 3) and its height."""
+    k = np.clip(np.argmax(ridge[:, 1:-1], axis=1) + 1, 1, _ACROSS.size - 2)
+    r = np.arange(ridge.shape[0])
+    ym, y0, yp = ridge[r, k - 1], ridge[r, k], ridge[r, k + 1]
+    denom = ym - 2 * y0 + yp
+    frac = np.where(denom < -1e-12, 0.5 * (ym - yp) / np.where(denom < -1e-12, denom, -1.0), 0.0)
+    return _ACROSS[k] + 0.5 * np.clip(frac, -1.0, 1.0), y0
+
+
+def refine_ends_local(
+    attenuation: NDArray[np.float32], ends_px: FloatArray, *, search_px: float = 3.0, step_px: float = 0.25
+) -> FloatArray:
+    """Sub-pixel ends of a marker whose ends are known to within ``search_px`` (the second
+    pass): the centre curve fitted on the ridge between the given ends, the profile along
+    it, and each end by the blurred-step fit (:func:`_fit_edge`) within ``search_px`` of
+    the given end (no plateau search). Box coordinates, shape (2, 2), in the given order."""
+    ends = np.asarray(ends_px, dtype=float)
+    length = float(np.linalg.norm(ends[1] - ends[0]))
+    centre = ends.mean(axis=0)
+    axis = (ends[1] - ends[0]) / max(length, 1e-9)
+    normal = np.array([-axis[1], axis[0]])
+    half = 0.5 * length
+    t = np.arange(-half - search_px - 6.0, half + search_px + 6.0 + step_px / 2, step_px)
+    ridge, shift = _strip(attenuation, centre, axis, normal, t, np.zeros(3))
+    offset, height = _ridge_offsets(ridge)
+    inner = np.abs(t) <= half - 1.0
+    coeffs = _centre_curve(t, offset + shift, np.where(inner, np.maximum(height, 0.0), 0.0), length > 15.0)
+    ridge, _ = _strip(attenuation, centre, axis, normal, t, coeffs)
+    profile = ridge[:, np.abs(_ACROSS) <= 2.0] @ _GAUSS_ACROSS
+    ends_t = [
+        _fit_edge(t, profile, -half, -1, search_px=search_px),
+        _fit_edge(t, profile, half, 1, search_px=search_px),
+    ]
+    return np.stack([centre + te * axis + (coeffs[0] + coeffs[1] * te + coeffs[2] * te * te) * normal for te in ends_t])
+
+
 def refine_endpoints_profile(
     attenuation: NDArray[np.float32],
     lap: NDArray[np.float32],
@@ -467,35 +539,17 @@ def refine_endpoints_profile(
         False when no plausible plateau was found (the coarse ends are returned).
     """
     centre, axis, normal, t0, t1, t = _group_axis(lap, cols, rows, coarse_px, extension_px, step_px)
-    across = np.arange(-3.0, 3.01, 0.5)
-    sides = np.array([-6.0, -5.0, -4.0, 4.0, 5.0, 6.0])
-    gauss = np.exp(-0.5 * (np.arange(-2.0, 2.01, 0.5) / 1.0) ** 2)
-    gauss /= gauss.sum()
-    sigma = 1.0 / step_px
-    taps = np.arange(-3 * int(sigma), 3 * int(sigma) + 1)
-    kernel = np.exp(-0.5 * (taps / sigma) ** 2)
-    kernel /= kernel.sum()
+    across = _ACROSS
+    gauss = _GAUSS_ACROSS
 
     def smooth(p: FloatArray) -> FloatArray:
-        return np.convolve(np.pad(p, len(taps) // 2, mode="edge"), kernel, mode="valid")
+        return _smooth_along(p, step_px)
 
     def strip(coeffs: FloatArray) -> tuple[FloatArray, FloatArray]:
-        shift = coeffs[0] + coeffs[1] * t + coeffs[2] * t * t
-        base = centre[None, :] + t[:, None] * axis[None, :] + shift[:, None] * normal[None, :]
-        offs = np.r_[across, sides]
-        pts = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
-        values = _sample(attenuation, pts[..., 0], pts[..., 1])
-        background = np.sort(values[:, across.size :], axis=1)[:, 2:4].mean(axis=1)  # median of the six
-        return values[:, : across.size] - background[:, None], shift
+        return _strip(attenuation, centre, axis, normal, t, coeffs)
 
     def ridge_offsets(ridge: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Sub-pixel peak across the axis per sample (parabola through the top 3) and its height."""
-        k = np.clip(np.argmax(ridge[:, 1:-1], axis=1) + 1, 1, across.size - 2)
-        r = np.arange(ridge.shape[0])
-        ym, y0, yp = ridge[r, k - 1], ridge[r, k], ridge[r, k + 1]
-        denom = ym - 2 * y0 + yp
-        frac = np.where(denom < -1e-12, 0.5 * (ym - yp) / np.where(denom < -1e-12, denom, -1.0), 0.0)
-        return across[k] + 0.5 * np.clip(frac, -1.0, 1.0), y0
+        return _ridge_offsets(ridge)
 
     # Pass 1: the ridge's centre line over the group's extent, on the straight axis.
     coeffs = np.zeros(3)

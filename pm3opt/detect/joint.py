@@ -85,14 +85,21 @@ def marker_model(params: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray
     n = -rx * ay + ry * ax
     u = t / length
     off = n - 4.0 * bend * u * (1.0 - u)
-    s = float(np.exp(log_s))
-    return float(np.exp(log_a)) * np.exp(-0.5 * (off / s) ** 2) * (ndtr(t / s) - ndtr((t - length) / s))
+    s = float(np.exp(np.clip(log_s, -3.0, 3.0)))
+    amplitude = float(np.exp(np.clip(log_a, -30.0, 5.0)))
+    return amplitude * np.exp(-0.5 * np.minimum((off / s) ** 2, 1e4)) * (ndtr(t / s) - ndtr((t - length) / s))
+
+
+def _point_segment_px(x: FloatArray, y: FloatArray, seg: FloatArray) -> FloatArray:
+    """Distance of points ``(x, y)`` from the segment ``seg`` (2, 2)."""
+    d = seg[1] - seg[0]
+    rx, ry = x - seg[0, 0], y - seg[0, 1]
+    t = np.clip((rx * d[0] + ry * d[1]) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.hypot(rx - t * d[0], ry - t * d[1])
 
 
 def _pixels_near(ends: FloatArray, shape: tuple[int, int], reach_px: float) -> tuple[FloatArray, FloatArray]:
-    """Pixel centres within ``reach_px`` of either segment, clipped to the image."""
-    from ..geometry import segment_distance_px
-
+    """Pixel centres within ``reach_px`` of any of the segments ``ends`` (m, 2, 2), in the image."""
     h, w = shape
     lo = np.floor(ends.reshape(-1, 2).min(axis=0) - reach_px).astype(int)
     hi = np.ceil(ends.reshape(-1, 2).max(axis=0) + reach_px).astype(int)
@@ -101,12 +108,11 @@ def _pixels_near(ends: FloatArray, shape: tuple[int, int], reach_px: float) -> t
     if c1 < c0 or r1 < r0:
         return np.zeros(0), np.zeros(0)
     yy, xx = np.mgrid[r0 : r1 + 1, c0 : c1 + 1].astype(float)
-    pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
-    near = np.zeros(pts.shape[0], dtype=bool)
+    x, y = xx.ravel(), yy.ravel()
+    near = np.zeros(x.size, dtype=bool)
     for seg in ends:
-        d = segment_distance_px(np.repeat(pts[:, None, :], 2, axis=1), np.broadcast_to(seg, (pts.shape[0], 2, 2)))
-        near |= d <= reach_px
-    return pts[near, 0], pts[near, 1]
+        near |= _point_segment_px(x, y, seg) <= reach_px
+    return x[near], y[near]
 
 
 def best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -> FloatArray:
@@ -223,8 +229,9 @@ def ridge_height(image: NDArray[np.float32], ends: FloatArray) -> float:
 
 def subtract_model(image: NDArray[np.float32], params: FloatArray, reach_px: float) -> NDArray[np.float32]:
     """``image`` minus one marker's model near it."""
-    ends = params[:4].reshape(1, 2, 2)
-    x, y = _pixels_near(np.concatenate([ends, ends]), image.shape, reach_px)
+    if not np.isfinite(params[5]):
+        return image
+    x, y = _pixels_near(params[:4].reshape(1, 2, 2), image.shape, reach_px)
     out = image.copy()
     if x.size:
         out[y.astype(int), x.astype(int)] -= marker_model(params, x, y).astype(np.float32)
@@ -232,13 +239,14 @@ def subtract_model(image: NDArray[np.float32], params: FloatArray, reach_px: flo
 
 
 def end_uncertainty(
-    image: NDArray[np.float32], ends_px: FloatArray, reach_px: float = 4.0
+    image: NDArray[np.float32], ends_px: FloatArray, reach_px: float = 4.0, blur_px: float = 1.0
 ) -> tuple[FloatArray, FloatArray]:
     """Standard deviations of given ends under the two-marker model, without refitting them.
 
-    The model's amplitudes, blur and offset are fitted with the ends held; the ends'
-    covariance is then ``sigma^2 (J^T J)^-1`` of the full model at that point (finite
-    differences), ``sigma`` the robust residual level.
+    With the ends and the blur held, the two amplitudes and the offset are linear least
+    squares; the ends' covariance is then ``sigma^2 (J^T J)^-1`` of the full model at that
+    point (finite differences over the 8 end coordinates, amplitudes and offset), ``sigma``
+    the robust residual level.
 
     Returns
     -------
@@ -247,30 +255,27 @@ def end_uncertainty(
     snr : ndarray, shape (2,)
         Each marker's fitted amplitude over ``sigma``.
     """
-    from scipy.optimize import least_squares
-
     ends = np.asarray(ends_px, dtype=float).reshape(2, 2, 2)
     x, y = _pixels_near(ends, image.shape, reach_px)
     if x.size < 30:
         return np.full((2, 2, 2), np.inf), np.zeros(2)
     data = image[y.astype(int), x.astype(int)].astype(float)
-    start = np.r_[[np.log(max(ridge_height(image, ends[j]), 1e-4)) for j in range(2)], 0.0, 0.0]
+    log_s = float(np.log(blur_px))
 
-    def full(shape_params: FloatArray, e: FloatArray) -> FloatArray:
-        a0, a1, log_s, offset = shape_params
-        return (marker_model(np.r_[e[0].ravel(), 0.0, a0, log_s], x, y)
-                + marker_model(np.r_[e[1].ravel(), 0.0, a1, log_s], x, y) + offset)  # fmt: skip
+    def shapes(e: FloatArray) -> FloatArray:
+        return np.column_stack([marker_model(np.r_[e[j].ravel(), 0.0, 0.0, log_s], x, y) for j in range(2)])
 
-    sol = least_squares(lambda p: full(p, ends) - data, start, method="lm", max_nfev=200)
-    base = full(sol.x, ends)
-    noise = 1.4826 * float(np.median(np.abs(sol.fun - np.median(sol.fun)))) + 1e-9
+    basis = np.column_stack([shapes(ends), np.ones(x.size)])
+    coef, *_ = np.linalg.lstsq(basis, data, rcond=None)
+    resid = data - basis @ coef
+    noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid)))) + 1e-9
     columns = []
+    step = 0.05
     for k in range(8):
-        step = np.zeros(8)
-        step[k] = 0.05
-        columns.append((full(sol.x, ends + step.reshape(2, 2, 2)) - base) / 0.05)
-    jac = np.column_stack([*columns, *(np.column_stack([
-        (full(sol.x + d, ends) - base) / 1e-3 for d in np.eye(4) * 1e-3]).T)])  # fmt: skip
+        moved = ends.copy().reshape(-1)
+        moved[k] += step
+        columns.append(((shapes(moved.reshape(2, 2, 2)) @ coef[:2]) - basis[:, :2] @ coef[:2]) / step)
+    jac = np.column_stack([*columns, basis])
     cov = noise**2 * np.linalg.pinv(jac.T @ jac)
     sd = np.sqrt(np.maximum(np.diag(cov)[:8], 0.0)).reshape(2, 2, 2)
-    return sd, np.exp(sol.x[:2]) / noise
+    return sd, np.asarray(coef[:2], dtype=float) / noise

@@ -32,9 +32,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..geometry import Geometry, segment_distance_px
-from .endpoints import refine_endpoints_profile, subtract_marker
+from .endpoints import refine_endpoints_profile, refine_ends_local, subtract_marker
 
-__all__ = ["ReidentifySettings", "end_confidence", "predict_endpoints", "reidentify", "reidentify_frame", "second_pass"]
+__all__ = [
+    "ArcReidentification",
+    "ReidentifySettings",
+    "predict_endpoints",
+    "reidentify",
+    "reidentify_arc",
+    "reidentify_frame",
+    "second_pass",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -55,15 +63,24 @@ class ReidentifySettings:
         First-pass detections below this confidence are left out of the reconstruction
         that makes the prediction.
     search_px : int
-        Each marker's predicted ends are first moved by the best whole-pixel shift (within
-        this) of a model of the marker matched to the ridge image, the other subtracted.
+        Each marker's predicted ends are first moved across the marker (within this) to
+        where the ridge along the predicted segment is highest.
+    local_ends, end_search_px : bool, float
+        Each end found by a blurred-step fit within ``end_search_px`` of its (shifted)
+        prediction (:func:`~.endpoints.refine_ends_local`); False: the first pass's
+        profile refinement with the length prior tightened to the predicted length.
+    joint_fit : bool
+        Touching or crossing markers are finally fitted jointly by the two-marker model.
     """
 
     window_px: float = 12.0
     short_px: float = 8.0
     joint_refinement_px: float = 6.0
     min_confidence: float = 0.0
-    search_px: int = 6
+    search_px: int = 4
+    local_ends: bool = True
+    end_search_px: float = 3.0
+    joint_fit: bool = True
 
 
 def predict_endpoints(
@@ -130,16 +147,47 @@ def _centroid_shift(ridge: NDArray[np.float32], ends: FloatArray, reach_px: floa
 
 
 def _shift_search(ridge: NDArray[np.float32], pred: FloatArray, search_px: int) -> FloatArray:
-    """Both markers' predicted ends moved by the best whole-pixel shift of a model of each
-    (:func:`~.joint.marker_model`), one at a time with the other subtracted, twice."""
-    from .joint import best_shift, ridge_height, subtract_model
+    """Each marker's predicted ends moved across the marker (along its normal) to the offset,
+    within ``search_px``, where the median ridge value along the segment is largest (the
+    position along the marker is left to the end fits: a bar matches itself shifted along)."""
+    from .endpoints import _sample
 
-    params = [np.r_[pred[j].ravel(), 0.0, -np.inf, 0.0] for j in range(2)]  # amplitude 0 until placed
-    for _ in range(2):
-        for j in range(2):
-            params[j] = best_shift(subtract_model(ridge, params[1 - j], 4.0), params[j], search_px)
-            params[j][5] = np.log(max(ridge_height(ridge, params[j][:4].reshape(2, 2)), 1e-6))
-    return np.stack([params[j][:4].reshape(2, 2) for j in range(2)])
+    out = pred.copy()
+    offsets = np.arange(-search_px, search_px + 0.01, 0.5)
+    t = np.linspace(0.1, 0.9, 17)
+    for j in range(2):
+        a, b = pred[j]
+        length = float(np.linalg.norm(b - a))
+        if length < 2.0:
+            continue
+        normal = np.array([-(b - a)[1], (b - a)[0]]) / length
+        base = a[None, :] + t[:, None] * (b - a)[None, :]
+        pts = base[None, :, :] + offsets[:, None, None] * normal[None, None, :]
+        score = np.median(_sample(ridge, pts[..., 0], pts[..., 1]), axis=1)
+        k = int(np.argmax(score))
+        shift = float(offsets[k])
+        if 0 < k < offsets.size - 1:
+            denom = score[k - 1] - 2 * score[k] + score[k + 1]
+            if denom < 0:
+                shift += 0.5 * 0.5 * (score[k - 1] - score[k + 1]) / denom
+        out[j] = pred[j] + shift * normal[None, :]
+    return out
+
+
+def _refine_one(
+    fine: NDArray[np.float32], lap: NDArray[np.float32], pred: FloatArray, settings: ReidentifySettings
+) -> FloatArray:
+    """One marker's ends from its predicted ends: local end fits (``local_ends``) or the
+    first pass's profile refinement with a tightened length prior."""
+    if settings.local_ends:
+        return refine_ends_local(fine, pred, search_px=settings.end_search_px)
+    length = float(np.linalg.norm(pred[1] - pred[0]))
+    cols, rows = _segment_pixels(pred, fine.shape)
+    new, _, ok = refine_endpoints_profile(
+        fine, lap, cols, rows, pred, extension_px=6.0, min_length_px=max(2.0, 0.85 * length - 2.0),
+        max_length_px=1.15 * length + 2.0,
+    )  # fmt: skip
+    return _name_ends(new, pred) if ok else pred.copy()
 
 
 def _name_ends(ends: FloatArray, predicted: FloatArray) -> FloatArray:
@@ -173,38 +221,31 @@ def reidentify(
     """
     settings = settings or ReidentifySettings()
     pred = np.asarray(predicted_px, dtype=float).reshape(2, 2, 2)
-    ends = pred.copy()
-    refined = np.zeros(2, dtype=bool)
     if settings.search_px > 0:
         pred = _shift_search(ridge, pred, settings.search_px)
-    args = []
+    ends = pred.copy()
+    long = np.linalg.norm(pred[:, 1] - pred[:, 0], axis=1) >= settings.short_px
     for j in range(2):
-        length = float(np.linalg.norm(pred[j, 1] - pred[j, 0]))
-        lo, hi = max(2.0, 0.85 * length - 2.0), 1.15 * length + 2.0
-        args.append((lo, hi))
-        if length < settings.short_px:
-            ends[j] = _centroid_shift(ridge, pred[j])
-            continue
-        cols, rows = _segment_pixels(pred[j], fine.shape)
-        new, _, ok = refine_endpoints_profile(
-            fine, lap, cols, rows, pred[j], extension_px=6.0, min_length_px=lo, max_length_px=hi
-        )
-        if ok:
-            ends[j], refined[j] = _name_ends(new, pred[j]), True
-        else:
-            ends[j] = _centroid_shift(ridge, pred[j])
-    if refined.all() and float(segment_distance_px(ends[0], ends[1])) <= settings.joint_refinement_px:
+        ends[j] = _refine_one(fine, lap, pred[j], settings) if long[j] else _centroid_shift(ridge, pred[j])
+    if long.all() and float(segment_distance_px(ends[0], ends[1])) <= settings.joint_refinement_px:
         for _ in range(2):
             for j in (0, 1):
-                clean = subtract_marker(fine, ends[1 - j])
-                cols, rows = _segment_pixels(ends[j], fine.shape)
-                new, _, ok = refine_endpoints_profile(
-                    clean, lap, cols, rows, ends[j], extension_px=6.0, min_length_px=args[j][0],
-                    max_length_px=args[j][1],
-                )  # fmt: skip
-                if ok:
-                    ends[j] = _name_ends(new, pred[j])
-    return ends.reshape(4, 2), refined
+                ends[j] = _refine_one(subtract_marker(fine, ends[1 - j]), lap, pred[j], settings)
+        if settings.joint_fit:
+            ends = _joint_fit(fine, ends, settings.end_search_px)
+    return ends.reshape(4, 2), long
+
+
+def _joint_fit(fine: NDArray[np.float32], ends: FloatArray, max_move_px: float) -> FloatArray:
+    """Touching or crossing markers: the two-marker model (:func:`~.joint.fit_marker_pair`)
+    fitted from the separately refined ends, kept when no end moves more than ``max_move_px``."""
+    from .filters import ridge_image
+    from .joint import fit_marker_pair
+
+    fit = fit_marker_pair(ridge_image(fine, 7), ends, reach_px=3.0)
+    if fit.ok and float(np.max(np.linalg.norm(fit.ends_px - ends, axis=-1))) <= max_move_px:
+        return np.asarray(fit.ends_px, dtype=float)
+    return ends
 
 
 def reidentify_frame(
@@ -253,23 +294,65 @@ def reidentify_frame(
     return pixels, sd.reshape(4, 2), refined, np.linalg.norm(pixels - pred, axis=1)
 
 
-#: Confidence model of the second pass: an end's error is taken as Gaussian per axis with
-#: ``sigma^2 = sd^2 + (MOVE_FRACTION * moved)^2 + FLOOR_PX^2`` (``sd`` from the two-marker
-#: model, ``moved`` the distance from the prediction) and the confidence is the chance
-#: that both ``|e_u|, |e_v| <= 1 px``. Chosen on the tuning scenes (the project's simulator).
-MOVE_FRACTION = 0.3
-FLOOR_PX = 0.2
+@dataclass(frozen=True)
+class ArcReidentification:
+    """The second pass over an arc (geometry pixel coordinates).
+
+    Attributes
+    ----------
+    pixels, sd_px, predicted : ndarray, shape (N, 4, 2)
+    confidence : ndarray, shape (N, 4)
+        Calibrated (:mod:`.confidence`), NaN where not found.
+    seconds : ndarray, shape (N,)
+        Re-identification time per frame (the reconstruction's share included).
+    """
+
+    pixels: FloatArray
+    sd_px: FloatArray
+    predicted: FloatArray
+    confidence: FloatArray
+    seconds: FloatArray
 
 
-def end_confidence(sd_px: FloatArray, moved_px: FloatArray) -> FloatArray:
-    """Confidence per end (module constants), shape ``moved_px.shape``; NaN where unknown."""
-    from scipy.special import erf
+def reidentify_arc(
+    images: Sequence[Callable[[], NDArray[Any]]],
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    first_px: ArrayLike,
+    first_confidence: ArrayLike,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None = None,
+    *,
+    shifts: Sequence[FloatArray | None] | None = None,
+    settings: ReidentifySettings | None = None,
+) -> ArcReidentification:
+    """Predict every frame's endpoints from the first pass and re-identify each frame around
+    them (module notes). ``images`` give each frame's image (callables, called once each);
+    ``shifts`` each image's pixel shift from the geometry (DICOM piercing points)."""
+    import time
 
-    sd = np.asarray(sd_px, dtype=float)
-    sigma = np.sqrt(sd**2 + (MOVE_FRACTION * np.asarray(moved_px, float))[..., None] ** 2 + FLOOR_PX**2)
-    with np.errstate(invalid="ignore"):
-        p = erf(1.0 / (np.sqrt(2.0) * sigma))
-    return np.asarray(np.prod(p, axis=-1), dtype=float)
+    from .confidence import calibrated_confidence, end_features
+
+    settings = settings or ReidentifySettings()
+    first = np.asarray(first_px, dtype=float)
+    conf = np.asarray(first_confidence, dtype=float)
+    start = time.perf_counter()
+    usable = np.isfinite(conf) & (conf >= settings.min_confidence)
+    pred = predict_endpoints(geometry, reference_mm, first, time_s, gantry_deg, kv_source_deg, usable=usable)
+    share = (time.perf_counter() - start) / max(len(images), 1)
+    n = len(images)
+    pixels, sd, seconds = np.full((n, 4, 2), np.nan), np.full((n, 4, 2), np.nan), np.zeros(n)
+    for k, load in enumerate(images):
+        image = load()
+        t0 = time.perf_counter()
+        shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
+        px, sd[k], _, _ = reidentify_frame(image, pred[k] + shift, settings=settings)
+        pixels[k] = px - shift
+        seconds[k] = time.perf_counter() - t0 + share
+    confidence = calibrated_confidence(end_features(pixels, sd, pred, first))
+    confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
+    return ArcReidentification(pixels, sd, pred, confidence, seconds)
 
 
 def second_pass(
@@ -282,31 +365,24 @@ def second_pass(
     settings: ReidentifySettings | None = None,
 ) -> Any:
     """The tracking-aided second pass over a first pass's :class:`~.pipeline.DetectionRun`
-    (module notes); returns a new run whose detections are the second pass's, with
-    ``first_pass`` and ``predicted`` kept. ``loaders`` give each frame's image again;
-    ``shifts`` each image's pixel shift from the geometry (DICOM piercing points)."""
-    import time
+    (:func:`reidentify_arc`); returns a new run whose detections are the second pass's,
+    with ``first_pass`` and ``predicted`` kept. A run of fewer than 3 frames or 6 usable
+    endpoints is returned unchanged."""
     from dataclasses import replace
 
     from .pipeline import FrameDetection
 
     settings = settings or ReidentifySettings()
-    first = run.pixels
-    conf = run.confidence
-    usable = np.isfinite(conf) & (conf >= settings.min_confidence)
-    if first.shape[0] < 3 or usable.sum() < 6:
+    first, conf = run.pixels, run.confidence
+    if first.shape[0] < 3 or np.sum(np.isfinite(conf) & (conf >= settings.min_confidence)) < 6:
         return run
-    pred = predict_endpoints(geometry, reference_mm, first, run.time_s, run.gantry_deg, run.kv_source_deg,
-                             usable=usable)  # fmt: skip
+    arc = reidentify_arc(loaders, geometry, reference_mm, first, conf, run.time_s, run.gantry_deg,
+                         run.kv_source_deg, shifts=shifts, settings=settings)  # fmt: skip
     detections = []
-    for k, load in enumerate(loaders):
-        start = time.perf_counter()
-        shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
-        pixels, sd, _, moved = reidentify_frame(load(), pred[k] + shift, settings=settings)
-        found = np.all(np.isfinite(pixels), axis=1).reshape(2, 2).all(axis=1)
-        confidence = np.where(np.repeat(found, 2), end_confidence(sd, moved), np.nan)
+    for k in range(first.shape[0]):
+        found = np.all(np.isfinite(arc.pixels[k]), axis=1).reshape(2, 2).all(axis=1)
         detections.append(FrameDetection(
-            pixels=pixels - shift, confidence=confidence, found=found, threshold=np.nan, n_groups=0,
-            seconds=time.perf_counter() - start, sd_px=sd,
+            pixels=arc.pixels[k], confidence=arc.confidence[k], found=found, threshold=np.nan, n_groups=0,
+            seconds=float(arc.seconds[k]), sd_px=arc.sd_px[k],
         ))  # fmt: skip
-    return replace(run, detections=detections, first_pass=first, predicted=pred)
+    return replace(run, detections=detections, first_pass=first, predicted=arc.predicted)

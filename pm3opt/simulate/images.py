@@ -305,7 +305,7 @@ def random_marker_pair(
     rng: np.random.Generator,
     *,
     length_mm: float = MARKER_LENGTH_MM,
-    separation_mm: tuple[float, float] = (3.0, 12.0),
+    separation_mm: tuple[float, float] = (7.0, 15.0),
     max_si_offset_mm: float = 3.0,
 ) -> FloatArray:
     """A random reference of two linear markers for the harder studies, shape (4, 3).

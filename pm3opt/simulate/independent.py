@@ -150,7 +150,7 @@ class _Arc:
 
 def _band(d: FloatArray, half: float, soft: float = 0.4) -> FloatArray:
     """1 inside ``|d| < half``, 0 outside, with a logistic edge of width ``soft``."""
-    return 1.0 / (1.0 + np.exp((np.abs(d) - half) / soft))
+    return 1.0 / (1.0 + np.exp(np.minimum((np.abs(d) - half) / soft, 60.0)))
 
 
 def _lookup(texture: FloatArray, rows: FloatArray, cols: FloatArray) -> FloatArray:
