@@ -5,7 +5,9 @@ times :func:`pm3opt.detect.identify_endpoints` on each (best of ``--repeat``), t
 time spent in each step over one more pass (the step functions of
 :mod:`pm3opt.detect.pipeline` wrapped by timers), the eight template matches by FFT
 beside eight calls of OpenCV's ``matchTemplate`` on the same box, and reading one 16-bit
-TIFF and one DICOM file. The paper reports about 310 ms per
+TIFF and one DICOM file; then the tracking-aided second pass over the same arc
+(:func:`pm3opt.detect.tracking.reidentify_arc`: the reconstruction's share and the
+re-identification per projection, reported separately). The paper reports about 310 ms per
 projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
 the load average is printed beside the figures.
 
@@ -26,6 +28,7 @@ import pm3opt.detect.pipeline as pipeline
 from pm3opt.detect import identify_endpoints
 from pm3opt.detect.filters import attenuation_image, bar_templates, match_orientations
 from pm3opt.detect.readers import read_image_folder
+from pm3opt.detect.tracking import reidentify_arc
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, iter_arc_images, write_dicom, write_image
@@ -117,6 +120,14 @@ def main() -> None:
         read_tif = best_of(lambda: read_image_folder(folder / "tif", geometry)[0][0].load(), args.repeat * 5)
         read_dcm = best_of(lambda: read_image_folder(folder / "dcm", geometry)[0][0].load(), args.repeat * 5)
     ms = 1000 * np.array(total)
+    first = [identify_endpoints(images[k], geometry, x, phi[k]) for k in range(len(images))]
+    t0 = time.perf_counter()
+    arc = reidentify_arc(
+        [lambda im=im: im for im in images], geometry, x, np.stack([d.pixels for d in first]),
+        np.stack([d.confidence for d in first]), sim.problem.time_s, sim.problem.gantry_deg, phi,
+    )  # fmt: skip
+    second_total_ms = 1000 * (time.perf_counter() - t0) / len(images)
+    second_ms = 1000 * arc.seconds
     print(
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
         f"{len(images)} projections, best of {args.repeat}"
@@ -132,6 +143,8 @@ def main() -> None:
     print(f"{'  the same by 8 x cv2.matchTemplate':44s} {opencv_ms:8.2f}   ratio {opencv_ms / fft_ms:.2f}")
     print(f"{'read one 16-bit TIFF (listing + pixels)':44s} {1000 * read_tif:8.2f}")
     print(f"{'read one DICOM RT Image (listing + pixels)':44s} {1000 * read_dcm:8.2f}")
+    print(f"{'second pass, median per projection':44s} {np.median(second_ms):8.2f}")
+    print(f"{'second pass, all included / projection':44s} {second_total_ms:8.2f}")
     print(
         "paper (Matlab): 310 ms per projection; goal <= 10 ms; "
         f"median speed-up over the paper {310 / np.median(ms):.0f}x"

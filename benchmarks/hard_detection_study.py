@@ -29,13 +29,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
 from pm3opt.detect import identify_endpoints
-from pm3opt.detect.tracking import end_confidence, predict_endpoints, reidentify_frame
+from pm3opt.detect.confidence import FLAG_THRESHOLD
+from pm3opt.detect.tracking import reidentify_arc
 from pm3opt.fast import solve_fast
 from pm3opt.geometry import Geometry
 from pm3opt.metrics import rotation_errors, trajectory_errors
@@ -66,7 +66,8 @@ def arc_images(generator: str, geometry: Geometry, sim, arc: int, rng: np.random
     scene = IndependentScene(seed=3000 + arc, quanta=175.0 if low_dose else 700.0, bend_mm=bend)
     bends = rng.normal(size=(2, 3))
     for k in range(len(phi)):
-        yield render_independent(geometry, sim.truth_points_mm[k], phi[k], scene, bend_directions=bends @ sim.truth_rotations[k].T)
+        bend_directions = bends @ sim.truth_rotations[k].T
+        yield render_independent(geometry, sim.truth_points_mm[k], phi[k], scene, bend_directions=bend_directions)
 
 
 def within(err: np.ndarray, limit: float) -> np.ndarray:
@@ -129,17 +130,19 @@ def main() -> None:
     parser.add_argument("--arcs", type=int, default=10)
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threshold", type=float, default=0.5, help="confidence below this is flagged")
+    parser.add_argument("--threshold", type=float, default=FLAG_THRESHOLD, help="confidence below this is flagged")
     args = parser.parse_args()
     geometry = Geometry()
     rng = np.random.default_rng(args.seed + (0 if args.generator == "project" else 1))
     rows = {k: [] for k in ("first", "second", "conf1", "conf2", "truth", "touch", "endon")}
-    e2e = {"detected": [], "noisy": []}
+    e2e: dict[str, list] = {"detected": [], "detected_weighted": [], "first_pass": [], "noisy": []}
     t_first, t_second = [], []
     for arc in range(args.arcs):
         ref = random_marker_pair(rng)
-        sim = simulate("TRM", reference_mm=ref, n_frames=args.frames, interval_s=360.0 / 6.0 / args.frames,
-                       gantry_start_deg=float(rng.uniform(0, 360)), trace="lujan" if arc % 2 == 0 else "liver")  # fmt: skip
+        sim = simulate(
+            "TRM", reference_mm=ref, n_frames=args.frames, interval_s=360.0 / 6.0 / args.frames,
+            gantry_start_deg=float(rng.uniform(0, 360)), trace="lujan" if arc % 2 == 0 else "liver",
+        )  # fmt: skip
         phi = sim.problem.kv_source_deg
         truth = sim.pixels_exact
         images = list(arc_images(args.generator, geometry, sim, arc, rng))
@@ -150,27 +153,23 @@ def main() -> None:
             conf1.append(det.confidence)
             t_first.append(det.seconds)
         first_a, conf1_a = np.array(first), np.array(conf1)
-        t0 = time.perf_counter()
-        pred = predict_endpoints(geometry, ref, first_a, sim.problem.time_s, sim.problem.gantry_deg, phi,
-                                 usable=np.isfinite(conf1_a))  # fmt: skip
-        t_predict = time.perf_counter() - t0
-        second, conf2 = [], []
-        for k, image in enumerate(images):
-            t0 = time.perf_counter()
-            px, sd, _, moved = reidentify_frame(image, pred[k])
-            t_second.append(time.perf_counter() - t0 + t_predict / len(images))
-            second.append(px)
-            conf2.append(end_confidence(sd, moved))
-        second_a = np.array(second)
+        arc_result = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_a, conf1_a,
+                                    sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
+        t_second += list(arc_result.seconds)
+        second_a = arc_result.pixels
+        conf2 = arc_result.confidence
         sep = marker_separation_px(truth)
         length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
-        for key, value in (("first", first_a), ("second", second_a), ("conf1", conf1_a), ("conf2", np.array(conf2)),
+        for key, value in (("first", first_a), ("second", second_a), ("conf1", conf1_a), ("conf2", conf2),
                            ("truth", truth), ("touch", np.repeat(sep[:, None] < 3.0, 4, axis=1)),
                            ("endon", np.repeat(length < 15.0, 2, axis=1))):  # fmt: skip
             rows[key].append(value)
-        for name, px in (("detected", second_a),
-                         ("noisy", truth + np.random.default_rng(arc).normal(0, 0.3, truth.shape))):  # fmt: skip
+        noisy = truth + np.random.default_rng(arc).normal(0, 0.3, truth.shape)
+        for name, px, weights in (("detected", second_a, None), ("detected_weighted", second_a, conf2),
+                                  ("first_pass", first_a, None), ("noisy", noisy, None)):  # fmt: skip
             problem = Problem.from_detections(geometry, ref, px, sim.problem.time_s, sim.problem.gantry_deg, phi)
+            if weights is not None:
+                problem = problem.with_options(data_weights=np.nan_to_num(weights, nan=0.0))
             res = solve_fast(problem)
             e2e[name].append((res.points_mm, res.rotations, sim.truth_points_mm, sim.truth_rotations))
         ok = within(second_a - truth, 1.0).mean()
@@ -200,8 +199,8 @@ def main() -> None:
     (args.out / "hard_study.json").write_text(json.dumps(info, indent=2, default=float) + "\n")
     ok1 = within(np.nan_to_num(err1, nan=99), 1.0)
     ok2 = within(np.nan_to_num(err2, nan=99), 1.0)
-    reliability_plot(args.out / "reliability.png",
-                     {"first pass": (cat["conf1"].ravel(), ok1), "second pass": (cat["conf2"].ravel(), ok2)})  # fmt: skip
+    curves = {"first pass": (cat["conf1"].ravel(), ok1), "second pass": (cat["conf2"].ravel(), ok2)}
+    reliability_plot(args.out / "reliability.png", curves)
     print(json.dumps(info, indent=1, default=float))
 
 

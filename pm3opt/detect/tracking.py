@@ -71,6 +71,9 @@ class ReidentifySettings:
         profile refinement with the length prior tightened to the predicted length.
     joint_fit : bool
         Touching or crossing markers are finally fitted jointly by the two-marker model.
+    gate_px : float
+        A marker whose first-pass ends both lie within this distance of the prediction
+        keeps them.
     """
 
     window_px: float = 12.0
@@ -81,6 +84,7 @@ class ReidentifySettings:
     local_ends: bool = True
     end_search_px: float = 3.0
     joint_fit: bool = True
+    gate_px: float = 5.0
 
 
 def predict_endpoints(
@@ -203,6 +207,7 @@ def reidentify(
     ridge: NDArray[np.float32],
     predicted_px: FloatArray,
     settings: ReidentifySettings | None = None,
+    first_px: FloatArray | None = None,
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Re-identify both markers from their predicted ends (module notes), box coordinates.
 
@@ -211,29 +216,38 @@ def reidentify(
     fine, lap, ridge : ndarray of float32, shape (h, w)
         The box's lightly smoothed attenuation image, its Laplacian and ridge image.
     predicted_px : ndarray, shape (4, 2)
+    first_px : ndarray, shape (4, 2), optional
+        The first pass's ends (NaN where not found). A marker whose first-pass ends both lie
+        within ``gate_px`` of the prediction keeps them (refined jointly if the markers
+        touch); the others are found again from the prediction.
 
     Returns
     -------
     ends : ndarray, shape (4, 2)
         In the reference order.
-    refined : ndarray of bool, shape (2,)
-        Whether each marker's profile refinement succeeded (else centroid-placed).
+    kept : ndarray of bool, shape (2,)
+        Whether each marker kept its first-pass ends.
     """
     settings = settings or ReidentifySettings()
     pred = np.asarray(predicted_px, dtype=float).reshape(2, 2, 2)
+    first = np.full((2, 2, 2), np.nan) if first_px is None else np.asarray(first_px, dtype=float).reshape(2, 2, 2)
+    with np.errstate(invalid="ignore"):
+        kept = np.all(np.linalg.norm(first - pred, axis=-1) <= settings.gate_px, axis=1)
+    start = pred
     if settings.search_px > 0:
-        pred = _shift_search(ridge, pred, settings.search_px)
-    ends = pred.copy()
-    long = np.linalg.norm(pred[:, 1] - pred[:, 0], axis=1) >= settings.short_px
-    for j in range(2):
-        ends[j] = _refine_one(fine, lap, pred[j], settings) if long[j] else _centroid_shift(ridge, pred[j])
+        start = _shift_search(ridge, pred, settings.search_px)
+    start = np.where(kept[:, None, None], first, start)
+    ends = start.copy()
+    long = np.linalg.norm(start[:, 1] - start[:, 0], axis=1) >= settings.short_px
+    for j in np.flatnonzero(~kept):
+        ends[j] = _refine_one(fine, lap, start[j], settings) if long[j] else _centroid_shift(ridge, start[j])
     if long.all() and float(segment_distance_px(ends[0], ends[1])) <= settings.joint_refinement_px:
         for _ in range(2):
-            for j in (0, 1):
-                ends[j] = _refine_one(subtract_marker(fine, ends[1 - j]), lap, pred[j], settings)
+            for j in np.flatnonzero(~kept):
+                ends[j] = _refine_one(subtract_marker(fine, ends[1 - j]), lap, start[j], settings)
         if settings.joint_fit:
             ends = _joint_fit(fine, ends, settings.end_search_px)
-    return ends.reshape(4, 2), long
+    return ends.reshape(4, 2), kept
 
 
 def _joint_fit(fine: NDArray[np.float32], ends: FloatArray, max_move_px: float) -> FloatArray:
@@ -252,6 +266,7 @@ def reidentify_frame(
     image: ArrayLike,
     predicted_px: ArrayLike,
     *,
+    first_px: ArrayLike | None = None,
     smoothing_px: float = 1.5,
     refine_smoothing_px: float = 0.7,
     tophat_px: int = 7,
@@ -264,7 +279,8 @@ def reidentify_frame(
     pixels : ndarray, shape (4, 2)
     sd_px : ndarray, shape (4, 2)
         Standard deviations (col, row) from the two-marker model.
-    refined : ndarray of bool, shape (2,)
+    kept : ndarray of bool, shape (2,)
+        Whether each marker kept its first-pass ends.
     moved_px : ndarray, shape (4,)
         Distance of each end from its prediction.
     """
@@ -288,7 +304,8 @@ def reidentify_frame(
     fine = smooth_image(raw, refine_smoothing_px)
     lap = laplacian(ridge)
     origin = np.array([c0, r0], dtype=float)
-    ends, refined = reidentify(fine, lap, ridge, pred - origin, settings)
+    first = None if first_px is None else np.asarray(first_px, dtype=float).reshape(4, 2) - origin
+    ends, refined = reidentify(fine, lap, ridge, pred - origin, settings, first)
     sd, _ = end_uncertainty(ridge_image(fine, tophat_px), ends.reshape(2, 2, 2))
     pixels = ends + origin
     return pixels, sd.reshape(4, 2), refined, np.linalg.norm(pixels - pred, axis=1)
@@ -347,7 +364,7 @@ def reidentify_arc(
         image = load()
         t0 = time.perf_counter()
         shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
-        px, sd[k], _, _ = reidentify_frame(image, pred[k] + shift, settings=settings)
+        px, sd[k], _, _ = reidentify_frame(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
         pixels[k] = px - shift
         seconds[k] = time.perf_counter() - t0 + share
     confidence = calibrated_confidence(end_features(pixels, sd, pred, first))
