@@ -41,13 +41,11 @@ def main() -> None:
         phi = sim.problem.kv_source_deg
         images = list(arc_images("project", geometry, sim, arc + 50, rng))
         first = [identify_endpoints(im, geometry, ref, phi[k]) for k, im in enumerate(images)]
-        first_px = np.stack([d.pixels for d in first])
-        result = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px,
-                                np.stack([d.confidence for d in first]), sim.problem.time_s,
-                                sim.problem.gantry_deg, phi)  # fmt: skip
-        features.append(
-            end_features(result.pixels, result.sd_px, result.predicted, first_px).reshape(-1, len(FEATURES))
-        )
+        first_px, first_conf = np.stack([d.pixels for d in first]), np.stack([d.confidence for d in first])
+        result = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, first_conf,
+                                sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
+        f = end_features(result.pixels, result.sd_px, result.predicted, first_px, first_conf)
+        features.append(f.reshape(-1, len(FEATURES)))
         err = np.abs(np.nan_to_num(result.pixels - sim.pixels_exact, nan=99.0))
         within.append(np.all(err <= 1.0, axis=-1).ravel())
         print(f"arc {arc + 1}/{args.arcs}: second pass within 1 px {100 * within[-1].mean():.1f}%", flush=True)

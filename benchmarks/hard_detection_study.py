@@ -123,84 +123,92 @@ def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]
     plt.close(fig)
 
 
+def run_arc(generator: str, geometry: Geometry, arc: int, seed: int, frames: int) -> dict[str, np.ndarray]:
+    """One arc: images, both passes and the end-to-end reconstructions; arrays to save."""
+    rng = np.random.default_rng([seed, 0 if generator == "project" else 1, arc])
+    ref = random_marker_pair(rng)
+    sim = simulate(
+        "TRM", reference_mm=ref, n_frames=frames, interval_s=360.0 / 6.0 / frames,
+        gantry_start_deg=float(rng.uniform(0, 360)), trace="lujan" if arc % 2 == 0 else "liver",
+    )  # fmt: skip
+    phi, truth = sim.problem.kv_source_deg, sim.pixels_exact
+    images = list(arc_images(generator, geometry, sim, arc, rng))
+    first = [identify_endpoints(image, geometry, ref, phi[k]) for k, image in enumerate(images)]
+    first_px, conf1 = np.stack([d.pixels for d in first]), np.stack([d.confidence for d in first])
+    second = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, conf1,
+                            sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
+    out = {"first": first_px, "conf1": conf1, "second": second.pixels, "conf2": second.confidence, "truth": truth,
+           "sd2": second.sd_px, "t_first": np.array([d.seconds for d in first]), "t_second": second.seconds,
+           "truth_mm": sim.truth_points_mm, "truth_rot": sim.truth_rotations}  # fmt: skip
+    noisy = truth + np.random.default_rng([seed, arc, 99]).normal(0, 0.3, truth.shape)
+    inputs = (("detected", second.pixels, None), ("detected_weighted", second.pixels, second.confidence),
+              ("first_pass", first_px, None), ("noisy", noisy, None))  # fmt: skip
+    for name, px, weights in inputs:
+        problem = Problem.from_detections(geometry, ref, px, sim.problem.time_s, sim.problem.gantry_deg, phi)
+        if weights is not None:
+            problem = problem.with_options(data_weights=np.nan_to_num(weights, nan=0.0))
+        res = solve_fast(problem)
+        out[f"e2e_{name}_mm"], out[f"e2e_{name}_rot"] = res.points_mm, res.rotations
+    return out
+
+
+E2E = ("detected", "detected_weighted", "first_pass", "noisy")
+
+
+def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float) -> dict:
+    cat = {k: np.concatenate([a[k] for a in arcs]) for k in arcs[0]}
+    truth = cat["truth"]
+    sep = marker_separation_px(truth)
+    length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
+    touch = np.repeat(sep[:, None] < 3.0, 4, axis=1).ravel()
+    endon = np.repeat(length < 15.0, 2, axis=1).ravel()
+    err1 = (cat["first"] - truth).reshape(-1, 2)
+    err2 = (cat["second"] - truth).reshape(-1, 2)
+    masks = {"all": np.ones_like(touch), "apart": ~touch, "touching_or_crossing": touch, "end_on": endon}
+    results = {
+        "first_pass": summarise(err1, cat["conf1"].ravel(), masks, threshold),
+        "second_pass": summarise(err2, cat["conf2"].ravel(), masks, threshold),
+    }
+    for name in E2E:
+        rot = rotation_errors(cat[f"e2e_{name}_rot"], cat["truth_rot"])
+        results[f"end_to_end_{name}"] = {
+            "rms_3d_mm": trajectory_errors(cat[f"e2e_{name}_mm"], cat["truth_mm"])["rms_3d_mm"],
+            "rot_total_mean_deg": rot["rot_total_mean_deg"], "rotation": rot,
+        }  # fmt: skip
+    return {
+        "generator": generator, "arcs": len(arcs), "projections": int(truth.shape[0]), "threshold": threshold,
+        "touching_projections": int(np.sum(sep < 3.0)), "end_on_projections": int(np.sum((length < 15.0).any(axis=1))),
+        "first_pass_ms_median": 1000 * float(np.median(cat["t_first"])),
+        "second_pass_ms_median": 1000 * float(np.median(cat["t_second"])), "results": results,
+        "_curves": {"first pass": (cat["conf1"].ravel(), within(np.nan_to_num(err1, nan=99), 1.0)),
+                    "second pass": (cat["conf2"].ravel(), within(np.nan_to_num(err2, nan=99), 1.0))},
+    }  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--generator", choices=("project", "independent"), default="project")
     parser.add_argument("--out", type=Path, default=Path("hard-study"))
-    parser.add_argument("--arcs", type=int, default=10)
+    parser.add_argument("--arcs", type=int, default=10, help="arcs to run (numbers from --first-arc)")
+    parser.add_argument("--first-arc", type=int, default=0)
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threshold", type=float, default=FLAG_THRESHOLD, help="confidence below this is flagged")
+    parser.add_argument("--summary-only", action="store_true", help="only summarise the arcs saved in --out")
     args = parser.parse_args()
     geometry = Geometry()
-    rng = np.random.default_rng(args.seed + (0 if args.generator == "project" else 1))
-    rows = {k: [] for k in ("first", "second", "conf1", "conf2", "truth", "touch", "endon")}
-    e2e: dict[str, list] = {"detected": [], "detected_weighted": [], "first_pass": [], "noisy": []}
-    t_first, t_second = [], []
-    for arc in range(args.arcs):
-        ref = random_marker_pair(rng)
-        sim = simulate(
-            "TRM", reference_mm=ref, n_frames=args.frames, interval_s=360.0 / 6.0 / args.frames,
-            gantry_start_deg=float(rng.uniform(0, 360)), trace="lujan" if arc % 2 == 0 else "liver",
-        )  # fmt: skip
-        phi = sim.problem.kv_source_deg
-        truth = sim.pixels_exact
-        images = list(arc_images(args.generator, geometry, sim, arc, rng))
-        first, conf1 = [], []
-        for k, image in enumerate(images):
-            det = identify_endpoints(image, geometry, ref, phi[k])
-            first.append(det.pixels)
-            conf1.append(det.confidence)
-            t_first.append(det.seconds)
-        first_a, conf1_a = np.array(first), np.array(conf1)
-        arc_result = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_a, conf1_a,
-                                    sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
-        t_second += list(arc_result.seconds)
-        second_a = arc_result.pixels
-        conf2 = arc_result.confidence
-        sep = marker_separation_px(truth)
-        length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
-        for key, value in (("first", first_a), ("second", second_a), ("conf1", conf1_a), ("conf2", conf2),
-                           ("truth", truth), ("touch", np.repeat(sep[:, None] < 3.0, 4, axis=1)),
-                           ("endon", np.repeat(length < 15.0, 2, axis=1))):  # fmt: skip
-            rows[key].append(value)
-        noisy = truth + np.random.default_rng(arc).normal(0, 0.3, truth.shape)
-        for name, px, weights in (("detected", second_a, None), ("detected_weighted", second_a, conf2),
-                                  ("first_pass", first_a, None), ("noisy", noisy, None)):  # fmt: skip
-            problem = Problem.from_detections(geometry, ref, px, sim.problem.time_s, sim.problem.gantry_deg, phi)
-            if weights is not None:
-                problem = problem.with_options(data_weights=np.nan_to_num(weights, nan=0.0))
-            res = solve_fast(problem)
-            e2e[name].append((res.points_mm, res.rotations, sim.truth_points_mm, sim.truth_rotations))
-        ok = within(second_a - truth, 1.0).mean()
-        print(f"arc {arc + 1}/{args.arcs}: second pass within 1 px {100 * ok:.1f}%, first "
-              f"{100 * np.nanmean(within(first_a - truth, 1.0)):.1f}%", flush=True)  # fmt: skip
-    cat = {k: np.concatenate(v) for k, v in rows.items()}
-    err1 = (cat["first"] - cat["truth"]).reshape(-1, 2)
-    err2 = (cat["second"] - cat["truth"]).reshape(-1, 2)
-    touch, endon = cat["touch"].ravel(), cat["endon"].ravel()
-    masks = {"all": np.ones_like(touch), "apart": ~touch, "touching_or_crossing": touch, "end_on": endon}
-    results = {
-        "first_pass": summarise(err1, cat["conf1"].ravel(), masks, args.threshold),
-        "second_pass": summarise(err2, cat["conf2"].ravel(), masks, args.threshold),
-    }
-    for name, items in e2e.items():
-        est = np.concatenate([i[0] for i in items])
-        tru = np.concatenate([i[2] for i in items])
-        rot = rotation_errors(np.concatenate([i[1] for i in items]), np.concatenate([i[3] for i in items]))
-        results[f"end_to_end_{name}"] = {"rms_3d_mm": trajectory_errors(est, tru)["rms_3d_mm"], "rotation": rot}
-    info = {
-        "generator": args.generator, "projections": int(len(err1) // 4), "threshold": args.threshold,
-        "touching_projections": int(touch.sum() // 4), "end_on_endpoints": int(endon.sum()),
-        "first_pass_ms_median": 1000 * float(np.median(t_first)),
-        "second_pass_ms_median": 1000 * float(np.median(t_second)), "results": results,
-    }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
+    if not args.summary_only:
+        for arc in range(args.first_arc, args.first_arc + args.arcs):
+            data = run_arc(args.generator, geometry, arc, args.seed, args.frames)
+            np.savez_compressed(args.out / f"arc_{arc:03d}.npz", **data)
+            ok = within(np.nan_to_num(data["second"] - data["truth"], nan=99), 1.0).mean()
+            ok1 = within(np.nan_to_num(data["first"] - data["truth"], nan=99), 1.0).mean()
+            print(f"arc {arc}: within 1 px, second pass {100 * ok:.1f}%, first pass {100 * ok1:.1f}%", flush=True)
+    saved = sorted(args.out.glob("arc_*.npz"))
+    info = summary([dict(np.load(f)) for f in saved], args.generator, args.threshold)
+    reliability_plot(args.out / "reliability.png", info.pop("_curves"))
     (args.out / "hard_study.json").write_text(json.dumps(info, indent=2, default=float) + "\n")
-    ok1 = within(np.nan_to_num(err1, nan=99), 1.0)
-    ok2 = within(np.nan_to_num(err2, nan=99), 1.0)
-    curves = {"first pass": (cat["conf1"].ravel(), ok1), "second pass": (cat["conf2"].ravel(), ok2)}
-    reliability_plot(args.out / "reliability.png", curves)
     print(json.dumps(info, indent=1, default=float))
 
 

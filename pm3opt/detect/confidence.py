@@ -14,7 +14,9 @@ with features (:func:`end_features`) that the second pass knows without the trut
 - ``short``: the marker's predicted projected length (px, clipped at 40; end-on markers
   are short);
 - ``change``: distance (px) between the first and second pass's end (clipped at 10; 10
-  where the first pass did not find it).
+  where the first pass did not find it);
+- ``first``: the first pass's confidence of the end (template score times ``min(1, CNR/10)``;
+  0 where it did not find it).
 
 The coefficients :data:`COEFFICIENTS` were fitted (``benchmarks/calibrate_confidence.py``,
 maximum likelihood) on scenes of the project's own simulator with seeds not used in the
@@ -34,19 +36,24 @@ __all__ = ["COEFFICIENTS", "FEATURES", "FLAG_THRESHOLD", "calibrated_confidence"
 
 FloatArray = NDArray[np.float64]
 
-FEATURES = ("moved", "log_sd", "close", "short", "change")
+FEATURES = ("moved", "log_sd", "close", "short", "change", "first")
 
 #: Intercept and one coefficient per feature (order of :data:`FEATURES`).
-COEFFICIENTS = np.array([0.0, -1.0, -1.0, 0.1, 0.05, -0.5])
+COEFFICIENTS = np.array([-1.3574, -0.1978, -1.0138, 0.0255, 0.0421, -0.1105, 1.0382])
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
 
 
 def end_features(
-    pixels: ArrayLike, sd_px: ArrayLike, predicted_px: ArrayLike, first_px: ArrayLike | None = None
+    pixels: ArrayLike,
+    sd_px: ArrayLike,
+    predicted_px: ArrayLike,
+    first_px: ArrayLike | None = None,
+    first_confidence: ArrayLike | None = None,
 ) -> FloatArray:
-    """Features of each end (module notes), shape (..., 4, 5), for arrays of shape (..., 4, 2)."""
+    """Features of each end (module notes), shape (..., 4, 6), for arrays of shape (..., 4, 2)
+    (``first_confidence`` of shape (..., 4))."""
     px = np.asarray(pixels, dtype=float)
     sd = np.asarray(sd_px, dtype=float)
     pred = np.asarray(predicted_px, dtype=float)
@@ -58,13 +65,13 @@ def end_features(
         change = np.full(moved.shape, 10.0)
     else:
         change = np.clip(np.nan_to_num(np.linalg.norm(px - np.asarray(first_px, float), axis=-1), nan=10.0), 0, 10)
-    return np.stack(
-        [moved, log_sd, np.repeat(close[..., None], 4, axis=-1), np.repeat(length, 2, axis=-1), change], axis=-1
-    )
+    first = np.zeros(moved.shape) if first_confidence is None else np.nan_to_num(np.asarray(first_confidence, float))
+    close4 = np.repeat(close[..., None], 4, axis=-1)
+    return np.stack([moved, log_sd, close4, np.repeat(length, 2, axis=-1), change, first], axis=-1)
 
 
 def calibrated_confidence(features: ArrayLike, coefficients: ArrayLike | None = None) -> FloatArray:
-    """The logistic confidence (module notes) of features of shape (..., 5)."""
+    """The logistic confidence (module notes) of features of shape (..., 6)."""
     c = COEFFICIENTS if coefficients is None else np.asarray(coefficients, dtype=float)
     f = np.asarray(features, dtype=float)
     z = c[0] + f @ c[1:]
@@ -73,7 +80,7 @@ def calibrated_confidence(features: ArrayLike, coefficients: ArrayLike | None = 
 
 def fit_logistic(features: ArrayLike, within: ArrayLike, ridge: float = 1e-3) -> FloatArray:
     """Maximum-likelihood coefficients (intercept first) of the logistic model, with a small
-    ridge penalty; ``features`` (M, 5), ``within`` (M,) bool."""
+    ridge penalty; ``features`` (M, 6), ``within`` (M,) bool."""
     from scipy.optimize import minimize
 
     f = np.asarray(features, dtype=float)

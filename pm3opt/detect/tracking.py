@@ -367,7 +367,7 @@ def reidentify_arc(
         px, sd[k], _, _ = reidentify_frame(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
         pixels[k] = px - shift
         seconds[k] = time.perf_counter() - t0 + share
-    confidence = calibrated_confidence(end_features(pixels, sd, pred, first))
+    confidence = calibrated_confidence(end_features(pixels, sd, pred, first, conf))
     confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
     return ArcReidentification(pixels, sd, pred, confidence, seconds)
 
