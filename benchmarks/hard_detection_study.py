@@ -100,7 +100,7 @@ def summarise(err: np.ndarray, conf: np.ndarray, masks: dict[str, np.ndarray], t
     return out
 
 
-def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], title: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -119,6 +119,7 @@ def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]
     ax.set_xlabel("confidence (bin centre)")
     ax.set_ylabel("fraction within 1 px (u and v)")
     ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
     save_figure(fig, path)
     plt.close(fig)
 
@@ -155,8 +156,9 @@ def run_arc(generator: str, geometry: Geometry, arc: int, seed: int, frames: int
 E2E = ("detected", "detected_weighted", "first_pass", "noisy")
 
 
-def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float) -> dict:
+def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float, numbers: list[int]) -> dict:
     cat = {k: np.concatenate([a[k] for a in arcs]) for k in arcs[0]}
+    low = np.concatenate([np.full(a["truth"].shape[:2], n % 2 == 1) for a, n in zip(arcs, numbers)]).ravel()
     truth = cat["truth"]
     sep = marker_separation_px(truth)
     length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
@@ -164,7 +166,8 @@ def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float)
     endon = np.repeat(length < 15.0, 2, axis=1).ravel()
     err1 = (cat["first"] - truth).reshape(-1, 2)
     err2 = (cat["second"] - truth).reshape(-1, 2)
-    masks = {"all": np.ones_like(touch), "apart": ~touch, "touching_or_crossing": touch, "end_on": endon}
+    masks = {"all": np.ones_like(touch), "apart": ~touch, "touching_or_crossing": touch, "end_on": endon,
+             "demo_dose": ~low, "demo_dose_apart": ~low & ~touch, "low_dose": low}  # fmt: skip
     results = {
         "first_pass": summarise(err1, cat["conf1"].ravel(), masks, threshold),
         "second_pass": summarise(err2, cat["conf2"].ravel(), masks, threshold),
@@ -206,8 +209,10 @@ def main() -> None:
             ok1 = within(np.nan_to_num(data["first"] - data["truth"], nan=99), 1.0).mean()
             print(f"arc {arc}: within 1 px, second pass {100 * ok:.1f}%, first pass {100 * ok1:.1f}%", flush=True)
     saved = sorted(args.out.glob("arc_*.npz"))
-    info = summary([dict(np.load(f)) for f in saved], args.generator, args.threshold)
-    reliability_plot(args.out / "reliability.png", info.pop("_curves"))
+    numbers = [int(f.stem.split("_")[1]) for f in saved]
+    info = summary([dict(np.load(f)) for f in saved], args.generator, args.threshold, numbers)
+    title = f"{args.generator} scenes, {info['projections']} projections: confidence vs fraction within 1 px"
+    reliability_plot(args.out / "reliability.png", info.pop("_curves"), title)
     (args.out / "hard_study.json").write_text(json.dumps(info, indent=2, default=float) + "\n")
     print(json.dumps(info, indent=1, default=float))
 

@@ -74,6 +74,9 @@ class ReidentifySettings:
     gate_px : float
         A marker whose first-pass ends both lie within this distance of the prediction
         keeps them.
+    refit_kept : bool
+        Whether touching markers that both kept their first-pass ends are still refined
+        jointly (else they are left as the first pass found them).
     """
 
     window_px: float = 12.0
@@ -85,6 +88,7 @@ class ReidentifySettings:
     end_search_px: float = 3.0
     joint_fit: bool = True
     gate_px: float = 5.0
+    refit_kept: bool = True
 
 
 def predict_endpoints(
@@ -241,6 +245,8 @@ def reidentify(
     long = np.linalg.norm(start[:, 1] - start[:, 0], axis=1) >= settings.short_px
     for j in np.flatnonzero(~kept):
         ends[j] = _refine_one(fine, lap, start[j], settings) if long[j] else _centroid_shift(ridge, start[j])
+    if kept.all() and not settings.refit_kept:
+        return ends.reshape(4, 2), kept
     if long.all() and float(segment_distance_px(ends[0], ends[1])) <= settings.joint_refinement_px:
         for _ in range(2):
             for j in np.flatnonzero(~kept):
