@@ -142,6 +142,26 @@ def best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -
     return out
 
 
+def _start_params(
+    image: NDArray[np.float32], start: FloatArray, reach_px: float, search_px: int, blur_px: float
+) -> FloatArray:
+    """The fit's starting parameters (15: two markers and the offset), each marker moved by
+    its best whole-pixel shift with the other subtracted when ``search_px > 0``."""
+    params = []
+    for j in range(2):
+        height = ridge_height(image, start[j])
+        params.append(np.r_[start[j].ravel(), 0.0, np.log(max(height, 1e-4)), np.log(blur_px)])
+    for _ in range(2 if search_px > 0 else 0):
+        for j in range(2):
+            other = params[1 - j]
+            ends_o = other[:4].reshape(2, 2)
+            clean = image
+            if np.linalg.norm(ends_o[1] - ends_o[0]) > 0:
+                clean = subtract_model(image, other, reach_px + 2)
+            params[j] = best_shift(clean, params[j], search_px)
+    return np.r_[params[0], params[1], 0.0]
+
+
 def fit_marker_pair(
     image: NDArray[np.float32],
     start_px: FloatArray,
@@ -168,20 +188,7 @@ def fit_marker_pair(
     from scipy.optimize import least_squares
 
     start = np.asarray(start_px, dtype=float).reshape(2, 2, 2)
-    params = []
-    for j in range(2):
-        height = ridge_height(image, start[j])
-        params.append(np.r_[start[j].ravel(), 0.0, np.log(max(height, 1e-4)), np.log(blur_px)])
-    if search_px > 0:
-        for _ in range(2):
-            for j in range(2):
-                other = params[1 - j]
-                ends_o = other[:4].reshape(2, 2)
-                clean = image
-                if np.linalg.norm(ends_o[1] - ends_o[0]) > 0:
-                    clean = subtract_model(image, other, reach_px + 2)
-                params[j] = best_shift(clean, params[j], search_px)
-    p0 = np.r_[params[0], params[1], 0.0]
+    p0 = _start_params(image, start, reach_px, search_px, blur_px)
     ends_now = p0[[0, 1, 2, 3, 7, 8, 9, 10]].reshape(2, 2, 2)
     x, y = _pixels_near(ends_now, image.shape, reach_px + 1.0)
     failed = PairFit(

@@ -269,6 +269,15 @@ def _image_loader(path: Path, geometry: Geometry) -> Callable[[], NDArray[Any]]:
     return load
 
 
+def _loader(path: Path, geometry: Geometry, gantry_deg: float) -> Callable[[], NDArray[Any]]:
+    """The loader of a file named by frames.csv: ``.xim`` (:mod:`.xim`) or TIFF/PNG."""
+    if path.suffix.lower() == ".xim":
+        from .xim import xim_loader
+
+        return xim_loader(path, geometry, gantry_deg)
+    return _image_loader(path, geometry)
+
+
 def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
     from ..io import _integer, _number, _open_table
 
@@ -298,13 +307,7 @@ def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame]
         if not image_path.is_file():
             failures.append((str(image_path), f"{image_path}: file not found (frames.csv row {line})"))
             continue
-        if image_path.suffix.lower() == ".xim":
-            from .xim import xim_loader
-
-            loader = xim_loader(image_path, geometry, gantry)
-        else:
-            loader = _image_loader(image_path, geometry)
-        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, loader))
+        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, _loader(image_path, geometry, gantry)))
     frames.sort(key=lambda f: f.frame)
     for a, b in pairwise(frames):
         if b.time_s <= a.time_s:
