@@ -1,4 +1,4 @@
-"""The paper's error measures (FORMULATION.md, "Evaluation").
+"""The paper's error measures (docs: reproduce).
 
 - RMS error per axis and 3D, over all points and frames;
 - percentage of (frame, point) samples whose 3D error exceeds 1.0, 1.5, 2.0 and 3.0 mm
@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
-from .rigid import angles_deg_from_matrix
+from .so3 import angles_deg_from_matrix
 
 __all__ = ["THRESHOLDS_MM", "angle_differences_deg", "point_errors", "rotation_errors", "trajectory_errors"]
 

@@ -67,7 +67,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -75,10 +75,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from .alternation import solve_alternation
 from .errors import InputError
+from .model import ray_projectors
 from .pm3 import pm3_translations
 from .problem import DEFAULT_TOLERANCE, Problem, objective_terms
-from .result import Result
-from .ystep import YStep, ray_projectors
+from .result import Result, build_result, rebuild
+from .ystep import YStep
 
 __all__ = [
     "REAL_DATA_SETTING",
@@ -252,12 +253,12 @@ def robust_reweighting(
         robust_loss=loss, robust_threshold=threshold, robust_scale_mm=scale, robust_iterations=iterations,
         data_weights=weights, downweighted=int(np.sum(weights[problem.mask] < 0.5 * base[problem.mask])),
     )  # fmt: skip
-    return replace(
+    return rebuild(
         result,
-        solver=f"robust({result.solver})",
-        seconds=time.perf_counter() - start,
-        log=(*result.log, f"{loss} IRLS, {iterations} rounds, c = {threshold:g} x {scale:.3g} mm"),
+        f"robust({result.solver})",
+        started=start,
         info=info,
+        log=(*result.log, f"{loss} IRLS, {iterations} rounds, c = {threshold:g} x {scale:.3g} mm"),
     )
 
 
@@ -308,6 +309,27 @@ class MotionPrior:
     def std_mm(self) -> FloatArray:
         """Standard deviations of the model per point and axis, shape (n, 3)."""
         return np.sqrt(np.diagonal(self.covariance_mm2, axis1=1, axis2=2))
+
+
+def _m_step(m: FloatArray, a_inv: FloatArray, shared: bool, floor: float) -> tuple[FloatArray, FloatArray]:
+    """EM's M-step: ``mu_i = mean_k m_ki``, ``Sigma_i = mean_k (A_ki^-1 + dev dev^T)``, eigenvalues floored."""
+    new_mu = m.mean(axis=0)
+    dev = m - new_mu[None]
+    new_cov = (a_inv + dev[..., :, None] * dev[..., None, :]).mean(axis=0)
+    if shared:
+        new_cov = np.broadcast_to(new_cov.mean(axis=0), new_cov.shape).copy()
+    w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.transpose(0, 2, 1)))
+    return new_mu, np.einsum("iab,ib,icb->iac", v, np.maximum(w, floor), v)
+
+
+def _noise_variance(
+    m: FloatArray, a_inv: FloatArray, projectors: FloatArray, sources: FloatArray, n_directions: float
+) -> float:
+    """``sigma^2``: E sum d |P (y - s)|^2 = |P (m - s)|^2_d + tr(d P A^-1), per direction."""
+    rel = m - sources
+    expected = float(np.einsum("kia,kiab,kib->", rel, projectors, rel))
+    expected += float(np.einsum("kiab,kiba->", projectors, a_inv))
+    return max(expected / n_directions, 1e-12)
 
 
 def estimate_motion_prior(
@@ -375,18 +397,9 @@ def estimate_motion_prior(
         prior_precision = np.linalg.inv(cov)  # (n, 3, 3)
         a_inv = np.linalg.inv(projectors / noise2 + prior_precision[None])  # (N, n, 3, 3)
         m = np.einsum("kiab,kib->kia", a_inv, data_rhs / noise2 + np.einsum("iab,ib->ia", prior_precision, mu)[None])
-        new_mu = m.mean(axis=0)
-        dev = m - new_mu[None]
-        new_cov = (a_inv + dev[..., :, None] * dev[..., None, :]).mean(axis=0)
-        if shared_covariance:
-            new_cov = np.broadcast_to(new_cov.mean(axis=0), new_cov.shape).copy()
-        w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.transpose(0, 2, 1)))
-        new_cov = np.einsum("iab,ib,icb->iac", v, np.maximum(w, floor), v)
-        if noise_mm is None:  # E sum d |P (y - s)|^2 = |P (m - s)|^2_d + tr(d P A^-1), per direction
-            rel = m - sources
-            expected = float(np.einsum("kia,kiab,kib->", rel, projectors, rel))
-            expected += float(np.einsum("kiab,kiba->", projectors, a_inv))
-            noise2 = max(expected / n_directions, 1e-12)
+        new_mu, new_cov = _m_step(m, a_inv, shared_covariance, floor)
+        if noise_mm is None:
+            noise2 = _noise_variance(m, a_inv, projectors, sources, n_directions)
         change = max(float(np.max(np.abs(new_mu - mu))), float(np.max(np.abs(new_cov - cov))))
         change /= 1.0 + float(np.max(np.abs(new_cov)))
         mu, cov = new_mu, new_cov
@@ -502,24 +515,15 @@ def solve_motion_prior(
         "tol": tol,
     }
     name = "motion-prior" if six_dof else "pm3-motion-prior"
-    return Result(
-        solver=name,
-        points_mm=points,
-        rotations=rotations,
-        translations_mm=translations,
-        objective=terms["objective"],
-        objective_history=np.asarray(history),
-        iterations=iterations,
-        status=status,
-        converged=status == "converged",
-        seconds=time.perf_counter() - start,
+    return build_result(
+        name, points, rotations, translations, objective=terms["objective"], history=history,
+        iterations=iterations, status=status, started=start, info=info,
         log=(
             f"motion prior: mean std {np.round(prior.std_mm.mean(axis=0), 3).tolist()} mm, "
             f"noise {prior.noise_mm:.3f} mm",
             f"{status} after {iterations} iterations, relative change {change:.3g}",
         ),
-        info=info,
-    )
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- the recommended setting
@@ -569,7 +573,7 @@ def solve_real_data(problem: Problem, **overrides: Any) -> Result:
             return solve_motion_prior(q, six_dof=s["six_dof"])
         from .pm3 import solve_pm3
 
-        return solve_alternation(q) if s["six_dof"] else solve_pm3(q, temporal_weight=q.temporal_weight)
+        return solve_alternation(q) if s["six_dof"] else solve_pm3(q, pm3_temporal_weight=q.temporal_weight)
 
     if s["robust_loss"] is None or s["robust_iterations"] == 0:
         return solve(p)
