@@ -60,7 +60,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from ..detect import DetectorSettings, detect_images, write_detections
+    from ..detect.confidence import FLAG_THRESHOLD
 
     console = Console(stderr=True)
     geometry = Geometry.from_toml(args.geometry)
@@ -91,6 +94,11 @@ def run(args: argparse.Namespace) -> int:
         f"{n} frames: {markers} of {2 * n} markers found ({rows} endpoints), {none} frame(s) with no marker, "
         f"{ms:.1f} ms per frame -> {args.out}"
     )
+    if args.second_pass and run_.first_pass is None:
+        console.print("second pass not run: it needs at least 3 frames and 6 endpoints found by the first pass")
+    elif args.second_pass:
+        flagged = sum(int(np.sum(d.confidence < FLAG_THRESHOLD)) for d in run_.detections)
+        console.print(f"second pass: {flagged} endpoint(s) flagged (confidence below {FLAG_THRESHOLD:g})")
     if run_.failures:
         failed = ", ".join(Path(f).name for f, _ in run_.failures)
         console.print(f"{len(run_.failures)} frame(s) failed: {failed}")
