@@ -129,3 +129,25 @@ def test_independent_generator_shows_dark_markers_at_the_projected_endpoints(phi
         mid = np.rint(truth[2 * j : 2 * j + 2].mean(axis=0)).astype(int)
         patch = clean[mid[1] - 8 : mid[1] + 9, mid[0] - 8 : mid[0] + 9].astype(float)
         assert clean[mid[1], mid[0]] < np.median(patch) - 0.03 * np.median(patch)  # gold is dark
+
+
+def test_second_pass_keeps_the_receptor_translation_removed(tmp_path):
+    from dataclasses import replace
+
+    from pm3opt.detect import detect_images
+    from pm3opt.simulate.images import write_dicom
+
+    shifted = replace(GEOMETRY, u0_mm=1.94, v0_mm=-0.97)  # the imager's piercing point: 5 px, 2.5 px off
+    sim = simulate("TRM", reference_mm=X, n_frames=6, interval_s=0.5)
+    phi = sim.problem.gantry_deg + GEOMETRY.kv_offset_deg
+    for k in range(6):
+        image = render_projection(shifted, sim.truth_points_mm[k], phi[k], anatomy=Anatomy.phantom(0),
+                                  settings=ImageSettings(i0_quanta=160000.0))  # fmt: skip
+        write_dicom(tmp_path / f"f{k}.dcm", image, shifted, instance_number=k, time_s=sim.problem.time_s[k],
+                    gantry_deg=sim.problem.gantry_deg[k])  # fmt: skip
+    run = detect_images(tmp_path, GEOMETRY, X, second_pass=True)
+    assert run.first_pass is not None
+    _, rays = GEOMETRY.backproject(run.pixels, phi[:, None])
+    _, true_rays = shifted.backproject(shifted.project(sim.truth_points_mm, phi[:, None]), phi[:, None])
+    angle = np.degrees(np.arccos(np.clip(np.sum(rays * true_rays, axis=-1), -1, 1)))
+    assert np.median(angle) < 0.02
