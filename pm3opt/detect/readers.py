@@ -313,6 +313,15 @@ def _inside(folder: Path, table: Path, line: int, name: str) -> Path:
     return path
 
 
+def _loader(path: Path, geometry: Geometry, gantry_deg: float) -> Callable[[], NDArray[Any]]:
+    """The loader of a file named by frames.csv: ``.xim`` (:mod:`.xim`) or TIFF/PNG."""
+    if path.suffix.lower() == ".xim":
+        from .xim import xim_loader
+
+        return xim_loader(path, geometry, gantry_deg)
+    return _image_loader(path, geometry)
+
+
 def _frames_csv_row(
     folder: Path, table: Table, line: int, row: dict[str, str]
 ) -> tuple[int, float, float, float, Path]:
@@ -347,7 +356,7 @@ def _read_frames_csv(folder: Path, geometry: Geometry) -> tuple[list[ImageFrame]
         if not image_path.is_file():
             failures.append((str(image_path), f"{image_path}: file not found (frames.csv row {line})"))
             continue
-        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, _image_loader(image_path, geometry)))
+        frames.append(ImageFrame(frame, time_s, gantry, kv, image_path, None, _loader(image_path, geometry, gantry)))
     frames.sort(key=lambda f: f.frame)
     for a, b in pairwise(frames):
         if b.time_s <= a.time_s:
