@@ -1,0 +1,599 @@
+"""Named models of the problem, and the statistical model with estimated weights.
+
+A *model* turns the measured rays into the fixed-weight problem that is finally solved,
+and solves it. Every model's final problem is a :class:`~pm3opt.problem.Problem` (its
+weights, weight arrays and optional motion-prior term), so every solver and cross-check
+formulation (``compare``, ``certify``) works on it unchanged.
+
+Models (:data:`MODEL_NAMES`):
+
+- ``paper-temporal``, ``paper-rigid``: the paper's F exactly, under either reading of its
+  weights (:data:`~pm3opt.problem.WEIGHT_READINGS`);
+- ``real-data``, ``real-data-6dof``: :func:`pm3opt.variants.solve_real_data`
+  (translation-only, and its 6-DoF form);
+- ``statistical``: the weights are inverse variances estimated from the arc itself, see
+  below.
+
+The statistical model
+---------------------
+Every term is a negative log-likelihood in units of the data noise ``sigma_d`` (the sd
+of a point's distance to its ray per direction, mm at the point): the final objective is
+``sigma_d^2`` times twice the negative log-posterior,
+
+    F_stat(Y, R, T) =   sum_ki d_ki |P_ki (y_ki - s_k)|^2                                    (data)
+                      + (sigma_d^2 / sigma_r^2) sum_ki |y_ki - R_k x_i - T_k|^2              (rigid)
+                      + w_t sum_k c_k sum_ij a_j (y_{k+1,ij} - y_kij)^2                      (random walk)
+                      + (1 / n) sum_ki (y_ki - mu_i)^T sigma_d^2 Sigma_T^{-1} (y_ki - mu_i)   (pose Gaussian)
+
+with ``mu_i = R_bar x_i + m_T``:
+
+- **pose Gaussian** (KIM's 3D Gaussian of the target position, but of the *pose*): the
+  translation ``T_k ~ N(m_T, Sigma_T)`` with a full 3x3 covariance learnt from the arc
+  by EM (:func:`estimate_pose_gaussian`, the translation as latent variable, the rays of
+  all points of a frame together). It is identifiable because the beam turns: each frame
+  sees ``T`` across its ray, and the union over the arc covers every direction. Written on
+  the points, the term is the same ``(Lambda, mu_i)`` motion prior for every point, with
+  the means of one rigid configuration ``R_bar x_i`` (``R_bar`` the chordal mean of the
+  rotations, the identity in the first round). For a rigid ``y_ki = R_k x_i + T_k`` it is
+  ``|T_k - m_T + (R_k - R_bar) x_bar|^2_Lambda`` plus ``(1/n) sum_i |(R_k - R_bar)(x_i - x_bar)|^2_Lambda``:
+  a prior on the translation and a chordal shrinkage of ``R_k`` towards ``R_bar``. It does
+  not invent rotation (the means of all points form the rigid reference configuration,
+  unlike one free mean per point);
+- **random walk** with time-aware intervals: ``c_k = dt_ref / (t_{k+1} - t_k)``; the step
+  variance ``q_si^2`` per ``dt_ref`` along si (the axis every projection sees) is
+  estimated from the EM posterior means, corrected for their posterior variances, and
+  the other axes follow the shape of ``Sigma_T``: ``a_j = Sigma_si / Sigma_jj``,
+  ``w_t = gamma sigma_d^2 / (n q_si^2)`` (``gamma``: :attr:`StatisticalSettings.random_walk_scale`).
+  On rigid points it is a random walk of the pose (translation and rotation together);
+- **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`);
+- **data**: ``sigma_d`` from the EM (the expected residual per direction, corrected for
+  the three rotation parameters per frame); ``d_ki`` are robust (Cauchy) weights of the
+  distance to the ray, ``1 / (1 + (r / (c sigma_d))^2)``, ``c`` =
+  :attr:`StatisticalSettings.robust_threshold`: an outlier is down-weighted, not deleted.
+
+The outer loop (:func:`fit_statistical`) alternates *estimation* (EM of ``sigma_d``,
+``m_T``, ``Sigma_T``, ``q`` given the current rotations; robust weights given the
+current points) and *solving* the fixed-weight problem, for
+:attr:`StatisticalSettings.rounds` rounds. The problem finally solved is fixed-weight,
+quadratic in (Y, T), chordal in R: the certifiable class of FORMULATION.md.
+
+Pose step
+---------
+Because the pose model is written on the points (a prior on ``y_ki``), the pose step of
+the alternation is still Horn's closed form per frame, exact: the prior enters the
+Y-step's banded system only (``Lambda`` on the diagonal blocks, ``Lambda mu_i`` on the
+right-hand side). A prior written directly on ``T_k`` with an anisotropic ``Sigma_T``,
+or a term ``|R_{k+1} - R_k|^2`` coupling rotations, would break that closed form (the
+per-frame problem would be a generalised Procrustes problem); the model avoids both.
+
+Python API (for online use)
+---------------------------
+``fit_model(problem, name, solver="fast") -> ModelFit``: ``fit.problem`` is the final
+fixed-weight problem, ``fit.result`` its solution (a :class:`~pm3opt.result.Result`),
+``fit.pose_sd`` the per-frame standard deviations (N, 6) in the contract's order
+``t_lr, t_ap, t_si`` (mm), ``rot_lr, rot_ap, rot_si`` (deg), ``fit.noise_mm`` the
+``sigma_d`` they are scaled with, ``fit.info`` the estimated weights.
+``estimate_pose_gaussian(problem, rotations)`` and ``statistical_problem(problem, model, ...)``
+are the two halves of one round, for a caller that runs its own loop (for example on a
+sliding window). ``pose_covariances(problem, result, noise_mm)`` gives the per-frame 6 x 6
+covariances of any solution of any model.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InputError
+from .problem import WEIGHT_READINGS, Problem, objective_terms
+from .result import Result
+from .ystep import ray_projectors
+
+__all__ = [
+    "DEFAULT_MODEL",
+    "MODEL_NAMES",
+    "ModelFit",
+    "PoseGaussian",
+    "StatisticalSettings",
+    "chordal_mean",
+    "estimate_pose_gaussian",
+    "fit_model",
+    "fit_statistical",
+    "statistical_problem",
+]
+
+FloatArray = NDArray[np.float64]
+
+#: Names accepted by :func:`fit_model` (and ``--model``).
+MODEL_NAMES = ("paper-temporal", "paper-rigid", "real-data", "real-data-6dof", "statistical")
+
+#: The model of ``reconstruct`` and ``demo`` when none is given (see docs/accuracy.md for the rule).
+DEFAULT_MODEL = "paper-temporal"
+
+
+@dataclass(frozen=True)
+class StatisticalSettings:
+    """The fixed settings of the statistical model (chosen on separately seeded simulations).
+
+    Attributes
+    ----------
+    deformation_mm : float
+        ``sigma_r``, sd of a marker endpoint's departure from the rigid configuration.
+    random_walk_scale : float
+        ``gamma`` on the estimated random-walk precision (0: no random-walk term).
+    robust_threshold : float
+        Cauchy scale ``c`` in units of ``sigma_d`` (``inf``: no robust weights).
+    rounds : int
+        Outer rounds (estimate, then solve); ``sigma_d`` is estimated in the first two.
+    min_noise_mm : float
+        Floor of ``sigma_d``.
+    min_std_mm : float
+        Floor of the eigenvalues of ``Sigma_T`` as a standard deviation.
+    min_rotation_step_deg : float
+        Floor of ``q_w`` (degrees per ``dt_ref``).
+    """
+
+    deformation_mm: float = 0.01
+    random_walk_scale: float = 1.0
+    robust_threshold: float = 3.0
+    rounds: int = 3
+    min_noise_mm: float = 1e-4
+    min_std_mm: float = 0.05
+    min_rotation_step_deg: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
+            raise InputError(f"deformation_mm must be positive, got {self.deformation_mm!r}")
+        if not (np.isfinite(self.random_walk_scale) and self.random_walk_scale >= 0):
+            raise InputError(f"random_walk_scale must be >= 0, got {self.random_walk_scale!r}")
+        if not self.robust_threshold > 0:
+            raise InputError(f"robust_threshold must be > 0, got {self.robust_threshold!r}")
+        if int(self.rounds) < 1:
+            raise InputError(f"rounds must be >= 1, got {self.rounds!r}")
+
+
+@dataclass(frozen=True)
+class PoseGaussian:
+    """The pose model learnt from an arc.
+
+    Attributes
+    ----------
+    noise_mm : float
+        ``sigma_d``.
+    mean_mm : ndarray, shape (3,)
+        ``m_T``.
+    covariance_mm2 : ndarray, shape (3, 3)
+        ``Sigma_T``.
+    step_variance_mm2 : float
+        ``q_si^2``, variance of the si step over ``reference_interval_s``.
+    reference_interval_s : float
+        ``dt_ref``, the median frame interval.
+    posterior_mean_mm : ndarray, shape (N, 3)
+        EM posterior means of ``T_k``.
+    iterations : int
+    """
+
+    noise_mm: float
+    mean_mm: FloatArray
+    covariance_mm2: FloatArray
+    step_variance_mm2: float
+    reference_interval_s: float
+    posterior_mean_mm: FloatArray
+    iterations: int
+
+
+def chordal_mean(rotations: FloatArray) -> FloatArray:
+    """The rotation nearest (Frobenius) to the mean of ``rotations`` (N, 3, 3): the chordal L2 mean."""
+    u, _, vt = np.linalg.svd(np.mean(rotations, axis=0))
+    d = np.sign(np.linalg.det(u @ vt))
+    return np.asarray(u @ np.diag([1.0, 1.0, d]) @ vt, dtype=np.float64)
+
+
+def _em_step(
+    projectors: FloatArray, rhs: FloatArray, mean: FloatArray, cov: FloatArray, noise2: float
+) -> tuple[FloatArray, FloatArray]:
+    """Posterior means (N, 3) and covariances (N, 3, 3) of ``T_k`` given the rays."""
+    prior = np.linalg.inv(cov)
+    a_inv = np.linalg.inv(projectors.sum(axis=1) / noise2 + prior[None])
+    post = np.einsum("kab,kb->ka", a_inv, rhs / noise2 + prior @ mean)
+    return post, a_inv
+
+
+def estimate_pose_gaussian(
+    problem: Problem,
+    rotations: FloatArray | None = None,
+    *,
+    rotation_dof: bool = False,
+    iterations: int = 200,
+    tol: float = 1e-9,
+    min_std_mm: float = 0.05,
+    min_noise_mm: float = 1e-4,
+    noise_mm: float | None = None,
+) -> PoseGaussian:
+    """EM fit of ``T_k ~ N(m_T, Sigma_T)`` with ``y_ki = R_k x_i + T_k`` on the rays (data weights honoured).
+
+    E-step (batched over frames): ``A_k = sum_i d_ki P_ki / sigma^2 + Sigma^{-1}``,
+    ``T_k | rays ~ N(A_k^{-1} (sum_i d_ki P_ki (s_k - R_k x_i) / sigma^2 + Sigma^{-1} m), A_k^{-1})``.
+    M-step: ``m`` the mean of the posterior means, ``Sigma`` their scatter plus the mean
+    posterior covariance, ``sigma^2`` the expected weighted squared ray distance per
+    direction (divided by ``2 n_used - 3 N`` with ``rotation_dof``: the rotations were
+    estimated from the same rays). No iteration lowers the marginal likelihood.
+
+    Parameters
+    ----------
+    problem : Problem
+    rotations : ndarray, shape (N, 3, 3), optional
+        Fixed ``R_k`` (identity by default).
+    rotation_dof : bool
+        Count three parameters per frame with at least three detections as used by the rotations.
+    noise_mm : float, optional
+        Fix ``sigma_d`` instead of estimating it.
+    """
+    n_frames = problem.n_frames
+    rot = np.broadcast_to(np.eye(3), (n_frames, 3, 3)) if rotations is None else np.asarray(rotations, float)
+    projectors = ray_projectors(problem)  # d_ki m_ki P_ki
+    centred = problem.reference_mm - problem.reference_mm.mean(axis=0)
+    offsets = problem.sources_mm[:, None, :] - np.einsum("kab,ib->kia", rot, centred)
+    rhs = np.einsum("kiab,kib->ka", projectors, offsets)
+    used = problem.mask & (problem.data_weights > 0)
+    n_dirs = 2.0 * float(used.sum())
+    if rotation_dof:
+        n_dirs -= 3.0 * float(np.sum(used.sum(axis=1) >= 3))
+    if n_dirs <= 0 or np.sum(used.any(axis=1)) < 2:
+        raise InputError("the pose model needs detections in at least 2 frames")
+    mean, cov, noise2 = np.zeros(3), np.eye(3) * 100.0, 1.0 if noise_mm is None else float(noise_mm) ** 2
+    done = 0
+    for done in range(1, iterations + 1):  # noqa: B007
+        post, a_inv = _em_step(projectors, rhs, mean, cov, noise2)
+        new_mean = post.mean(axis=0)
+        dev = post - new_mean
+        new_cov = np.mean(a_inv + dev[:, :, None] * dev[:, None, :], axis=0)
+        w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.T))
+        new_cov = (v * np.maximum(w, min_std_mm**2)) @ v.T
+        resid = offsets - post[:, None, :]  # s_k - R_k x_i - T_k
+        expected = np.einsum("kia,kiab,kib->", resid, projectors, resid) + np.einsum("kiab,kba->", projectors, a_inv)
+        new_noise2 = max(float(expected) / n_dirs, min_noise_mm**2) if noise_mm is None else noise2
+        change = max(float(np.max(np.abs(new_mean - mean))), float(np.max(np.abs(new_cov - cov))))
+        change = max(change / (1.0 + float(np.max(np.abs(new_cov)))), abs(new_noise2 - noise2) / new_noise2)
+        mean, cov, noise2 = new_mean, new_cov, new_noise2
+        if change < tol:
+            break
+    post, a_inv = _em_step(projectors, rhs, mean, cov, noise2)
+    dt_ref, q2 = _step_variance(problem.time_s, post[:, 2], a_inv[:, 2, 2], min_std_mm)
+    return PoseGaussian(
+        noise_mm=float(np.sqrt(noise2)), mean_mm=mean, covariance_mm2=cov, step_variance_mm2=q2,
+        reference_interval_s=dt_ref, posterior_mean_mm=post, iterations=done,
+    )  # fmt: skip
+
+
+def _step_variance(time_s: FloatArray, si_mm: FloatArray, si_var: FloatArray, floor_mm: float) -> tuple[float, float]:
+    """``(dt_ref, q_si^2)``: the random walk's si step variance per median interval, noise-corrected."""
+    if time_s.size < 2:
+        return 1.0, floor_mm**2
+    dt = np.diff(time_s)
+    dt_ref = float(np.median(dt))
+    steps2 = np.diff(si_mm) ** 2 - (si_var[1:] + si_var[:-1])
+    q2 = float(np.mean(steps2 * dt_ref / dt))
+    return dt_ref, max(q2, floor_mm**2)
+
+
+#: Virtual points: the centroid, then three pairs of lever points ``x_c +- L e_j``.
+N_VIRTUAL = 7
+
+
+def with_virtual_points(problem: Problem, lever_mm: float = 0.0) -> Problem:
+    """The problem with :data:`N_VIRTUAL` more reference points, never detected.
+
+    Point ``n`` is the centroid ``x_c`` of the markers (it carries the pose Gaussian);
+    points ``n + 1 .. n + 6`` are ``x_c + L e_j`` and ``x_c - L e_j`` for the three axes
+    (through the temporal term, they carry the chordal rotation random walk,
+    ``sum_j |(R_{k+1} - R_k) e_j|^2 = |R_{k+1} - R_k|_F^2``). They follow the pose through
+    the rigid term like the real points.
+    """
+    x = problem.reference_mm
+    centre = x.mean(axis=0)
+    levers = np.concatenate([centre + lever_mm * np.eye(3), centre - lever_mm * np.eye(3)])
+    n_frames, extra = problem.n_frames, N_VIRTUAL
+    pixels = None
+    if problem.pixels is not None:
+        pixels = np.concatenate([problem.pixels, np.full((n_frames, extra, 2), np.nan)], axis=1)
+    return replace(
+        problem,
+        reference_mm=np.vstack([x, centre, levers]),
+        directions=np.concatenate([problem.directions, np.zeros((n_frames, extra, 3))], axis=1),
+        mask=np.concatenate([problem.mask, np.zeros((n_frames, extra), bool)], axis=1),
+        pixels=pixels,
+        data_weights=np.concatenate([problem.data_weights, np.zeros((n_frames, extra))], axis=1),
+        motion_prior_mean_mm=None,
+        motion_prior_precision=None,
+    )
+
+
+def _lever_mm(problem: Problem, temporal_weight: float, noise2: float, rotation_step_rad2: float | None) -> float:
+    """``L`` such that the temporal term's chordal part is ``sigma_d^2 |R_{k+1} - R_k|_F^2 / (2 q_w^2)``.
+
+    The real points already give ``w_t sum_i |dR (x_i - x_c)|^2 ~ w_t S / 3 |dR|_F^2``
+    (``S = sum_i |x_i - x_c|^2``); a pair of lever points adds ``2 L^2 w_t |dR e_j|^2``.
+    """
+    if rotation_step_rad2 is None or temporal_weight <= 0:
+        return 0.0
+    x = problem.reference_mm
+    spread = float(np.sum((x - x.mean(axis=0)) ** 2))
+    wanted = noise2 / (2.0 * rotation_step_rad2 * temporal_weight)
+    return float(np.sqrt(max(wanted - spread / 3.0, 0.0) / 2.0))
+
+
+def statistical_problem(
+    problem: Problem,
+    model: PoseGaussian,
+    settings: StatisticalSettings,
+    data_weights: FloatArray | None = None,
+    rotation_step_rad2: float | None = None,
+) -> Problem:
+    """The fixed-weight problem ``F_stat`` of the module docstring for an estimated pose model.
+
+    Parameters
+    ----------
+    problem : Problem
+        The rays, ``n`` points (its weights are replaced).
+    model : PoseGaussian
+    settings : StatisticalSettings
+    data_weights : ndarray, shape (N, n), optional
+        Robust ``d_ki`` (the problem's by default).
+    rotation_step_rad2 : float, optional
+        ``q_w^2``, variance per axis of the rotation step over ``dt_ref`` (rad^2); None:
+        no rotation random walk beyond the one the real points imply.
+
+    Returns
+    -------
+    Problem
+        With ``n + 7`` points: the virtual points of :func:`with_virtual_points`.
+    """
+    noise2 = model.noise_mm**2
+    weights = problem.data_weights if data_weights is None else data_weights
+    n_total = problem.n_points + N_VIRTUAL
+    walk = problem.n_frames > 1 and settings.random_walk_scale > 0
+    temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
+    lever = _lever_mm(problem, temporal, noise2, rotation_step_rad2)
+    augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
+    precision = np.zeros((n_total, 3, 3))
+    inverse = noise2 * np.linalg.inv(model.covariance_mm2)
+    precision[problem.n_points] = 0.5 * (inverse + inverse.T)
+    means = np.zeros((n_total, 3))
+    means[problem.n_points] = model.mean_mm
+    changes: dict[str, Any] = {
+        "rigid_weight": noise2 / settings.deformation_mm**2,
+        "motion_prior_mean_mm": means,
+        "motion_prior_precision": precision,
+        "temporal_weight": temporal,
+    }
+    if walk:
+        changes["interval_weights"] = model.reference_interval_s / np.diff(problem.time_s)
+    return augmented.with_options(**changes)
+
+
+def rotation_step_variance(problem: Problem, result: Result, reference_interval_s: float, floor_rad2: float) -> float:
+    """``q_w^2``: mean square per axis of the estimated rotation steps, scaled to ``dt_ref``.
+
+    Not corrected for the estimates' own noise (which makes it an over-estimate, and the
+    rotation random walk weaker than it could be): a corrected moment estimate can reach
+    zero when the per-frame noise exceeds the motion, and would then freeze the rotation.
+    """
+    from scipy.spatial.transform import Rotation
+
+    if problem.n_frames < 2:
+        return floor_rad2
+    rot = result.rotations
+    steps = Rotation.from_matrix(np.einsum("kba,kbc->kac", rot[:-1], rot[1:])).as_rotvec()
+    dt = np.diff(problem.time_s)
+    q2 = float(np.mean(np.sum(steps**2, axis=1) * reference_interval_s / dt)) / 3.0
+    return max(q2, floor_rad2)
+
+
+def _robust_weights(problem: Problem, points_mm: FloatArray, noise_mm: float, threshold: float) -> FloatArray:
+    """Cauchy weights ``1 / (1 + (r / (c sigma_d))^2)`` of the distances to the rays (zero where undetected)."""
+    if not np.isfinite(threshold):
+        return np.where(problem.mask, 1.0, 0.0)
+    rel = points_mm - problem.sources_mm[:, None, :]
+    along = np.einsum("kij,kij->ki", rel, problem.directions)
+    dist = np.linalg.norm(rel - along[..., None] * problem.directions, axis=-1)
+    return np.where(problem.mask, 1.0 / (1.0 + (dist / (threshold * noise_mm)) ** 2), 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class ModelFit:
+    """A model's final problem, its solution and per-frame uncertainty.
+
+    Attributes
+    ----------
+    model : str
+    problem : Problem
+        The fixed-weight problem finally solved (``compare`` and ``certify`` take it).
+    result : Result
+        The solution on the problem's real points (``result.objective`` is the final
+        problem's objective).
+    noise_mm : float
+        ``sigma_d`` (mm at the point) that scales the covariances.
+    pose_sd : ndarray, shape (N, 6), or None
+        Standard deviations ``t_lr, t_ap, t_si`` (mm), ``rot_lr, rot_ap, rot_si`` (deg).
+    info : dict
+        Estimated weights and settings (JSON-ready).
+    final_result : Result or None
+        The solution of :attr:`problem` with every one of its points, when it has more
+        than the data (the statistical model's virtual centroid point).
+    """
+
+    model: str
+    problem: Problem
+    result: Result
+    noise_mm: float
+    pose_sd: FloatArray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+    final_result: Result | None = None
+
+    @property
+    def solution(self) -> Result:
+        """The solution of :attr:`problem` itself (with the virtual point, for the statistical model)."""
+        return self.result if self.final_result is None else self.final_result
+
+
+def fit_statistical(
+    problem: Problem,
+    *,
+    solver: Callable[..., Result] | None = None,
+    settings: StatisticalSettings | None = None,
+    **solver_options: Any,
+) -> ModelFit:
+    """The statistical model: estimate the weights, solve, repeat (the module docstring's outer loop).
+
+    Parameters
+    ----------
+    problem : Problem
+        The rays and times (its weights are not used).
+    solver : callable, optional
+        ``run(problem, *, initial=None, **options) -> Result`` for the fixed-weight
+        problem; the fast exact solver by default.
+    settings : StatisticalSettings, optional
+    **solver_options
+        Passed to the solver.
+    """
+    from .fast import solve_fast
+
+    start = time.perf_counter()
+    settings = settings or StatisticalSettings()
+    solve = solver or solve_fast
+    rotations = None
+    weights = np.where(problem.mask, 1.0, 0.0)
+    result: Result | None = None
+    base = problem.with_options(data_weights=weights)
+    final = base
+    gaussian: PoseGaussian | None = None
+    previous_noise = np.inf
+    rounds = 0
+    for round_ in range(int(settings.rounds)):
+        current = base.with_options(data_weights=weights)
+        # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
+        # re-estimated from a smoothed solution it would grow with the smoothing it causes.
+        gaussian = estimate_pose_gaussian(
+            current, rotations, rotation_dof=round_ > 0, min_std_mm=settings.min_std_mm,
+            min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise,
+        )  # fmt: skip
+        previous_noise, rounds = gaussian.noise_mm, round_ + 1
+        rotation_step = None
+        if result is not None:  # from the last solution, with this round's sigma_d
+            floor = np.radians(settings.min_rotation_step_deg) ** 2
+            rotation_step = rotation_step_variance(final, result, gaussian.reference_interval_s, floor)
+        # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
+        # walk there, so that the first rotations come from each frame's own rays.
+        round_settings = settings if round_ > 0 else replace(settings, random_walk_scale=0.0)
+        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step)
+        result = solve(final, initial=_initial(problem, gaussian, result), **solver_options)
+        rotations = result.rotations
+        real = result.points_mm[:, : problem.n_points]
+        weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
+    assert result is not None and gaussian is not None
+    return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start)
+
+
+def _initial(problem: Problem, gaussian: PoseGaussian, result: Result | None) -> Any:
+    """The last solution, or ``R = I`` and the EM's centroid positions."""
+    if result is not None:
+        return result
+    identity = np.broadcast_to(np.eye(3), (problem.n_frames, 3, 3))
+    return identity, gaussian.posterior_mean_mm - problem.reference_mm.mean(axis=0)
+
+
+def _finish_fit(
+    name: str,
+    final: Problem,
+    result: Result,
+    gaussian: PoseGaussian,
+    settings: StatisticalSettings,
+    rounds: int,
+    seconds: float,
+) -> ModelFit:
+    from .uncertainty import pose_standard_deviations
+
+    info = {
+        "model": name,
+        "noise_mm": gaussian.noise_mm,
+        "pose_mean_mm": gaussian.mean_mm.tolist(),
+        "pose_covariance_mm2": gaussian.covariance_mm2.tolist(),
+        "step_variance_mm2": gaussian.step_variance_mm2,
+        "reference_interval_s": gaussian.reference_interval_s,
+        "temporal_weight": final.temporal_weight,
+        "rigid_weight": final.rigid_weight,
+        "downweighted": int(np.sum(final.data_weights[final.mask] < 0.5)),
+        "rounds": rounds,
+        "settings": {k: float(v) for k, v in vars(settings).items()},
+    }
+    sd = pose_standard_deviations(final, result, gaussian.noise_mm)
+    full = replace(
+        result, seconds=seconds, info={**result.info, **info},
+        log=(*result.log, f"statistical model: sigma_d {gaussian.noise_mm:.4f} mm, {rounds} rounds"),
+    )  # fmt: skip
+    real = replace(full, points_mm=np.ascontiguousarray(full.points_mm[:, : final.n_points - N_VIRTUAL]))
+    return ModelFit(name, final, real, gaussian.noise_mm, sd, info, final_result=full)
+
+
+def residual_noise_mm(problem: Problem, result: Result) -> float:
+    """``sigma_d`` from a solution's weighted data residual per direction, minus 6 parameters per frame."""
+    data = objective_terms(problem, result.points_mm, result.rotations, result.translations_mm)["data"]
+    used = problem.mask & (problem.data_weights > 0)
+    dof = 2.0 * float(used.sum()) - 6.0 * float(np.sum(used.sum(axis=1) >= 3))
+    return float(np.sqrt(max(data, 0.0) / max(dof, 1.0)))
+
+
+def fit_model(
+    problem: Problem,
+    name: str = DEFAULT_MODEL,
+    *,
+    solver: str | Callable[..., Result] | None = None,
+    settings: StatisticalSettings | None = None,
+    **solver_options: Any,
+) -> ModelFit:
+    """Fit a named model (:data:`MODEL_NAMES`) to a problem's rays.
+
+    Parameters
+    ----------
+    problem : Problem
+        Rays, times and (for the paper's models, when they are not named by ``name``'s
+        reading) weights.
+    name : str
+        The model.
+    solver : str or callable, optional
+        Registered solver name or function for the final problem (the paper's models:
+        the alternation by default; the statistical model: the fast solver).
+    settings : StatisticalSettings, optional
+        For ``statistical``.
+    **solver_options
+        Passed to the solver.
+    """
+    from .solvers import get_solver
+
+    if name not in MODEL_NAMES:
+        raise InputError(f"unknown model {name!r}; choose one of {', '.join(MODEL_NAMES)}")
+    solve = get_solver(solver) if isinstance(solver, str) else solver
+    if name == "statistical":
+        return fit_statistical(problem, solver=solve, settings=settings, **solver_options)
+    if name.startswith("real-data"):
+        from .variants import solve_real_data
+
+        result = solve_real_data(problem, six_dof=name.endswith("6dof"))
+        return ModelFit(name, problem, result, residual_noise_mm(problem, result), None, {"model": name})
+    final = problem.with_options(**WEIGHT_READINGS[name])
+    result = (solve or get_solver("alternation"))(final, **solver_options)
+    return _fit_with_sd(name, final, result)
+
+
+def _fit_with_sd(name: str, final: Problem, result: Result) -> ModelFit:
+    from .uncertainty import pose_standard_deviations
+
+    noise = residual_noise_mm(final, result)
+    sd = pose_standard_deviations(final, result, noise) if noise > 0 else None
+    return ModelFit(name, final, result, noise, sd, {"model": name, "noise_mm": noise})
