@@ -17,7 +17,18 @@ from collections.abc import Sequence
 from .errors import InputError, SolverError
 
 #: Command modules, in the order ``--help`` lists them.
-COMMANDS = ["simulate", "detect", "reconstruct", "evaluate", "demo", "import-kim", "compare", "certify", "reproduce"]
+COMMANDS = [
+    "simulate",
+    "detect",
+    "reconstruct",
+    "bound",
+    "evaluate",
+    "demo",
+    "import-kim",
+    "compare",
+    "certify",
+    "reproduce",
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

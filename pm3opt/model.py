@@ -136,6 +136,8 @@ class StatisticalSettings:
         Floor of the eigenvalues of ``Sigma_T`` as a standard deviation.
     min_rotation_step_deg : float
         Floor of ``q_w`` (degrees per ``dt_ref``).
+    rotation_step_fraction : float
+        Floor of ``q_w^2`` as a fraction of its estimate uncorrected for the noise.
     """
 
     deformation_mm: float = 0.01
@@ -145,6 +147,7 @@ class StatisticalSettings:
     min_noise_mm: float = 1e-4
     min_std_mm: float = 0.05
     min_rotation_step_deg: float = 0.1
+    rotation_step_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
@@ -272,13 +275,18 @@ def estimate_pose_gaussian(
 
 
 def _step_variance(time_s: FloatArray, si_mm: FloatArray, si_var: FloatArray, floor_mm: float) -> tuple[float, float]:
-    """``(dt_ref, q_si^2)``: the random walk's si step variance per median interval, noise-corrected."""
+    """``(dt_ref, q_si^2)``: the random walk's si step variance per median interval, noise-corrected.
+
+    Robust: the median of the squared steps (scaled to ``dt_ref``) over the median of a
+    chi-square with one degree of freedom (0.4549), so that a few jumps (a cough, a
+    detection error) do not weaken the random walk of the whole arc.
+    """
     if time_s.size < 2:
         return 1.0, floor_mm**2
     dt = np.diff(time_s)
     dt_ref = float(np.median(dt))
-    steps2 = np.diff(si_mm) ** 2 - (si_var[1:] + si_var[:-1])
-    q2 = float(np.mean(steps2 * dt_ref / dt))
+    steps2 = np.diff(si_mm) ** 2 * dt_ref / dt
+    q2 = float(np.median(steps2)) / 0.4549 - float(np.median(si_var[1:] + si_var[:-1]))
     return dt_ref, max(q2, floor_mm**2)
 
 
@@ -377,22 +385,34 @@ def statistical_problem(
     return augmented.with_options(**changes)
 
 
-def rotation_step_variance(problem: Problem, result: Result, reference_interval_s: float, floor_rad2: float) -> float:
-    """``q_w^2``: mean square per axis of the estimated rotation steps, scaled to ``dt_ref``.
+def rotation_step_variance(
+    problem: Problem,
+    result: Result,
+    reference_interval_s: float,
+    floor_rad2: float,
+    raw_fraction: float = 0.1,
+) -> float:
+    """``q_w^2``: variance per axis of the rotation step over ``dt_ref``, without the estimates' own noise.
 
-    Not corrected for the estimates' own noise (which makes it an over-estimate, and the
-    rotation random walk weaker than it could be): a corrected moment estimate can reach
-    zero when the per-frame noise exceeds the motion, and would then freeze the rotation.
+    With ``z_k`` the estimated rotations, ``dz_k`` the rotation vector of
+    ``R_k^T R_{k+1}`` (scaled by ``sqrt(dt_ref / dt_k)``) and independent estimation errors of
+    variance ``v`` per axis, a random walk gives ``E |dz_k|^2 = 3 (q^2 + 2 v)`` and
+    ``E dz_k . dz_{k+1} = -3 v``: so ``q^2 = (mean |dz_k|^2 + 2 mean dz_k . dz_{k+1}) / 3``,
+    which needs no model of ``v`` (the lag-one moment estimator of the local-level model).
+    Never below ``raw_fraction`` of ``mean |dz_k|^2 / 3`` (a moment estimate can reach zero
+    when the per-frame noise exceeds the motion, and would then freeze the rotation) nor
+    below ``floor_rad2``.
     """
     from scipy.spatial.transform import Rotation
 
-    if problem.n_frames < 2:
+    if problem.n_frames < 3:
         return floor_rad2
     rot = result.rotations
     steps = Rotation.from_matrix(np.einsum("kba,kbc->kac", rot[:-1], rot[1:])).as_rotvec()
-    dt = np.diff(problem.time_s)
-    q2 = float(np.mean(np.sum(steps**2, axis=1) * reference_interval_s / dt)) / 3.0
-    return max(q2, floor_rad2)
+    steps = steps * np.sqrt(reference_interval_s / np.diff(problem.time_s))[:, None]
+    raw = float(np.mean(np.sum(steps**2, axis=1))) / 3.0
+    lag = float(np.mean(np.sum(steps[1:] * steps[:-1], axis=1))) / 3.0
+    return max(raw + 2.0 * lag, raw_fraction * raw, floor_rad2)
 
 
 def _robust_weights(problem: Problem, points_mm: FloatArray, noise_mm: float, threshold: float) -> FloatArray:
@@ -487,7 +507,9 @@ def fit_statistical(
         rotation_step = None
         if result is not None:  # from the last solution, with this round's sigma_d
             floor = np.radians(settings.min_rotation_step_deg) ** 2
-            rotation_step = rotation_step_variance(final, result, gaussian.reference_interval_s, floor)
+            rotation_step = rotation_step_variance(
+                final, result, gaussian.reference_interval_s, floor, settings.rotation_step_fraction
+            )
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
         # walk there, so that the first rotations come from each frame's own rays.
         round_settings = settings if round_ > 0 else replace(settings, random_walk_scale=0.0)
@@ -555,6 +577,7 @@ def fit_model(
     *,
     solver: str | Callable[..., Result] | None = None,
     settings: StatisticalSettings | None = None,
+    weights: dict[str, float] | None = None,
     **solver_options: Any,
 ) -> ModelFit:
     """Fit a named model (:data:`MODEL_NAMES`) to a problem's rays.
@@ -571,6 +594,9 @@ def fit_model(
         the alternation by default; the statistical model: the fast solver).
     settings : StatisticalSettings, optional
         For ``statistical``.
+    weights : dict, optional
+        For the paper's models: ``temporal_weight`` and ``rigid_weight`` to set (default:
+        the reading's; ``{}`` keeps the problem's own weights).
     **solver_options
         Passed to the solver.
     """
@@ -586,7 +612,7 @@ def fit_model(
 
         result = solve_real_data(problem, six_dof=name.endswith("6dof"))
         return ModelFit(name, problem, result, residual_noise_mm(problem, result), None, {"model": name})
-    final = problem.with_options(**WEIGHT_READINGS[name])
+    final = problem.with_options(**(WEIGHT_READINGS[name] if weights is None else weights))
     result = (solve or get_solver("alternation"))(final, **solver_options)
     return _fit_with_sd(name, final, result)
 

@@ -85,7 +85,13 @@ class Result:
             **self.info,
         }
 
-    def write(self, out_dir: str | Path, problem: Any, extra_summary: dict[str, Any] | None = None) -> None:
+    def write(
+        self,
+        out_dir: str | Path,
+        problem: Any,
+        extra_summary: dict[str, Any] | None = None,
+        pose_sd: FloatArray | None = None,
+    ) -> None:
         """Write ``trajectory.csv``, ``poses.csv`` and ``summary.json`` into ``out_dir``.
 
         Each file is written atomically.
@@ -98,13 +104,17 @@ class Result:
             The problem this result solves (frames, times, angles and weights for the files).
         extra_summary : dict, optional
             More entries for ``summary.json`` (for example the weights reading).
+        pose_sd : ndarray, shape (N, 6), optional
+            Per-frame standard deviations, written as the contract's optional ``poses.csv``
+            columns ``t_lr_sd_mm, ..., rot_si_sd_deg`` (:data:`~pm3opt.io.POSE_SD_COLUMNS`).
         """
-        from .io import POSES_COLUMNS, write_csv, write_json, write_trajectory
+        from .io import POSE_SD_COLUMNS, POSES_COLUMNS, write_csv, write_json, write_trajectory
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         write_trajectory(out / "trajectory.csv", problem.frame, problem.time_s, problem.gantry_deg, self.points_mm)
         angles, quats = self.angles_deg, self.quaternions
+        sd = np.zeros((problem.n_frames, 0)) if pose_sd is None else np.asarray(pose_sd, dtype=float)
         rows = (
             (
                 int(problem.frame[k]),
@@ -113,10 +123,12 @@ class Result:
                 *self.translations_mm[k],
                 *angles[k],
                 *quats[k],
+                *sd[k],
             )
             for k in range(problem.n_frames)
         )
-        write_csv(out / "poses.csv", POSES_COLUMNS, rows)
+        columns = POSES_COLUMNS if pose_sd is None else (*POSES_COLUMNS, *POSE_SD_COLUMNS)
+        write_csv(out / "poses.csv", columns, rows)
         summary = self.summary()
         summary.update(
             {

@@ -87,3 +87,56 @@ def check_out_dir(path: Path) -> Path:
         raise InputError(f"{path}: exists and is not a folder")
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def add_model_option(parser: argparse.ArgumentParser) -> None:
+    """``--model NAME`` (:mod:`pm3opt.model`): the paper's F, the real-data setting or the statistical model."""
+    from ..model import MODEL_NAMES
+
+    parser.add_argument(
+        "--model", choices=MODEL_NAMES, default=None, metavar="NAME",
+        help=(
+            f"the problem to solve, one of {', '.join(MODEL_NAMES)}. paper-temporal / paper-rigid: the paper's F "
+            "(the same as --weights READING; --temporal-weight/--rigid-weight override its weights); real-data, "
+            "real-data-6dof: the real-data setting of pm3opt.variants (translation-only / 6-DoF); statistical: "
+            "weights estimated from the arc (noise from the residuals, a Gaussian of the pose and random walks "
+            "learnt from the arc, robust weights; see the accuracy page of the docs), with per-frame standard "
+            "deviations; its weights are estimated, so --temporal-weight/--rigid-weight are not accepted. "
+            "Default: --weights"
+        ),
+    )  # fmt: skip
+
+
+def model_from_args(args: argparse.Namespace) -> str:
+    """The model named by ``--model``, else the paper's F under ``--weights``; checks the weight overrides."""
+    name = getattr(args, "model", None) or args.weights
+    if name not in WEIGHT_READINGS and (args.temporal_weight is not None or args.rigid_weight is not None):
+        raise InputError(f"--model {name} estimates its own weights: leave out --temporal-weight and --rigid-weight")
+    return str(name)
+
+
+def model_weights(args: argparse.Namespace) -> dict[str, float]:
+    """Weights of the paper's F for ``--model`` (a reading) or ``--weights``, with the explicit overrides."""
+    name = model_from_args(args)
+    reading = name if name in WEIGHT_READINGS else args.weights
+    weights = dict(WEIGHT_READINGS[reading])
+    if args.temporal_weight is not None:
+        weights["temporal_weight"] = args.temporal_weight
+    if args.rigid_weight is not None:
+        weights["rigid_weight"] = args.rigid_weight
+    return weights
+
+
+def fit_from_args(problem: Any, args: argparse.Namespace, solver: str | None, **options: Any) -> Any:
+    """:func:`pm3opt.model.fit_model` for the model and weights on the command line (a ``ModelFit``)."""
+    from ..model import fit_model
+
+    name = model_from_args(args)
+    if name in WEIGHT_READINGS:
+        final = problem.with_options(**model_weights(args))
+        return fit_model(final, name, solver=solver or "alternation", weights={}, **options)
+    if name.startswith("real-data"):
+        return fit_model(problem, name)
+    if solver == "pm3":
+        raise InputError("--solver pm3 is translation only; the statistical model needs a 6-DoF solver")
+    return fit_model(problem, name, solver=solver or "fast", **options)

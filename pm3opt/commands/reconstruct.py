@@ -9,8 +9,8 @@ from rich.console import Console
 
 from ..errors import InputError
 from ..problem import Problem
-from ..solvers import get_solver, solver_names
-from ._common import add_weight_options, check_out_dir, weights_from_args
+from ..solvers import solver_names
+from ._common import add_model_option, add_weight_options, check_out_dir, fit_from_args, model_from_args
 
 HELP = "6-DoF reconstruction: trajectory.csv, poses.csv and summary.json from contract files"
 
@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help=HELP,
         description=(
             HELP + ". Reads geometry.toml, reference.csv and detections.csv (CONTRACT.md), solves "
-            "the 6-DoF PM3 problem and writes the reconstructed points, the poses and a summary."
+            "the 6-DoF PM3 problem of the chosen model and writes the reconstructed points, the poses "
+            "(with per-frame standard deviations when the model gives them) and a summary."
         ),
     )
     p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
@@ -29,10 +30,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--detections", type=Path, required=True, metavar="D", help="detections.csv")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument(
-        "--solver", default="alternation", choices=solver_names(),
+        "--solver", default=None, choices=solver_names(),
         help=(
-            "alternation: the paper's method (default); pm3: translation only; ipopt: the joint "
-            "problem in casadi/IPOPT (--tol is then IPOPT's own tol, --max-iterations its max_iter, at most 3000)"
+            "alternation: the paper's method (default for the paper's F); fast: the exact damped-Newton "
+            "solver (default for --model statistical); pm3: translation only; ipopt: the joint "
+            "problem in casadi/IPOPT (--tol is then IPOPT's own tol, --max-iterations its max_iter, at most 3000). "
+            "The real-data models use their own solver"
         ),
     )  # fmt: skip
     p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
@@ -41,7 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--min-confidence", type=float, default=None, metavar="C",
         help="leave out detections whose confidence column (written by pm3opt detect) is below C (default: use all)",
     )  # fmt: skip
+    p.add_argument("--figure", action="store_true", help="also draw poses.png: the six pose components, +-2 sd bands")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
@@ -53,6 +58,8 @@ def solver_options(args: argparse.Namespace) -> dict[str, object]:
         # IPOPT's tol is its scaled optimality error; its Newton steps converge quadratically,
         # so the alternation's epsilon (5e-7 by default) already gives F to ~1e-15 relative.
         return {"tol": args.tol, "max_iterations": min(args.max_iterations, 3000), "initial": args.initial}
+    if model_from_args(args) == "statistical":  # the model's outer loop sets the start
+        return {"tol": args.tol, "max_iterations": args.max_iterations}
     return {"tol": args.tol, "max_iterations": args.max_iterations, "initial": args.initial}
 
 
@@ -60,18 +67,27 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if args.min_confidence is not None and not 0.0 <= args.min_confidence <= 1.0:
         raise InputError(f"--min-confidence must be in [0, 1], got {args.min_confidence:g}")
-    problem = Problem.from_files(
-        args.geometry, args.reference, args.detections, min_confidence=args.min_confidence, **weights_from_args(args)
-    )
+    model = model_from_args(args)
+    problem = Problem.from_files(args.geometry, args.reference, args.detections, min_confidence=args.min_confidence)
     out = check_out_dir(args.out)
-    solve = get_solver(args.solver)
-    with console.status(f"solving {problem.n_frames} frames x {problem.n_points} points with {args.solver}"):
-        result = solve(problem, **solver_options(args))
-    extra = {"weights_reading": args.weights, "tol": args.tol, "min_confidence": args.min_confidence}
-    result.write(out, problem, extra)
+    with console.status(f"solving {problem.n_frames} frames x {problem.n_points} points, model {model}"):
+        options = {} if model.startswith("real-data") else solver_options(args)
+        fit = fit_from_args(problem, args, args.solver, **options)
+    result = fit.result
+    extra = {
+        "model": model, "weights_reading": args.weights, "tol": args.tol, "min_confidence": args.min_confidence,
+        "points": problem.n_points, "noise_mm": fit.noise_mm, "model_info": fit.info,
+        "temporal_weight": fit.problem.temporal_weight, "rigid_weight": fit.problem.rigid_weight,
+    }  # fmt: skip
+    result.write(out, problem, extra, pose_sd=fit.pose_sd)
+    if args.figure:
+        from ..figures import plot_poses
+
+        plot_poses(out / "poses.png", problem.time_s, result.translations_mm, result.rotations, fit.pose_sd,
+                   title=f"{args.detections.name}: model {model}")  # fmt: skip
     console.print(
-        f"{args.solver}: {result.status} after {result.iterations} iterations, objective {result.objective:.6g}, "
-        f"{result.seconds:.3f} s; {problem.n_frames} frames ({problem.frames_without_detection} without "
-        f"detections), {int(problem.mask.sum())} detections -> {out}"
+        f"{model} ({result.solver}): {result.status} after {result.iterations} iterations, objective "
+        f"{result.objective:.6g}, {result.seconds:.3f} s; {problem.n_frames} frames "
+        f"({problem.frames_without_detection} without detections), {int(problem.mask.sum())} detections -> {out}"
     )
     return 0
