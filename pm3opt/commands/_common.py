@@ -140,3 +140,23 @@ def fit_from_args(problem: Any, args: argparse.Namespace, solver: str | None, **
     if solver == "pm3":
         raise InputError("--solver pm3 is translation only; the statistical model needs a 6-DoF solver")
     return fit_model(problem, name, solver=solver or "fast", **options)
+
+
+def final_problem_from_args(problem: Any, args: argparse.Namespace) -> tuple[Any, Any]:
+    """The fixed-weight problem the model of ``--model`` finally solves (for ``compare`` and ``certify``),
+    and the model's own solution of it (None for the paper's F, which has no outer loop).
+
+    The paper's F: the problem as weighted. The statistical model: its outer loop is run
+    (with the fast solver) and the final problem returned, so every formulation solves
+    the same fixed-weight problem. The real-data models are not a single fixed problem
+    here (the translation-only one is not a minimiser of a 6-DoF objective).
+    """
+    name = model_from_args(args)
+    if name in WEIGHT_READINGS:
+        return problem, None
+    if name.startswith("real-data"):
+        raise InputError(f"--model {name}: not available here; use paper-temporal, paper-rigid or statistical")
+    from ..model import fit_model
+
+    fit = fit_model(problem, name)
+    return fit.problem, fit.solution

@@ -17,7 +17,7 @@ from ..io import write_json
 from ..problem import Problem
 from ..rigid import matrix_from_quaternion
 from ..solvers import get_solver, solver_names
-from ._common import add_weight_options, weights_from_args
+from ._common import add_model_option, add_weight_options, final_problem_from_args, model_weights
 
 HELP = "global-optimality check of a solution: certificate, verdict, SDP bound"
 
@@ -58,6 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )  # fmt: skip
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
@@ -113,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
     from formulations.sdp import first_frames, sdp_bound
 
     start = time.perf_counter()
-    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    problem = Problem.from_files(args.geometry, args.reference, args.detections, **model_weights(args))
+    problem, _ = final_problem_from_args(problem, args)
     if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
         raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
     recorded: float | None

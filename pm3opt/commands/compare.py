@@ -10,7 +10,7 @@ from rich.console import Console
 
 from ..errors import InputError
 from ..problem import Problem
-from ._common import add_weight_options, check_out_dir, weights_from_args
+from ._common import add_model_option, add_weight_options, check_out_dir, final_problem_from_args, model_weights
 
 HELP = "same problem through every formulation (production, cvxpy QP alternation, IPOPT), side by side"
 
@@ -48,7 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--baseline", default="alternation", metavar="NAME", help="result to diff against (default alternation)"
     )
-    p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
+    p.add_argument(
+        "--initial", default="pm3", choices=["pm3", "identity", "model"],
+        help="starting pose (default pm3); model: the solution of --model's own fit (a stationarity check)",
+    )  # fmt: skip
     p.add_argument(
         "--max-iterations",
         type=int,
@@ -63,12 +66,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--ipopt-tol", type=float, metavar="TOL", help="IPOPT's own tol (default: the formulation's)")
     p.add_argument("--out", type=Path, metavar="DIR", help="also write compare.csv and compare.json here")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
 def problem_from_args(args: argparse.Namespace) -> tuple[Problem, dict[str, Any]]:
     """The problem named on the command line and a description of it."""
-    weights: dict[str, Any] = dict(weights_from_args(args))
+    weights: dict[str, Any] = dict(model_weights(args))
     files = (args.geometry, args.reference, args.detections)
     if args.scenario is not None:
         if any(f is not None for f in files):
@@ -100,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
     from formulations.ipopt_joint import IPOPT_TOLERANCE
 
     problem, source = problem_from_args(args)
+    problem, start = final_problem_from_args(problem, args)
+    source["model"] = args.model or args.weights
     names = None
     if args.formulations:
         names = [name.strip() for name in args.formulations.split(",") if name.strip()]
@@ -109,7 +115,12 @@ def run(args: argparse.Namespace) -> int:
                 f"--formulations: unknown {', '.join(unknown)}; choose from {', '.join(formulation_names())}"
             )
     out = None if args.out is None else check_out_dir(args.out)
-    common = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
+    initial: Any = args.initial
+    if initial == "model":
+        from ..model import fit_model
+
+        initial = start if start is not None else fit_model(problem, "paper-temporal", weights={}).result
+    common = {"initial": initial, "tol": args.tol, "max_iterations": args.max_iterations}
     options: dict[str, dict[str, Any]] = {
         "qp-alternation": {"max_iterations": args.qp_max_iterations},
         # IPOPT's tol is its own scaled optimality error, not the alternation's epsilon.
@@ -150,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
                     "detections": int(problem.mask.sum()), "temporal_weight": problem.temporal_weight,
                     "rigid_weight": problem.rigid_weight, "paper_objective": problem.is_paper_objective,
                 },
-                "options": {"common": common, **options},
+                "options": {"common": {**common, "initial": args.initial}, **options},
                 "rows": comparison.rows,
                 "results": {name: result.summary() for name, result in comparison.results.items()},
             },

@@ -11,9 +11,10 @@ from rich.console import Console
 
 from ..alternation import solve_alternation
 from ..fast import solve_fast
-from ..figures import plot_trajectories
+from ..figures import plot_poses, plot_trajectories
 from ..io import write_json
 from ..metrics import rotation_errors, trajectory_errors
+from ..model import MODEL_NAMES, fit_model
 from ..pm3 import solve_pm3
 from ..problem import WEIGHT_READINGS
 from ..simulate import simulate
@@ -45,6 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights", choices=sorted(WEIGHT_READINGS), default=DEFAULT_READING)
     p.add_argument(
+        "--model", choices=MODEL_NAMES, default=None, metavar="NAME",
+        help=f"model of the main reconstruction (default: the paper's F under --weights): {', '.join(MODEL_NAMES)}",
+    )  # fmt: skip
+    p.add_argument(
         "--no-images", action="store_true",
         help="skip the image pipeline (render projections of two 10 mm markers, identify, reconstruct)",
     )  # fmt: skip
@@ -65,16 +70,24 @@ def run(args: argparse.Namespace) -> int:
     sim.write(out / "input")
     problem = sim.problem
     other = next(name for name in WEIGHT_READINGS if name != args.weights)
+    model = args.model or args.weights
     with console.status("reconstructing"):
         pm3 = solve_pm3(problem)
         result = solve_alternation(problem)
         # The other reading of the paper's weights, solved to its optimum by the fast solver
         # (the alternation needs thousands of iterations under paper-rigid).
         other_result = solve_fast(problem.with_weights(**WEIGHT_READINGS[other]))
-    result.write(out / "reconstruction", problem, {"weights_reading": args.weights})
+        statistical = fit_model(problem, "statistical")
+        main = fit_model(problem, model, weights={}) if model != "statistical" else statistical
+    main.result.write(out / "reconstruction", problem, {"weights_reading": args.weights, "model": model},
+                      pose_sd=main.pose_sd)  # fmt: skip
     rows = []
     metrics = {}
-    for name, res in (("PM3 (T only)", pm3), ("6-DoF PM3", result), (f"6-DoF, {other} (fast)", other_result)):
+    runs = [("PM3 (T only)", pm3), (f"6-DoF PM3, {args.weights}", result), (f"6-DoF, {other} (fast)", other_result),
+            ("statistical model", statistical.result)]  # fmt: skip
+    if model not in (args.weights, "statistical"):
+        runs.append((f"model {model}", main.result))
+    for name, res in runs:
         m = trajectory_errors(res.points_mm, sim.truth_points_mm)
         m.update(rotation_errors(res.rotations, sim.truth_rotations))
         metrics[name] = m
@@ -83,16 +96,22 @@ def run(args: argparse.Namespace) -> int:
         rows += _image_pipeline(out, args, weights, metrics, console)
     write_json(out / "metrics.json", metrics)
     figure = plot_trajectories(
-        out / "trajectories.png", problem.time_s, result.points_mm, sim.truth_points_mm,
-        title=f"{sim.scenario.name}, noise {args.noise_mm} mm, weights {args.weights}",
+        out / "trajectories.png", problem.time_s, main.result.points_mm, sim.truth_points_mm,
+        title=f"{sim.scenario.name}, noise {args.noise_mm} mm, model {model}",
     )  # fmt: skip
+    plot_poses(out / "poses.png", problem.time_s, statistical.result.translations_mm, statistical.result.rotations,
+               statistical.pose_sd, truth=(sim.truth_rotations, sim.truth_translations_mm),
+               title=f"{sim.scenario.name}, noise {args.noise_mm} mm: statistical model, ±2 sd")  # fmt: skip
     console.print(metrics_table(rows, title=f"{sim.scenario.name}: errors against the truth (mm, deg)"))
     console.print(
         f"6-DoF PM3 ({args.weights}, alternation): {result.status} after {result.iterations} iterations in "
         f"{result.seconds:.2f} s, objective {result.objective:.6g}; {other} (fast solver): {other_result.status} "
         f"after {other_result.iterations} steps in {other_result.seconds:.2f} s"
     )
-    console.print(f"inputs: {out / 'input'}; reconstruction: {out / 'reconstruction'}; figure: {figure}")
+    console.print(
+        f"inputs: {out / 'input'}; reconstruction ({model}): {out / 'reconstruction'}; figures: {figure}, "
+        f"{out / 'poses.png'}"
+    )
     return 0
 
 
