@@ -42,6 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--weights", nargs="+", choices=sorted(WEIGHT_READINGS), default=sorted(WEIGHT_READINGS),
                    metavar="READING", help="readings of the paper's weights to run (default both)")  # fmt: skip
     p.add_argument(
+        "--model", nargs="+", choices=("paper-temporal", "paper-rigid", "statistical"), default=[], metavar="NAME",
+        help="also (or, for the paper's readings, instead) run these models: paper-temporal, paper-rigid, "
+        "statistical (pm3opt.model: weights estimated from each arc)",
+    )  # fmt: skip
+    p.add_argument(
         "--parts",
         nargs="+",
         choices=("simulations", "parameters"),
@@ -72,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     out = check_out_dir(args.out)
     plan = paper_study(
         QUICK_SETTINGS if args.quick else FULL_SETTINGS, solver=args.solver,
-        readings=tuple(args.weights), parts=tuple(args.parts), max_iterations=args.max_iterations,
+        readings=tuple(dict.fromkeys([*args.weights, *args.model])), parts=tuple(args.parts),
+        max_iterations=args.max_iterations,
     )  # fmt: skip
     console = Console(stderr=True)
     store = CaseStore(out / "cases")

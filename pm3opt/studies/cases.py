@@ -61,8 +61,9 @@ class Case:
     seed : int
         Seed of the noise (the repetition of Simulation II).
     reading : str
-        Which reading of the paper's weights (``"paper-rigid"``, ``"paper-temporal"``) or
-        ``"grid"`` for a parameter-study point.
+        Which reading of the paper's weights (``"paper-rigid"``, ``"paper-temporal"``),
+        ``"grid"`` for a parameter-study point, or a model of :data:`MODEL_ONLY_READINGS`
+        (solved by :func:`pm3opt.model.fit_model`, its weights estimated; ``solver`` unused).
     temporal_weight, rigid_weight : float
         The weights ``w_t`` and ``w_r`` of F.
     tol : float
@@ -114,6 +115,10 @@ def case_from_row(row: dict[str, Any]) -> Case:
     return Case(**values)
 
 
+#: Readings that are models of :mod:`pm3opt.model` with their own weights (``reproduce --model``).
+MODEL_ONLY_READINGS = ("statistical",)
+
+
 def _solver_options(function: Any, case: Case) -> dict[str, Any]:
     """The options of ``case`` that ``function`` accepts by keyword."""
     wanted = {
@@ -147,8 +152,13 @@ def run_case(case: Case) -> dict[str, Any]:
         case.scenario, noise_mm=case.noise_mm, seed=case.seed,
         temporal_weight=case.temporal_weight, rigid_weight=case.rigid_weight,
     )  # fmt: skip
-    function = get_solver(case.solver)
-    result = function(sim.problem, **_solver_options(function, case))
+    if case.reading in MODEL_ONLY_READINGS:  # a model with its own weights and outer loop (pm3opt.model)
+        from ..model import fit_model
+
+        result = fit_model(sim.problem, case.reading).result
+    else:
+        function = get_solver(case.solver)
+        result = function(sim.problem, **_solver_options(function, case))
     row: dict[str, Any] = case.parameters()
     row.update(
         {
@@ -255,10 +265,12 @@ def simulation_cases(
     """
     cases: list[Case] = []
     for reading in readings:
-        if reading not in WEIGHT_READINGS:
-            raise InputError(f"unknown weights reading {reading!r}; choose from {', '.join(WEIGHT_READINGS)}")
+        if reading not in WEIGHT_READINGS and reading not in MODEL_ONLY_READINGS:
+            known = ", ".join((*WEIGHT_READINGS, *MODEL_ONLY_READINGS))
+            raise InputError(f"unknown weights reading or model {reading!r}; choose from {known}")
+        weights = WEIGHT_READINGS.get(reading, {})
         common: dict[str, Any] = dict(
-            reading=reading, tol=tol, solver=solver, max_iterations=settings.max_iterations, **WEIGHT_READINGS[reading]
+            reading=reading, tol=tol, solver=solver, max_iterations=settings.max_iterations, **weights
         )
         for name in SIMULATION_I_SCENARIOS:
             cases.append(Case("simulation-I", name, keep_arrays=name == "TRM", **common))
