@@ -22,8 +22,10 @@ nav:
       - Global optimality: certificate.md
   - Identification: identification.md
   - Reproduction study: reproduce.md
+  - Accuracy and uncertainty: accuracy.md
   - Real data (KIM): kim.md
   - Command line: cli.md
+  - Architecture: architecture.md
   - API reference:
       - api/index.md
       - Geometry: api/geometry.md

@@ -43,9 +43,9 @@ from scipy.spatial.transform import Rotation
 
 from pm3opt.bound import pose_bound
 from pm3opt.metrics import angle_differences_deg
-from pm3opt.model import ModelFit, fit_model
 from pm3opt.pm3 import solve_pm3
 from pm3opt.problem import Problem
+from pm3opt.statistical import ModelFit, fit_model
 
 #: Settings of the table, by label: a function problem -> ModelFit.
 SETTINGS: dict[str, Callable[[Problem], ModelFit]] = {

@@ -2,7 +2,7 @@
 
 On a simulated TRM arc of N = 60 projections (2D noise 0.388 mm, 3 s apart; seeds 0..R-1):
 
-- the whole statistical model (:func:`pm3opt.model.fit_model`: outer rounds of estimation and
+- the whole statistical model (:func:`pm3opt.statistical.fit_model`: outer rounds of estimation and
   solving, per-frame covariances) in milliseconds;
 - on its final fixed-weight problem, the fast solver from the translation-only PM3 start
   (the cold start a cross-check uses) and IPOPT (casadi build + solve, same start): time
@@ -24,8 +24,8 @@ import sys
 import time
 
 from pm3opt.fast import solve_fast
-from pm3opt.model import fit_model
 from pm3opt.simulate import simulate
+from pm3opt.statistical import fit_model
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,9 +12,9 @@ import numpy as np
 from pm3opt.bound import pose_bound
 from pm3opt.figures import plot_bound, plot_poses
 from pm3opt.geometry import Geometry
-from pm3opt.model import fit_model
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
+from pm3opt.statistical import fit_model
 
 OUT = Path(__file__).resolve().parent / "studies"
 

@@ -1,4 +1,4 @@
-"""Global-optimality certificate of a candidate solution (FORMULATION.md, "Global versus local minima").
+"""Global-optimality certificate of a candidate solution (docs: certificate).
 
 With Y and T eliminated (:mod:`formulations.reduced`), F is ``r^T Q r`` over
 ``r = (vec R_1, ..., vec R_N, h)``, ``h = 1``, ``R_k in SO(3)``. Relax SO(3) to the
@@ -75,15 +75,27 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import eigh
 
+from pm3opt import so3
+from pm3opt.alternation import initial_pose
 from pm3opt.errors import InputError
-from pm3opt.fast import cross_matrix
-from pm3opt.problem import Problem
-from pm3opt.result import Result
+from pm3opt.problem import DEFAULT_TOLERANCE, Problem, objective
+from pm3opt.result import Result, build_result
+from pm3opt.so3 import hat as cross_matrix
 
 from .reduced import ReducedProblem, project_to_so3, reduced_problem, rotation_vector, rotations_from_vector
 from .sdp import dual_bound, relaxation_constraints
 
-__all__ = ["DEFAULT_RELATIVE_GAP", "Certificate", "certify", "multipliers", "polish"]
+__all__ = [
+    "DEFAULT_RELATIVE_GAP",
+    "Certificate",
+    "SDPCheck",
+    "certify",
+    "certify_rotations",
+    "multipliers",
+    "polish",
+    "sdp_check",
+    "solve_polish",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -224,6 +236,34 @@ def multipliers(reduced: ReducedProblem, rotations: ArrayLike) -> tuple[FloatArr
     return lam, float(qr[-1]), qr
 
 
+def _reduced_of(problem: Problem | ReducedProblem) -> tuple[ReducedProblem, float]:
+    """The reduced problem (built unless given) and the seconds its build took."""
+    if isinstance(problem, ReducedProblem):
+        return problem, 0.0
+    build = time.perf_counter()
+    reduced = reduced_problem(problem)
+    return reduced, time.perf_counter() - build
+
+
+def _certificate_matrix(reduced: ReducedProblem, lam: FloatArray, mu: float) -> FloatArray:
+    """``S = Q - blockdiag(Lambda_k kron I_3, mu)``, the certificate matrix."""
+    n_frames = reduced.n_frames
+    s = reduced.matrix.copy()
+    diag = np.zeros_like(s)
+    blocks = np.kron(lam, np.eye(3))  # (N, 9, 9): Lambda_k kron I_3
+    idx = np.arange(9 * n_frames).reshape(n_frames, 9)
+    diag[idx[:, :, None], idx[:, None, :]] = blocks
+    diag[-1, -1] = mu
+    s -= diag
+    return s
+
+
+def _smallest_eigenvalue(s: FloatArray) -> tuple[float, float]:
+    """``lambda_min(S)`` and its rounding floor ``m eps |S|_F``."""
+    lam_min = float(eigh(s, eigvals_only=True, subset_by_index=[0, 0], check_finite=False)[0])
+    return lam_min, float(s.shape[0] * np.finfo(float).eps * np.linalg.norm(s))
+
+
 def certify(
     problem: Problem | ReducedProblem,
     candidate: Result | ArrayLike,
@@ -253,24 +293,13 @@ def certify(
     """
     if not (np.isfinite(relative_gap) and relative_gap >= 0):
         raise InputError(f"relative_gap must be >= 0, got {relative_gap!r}")
-    build = time.perf_counter()
-    reduced = problem if isinstance(problem, ReducedProblem) else reduced_problem(problem)
-    build_seconds = time.perf_counter() - build if not isinstance(problem, ReducedProblem) else 0.0
+    reduced, build_seconds = _reduced_of(problem)
     start = time.perf_counter()
     n_frames = reduced.n_frames
     rot, candidate_value = _candidate_rotations(candidate, n_frames)
     r = rotation_vector(rot)
     lam, mu, qr = multipliers(reduced, rot)
-    s = reduced.matrix.copy()
-    diag = np.zeros_like(s)
-    blocks = np.kron(lam, np.eye(3))  # (N, 9, 9): Lambda_k kron I_3
-    idx = np.arange(9 * n_frames).reshape(n_frames, 9)
-    diag[idx[:, :, None], idx[:, None, :]] = blocks
-    diag[-1, -1] = mu
-    s -= diag
-    m = s.shape[0]
-    lam_min = float(eigh(s, eigvals_only=True, subset_by_index=[0, 0], check_finite=False)[0])
-    floor = float(m * np.finfo(float).eps * np.linalg.norm(s))
+    lam_min, floor = _smallest_eigenvalue(_certificate_matrix(reduced, lam, mu))
     value = float(r @ qr)
     n_norm = 3 * n_frames + 1  # |r'|^2 for every feasible r'
     lower = value + n_norm * min(0.0, lam_min)
@@ -397,8 +426,6 @@ def polish(
     rotations : ndarray, shape (N, 3, 3)
     iterations : int
     """
-    from scipy.spatial.transform import Rotation
-
     rot = project_to_so3(np.asarray(rotations, dtype=float))
     n_frames = rot.shape[0]
     q = reduced.matrix
@@ -434,7 +461,7 @@ def polish(
             except np.linalg.LinAlgError:
                 damping *= 10.0
                 continue
-            trial = rot @ Rotation.from_rotvec(step.reshape(n_frames, 3)).as_matrix()
+            trial = rot @ so3.exp(step.reshape(n_frames, 3))
             trial_value = reduced.value(trial)
             if trial_value <= value:
                 rot, value, accepted = trial, trial_value, True
@@ -444,3 +471,108 @@ def polish(
         if not accepted:
             break
     return rot, iterations
+
+
+def solve_polish(
+    problem: Problem,
+    *,
+    initial: Any = None,
+    tol: float = DEFAULT_TOLERANCE,
+    max_iterations: int | None = None,
+    track_objective: bool = True,
+) -> Result:
+    """:func:`polish` as a registered solver: Riemannian Newton on ``r^T Q r`` from ``initial``.
+
+    The start's rotations come from :func:`~pm3opt.alternation.initial_pose` (identity
+    rotations for the default PM3 start); ``(Y, T)`` are the minimisers for the polished
+    rotations. ``tol`` is not used (the stopping rule is :func:`polish`'s gradient test)
+    and ``track_objective`` has nothing to track; ``max_iterations`` defaults to 100.
+    """
+    del tol, track_objective  # the contract's options that do not apply here
+    start = time.perf_counter()
+    rotations, _, start_name = initial_pose(problem, initial)
+    reduced = reduced_problem(problem)
+    polished, iterations = polish(reduced, rotations, max_iterations=100 if max_iterations is None else max_iterations)
+    points, translations = reduced.minimiser(polished)
+    value = objective(problem, points, polished, translations)
+    return build_result(
+        "polish", points, polished, translations, objective=value, iterations=iterations, started=start,
+        log=(f"start: {start_name}", f"Riemannian Newton on r^T Q r, {iterations} iterations"),
+    )  # fmt: skip
+
+
+def certify_rotations(
+    problem: Problem, rotations: ArrayLike, *, polish_first: bool = False, relative_gap: float = DEFAULT_RELATIVE_GAP
+) -> tuple[Certificate, ReducedProblem, FloatArray, float]:
+    """Eliminate Y and T, optionally polish the rotations, and certify them (``pm3opt certify``).
+
+    Returns
+    -------
+    certificate : Certificate
+    reduced : ReducedProblem
+    rotations : ndarray, shape (N, 3, 3)
+        The certified rotations (polished when asked).
+    build_seconds : float
+        Time to build the reduced problem.
+    """
+    tic = time.perf_counter()
+    reduced = reduced_problem(problem)
+    build_seconds = time.perf_counter() - tic
+    rot = np.asarray(rotations, dtype=float)
+    if polish_first:
+        rot, _ = polish(reduced, rot)
+    return certify(reduced, rot, relative_gap=relative_gap), reduced, rot, build_seconds
+
+
+@dataclass(frozen=True, eq=False)
+class SDPCheck:
+    """The SDP bound on the first frames and the candidate's objective there (:func:`sdp_check`).
+
+    Attributes
+    ----------
+    frames : int
+    bound : SDPBound
+    candidate_objective : float
+        ``r^T Q r`` of the candidate cut to ``frames`` (polished there when cut).
+    gap : float
+        ``candidate_objective - bound.bound``.
+    cut : bool
+        Whether the problem was cut (fewer frames than it has).
+    """
+
+    frames: int
+    bound: Any
+    candidate_objective: float
+    gap: float
+    cut: bool
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON fields of ``pm3opt certify --sdp-frames``."""
+        b = self.bound
+        return {
+            "sdp_frames": self.frames,
+            "sdp_bound": b.bound,
+            "sdp_gap": self.gap,
+            "sdp_rank": b.rank,
+            "sdp_status": b.status,
+            "sdp_seconds": b.seconds,
+            "sdp_candidate_objective": self.candidate_objective,
+        }
+
+
+def sdp_check(problem: Problem, reduced: ReducedProblem, rotations: ArrayLike, frames: int) -> SDPCheck:
+    """Shor's relaxation on the first ``frames`` frames and the candidate's gap to its bound.
+
+    When the problem is cut, the candidate's rotations are cut too and polished there (the
+    cut problem's own local minimum near the candidate).
+    """
+    from .sdp import first_frames, sdp_bound
+
+    cut = frames < problem.n_frames
+    sub_reduced = reduced_problem(first_frames(problem, frames)) if cut else reduced
+    bound = sdp_bound(sub_reduced)
+    sub_rotations = np.asarray(rotations, dtype=float)[:frames]
+    if cut:
+        sub_rotations, _ = polish(sub_reduced, sub_rotations)
+    value = sub_reduced.value(sub_rotations)
+    return SDPCheck(frames, bound, value, value - bound.bound, cut)

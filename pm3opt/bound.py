@@ -18,7 +18,7 @@ from this projection alone, ``Cov(theta) >= J_k^{-1}`` (the CRB). Reported:
   angle error an efficient estimator would make;
 - ``along_beam_mm``: ``sqrt(b^T C_TT b)`` with ``b`` the unit source direction: the depth.
 
-With a prior (the model's, :mod:`pm3opt.model`), the posterior (Bayesian) bound is the
+With a prior (the model's, :mod:`pm3opt.statistical`), the posterior (Bayesian) bound is the
 inverse of ``J_k + J_prior`` (Van Trees): ``J_prior`` is the information of the prior
 on the pose, given directly (6 x 6) or from a Gaussian prior on the points
 ``sum_i (y_i - mu_i)^T Lambda_i (y_i - mu_i) / sigma_d^2`` as ``sum_i G_i^T Lambda_i G_i /
@@ -39,8 +39,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
-from .fast import cross_matrix
 from .geometry import Geometry
+from .so3 import hat
 
 __all__ = [
     "PoseBound",
@@ -82,7 +82,7 @@ def _pose_jacobian(reference_mm: FloatArray, rotations: FloatArray) -> FloatArra
     """``G_ki = d y_ki / d (w, T) = [-[R_k x_i]_x, I]``, shape (N, n, 3, 6)."""
     rotated = np.einsum("kab,ib->kia", rotations, reference_mm)
     g = np.zeros((*rotated.shape[:2], 3, 6))
-    g[..., :3] = -cross_matrix(rotated.reshape(-1, 3)).reshape(*rotated.shape[:2], 3, 3)
+    g[..., :3] = -hat(rotated)
     g[..., 3:] = np.eye(3)
     return g
 

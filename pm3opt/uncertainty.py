@@ -1,7 +1,7 @@
 """Per-frame uncertainty of a solution: the inverse Hessian at the optimum, in O(N).
 
 When a model's objective is ``sigma_d^2`` times twice a negative log-posterior (the
-statistical model of :mod:`pm3opt.model`; for the paper's F, ``sigma_d`` estimated from
+statistical model of :mod:`pm3opt.statistical`; for the paper's F, ``sigma_d`` estimated from
 the residuals gives the same reading), the Laplace approximation of the posterior at a
 minimum has covariance
 
@@ -29,6 +29,7 @@ import numpy as np
 from numpy.linalg import LinAlgError
 from numpy.typing import NDArray
 
+from .blocktridiag import block_tridiagonal_inverse_diagonal
 from .errors import InputError
 from .problem import Problem
 from .result import Result
@@ -36,42 +37,6 @@ from .result import Result
 __all__ = ["block_tridiagonal_inverse_diagonal", "pose_covariances", "pose_standard_deviations"]
 
 FloatArray = NDArray[np.float64]
-
-
-def block_tridiagonal_inverse_diagonal(diagonal: FloatArray, upper: FloatArray) -> FloatArray:
-    """Diagonal blocks of the inverse of a symmetric positive definite block-tridiagonal matrix.
-
-    Parameters
-    ----------
-    diagonal : ndarray, shape (N, m, m)
-        ``D_k``.
-    upper : ndarray, shape (N - 1, m, m)
-        ``U_k = H[k, k+1]``.
-
-    Returns
-    -------
-    ndarray, shape (N, m, m)
-        ``(H^{-1})[k, k]``.
-
-    Raises
-    ------
-    numpy.linalg.LinAlgError
-        If a Schur complement is not positive definite.
-    """
-    n_frames = diagonal.shape[0]
-    s_inv = np.empty_like(diagonal)
-    current = diagonal[0]
-    for k in range(n_frames):  # the recursion is sequential; N small matrices
-        if k > 0:
-            current = diagonal[k] - upper[k - 1].T @ s_inv[k - 1] @ upper[k - 1]
-        np.linalg.cholesky(current)  # raises if not positive definite
-        s_inv[k] = np.linalg.inv(current)
-    out = np.empty_like(diagonal)
-    out[-1] = s_inv[-1]
-    for k in range(n_frames - 2, -1, -1):
-        gain = s_inv[k] @ upper[k]
-        out[k] = s_inv[k] + gain @ out[k + 1] @ gain.T
-    return 0.5 * (out + out.transpose(0, 2, 1))
 
 
 def pose_covariances(problem: Problem, result: Result, noise_mm: float) -> FloatArray:

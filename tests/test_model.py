@@ -9,16 +9,16 @@ from pm3opt.alternation import solve_alternation
 from pm3opt.bound import pose_bound, pose_fisher_information
 from pm3opt.errors import InputError
 from pm3opt.geometry import Geometry
-from pm3opt.model import (
+from pm3opt.problem import objective_terms
+from pm3opt.simulate import simulate
+from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
+from pm3opt.statistical import (
     MODEL_NAMES,
     N_VIRTUAL,
     StatisticalSettings,
     estimate_pose_gaussian,
     fit_model,
 )
-from pm3opt.problem import objective_terms
-from pm3opt.simulate import simulate
-from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
 from pm3opt.uncertainty import block_tridiagonal_inverse_diagonal
 
 

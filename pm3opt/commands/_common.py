@@ -9,7 +9,7 @@ from typing import Any
 from ..errors import InputError
 from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
 
-#: Reading of the paper's weights used when none is given (see FORMULATION.md). Measured:
+#: Reading of the paper's weights used when none is given (docs: formulation, "The weights question"). Measured:
 #: "paper-rigid" reproduces the paper's noise-free Simulation I when solved exactly, but its
 #: minimiser drifts 15-56 mm along the rays once the 2D positions carry noise (simulated,
 #: sigma 0.22-0.776 mm) and is worse on the real KIM phantom data; "paper-temporal" is
@@ -90,8 +90,8 @@ def check_out_dir(path: Path) -> Path:
 
 
 def add_model_option(parser: argparse.ArgumentParser) -> None:
-    """``--model NAME`` (:mod:`pm3opt.model`): the paper's F, the real-data setting or the statistical model."""
-    from ..model import MODEL_NAMES
+    """``--model NAME`` (:mod:`pm3opt.statistical`): the paper's F, the real-data setting or the statistical model."""
+    from ..statistical import MODEL_NAMES
 
     parser.add_argument(
         "--model", choices=MODEL_NAMES, default=None, metavar="NAME",
@@ -128,8 +128,8 @@ def model_weights(args: argparse.Namespace) -> dict[str, float]:
 
 
 def fit_from_args(problem: Any, args: argparse.Namespace, solver: str | None, **options: Any) -> Any:
-    """:func:`pm3opt.model.fit_model` for the model and weights on the command line (a ``ModelFit``)."""
-    from ..model import fit_model
+    """:func:`pm3opt.statistical.fit_model` for the model and weights on the command line (a ``ModelFit``)."""
+    from ..statistical import fit_model
 
     name = model_from_args(args)
     if name in WEIGHT_READINGS:
@@ -156,7 +156,7 @@ def final_problem_from_args(problem: Any, args: argparse.Namespace) -> tuple[Any
         return problem, None
     if name.startswith("real-data"):
         raise InputError(f"--model {name}: not available here; use paper-temporal, paper-rigid or statistical")
-    from ..model import fit_model
+    from ..statistical import fit_model
 
     fit = fit_model(problem, name)
     return fit.problem, fit.solution

@@ -67,7 +67,7 @@ def _poses(args: argparse.Namespace, geometry: Geometry, reference: np.ndarray) 
         kv = kv_source_angle_deg(truth.gantry_deg, geometry.kv_offset_deg, None)
         mask = np.ones(truth.points_mm.shape[:2], bool)
         return truth.frame, truth.time_s, truth.gantry_deg, kv, rotations, translations, mask, None
-    from ..model import fit_model
+    from ..statistical import fit_model
 
     problem = Problem.from_files(args.geometry, args.reference, args.detections)
     fit = fit_model(problem, args.model)
@@ -79,8 +79,8 @@ def _poses(args: argparse.Namespace, geometry: Geometry, reference: np.ndarray) 
 def _prior_information(args: argparse.Namespace, problem: object, reference: np.ndarray, rotations: np.ndarray):
     """Pose information of the statistical model's pose Gaussian (on the centroid), (N, 6, 6)."""
     from ..bound import point_prior_information
-    from ..model import estimate_pose_gaussian
     from ..problem import Problem
+    from ..statistical import estimate_pose_gaussian
 
     if problem is None:
         problem = Problem.from_files(args.geometry, args.reference, args.detections) if args.detections else None

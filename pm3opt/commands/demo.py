@@ -14,10 +14,10 @@ from ..fast import solve_fast
 from ..figures import plot_poses, plot_trajectories
 from ..io import write_json
 from ..metrics import rotation_errors, trajectory_errors
-from ..model import MODEL_NAMES, fit_model
 from ..pm3 import solve_pm3
 from ..problem import WEIGHT_READINGS
 from ..simulate import simulate
+from ..statistical import MODEL_NAMES, fit_model
 from ._common import DEFAULT_READING, check_out_dir, metrics_table
 
 HELP = "end-to-end demo on built-in data: simulate, reconstruct, evaluate, plot"

@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "reconstruct",
         help=HELP,
         description=(
-            HELP + ". Reads geometry.toml, reference.csv and detections.csv (CONTRACT.md), solves "
+            HELP + ". Reads geometry.toml, reference.csv and detections.csv (docs: Coordinates, Files), solves "
             "the 6-DoF PM3 problem of the chosen model and writes the reconstructed points, the poses "
             "(with per-frame standard deviations when the model gives them) and a summary."
         ),
@@ -32,14 +32,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--solver", default=None, choices=solver_names(),
         help=(
-            "alternation: the paper's method (default for the paper's F); fast: the exact damped-Newton "
-            "solver (default for --model statistical); pm3: translation only; ipopt: the joint "
-            "problem in casadi/IPOPT (--tol is then IPOPT's own tol, --max-iterations its max_iter, at most 3000). "
-            "The real-data models use their own solver"
+            "alternation: the paper's method (default for the paper's F); fast: damped Newton, the same "
+            "minimum (default for --model statistical); pm3: translation only; ipopt: the joint problem in "
+            "casadi/IPOPT (its own stopping tolerance, 1e-12); every solver takes the same --initial, --tol and "
+            "--max-iterations. The real-data models use their own solver"
         ),
     )  # fmt: skip
     p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
-    p.add_argument("--max-iterations", type=int, default=20000, metavar="K", help="iteration cap (default 20000)")
+    p.add_argument(
+        "--max-iterations", type=int, default=None, metavar="K",
+        help="iteration cap (default: the solver's own, 20000 for the alternation)",
+    )  # fmt: skip
     p.add_argument(
         "--min-confidence", type=float, default=None, metavar="C",
         help="leave out detections whose confidence column (written by pm3opt detect) is below C (default: use all)",
@@ -51,16 +54,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def solver_options(args: argparse.Namespace) -> dict[str, object]:
-    """Options that the chosen solver accepts."""
-    if args.solver == "pm3":
-        return {}
-    if args.solver == "ipopt":
-        # IPOPT's tol is its scaled optimality error; its Newton steps converge quadratically,
-        # so the alternation's epsilon (5e-7 by default) already gives F to ~1e-15 relative.
-        return {"tol": args.tol, "max_iterations": min(args.max_iterations, 3000), "initial": args.initial}
-    if model_from_args(args) == "statistical":  # the model's outer loop sets the start
-        return {"tol": args.tol, "max_iterations": args.max_iterations}
-    return {"tol": args.tol, "max_iterations": args.max_iterations, "initial": args.initial}
+    """The solver contract's common options from the command line (the same for every solver).
+
+    The statistical model sets the start of each of its rounds itself: no ``initial``.
+    """
+    options: dict[str, object] = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
+    if model_from_args(args) == "statistical":
+        del options["initial"]
+    return options
 
 
 def run(args: argparse.Namespace) -> int:

@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--model", nargs="+", choices=("paper-temporal", "paper-rigid", "statistical"), default=[], metavar="NAME",
         help="also (or, for the paper's readings, instead) run these models: paper-temporal, paper-rigid, "
-        "statistical (pm3opt.model: weights estimated from each arc)",
+        "statistical (pm3opt.statistical: weights estimated from each arc)",
     )  # fmt: skip
     p.add_argument(
         "--parts",

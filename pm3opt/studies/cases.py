@@ -11,7 +11,6 @@ Simulations I-III and its parameter study.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import os
 import socket
@@ -25,6 +24,7 @@ from ..metrics import angle_differences_deg, rotation_errors, trajectory_errors
 from ..problem import DEFAULT_TOLERANCE, WEIGHT_READINGS
 from ..simulate import PAPER_NOISE_MM, simulate
 from ..solvers import get_solver
+from ..solvers import run as run_solver
 
 __all__ = [
     "FULL_SETTINGS",
@@ -63,7 +63,7 @@ class Case:
     reading : str
         Which reading of the paper's weights (``"paper-rigid"``, ``"paper-temporal"``),
         ``"grid"`` for a parameter-study point, or a model of :data:`MODEL_ONLY_READINGS`
-        (solved by :func:`pm3opt.model.fit_model`, its weights estimated; ``solver`` unused).
+        (solved by :func:`pm3opt.statistical.fit_model`, its weights estimated; ``solver`` unused).
     temporal_weight, rigid_weight : float
         The weights ``w_t`` and ``w_r`` of F.
     tol : float
@@ -71,7 +71,7 @@ class Case:
     initial : {"pm3", "identity"}
         Starting point: translation-only PM3, or the paper's trivial start R = I, T = 0.
     solver : str
-        Name in :data:`pm3opt.solvers.SOLVER_PATHS`.
+        Name in the solver registry (:func:`pm3opt.solvers.solver_names`).
     max_iterations : int or None
         Iteration cap passed to the solver (if it takes one); None leaves the solver's default.
     keep_arrays : bool
@@ -115,22 +115,13 @@ def case_from_row(row: dict[str, Any]) -> Case:
     return Case(**values)
 
 
-#: Readings that are models of :mod:`pm3opt.model` with their own weights (``reproduce --model``).
+#: Readings that are models of :mod:`pm3opt.statistical` with their own weights (``reproduce --model``).
 MODEL_ONLY_READINGS = ("statistical",)
 
 
-def _solver_options(function: Any, case: Case) -> dict[str, Any]:
-    """The options of ``case`` that ``function`` accepts by keyword."""
-    wanted = {
-        "initial": case.initial, "tol": case.tol, "max_iterations": case.max_iterations,
-        "track_objective": False,
-    }  # fmt: skip
-    if case.max_iterations is None:
-        del wanted["max_iterations"]
-    parameters = inspect.signature(function).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-        return wanted
-    return {k: v for k, v in wanted.items() if k in parameters}
+def _solver_options(case: Case) -> dict[str, Any]:
+    """The solver contract's common options of ``case`` (the same for every solver)."""
+    return {"initial": case.initial, "tol": case.tol, "max_iterations": case.max_iterations, "track_objective": False}
 
 
 def run_case(case: Case) -> dict[str, Any]:
@@ -152,13 +143,12 @@ def run_case(case: Case) -> dict[str, Any]:
         case.scenario, noise_mm=case.noise_mm, seed=case.seed,
         temporal_weight=case.temporal_weight, rigid_weight=case.rigid_weight,
     )  # fmt: skip
-    if case.reading in MODEL_ONLY_READINGS:  # a model with its own weights and outer loop (pm3opt.model)
-        from ..model import fit_model
+    if case.reading in MODEL_ONLY_READINGS:  # a model with its own weights and outer loop (pm3opt.statistical)
+        from ..statistical import fit_model
 
         result = fit_model(sim.problem, case.reading).result
     else:
-        function = get_solver(case.solver)
-        result = function(sim.problem, **_solver_options(function, case))
+        result = run_solver(case.solver, sim.problem, **_solver_options(case))
     row: dict[str, Any] = case.parameters()
     row.update(
         {
