@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
                       pose_sd=main.pose_sd)  # fmt: skip
     rows = []
     metrics = {}
-    runs = [("PM3 (T only)", pm3), (f"6-DoF PM3, {args.weights}", result), (f"6-DoF, {other} (fast)", other_result),
+    runs = [("PM3 (T only)", pm3), ("6-DoF PM3", result), (f"6-DoF, {other} (fast)", other_result),
             ("statistical model", statistical.result)]  # fmt: skip
     if model not in (args.weights, "statistical"):
         runs.append((f"model {model}", main.result))

@@ -80,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
         "points": problem.n_points, "noise_mm": fit.noise_mm, "model_info": fit.info,
         "temporal_weight": fit.problem.temporal_weight, "rigid_weight": fit.problem.rigid_weight,
     }  # fmt: skip
-    result.write(out, problem, extra, pose_sd=fit.pose_sd)
+    # Per-frame sd are written for the statistical model only: for the paper's F they are not
+    # calibrated (the accuracy page's coverage figures), and its files stay as they were.
+    result.write(out, problem, extra, pose_sd=fit.pose_sd if model == "statistical" else None)
     if args.figure:
         from ..figures import plot_poses
 
