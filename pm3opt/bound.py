@@ -1,4 +1,4 @@
-"""The Cramér–Rao bound of the pose from one projection (FORMULATION.md, "The statistical reading").
+"""The Cramér–Rao bound of the pose from one projection (docs: the formulation, its statistical reading).
 
 What one kV projection can tell about the 6-DoF pose of a marker configuration: the
 Fisher information of the six pose parameters from the ``2 n`` projected endpoint

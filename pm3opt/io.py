@@ -45,7 +45,7 @@ POSES_COLUMNS = (
     "frame", "time_s", "gantry_deg", "t_lr_mm", "t_ap_mm", "t_si_mm",
     "rot_lr_deg", "rot_ap_deg", "rot_si_deg", "qw", "qx", "qy", "qz",
 )  # fmt: skip
-#: Optional per-frame standard deviations of ``poses.csv`` (CONTRACT.md), after its columns.
+#: Optional per-frame standard deviations of ``poses.csv`` (the contract), after its columns.
 POSE_SD_COLUMNS = ("t_lr_sd_mm", "t_ap_sd_mm", "t_si_sd_mm", "rot_lr_sd_deg", "rot_ap_sd_deg", "rot_si_sd_deg")
 DETECTIONS_COLUMNS = ("frame", "time_s", "gantry_deg", "point", "col_px", "row_px")
 

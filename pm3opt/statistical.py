@@ -58,7 +58,7 @@ The outer loop (:func:`fit_statistical`) alternates *estimation* (EM of ``sigma_
 ``m_T``, ``Sigma_T``, ``q`` given the current rotations; robust weights given the
 current points) and *solving* the fixed-weight problem, for
 :attr:`StatisticalSettings.rounds` rounds. The problem finally solved is fixed-weight,
-quadratic in (Y, T), chordal in R: the certifiable class of FORMULATION.md.
+quadratic in (Y, T), chordal in R: the certifiable class (docs: the formulation, global minima).
 
 Pose step
 ---------
@@ -293,22 +293,26 @@ def _step_variance(time_s: FloatArray, si_mm: FloatArray, si_var: FloatArray, fl
     return dt_ref, max(q2, floor_mm**2)
 
 
-#: Virtual points: the centroid, then three pairs of lever points ``x_c +- L e_j``.
-N_VIRTUAL = 7
+#: Unit vectors to the vertices of a regular tetrahedron: ``sum_j v_j = 0``, ``sum_j v_j v_j^T = 4/3 I``.
+TETRAHEDRON = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]]) / np.sqrt(3.0)
+
+#: Virtual points: the centroid, then four lever points ``x_c + L v_j`` (:data:`TETRAHEDRON`).
+N_VIRTUAL = 5
 
 
 def with_virtual_points(problem: Problem, lever_mm: float = 0.0) -> Problem:
     """The problem with :data:`N_VIRTUAL` more reference points, never detected.
 
     Point ``n`` is the centroid ``x_c`` of the markers (it carries the pose Gaussian);
-    points ``n + 1 .. n + 6`` are ``x_c + L e_j`` and ``x_c - L e_j`` for the three axes
+    points ``n + 1 .. n + 4`` are ``x_c + L v_j`` at the vertices of a regular tetrahedron
     (through the temporal term, they carry the chordal rotation random walk,
-    ``sum_j |(R_{k+1} - R_k) e_j|^2 = |R_{k+1} - R_k|_F^2``). They follow the pose through
-    the rigid term like the real points.
+    ``sum_j |(R_{k+1} - R_k) L v_j|^2 = (4/3) L^2 |R_{k+1} - R_k|_F^2``, and, as
+    ``sum_j v_j = 0``, add ``4 |c_{k+1} - c_k|^2`` for the centroid ``c``). They follow the
+    pose through the rigid term like the real points.
     """
     x = problem.reference_mm
     centre = x.mean(axis=0)
-    levers = np.concatenate([centre + lever_mm * np.eye(3), centre - lever_mm * np.eye(3)])
+    levers = centre + lever_mm * TETRAHEDRON
     n_frames, extra = problem.n_frames, N_VIRTUAL
     pixels = None
     if problem.pixels is not None:
@@ -329,14 +333,14 @@ def _lever_mm(problem: Problem, temporal_weight: float, noise2: float, rotation_
     """``L`` such that the temporal term's chordal part is ``sigma_d^2 |R_{k+1} - R_k|_F^2 / (2 q_w^2)``.
 
     The real points already give ``w_t sum_i |dR (x_i - x_c)|^2 ~ w_t S / 3 |dR|_F^2``
-    (``S = sum_i |x_i - x_c|^2``); a pair of lever points adds ``2 L^2 w_t |dR e_j|^2``.
+    (``S = sum_i |x_i - x_c|^2``); the lever points add ``(4/3) L^2 w_t |dR|_F^2``.
     """
     if rotation_step_rad2 is None or temporal_weight <= 0:
         return 0.0
     x = problem.reference_mm
     spread = float(np.sum((x - x.mean(axis=0)) ** 2))
     wanted = noise2 / (2.0 * rotation_step_rad2 * temporal_weight)
-    return float(np.sqrt(max(wanted - spread / 3.0, 0.0) / 2.0))
+    return float(np.sqrt(max(wanted - spread / 3.0, 0.0) * 0.75))
 
 
 def statistical_problem(
@@ -363,7 +367,7 @@ def statistical_problem(
     Returns
     -------
     Problem
-        With ``n + 7`` points: the virtual points of :func:`with_virtual_points`.
+        With ``n + 5`` points: the virtual points of :func:`with_virtual_points`.
     """
     noise2 = model.noise_mm**2
     weights = problem.data_weights if data_weights is None else data_weights

@@ -34,7 +34,7 @@ def _rotation_rms_deg(estimate: np.ndarray, truth: np.ndarray) -> float:
 
 
 def test_bound_two_markers_at_0p3px_matches_formulation():
-    """FORMULATION.md: two 10 mm markers ~14 mm apart, 0.3 px: ~1 deg rotation, 5-8 mm along the beam.
+    """The design figures: two 10 mm markers ~14 mm apart, 0.3 px: ~1 deg rotation, 5-8 mm along the beam.
 
     Measured over a full turn: median 1.07 deg (0.78-1.95), depth median 7.9 mm (6.1-8.9):
     the bounds below leave room for the spread over angles, not for another order of size.
