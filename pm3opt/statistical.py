@@ -216,10 +216,11 @@ def estimate_pose_gaussian(
     *,
     rotation_dof: bool = False,
     iterations: int = 200,
-    tol: float = 1e-9,
+    tol: float = 1e-7,
     min_std_mm: float = 0.05,
     min_noise_mm: float = 1e-4,
     noise_mm: float | None = None,
+    start: PoseGaussian | None = None,
 ) -> PoseGaussian:
     """EM fit of ``T_k ~ N(m_T, Sigma_T)`` with ``y_ki = R_k x_i + T_k`` on the rays (data weights honoured).
 
@@ -239,6 +240,9 @@ def estimate_pose_gaussian(
         Count three parameters per frame with at least three detections as used by the rotations.
     noise_mm : float, optional
         Fix ``sigma_d`` instead of estimating it.
+    start : PoseGaussian, optional
+        Start the EM from this estimate (an earlier round's) instead of ``m = 0``,
+        ``Sigma = 100 mm^2 I``, ``sigma_d = 1 mm``.
     """
     n_frames = problem.n_frames
     rot = np.broadcast_to(np.eye(3), (n_frames, 3, 3)) if rotations is None else np.asarray(rotations, float)
@@ -252,7 +256,11 @@ def estimate_pose_gaussian(
         n_dirs -= 3.0 * float(np.sum(used.sum(axis=1) >= 3))
     if n_dirs <= 0 or np.sum(used.any(axis=1)) < 2:
         raise InputError("the pose model needs detections in at least 2 frames")
-    mean, cov, noise2 = np.zeros(3), np.eye(3) * 100.0, 1.0 if noise_mm is None else float(noise_mm) ** 2
+    mean, cov, noise2 = np.zeros(3), np.eye(3) * 100.0, 1.0
+    if start is not None:
+        mean, cov, noise2 = start.mean_mm, start.covariance_mm2, start.noise_mm**2
+    if noise_mm is not None:
+        noise2 = float(noise_mm) ** 2
     done = 0
     for done in range(1, iterations + 1):  # noqa: B007
         post, a_inv = _em_step(projectors, rhs, mean, cov, noise2)
@@ -508,7 +516,7 @@ def fit_statistical(
         # re-estimated from a smoothed solution it would grow with the smoothing it causes.
         gaussian = estimate_pose_gaussian(
             current, rotations, rotation_dof=round_ > 0, min_std_mm=settings.min_std_mm,
-            min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise,
+            min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise, start=gaussian,
         )  # fmt: skip
         previous_noise, rounds = gaussian.noise_mm, round_ + 1
         rotation_step = None
