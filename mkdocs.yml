@@ -22,6 +22,7 @@ nav:
       - Global optimality: certificate.md
   - Identification: identification.md
   - Reproduction study: reproduce.md
+  - Accuracy and uncertainty: accuracy.md
   - Real data (KIM): kim.md
   - What pm3opt refuses, and why: refusals.md
   - Command line: cli.md

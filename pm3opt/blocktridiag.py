@@ -2,7 +2,9 @@
 
 Used by the fast solver's Newton step (:mod:`pm3opt.fast`): the Hessian of F, with the
 unknowns ordered frame by frame, is block tridiagonal because only the temporal term
-couples frames. Everything is batched over blocks; there is no Python loop over frames.
+couples frames. Everything is batched over blocks; there is no Python loop over frames,
+except in :func:`block_tridiagonal_inverse_diagonal` (the diagonal blocks of the inverse,
+for per-frame uncertainty: a sequential recursion of N small inversions).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-__all__ = ["inverse_cholesky_factor", "solve_block_tridiagonal"]
+__all__ = ["block_tridiagonal_inverse_diagonal", "inverse_cholesky_factor", "solve_block_tridiagonal"]
 
 FloatArray = NDArray[np.float64]
 
@@ -129,3 +131,39 @@ def solve_block_tridiagonal(diagonal: FloatArray, upper: FloatArray, rhs: FloatA
     x[0::2] = x_even
     x[1::2] = np.einsum("qba,qb->qa", inv, v)  # L_o^{-T} v
     return x
+
+
+def block_tridiagonal_inverse_diagonal(diagonal: FloatArray, upper: FloatArray) -> FloatArray:
+    """Diagonal blocks of the inverse of a symmetric positive definite block-tridiagonal matrix.
+
+    Parameters
+    ----------
+    diagonal : ndarray, shape (N, m, m)
+        ``D_k``.
+    upper : ndarray, shape (N - 1, m, m)
+        ``U_k = H[k, k+1]``.
+
+    Returns
+    -------
+    ndarray, shape (N, m, m)
+        ``(H^{-1})[k, k]``.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If a Schur complement is not positive definite.
+    """
+    n_frames = diagonal.shape[0]
+    s_inv = np.empty_like(diagonal)
+    current = diagonal[0]
+    for k in range(n_frames):  # the recursion is sequential; N small matrices
+        if k > 0:
+            current = diagonal[k] - upper[k - 1].T @ s_inv[k - 1] @ upper[k - 1]
+        np.linalg.cholesky(current)  # raises if not positive definite
+        s_inv[k] = np.linalg.inv(current)
+    out = np.empty_like(diagonal)
+    out[-1] = s_inv[-1]
+    for k in range(n_frames - 2, -1, -1):
+        gain = s_inv[k] @ upper[k]
+        out[k] = s_inv[k] + gain @ out[k + 1] @ gain.T
+    return 0.5 * (out + out.transpose(0, 2, 1))

@@ -23,7 +23,18 @@ from typing import NoReturn
 from .errors import InputError, SolverError
 
 #: Command modules, in the order ``--help`` lists them.
-COMMANDS = ["simulate", "detect", "reconstruct", "evaluate", "demo", "import-kim", "compare", "certify", "reproduce"]
+COMMANDS = [
+    "simulate",
+    "detect",
+    "reconstruct",
+    "bound",
+    "evaluate",
+    "demo",
+    "import-kim",
+    "compare",
+    "certify",
+    "reproduce",
+]
 
 
 class _Parser(argparse.ArgumentParser):

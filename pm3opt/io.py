@@ -71,6 +71,8 @@ POSES_COLUMNS = (
     "frame", "time_s", "gantry_deg", "t_lr_mm", "t_ap_mm", "t_si_mm",
     "rot_lr_deg", "rot_ap_deg", "rot_si_deg", "qw", "qx", "qy", "qz",
 )  # fmt: skip
+#: Optional per-frame standard deviations of ``poses.csv`` (the contract), after its columns.
+POSE_SD_COLUMNS = ("t_lr_sd_mm", "t_ap_sd_mm", "t_si_sd_mm", "rot_lr_sd_deg", "rot_ap_sd_deg", "rot_si_sd_deg")
 DETECTIONS_COLUMNS = ("frame", "time_s", "gantry_deg", "point", "col_px", "row_px")
 
 #: The files ``reconstruct`` writes (its result set).
@@ -679,7 +681,13 @@ def write_trajectory(
     write_csv(path, TRAJECTORY_COLUMNS, trajectory_rows(frame, time_s, gantry_deg, points_mm))
 
 
-def write_result(out_dir: str | Path, result: Any, problem: Any, extra_summary: dict[str, Any] | None = None) -> None:
+def write_result(
+    out_dir: str | Path,
+    result: Any,
+    problem: Any,
+    extra_summary: dict[str, Any] | None = None,
+    pose_sd: FloatArray | None = None,
+) -> None:
     """Write a :class:`~pm3opt.result.Result` as ``trajectory.csv``, ``poses.csv``, ``summary.json``.
 
     Parameters
@@ -692,16 +700,21 @@ def write_result(out_dir: str | Path, result: Any, problem: Any, extra_summary: 
         The problem the result solves (frames, times, angles and weights for the files).
     extra_summary : dict, optional
         More entries for ``summary.json`` (for example the weights reading).
+    pose_sd : ndarray, shape (N, 6), optional
+        Per-frame standard deviations, written as the contract's optional ``poses.csv``
+        columns ``t_lr_sd_mm, ..., rot_si_sd_deg`` (:data:`POSE_SD_COLUMNS`).
     """
     out = Path(out_dir)
     write_trajectory(out / "trajectory.csv", problem.frame, problem.time_s, problem.gantry_deg, result.points_mm)
     angles, quats = result.angles_deg, result.quaternions
+    sd = np.zeros((problem.n_frames, 0)) if pose_sd is None else np.asarray(pose_sd, dtype=float)
     rows = (
         (int(problem.frame[k]), problem.time_s[k], problem.gantry_deg[k], *result.translations_mm[k], *angles[k],
-         *quats[k])
+         *quats[k], *sd[k])
         for k in range(problem.n_frames)
     )  # fmt: skip
-    write_csv(out / "poses.csv", POSES_COLUMNS, rows)
+    columns = POSES_COLUMNS if pose_sd is None else (*POSES_COLUMNS, *POSE_SD_COLUMNS)
+    write_csv(out / "poses.csv", columns, rows)
     summary = result.summary()
     summary.update(
         {

@@ -17,7 +17,7 @@ from ..problem import Problem
 from ..so3 import matrix_from_quaternion
 from ..solvers import run as run_solver
 from ..solvers import solver_names
-from ._common import add_weight_options, weights_from_args
+from ._common import add_model_option, add_weight_options, final_problem_from_args, model_weights
 
 HELP = "global-optimality check of a solution: certificate, verdict, SDP bound"
 
@@ -61,6 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )  # fmt: skip
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
@@ -100,8 +101,12 @@ def read_pose_rotations(path: Path, problem: Problem) -> np.ndarray:
     return matrix_from_quaternion(quaternions)
 
 
-def _recorded_objective(folder: Path, problem: Problem) -> float | None:
-    """The objective in the reconstruction's summary.json, after checking its weights, frames and points match."""
+def _recorded_objective(folder: Path, problem: Problem, data_points: int) -> float | None:
+    """The objective in the reconstruction's summary.json, after checking its weights, frames and points match.
+
+    ``data_points`` is the number of reference points of the data (the final problem of the
+    statistical model has more: its virtual points, never detected).
+    """
     summary = folder / "summary.json"
     if not summary.is_file():
         return None
@@ -118,7 +123,7 @@ def _recorded_objective(folder: Path, problem: Problem) -> float | None:
                 f"rigid_weight={data.get('rigid_weight')}; certify it with the same weights "
                 f"(--temporal-weight, --rigid-weight), not {problem.temporal_weight:g}, {problem.rigid_weight:g}"
             )
-    for key, mine in (("frames", problem.n_frames), ("points", problem.n_points), ("detections", problem.mask.sum())):
+    for key, mine in (("frames", problem.n_frames), ("points", data_points), ("detections", problem.mask.sum())):
         if data.get(key) is not None and int(data[key]) != int(mine):
             raise InputError(f"{summary}: the reconstruction has {key} = {data[key]}, the problem {int(mine)}")
     return None if value is None else float(value)
@@ -133,7 +138,7 @@ def check_recorded_objective(folder: Path, recorded: float | None, objective: fl
         )
 
 
-def _candidate(args: argparse.Namespace, problem: Problem) -> tuple[np.ndarray, float | None, str]:
+def _candidate(args: argparse.Namespace, problem: Problem, data_points: int) -> tuple[np.ndarray, float | None, str]:
     """Rotations to certify, the objective recorded with them, and where they come from."""
     if args.reconstruction is not None:
         if not (args.reconstruction / "poses.csv").is_file():
@@ -141,7 +146,7 @@ def _candidate(args: argparse.Namespace, problem: Problem) -> tuple[np.ndarray, 
                 f"{args.reconstruction / 'poses.csv'}: not found (expected poses.csv written by pm3opt reconstruct)"
             )
         rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
-        return rotations, _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
+        return rotations, _recorded_objective(args.reconstruction, problem, data_points), str(args.reconstruction)
     result = run_solver(args.solver, problem, tol=args.tol, max_iterations=args.max_iterations)
     origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
     return result.rotations, float(result.objective), origin
@@ -187,12 +192,13 @@ def run(args: argparse.Namespace) -> int:
     from formulations.certificate import certify_rotations, sdp_check
 
     start = time.perf_counter()
-    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    data = Problem.from_files(args.geometry, args.reference, args.detections, **model_weights(args))
+    problem, _ = final_problem_from_args(data, args)
     if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
         raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
     if args.json is not None and args.json.is_dir():
         raise InputError(f"{args.json}: is a folder, expected the JSON file to write")
-    rotations, recorded, origin = _candidate(args, problem)
+    rotations, recorded, origin = _candidate(args, problem, data.n_points)
     cert, reduced, rotations, build_seconds = certify_rotations(
         problem, rotations, polish_first=args.polish, relative_gap=args.relative_gap
     )

@@ -11,7 +11,7 @@ from rich.console import Console
 from ..errors import InputError
 from ..io import ResultFolder, write_csv, write_json
 from ..problem import Problem
-from ._common import add_weight_options, weights_from_args
+from ._common import add_model_option, add_weight_options, final_problem_from_args, model_weights
 
 HELP = "same problem through every formulation (production, cvxpy QP alternation, IPOPT), side by side"
 
@@ -45,7 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--baseline", default="alternation", metavar="NAME", help="result to diff against (default alternation)"
     )
-    p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
+    p.add_argument(
+        "--initial", default="pm3", choices=["pm3", "identity", "model"],
+        help="starting pose (default pm3); model: the solution of --model's own fit (a stationarity check)",
+    )  # fmt: skip
     p.add_argument(
         "--max-iterations", type=int, default=None, metavar="K",
         help="iteration cap of every formulation (default: each one's own, 20000 for the alternation)",
@@ -57,12 +60,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--ipopt-tol", type=float, metavar="TOL", help="IPOPT's own tol (default: the formulation's)")
     p.add_argument("--out", type=Path, metavar="DIR", help="also write compare.csv and compare.json here")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
 def problem_from_args(args: argparse.Namespace) -> tuple[Problem, dict[str, Any]]:
     """The problem named on the command line and a description of it."""
-    weights: dict[str, Any] = dict(weights_from_args(args))
+    weights: dict[str, Any] = dict(model_weights(args))
     files = (args.geometry, args.reference, args.detections)
     if args.scenario is not None:
         if any(f is not None for f in files):
@@ -93,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
     from formulations import compare_formulations, formulation_names
 
     problem, source = problem_from_args(args)
+    problem, start = final_problem_from_args(problem, args)
+    source["model"] = args.model or args.weights
     names = None
     if args.formulations:
         names = [name.strip() for name in args.formulations.split(",") if name.strip()]
@@ -102,7 +108,12 @@ def run(args: argparse.Namespace) -> int:
                 f"--formulations: unknown {', '.join(unknown)}; choose from {', '.join(formulation_names())}"
             )
     folder = None if args.out is None else ResultFolder(args.out, ("compare.csv", "compare.json"))
-    common: dict[str, Any] = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
+    initial: Any = args.initial
+    if initial == "model":
+        from ..statistical import fit_model
+
+        initial = start if start is not None else fit_model(problem, "paper-temporal", weights={}).result
+    common: dict[str, Any] = {"initial": initial, "tol": args.tol, "max_iterations": args.max_iterations}
     if args.ipopt_tol is not None:  # IPOPT's own option: only IPOPT takes it
         common["ipopt_tol"] = args.ipopt_tol
     options: dict[str, dict[str, Any]] = {}
@@ -130,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
     Console(width=max(Console().width, 120)).print(table)
     if folder is not None:
         with folder.writing() as tmp:
-            _write_comparison(tmp, comparison, problem, source, {"common": common, **options})
+            _write_comparison(
+                tmp, comparison, problem, source, {"common": {**common, "initial": args.initial}, **options}
+            )
         console.print(f"-> {args.out / 'compare.csv'}, {args.out / 'compare.json'}")
     return 0
 
