@@ -25,6 +25,7 @@ nav:
   - Accuracy and uncertainty: accuracy.md
   - Real data (KIM): kim.md
   - What pm3opt refuses, and why: refusals.md
+  - Online mode: online.md
   - Command line: cli.md
   - Architecture: architecture.md
   - API reference:

@@ -28,6 +28,7 @@ COMMANDS = [
     "detect",
     "reconstruct",
     "bound",
+    "track",
     "evaluate",
     "demo",
     "import-kim",
