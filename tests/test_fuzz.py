@@ -320,7 +320,49 @@ def test_fuzz_reconstruct_output_places_full(arc, capfd, data, kind):
     _reconstruct(capfd, arc, data.draw(broken_inputs(arc)), data.draw(WEIGHTS), kind)
 
 
-COMMANDS = {"reconstruct": _reconstruct, "evaluate": _evaluate, "compare": _compare, "certify": _certify}
+def _reconstruct_statistical(capfd, arc: Path, replaced: dict[str, bytes], extra: list[str]) -> None:
+    """The statistical model (its weights are estimated: weight options must be refused in one line)."""
+    _reconstruct(capfd, arc, replaced, ["--model", "statistical", *extra])
+
+
+def _bound(capfd, arc: Path, replaced: dict[str, bytes], extra: list[str]) -> None:
+    with tempfile.TemporaryDirectory() as name:
+        scratch = Path(name)
+        folder = with_files(arc, scratch, replaced)
+        poses = ["--truth", str(folder / "truth.csv")] if "truth.csv" in replaced or not extra else []
+        if not poses:
+            poses = ["--detections", str(folder / "detections.csv"), "--model", "paper-temporal"]
+        run_and_check(capfd, ["bound", "--geometry", str(folder / "geometry.toml"), "--reference",
+                              str(folder / "reference.csv"), *poses, "--out", str(folder / "rec"), *extra],
+                      folder / "rec", ("bound.csv", "bound.json", "bound.png"), scratch)  # fmt: skip
+
+
+def _track(capfd, arc: Path, replaced: dict[str, bytes], extra: list[str]) -> None:
+    with tempfile.TemporaryDirectory() as name:
+        scratch = Path(name)
+        folder = with_files(arc, scratch, replaced)
+        run_and_check(capfd, ["track", *contract_args(folder), "--out", str(scratch / "out"), *extra], scratch / "out",
+                      ("trajectory_causal.csv", "poses_causal.csv", "trajectory.csv", "poses.csv", "summary.json"),
+                      scratch)  # fmt: skip
+
+
+#: bound's own options.
+BOUND_OPTIONS = st.one_of(
+    st.just([]), st.just(["--posterior"]),
+    st.tuples(st.just("--noise-px"), st.sampled_from([*HOSTILE_NUMBERS, "0.3", "1"])).map(list),
+)  # fmt: skip
+#: track's own options.
+TRACK_OPTIONS = st.one_of(
+    st.just([]), st.just(["--six-dof"]),
+    st.tuples(st.sampled_from(["--lag-frames", "--motion-time"]), st.sampled_from([*HOSTILE_NUMBERS, "5", "0.5"]))
+    .map(list),
+)  # fmt: skip
+EXTRA.update({"bound": BOUND_OPTIONS, "track": TRACK_OPTIONS})
+
+COMMANDS = {
+    "reconstruct": _reconstruct, "reconstruct-statistical": _reconstruct_statistical, "evaluate": _evaluate,
+    "compare": _compare, "certify": _certify, "bound": _bound, "track": _track,
+}  # fmt: skip
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))

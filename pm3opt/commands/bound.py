@@ -10,8 +10,7 @@ from rich.console import Console
 
 from ..errors import InputError
 from ..geometry import Geometry, kv_source_angle_deg
-from ..io import read_reference, read_trajectory, write_csv, write_json
-from ._common import check_out_dir
+from ..io import ResultFolder, read_reference, read_trajectory, write_csv, write_json
 
 HELP = "per-frame Cramér–Rao bound of the 6 pose parameters at a given 2D noise (and the posterior bound)"
 
@@ -93,11 +92,21 @@ def _prior_information(args: argparse.Namespace, problem: object, reference: np.
     return point_prior_information(centre, rotations, precision[None], gaussian.noise_mm)
 
 
+#: The largest 2D noise accepted (px): far beyond any imager, and below what overflows.
+MAX_NOISE_PX = 100.0
+#: The smallest (px): below it the Fisher information overflows.
+MIN_NOISE_PX = 1e-6
+
+#: What bound writes into its folder (one result set: old complete or new complete).
+BOUND_FILES = ("bound.csv", "bound.json", "bound.png")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..bound import pose_bound
 
-    if not (np.isfinite(args.noise_px) and args.noise_px > 0):
-        raise InputError(f"--noise-px must be positive, got {args.noise_px:g}")
+    if not (np.isfinite(args.noise_px) and MIN_NOISE_PX <= args.noise_px <= MAX_NOISE_PX):
+        raise InputError(f"--noise-px must be in [{MIN_NOISE_PX:g}, {MAX_NOISE_PX:g}] px, got {args.noise_px:g}")
+    folder = ResultFolder(args.out, BOUND_FILES)
     geometry = Geometry.from_toml(args.geometry)
     reference = read_reference(args.reference).points_mm
     frame, time_s, gantry, kv, rotations, translations, mask, problem = _poses(args, geometry, reference)
@@ -108,7 +117,6 @@ def run(args: argparse.Namespace) -> int:
         bounds["posterior"] = pose_bound(
             geometry, reference, rotations, translations, kv, args.noise_px, mask=mask, prior_information=prior
         )
-    out = check_out_dir(args.out)
     columns = ["frame", "time_s", "gantry_deg", "kv_source_deg"]
     for name in bounds:
         columns += [c if name == "crb" else f"posterior_{c}" for c in BOUND_COLUMNS]
@@ -118,17 +126,19 @@ def run(args: argparse.Namespace) -> int:
         for b in bounds.values():
             row += [*b.sd[k], b.rotation_3d_deg[k], b.along_beam_mm[k]]
         rows.append(row)
-    write_csv(out / "bound.csv", columns, rows)
     summary = {name: b.summary() for name, b in bounds.items()}
-    write_json(out / "bound.json", {"noise_px": args.noise_px, **summary})
     from ..figures import plot_bound
 
-    plot_bound(out / "bound.png", kv, {k: v for k, v in bounds.items()}, title=f"bound at {args.noise_px:g} px")
+    with folder.writing() as tmp:
+        write_csv(tmp / "bound.csv", columns, rows)
+        write_json(tmp / "bound.json", {"noise_px": args.noise_px, **summary})
+        plot_bound(tmp / "bound.png", kv, dict(bounds), title=f"bound at {args.noise_px:g} px")
     for name, s in summary.items():
         Console().print(
             f"{name}: rotation (3D) median {s['rotation_3d_deg_median']:.3f} deg, RMS {s['rotation_3d_deg_rms']:.3f} "
             f"deg; along the beam median {s['along_beam_mm_median']:.2f} mm; si {s['sd_t_si_mm_median']:.3f} mm "
             f"({s['frames']} frames, {args.noise_px:g} px) "
         )
+    out = args.out
     Console(stderr=True).print(f"-> {out / 'bound.csv'}, {out / 'bound.json'}, {out / 'bound.png'}")
     return 0
