@@ -22,7 +22,9 @@ nav:
       - Global optimality: certificate.md
   - Identification: identification.md
   - Reproduction study: reproduce.md
+  - Accuracy and uncertainty: accuracy.md
   - Real data (KIM): kim.md
+  - What pm3opt refuses, and why: refusals.md
   - Online mode: online.md
   - Command line: cli.md
   - Architecture: architecture.md

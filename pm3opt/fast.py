@@ -72,7 +72,8 @@ decrease of an accepted step, ``(F_old - F_new) <= ftol F_new``, or the decrease
 quadratic model predicts for an almost undamped step (``lambda <= 1``),
 ``pred <= ftol F``, which covers a step below the rounding of F (then it is taken only
 if it does not raise F). It stops with ``"stalled"`` when ``lambda`` exceeds 1e16
-without an accepted step (F cannot be lowered further in floating point) and with
+without an accepted step (F cannot be lowered further in floating point; "converged" when
+F is then at most 1e-14 of its value at the start, that is zero to rounding) and with
 ``"max_iterations"`` at the cap. An iteration is one factorisation and trial step,
 accepted or not.
 
@@ -119,6 +120,10 @@ MAX_ITERATIONS = 1000
 
 #: ``lambda`` above which the solver gives up lowering F (status ``"stalled"``).
 MAX_DAMPING = 1e16
+
+#: F at or below this fraction of F at the start counts as zero (noise-free data, one frame):
+#: a stop without an accepted step is then "converged", not "stalled".
+ZERO_OBJECTIVE = 1e-14
 
 #: ``lambda`` at or below which a predicted decrease is trusted for the stopping rule.
 TRUSTED_DAMPING = 1.0
@@ -464,6 +469,8 @@ def solve_fast(
     options: dict[str, Any] = {"tol": tol, "ftol": ftol, "max_iterations": cap}
     _iterate(problem, model, ystep, state, {**options, "eliminate_points": eliminate_points,
                                              "linear_solver": linear_solver})  # fmt: skip
+    if state.status == "stalled" and state.value <= ZERO_OBJECTIVE * max(history[0], 1.0):
+        state.status = "converged"  # F is zero to rounding (exact data): nothing is left to lower
     grad, _ = model.gradient_and_blocks(state.points, state.rotations, state.translations)
     info = {**options, "initial": start_name, "hessian": hessian, **_state_info(state, grad)}
     status, iterations = state.status, state.iterations

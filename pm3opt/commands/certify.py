@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -13,12 +12,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import write_json
+from ..io import parse_integer, parse_number, read_table, read_text, write_json
 from ..problem import Problem
 from ..so3 import matrix_from_quaternion
 from ..solvers import run as run_solver
 from ..solvers import solver_names
-from ._common import add_weight_options, weights_from_args
+from ._common import add_model_option, add_weight_options, final_problem_from_args, model_weights
 
 HELP = "global-optimality check of a solution: certificate, verdict, SDP bound"
 
@@ -62,41 +61,57 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )  # fmt: skip
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
+#: Largest difference of a frame's time between poses.csv and the detections (s).
+TIME_TOLERANCE_S = 1e-6
+
+
 def read_pose_rotations(path: Path, problem: Problem) -> np.ndarray:
-    """Rotations of ``poses.csv`` (its quaternions), matched to the problem's frames, shape (N, 3, 3)."""
-    if not path.is_file():
-        raise InputError(f"{path}: not found (expected poses.csv written by pm3opt reconstruct)")
-    columns = ("frame", "qw", "qx", "qy", "qz")
-    quaternions: dict[int, list[float]] = {}
-    with open(path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in columns if c not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
-        for line, row in enumerate(reader, start=2):
-            try:
-                quaternions[int(row["frame"])] = [float(row[c]) for c in columns[1:]]
-            except (TypeError, ValueError):
-                raise InputError(f"{path}: row {line}: frame and qw, qx, qy, qz must be numbers") from None
-    absent = [int(f) for f in problem.frame if int(f) not in quaternions]
-    if absent:
-        raise InputError(f"{path}: no pose for frame {absent[0]} of the detections")
-    q = np.array([quaternions[int(f)] for f in problem.frame])
-    if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=1) == 0):
-        raise InputError(f"{path}: quaternions must be finite and non-zero")
-    return matrix_from_quaternion(q)
+    """Rotations of ``poses.csv`` (its quaternions), shape (N, 3, 3); the file must hold exactly
+    the problem's frames, at the problem's times."""
+    table = read_table(path, ("frame", "time_s", "qw", "qx", "qy", "qz"))
+    poses: dict[int, tuple[int, float, list[float]]] = {}
+    for line, row in table.rows:
+        frame = parse_integer(table.path, line, row, "frame")
+        if frame in poses:
+            raise InputError(f"{table.path}: row {line}: duplicate frame {frame}")
+        q = [parse_number(table.path, line, row, c) for c in ("qw", "qx", "qy", "qz")]
+        poses[frame] = (line, parse_number(table.path, line, row, "time_s"), q)
+    frames = set(int(f) for f in problem.frame)
+    absent = sorted(frames - set(poses))
+    extra = sorted(set(poses) - frames)
+    if absent or extra:
+        what = f"no pose for frame {absent[0]}" if absent else f"frame {extra[0]} is not in the detections"
+        raise InputError(
+            f"{table.path}: {what} ({len(poses)} poses, {problem.n_frames} frames): "
+            "not a reconstruction of this problem"
+        )
+    for k, f in enumerate(problem.frame.tolist()):
+        line, time_s, _ = poses[f]
+        if abs(time_s - problem.time_s[k]) > TIME_TOLERANCE_S:
+            raise InputError(
+                f"{table.path}: row {line}: frame {f} at time_s {time_s:g}, the detections' at {problem.time_s[k]:g}"
+            )
+    quaternions = np.array([poses[f][2] for f in problem.frame.tolist()])
+    if np.any(np.linalg.norm(quaternions, axis=1) == 0):
+        raise InputError(f"{table.path}: quaternions must be non-zero")
+    return matrix_from_quaternion(quaternions)
 
 
-def _recorded_objective(folder: Path, problem: Problem) -> float | None:
-    """The objective in the reconstruction's summary.json, after checking its weights match."""
+def _recorded_objective(folder: Path, problem: Problem, data_points: int) -> float | None:
+    """The objective in the reconstruction's summary.json, after checking its weights, frames and points match.
+
+    ``data_points`` is the number of reference points of the data (the final problem of the
+    statistical model has more: its virtual points, never detected).
+    """
     summary = folder / "summary.json"
     if not summary.is_file():
         return None
     try:
-        data = json.loads(summary.read_text())
+        data = json.loads(read_text(summary, "summary.json of pm3opt reconstruct"))
         value = data.get("objective")
     except (json.JSONDecodeError, AttributeError):
         raise InputError(f"{summary}: not a JSON object") from None
@@ -108,14 +123,30 @@ def _recorded_objective(folder: Path, problem: Problem) -> float | None:
                 f"rigid_weight={data.get('rigid_weight')}; certify it with the same weights "
                 f"(--temporal-weight, --rigid-weight), not {problem.temporal_weight:g}, {problem.rigid_weight:g}"
             )
+    for key, mine in (("frames", problem.n_frames), ("points", data_points), ("detections", problem.mask.sum())):
+        if data.get(key) is not None and int(data[key]) != int(mine):
+            raise InputError(f"{summary}: the reconstruction has {key} = {data[key]}, the problem {int(mine)}")
     return None if value is None else float(value)
 
 
-def _candidate(args: argparse.Namespace, problem: Problem) -> tuple[np.ndarray, float | None, str]:
+def check_recorded_objective(folder: Path, recorded: float | None, objective: float) -> None:
+    """The minimum over Y, T at the recorded rotations can only be at or below the recorded F."""
+    if recorded is not None and objective > recorded * (1.0 + 1e-6) + 1e-9:
+        raise InputError(
+            f"{folder / 'summary.json'}: recorded objective {recorded:.9g} is below the minimum {objective:.9g} "
+            "over Y and T at its rotations: the reconstruction is not of this problem"
+        )
+
+
+def _candidate(args: argparse.Namespace, problem: Problem, data_points: int) -> tuple[np.ndarray, float | None, str]:
     """Rotations to certify, the objective recorded with them, and where they come from."""
     if args.reconstruction is not None:
+        if not (args.reconstruction / "poses.csv").is_file():
+            raise InputError(
+                f"{args.reconstruction / 'poses.csv'}: not found (expected poses.csv written by pm3opt reconstruct)"
+            )
         rotations = read_pose_rotations(args.reconstruction / "poses.csv", problem)
-        return rotations, _recorded_objective(args.reconstruction, problem), str(args.reconstruction)
+        return rotations, _recorded_objective(args.reconstruction, problem, data_points), str(args.reconstruction)
     result = run_solver(args.solver, problem, tol=args.tol, max_iterations=args.max_iterations)
     origin = f"{args.solver} ({result.status}, {result.iterations} iterations, {result.seconds:.3f} s)"
     return result.rotations, float(result.objective), origin
@@ -161,13 +192,18 @@ def run(args: argparse.Namespace) -> int:
     from formulations.certificate import certify_rotations, sdp_check
 
     start = time.perf_counter()
-    problem = Problem.from_files(args.geometry, args.reference, args.detections, **weights_from_args(args))
+    data = Problem.from_files(args.geometry, args.reference, args.detections, **model_weights(args))
+    problem, _ = final_problem_from_args(data, args)
     if args.sdp_frames < 0 or args.sdp_frames > problem.n_frames:
         raise InputError(f"--sdp-frames must be between 0 and {problem.n_frames}, got {args.sdp_frames}")
-    rotations, recorded, origin = _candidate(args, problem)
+    if args.json is not None and args.json.is_dir():
+        raise InputError(f"{args.json}: is a folder, expected the JSON file to write")
+    rotations, recorded, origin = _candidate(args, problem, data.n_points)
     cert, reduced, rotations, build_seconds = certify_rotations(
         problem, rotations, polish_first=args.polish, relative_gap=args.relative_gap
     )
+    if args.reconstruction is not None and not args.polish:
+        check_recorded_objective(args.reconstruction, recorded, cert.objective)
     out: dict[str, Any] = {
         "candidate": origin, "polished": bool(args.polish), "frames": problem.n_frames,
         "recorded_objective": recorded, **cert.summary(), "build_seconds": build_seconds,

@@ -9,8 +9,9 @@ from typing import Any
 from rich.console import Console
 
 from ..errors import InputError
+from ..io import ResultFolder, write_csv, write_json
 from ..problem import Problem
-from ._common import add_weight_options, check_out_dir, weights_from_args
+from ._common import add_model_option, add_weight_options, final_problem_from_args, model_weights
 
 HELP = "same problem through every formulation (production, cvxpy QP alternation, IPOPT), side by side"
 
@@ -44,7 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--baseline", default="alternation", metavar="NAME", help="result to diff against (default alternation)"
     )
-    p.add_argument("--initial", default="pm3", choices=["pm3", "identity"], help="starting pose (default pm3)")
+    p.add_argument(
+        "--initial", default="pm3", choices=["pm3", "identity", "model"],
+        help="starting pose (default pm3); model: the solution of --model's own fit (a stationarity check)",
+    )  # fmt: skip
     p.add_argument(
         "--max-iterations", type=int, default=None, metavar="K",
         help="iteration cap of every formulation (default: each one's own, 20000 for the alternation)",
@@ -56,12 +60,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--ipopt-tol", type=float, metavar="TOL", help="IPOPT's own tol (default: the formulation's)")
     p.add_argument("--out", type=Path, metavar="DIR", help="also write compare.csv and compare.json here")
     add_weight_options(p)
+    add_model_option(p)
     p.set_defaults(func=run)
 
 
 def problem_from_args(args: argparse.Namespace) -> tuple[Problem, dict[str, Any]]:
     """The problem named on the command line and a description of it."""
-    weights: dict[str, Any] = dict(weights_from_args(args))
+    weights: dict[str, Any] = dict(model_weights(args))
     files = (args.geometry, args.reference, args.detections)
     if args.scenario is not None:
         if any(f is not None for f in files):
@@ -89,9 +94,11 @@ def _format(value: Any, digits: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from formulations import COMPARISON_COLUMNS, compare_formulations, formulation_names
+    from formulations import compare_formulations, formulation_names
 
     problem, source = problem_from_args(args)
+    problem, start = final_problem_from_args(problem, args)
+    source["model"] = args.model or args.weights
     names = None
     if args.formulations:
         names = [name.strip() for name in args.formulations.split(",") if name.strip()]
@@ -100,8 +107,13 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(
                 f"--formulations: unknown {', '.join(unknown)}; choose from {', '.join(formulation_names())}"
             )
-    out = None if args.out is None else check_out_dir(args.out)
-    common: dict[str, Any] = {"initial": args.initial, "tol": args.tol, "max_iterations": args.max_iterations}
+    folder = None if args.out is None else ResultFolder(args.out, ("compare.csv", "compare.json"))
+    initial: Any = args.initial
+    if initial == "model":
+        from ..statistical import fit_model
+
+        initial = start if start is not None else fit_model(problem, "paper-temporal", weights={}).result
+    common: dict[str, Any] = {"initial": initial, "tol": args.tol, "max_iterations": args.max_iterations}
     if args.ipopt_tol is not None:  # IPOPT's own option: only IPOPT takes it
         common["ipopt_tol"] = args.ipopt_tol
     options: dict[str, dict[str, Any]] = {}
@@ -127,25 +139,33 @@ def run(args: argparse.Namespace) -> int:
             f"{row['seconds']:.3f}",
         )  # fmt: skip
     Console(width=max(Console().width, 120)).print(table)
-    if out is not None:
-        from ..io import write_csv, write_json
-
-        write_csv(
-            out / "compare.csv", COMPARISON_COLUMNS, ([row[c] for c in COMPARISON_COLUMNS] for row in comparison.rows)
-        )
-        write_json(
-            out / "compare.json",
-            {
-                "baseline": comparison.baseline,
-                "problem": {
-                    **source, "frames": problem.n_frames, "points": problem.n_points,
-                    "detections": int(problem.mask.sum()), "temporal_weight": problem.temporal_weight,
-                    "rigid_weight": problem.rigid_weight, "paper_objective": problem.is_paper_objective,
-                },
-                "options": {"common": common, **options},
-                "rows": comparison.rows,
-                "results": {name: result.summary() for name, result in comparison.results.items()},
-            },
-        )  # fmt: skip
-        console.print(f"-> {out / 'compare.csv'}, {out / 'compare.json'}")
+    if folder is not None:
+        with folder.writing() as tmp:
+            _write_comparison(
+                tmp, comparison, problem, source, {"common": {**common, "initial": args.initial}, **options}
+            )
+        console.print(f"-> {args.out / 'compare.csv'}, {args.out / 'compare.json'}")
     return 0
+
+
+def _write_comparison(out: Path, comparison: Any, problem: Problem, source: dict[str, Any], options: Any) -> None:
+    """``compare.csv`` (one row per formulation) and ``compare.json`` into ``out``."""
+    from formulations import COMPARISON_COLUMNS
+
+    write_csv(
+        out / "compare.csv", COMPARISON_COLUMNS, ([row[c] for c in COMPARISON_COLUMNS] for row in comparison.rows)
+    )
+    write_json(
+        out / "compare.json",
+        {
+            "baseline": comparison.baseline,
+            "problem": {
+                **source, "frames": problem.n_frames, "points": problem.n_points,
+                "detections": int(problem.mask.sum()), "temporal_weight": problem.temporal_weight,
+                "rigid_weight": problem.rigid_weight, "paper_objective": problem.is_paper_objective,
+            },
+            "options": options,
+            "rows": comparison.rows,
+            "results": {name: result.summary() for name, result in comparison.results.items()},
+        },
+    )  # fmt: skip

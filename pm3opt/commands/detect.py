@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -50,13 +51,24 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--no-refine", action="store_true", help="keep the paper's pixel endpoints (no sub-pixel refinement)"
     )
+    p.add_argument(
+        "--second-pass", action="store_true",
+        help="tracking-aided second pass: reconstruct the first pass, predict every frame's endpoints and "
+        "identify each frame again around them (writes col_sd_px,row_sd_px and a calibrated confidence); "
+        "without it every frame is read on its own",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from ..detect import DetectorSettings, detect_images, write_detections
+    from ..detect.confidence import FLAG_THRESHOLD
 
     console = Console(stderr=True)
+    if not (math.isfinite(args.motion_range_mm) and args.motion_range_mm > 0):
+        raise InputError(f"--motion-range-mm must be a positive number, got {args.motion_range_mm!r}")
     geometry = Geometry.from_toml(args.geometry)
     reference = read_reference(args.reference)
     if reference.points_mm.shape[0] != 4:
@@ -70,12 +82,13 @@ def run(args: argparse.Namespace) -> int:
     with console.status("identifying marker endpoints"):
         run_ = detect_images(
             args.images, geometry, reference.points_mm, settings,
-            figures_dir=args.figures, figure_frames=args.figure_frames,
+            figures_dir=args.figures, figure_frames=args.figure_frames, second_pass=args.second_pass,
         )  # fmt: skip
+    if not run_.detections:
+        first = f"; first: {run_.failures[0][1]}" if run_.failures else ""
+        raise InputError(f"{args.images}: no frame could be read ({len(run_.failures)} failed{first})")
     for _, message in run_.failures:
         print(f"pm3opt detect: error: {message}", file=sys.stderr)
-    if not run_.detections:
-        raise InputError(f"{args.images}: no frame could be read ({len(run_.failures)} failed)")
     rows = write_detections(args.out, run_)
     n = len(run_.detections)
     markers = sum(int(d.found.sum()) for d in run_.detections)
@@ -85,6 +98,11 @@ def run(args: argparse.Namespace) -> int:
         f"{n} frames: {markers} of {2 * n} markers found ({rows} endpoints), {none} frame(s) with no marker, "
         f"{ms:.1f} ms per frame -> {args.out}"
     )
+    if args.second_pass and run_.first_pass is None:
+        console.print("second pass not run: it needs at least 3 frames and 6 endpoints found by the first pass")
+    elif args.second_pass:
+        flagged = sum(int(np.sum(d.confidence < FLAG_THRESHOLD)) for d in run_.detections)
+        console.print(f"second pass: {flagged} endpoint(s) flagged (confidence below {FLAG_THRESHOLD:g})")
     if run_.failures:
         failed = ", ".join(Path(f).name for f, _ in run_.failures)
         console.print(f"{len(run_.failures)} frame(s) failed: {failed}")

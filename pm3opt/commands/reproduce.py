@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 from pathlib import Path
@@ -42,6 +43,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--weights", nargs="+", choices=sorted(WEIGHT_READINGS), default=sorted(WEIGHT_READINGS),
                    metavar="READING", help="readings of the paper's weights to run (default both)")  # fmt: skip
     p.add_argument(
+        "--model", nargs="+", choices=("paper-temporal", "paper-rigid", "statistical"), default=[], metavar="NAME",
+        help="also (or, for the paper's readings, instead) run these models: paper-temporal, paper-rigid, "
+        "statistical (pm3opt.statistical: weights estimated from each arc)",
+    )  # fmt: skip
+    p.add_argument(
         "--parts",
         nargs="+",
         choices=("simulations", "parameters"),
@@ -54,6 +60,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--report-only", action="store_true", help="write the report from the stored cases, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+#: A dask scheduler address: protocol, host and port.
+SCHEDULER_ADDRESS = re.compile(r"^(tcp|tls|ws|wss|ucx)://[^\s/:]+:\d{1,5}$")
 
 
 def _terminate(signum: int, frame: FrameType | None) -> None:
@@ -69,10 +79,17 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--solver: unknown solver {args.solver!r}; choose one of {', '.join(solver_names())}")
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is not None and not SCHEDULER_ADDRESS.match(args.scheduler):
+        raise InputError(f"--scheduler: expected an address like tcp://host:port, got {args.scheduler!r}")
+    if args.max_iterations is not None and args.max_iterations < 1:
+        raise InputError(f"--max-iterations must be >= 1, got {args.max_iterations}")
+    if args.report_only and not any((args.out / "cases").glob("*.parquet")):
+        raise InputError(f"{args.out / 'cases'}: no stored cases to report (--report-only runs nothing)")
     out = check_out_dir(args.out)
     plan = paper_study(
         QUICK_SETTINGS if args.quick else FULL_SETTINGS, solver=args.solver,
-        readings=tuple(args.weights), parts=tuple(args.parts), max_iterations=args.max_iterations,
+        readings=tuple(dict.fromkeys([*args.weights, *args.model])), parts=tuple(args.parts),
+        max_iterations=args.max_iterations,
     )  # fmt: skip
     console = Console(stderr=True)
     store = CaseStore(out / "cases")

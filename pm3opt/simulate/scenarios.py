@@ -150,22 +150,35 @@ class Simulation:
         write_json(out / "simulation.json", {"scenario": self.scenario.name, **self.settings})
 
 
+#: Largest 2D noise (mm on the detector) :func:`simulate` adds: beyond it the projections
+#: leave the detector (about 400 mm wide) and the numbers overflow.
+MAX_NOISE_MM = 50.0
+
+#: Longest time between projections (s) :func:`simulate` accepts (an hour; a kV arc takes about a minute).
+MAX_INTERVAL_S = 3600.0
+
+#: Largest number of projections :func:`simulate` makes (a sanity limit, 10 times a long arc).
+MAX_FRAMES = 100_000
+
+
 def _check_settings(
     sc: Scenario, noise_mm: float, missing_fraction: float, trace: str, n_frames: int | None, interval_s: float | None
 ) -> tuple[int, float]:
     """Check :func:`simulate`'s settings; the number of frames and the interval (s) to use."""
-    if noise_mm < 0 or not np.isfinite(noise_mm):
-        raise InputError(f"noise_mm must be >= 0, got {noise_mm!r}")
-    if not 0 <= missing_fraction < 1:
+    if not (np.isfinite(noise_mm) and 0 <= noise_mm <= MAX_NOISE_MM):
+        raise InputError(f"noise_mm must be in [0, {MAX_NOISE_MM:g}] mm, got {noise_mm!r}")
+    if not (np.isfinite(missing_fraction) and 0 <= missing_fraction < 1):
         raise InputError(f"missing_fraction must be in [0, 1), got {missing_fraction!r}")
     if trace not in ("lujan", "liver"):
         raise InputError(f"trace must be 'lujan' or 'liver', got {trace!r}")
     n = sc.n_frames if n_frames is None else int(n_frames)
     dt = sc.interval_s if interval_s is None else float(interval_s)
     if n < 2:
-        raise InputError(f"need at least 2 frames, got {n}")
-    if dt <= 0:
-        raise InputError(f"interval_s must be positive, got {dt!r}")
+        raise InputError(f"n_frames: need at least 2 frames, got {n}")
+    if n > MAX_FRAMES:
+        raise InputError(f"n_frames: at most {MAX_FRAMES} frames, got {n}")
+    if not (np.isfinite(dt) and 0 < dt <= MAX_INTERVAL_S):
+        raise InputError(f"interval_s must be in (0, {MAX_INTERVAL_S:g}] s, got {dt!r}")
     return n, dt
 
 
@@ -240,6 +253,8 @@ def simulate(
     phi = gantry + geometry.kv_offset_deg
     uv = geometry.project_to_detector_mm(truth, phi[:, None])
     pixels_exact = geometry.detector_mm_to_pixels(uv)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise InputError(f"seed must be an integer in [0, 2^63), got {seed!r}")
     rng = np.random.default_rng(seed)
     if noise_mm > 0:
         uv = uv + rng.normal(0.0, noise_mm, size=uv.shape)

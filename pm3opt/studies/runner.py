@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 import warnings
 from collections import Counter
@@ -214,6 +215,34 @@ def run_study(
     return summary
 
 
+#: Seconds to wait for a dask scheduler to answer (connection and handshake).
+SCHEDULER_TIMEOUT_S = 30.0
+
+
+def connect_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> Any:
+    """A dask Client of the scheduler at ``address``, or an InputError within ``timeout_s``
+    (a listener that accepts the connection and never answers would otherwise hang dask)."""
+    from dask.distributed import Client
+
+    outcome: dict[str, Any] = {}
+
+    def connect() -> None:
+        try:
+            outcome["client"] = Client(address, timeout=timeout_s)
+        except BaseException as exc:  # handed to the caller's thread below
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=connect, name="pm3opt-connect", daemon=True)
+    thread.start()
+    thread.join(timeout_s + 5.0)
+    if thread.is_alive():
+        raise InputError(f"--scheduler {address}: no answer within {timeout_s:g} s (is it a dask scheduler?)")
+    if "error" in outcome:
+        exc = outcome["error"]
+        raise InputError(f"--scheduler {address}: cannot connect ({type(exc).__name__}: {exc})") from None
+    return outcome["client"]
+
+
 def _append_history(history: str | Path, summary: RunSummary) -> None:
     """Append one JSON line with the run's summary and its finishing time to ``history``."""
     entry = {"finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), **summary.as_dict()}
@@ -234,10 +263,7 @@ def _dask_client(scheduler: str | None, n_workers: int | None) -> tuple[Any, Any
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
-        try:
-            return Client(scheduler, timeout=30), None
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+        return connect_scheduler(scheduler), None
     workers = n_workers or os.cpu_count() or 1
     with warnings.catch_warnings():
         # the scheduler's HTTP endpoint moves to a free port when 8787 is taken; no dashboard is used

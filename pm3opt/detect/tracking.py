@@ -1,0 +1,411 @@
+"""Tracking-aided second pass: re-identification in a tight window around the endpoints
+predicted from a first reconstruction.
+
+:func:`predict_endpoints` reconstructs the arc from the first pass's detections (those at
+or above a confidence, through the package's reconstruction, :func:`pm3opt.fast.solve_fast`
+by default) and projects each frame's rigid pose ``R_k x + T_k`` of the reference: since
+every pose is pulled by the neighbouring frames (the temporal term), a frame is not read in
+isolation. :func:`reidentify` then finds each marker again in that frame, starting from its
+predicted ends instead of the groups of step 4:
+
+1. the sub-pixel profile refinement of step 5 (:func:`~.endpoints.refine_endpoints_profile`)
+   along the predicted segment, with a length prior tightened to the predicted projected
+   length (``0.85 L - 2`` to ``1.15 L + 2`` px);
+2. where the markers touch or cross (segments within ``joint_refinement_px``), each is
+   refined again with a model of the other subtracted (as in the first pass);
+3. a marker seen nearly end-on (predicted length below ``short_px``) or whose refinement
+   fails is placed by shifting its predicted ends to the ridge's centroid near the
+   predicted centre;
+4. the ends are named by the prediction (the permutation nearer to the predicted ends),
+   so markers cannot be swapped;
+5. each end's uncertainty and confidence come from the two-marker model
+   (:mod:`.joint`) and the distance from the prediction (:mod:`.confidence`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..geometry import Geometry, segment_distance_px
+from .endpoints import refine_endpoints_profile, refine_ends_local, subtract_marker
+
+__all__ = [
+    "ArcReidentification",
+    "ReidentifySettings",
+    "predict_endpoints",
+    "reidentify",
+    "reidentify_arc",
+    "reidentify_frame",
+    "second_pass",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ReidentifySettings:
+    """Settings of the second pass.
+
+    Attributes
+    ----------
+    window_px : float
+        Half-size of the search window around the predicted markers.
+    short_px : float
+        Below this predicted length a marker is placed by the ridge centroid only.
+    joint_refinement_px : float
+        Markers closer than this are refined again with the other subtracted.
+    min_confidence : float
+        First-pass detections below this confidence are left out of the reconstruction
+        that makes the prediction.
+    search_px : int
+        Each marker's predicted ends are first moved across the marker (within this) to
+        where the ridge along the predicted segment is highest.
+    local_ends, end_search_px : bool, float
+        Each end found by a blurred-step fit within ``end_search_px`` of its (shifted)
+        prediction (:func:`~.endpoints.refine_ends_local`); False: the first pass's
+        profile refinement with the length prior tightened to the predicted length.
+    joint_fit : bool
+        Touching or crossing markers are finally fitted jointly by the two-marker model.
+    gate_px : float
+        A marker whose first-pass ends both lie within this distance of the prediction
+        keeps them.
+    refit_kept : bool
+        Whether touching markers that both kept their first-pass ends are still refined
+        jointly (else they are left as the first pass found them).
+    """
+
+    window_px: float = 12.0
+    short_px: float = 8.0
+    joint_refinement_px: float = 6.0
+    min_confidence: float = 0.0
+    search_px: int = 4
+    local_ends: bool = True
+    end_search_px: float = 3.0
+    joint_fit: bool = True
+    gate_px: float = 5.0
+    refit_kept: bool = True
+
+
+def predict_endpoints(
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    pixels: ArrayLike,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None = None,
+    *,
+    usable: ArrayLike | None = None,
+    temporal_weight: float = 0.01,
+) -> FloatArray:
+    """Endpoints (geometry pixel coordinates) predicted by a reconstruction, shape (N, 4, 2).
+
+    ``pixels`` (N, 4, 2) are the first pass's detections (NaN where missing); ``usable``
+    (N, 4) selects those entering the reconstruction (default: all finite ones). The
+    reconstruction's temporal weight is lower than the paper's (0.01 instead of 1): at
+    0.5 s between frames the paper's weight smooths the breathing away (measured on the
+    tuning scenes: 90th percentile of the predicted ends' error 9 px at 1, 3.6 px at 0.01).
+    """
+    from ..fast import solve_fast
+    from ..geometry import kv_source_angle_deg
+    from ..problem import Problem
+
+    px = np.array(pixels, dtype=float)
+    if usable is not None:
+        px[~np.asarray(usable, dtype=bool)] = np.nan
+    x = np.asarray(reference_mm, dtype=float)
+    problem = Problem.from_detections(
+        geometry, x, px, time_s, gantry_deg, kv_source_deg, temporal_weight=temporal_weight, rigid_weight=1e-6
+    )
+    result = solve_fast(problem)
+    phi = kv_source_angle_deg(np.asarray(gantry_deg, float), geometry.kv_offset_deg, kv_source_deg)
+    pose_points = np.einsum("kij,nj->kni", result.rotations, x) + result.translations_mm[:, None, :]
+    return np.asarray(geometry.project(pose_points, phi[:, None]), dtype=float)
+
+
+def _segment_pixels(ends: FloatArray, box_shape: tuple[int, int]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Whole pixels along a segment (a stand-in for a step 4 group), inside the box."""
+    length = float(np.linalg.norm(ends[1] - ends[0]))
+    t = np.linspace(0.0, 1.0, max(int(np.ceil(length * 2)), 2))
+    pts = np.rint(ends[0][None, :] + t[:, None] * (ends[1] - ends[0])[None, :]).astype(np.int64)
+    h, w = box_shape
+    pts[:, 0] = np.clip(pts[:, 0], 0, w - 1)
+    pts[:, 1] = np.clip(pts[:, 1], 0, h - 1)
+    pts = np.unique(pts, axis=0)
+    return pts[:, 0], pts[:, 1]
+
+
+def _centroid_shift(ridge: NDArray[np.float32], ends: FloatArray, reach_px: float = 4.0) -> FloatArray:
+    """The predicted ends moved to the ridge's weighted centroid near the predicted centre."""
+    centre = ends.mean(axis=0)
+    h, w = ridge.shape
+    c0, c1 = int(max(np.floor(centre[0] - reach_px), 0)), int(min(np.ceil(centre[0] + reach_px), w - 1))
+    r0, r1 = int(max(np.floor(centre[1] - reach_px), 0)), int(min(np.ceil(centre[1] + reach_px), h - 1))
+    patch = ridge[r0 : r1 + 1, c0 : c1 + 1].astype(float)
+    patch = np.maximum(patch - np.percentile(patch, 75), 0.0)
+    if patch.sum() <= 0:
+        return ends.copy()
+    yy, xx = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+    found = np.array([np.sum(patch * xx), np.sum(patch * yy)]) / patch.sum()
+    return ends + (found - centre)[None, :]
+
+
+def _shift_search(ridge: NDArray[np.float32], pred: FloatArray, search_px: int) -> FloatArray:
+    """Each marker's predicted ends moved across the marker (along its normal) to the offset,
+    within ``search_px``, where the median ridge value along the segment is largest (the
+    position along the marker is left to the end fits: a bar matches itself shifted along)."""
+    from .endpoints import _sample
+
+    out = pred.copy()
+    offsets = np.arange(-search_px, search_px + 0.01, 0.5)
+    t = np.linspace(0.1, 0.9, 17)
+    for j in range(2):
+        a, b = pred[j]
+        length = float(np.linalg.norm(b - a))
+        if length < 2.0:
+            continue
+        normal = np.array([-(b - a)[1], (b - a)[0]]) / length
+        base = a[None, :] + t[:, None] * (b - a)[None, :]
+        pts = base[None, :, :] + offsets[:, None, None] * normal[None, None, :]
+        score = np.median(_sample(ridge, pts[..., 0], pts[..., 1]), axis=1)
+        k = int(np.argmax(score))
+        shift = float(offsets[k])
+        if 0 < k < offsets.size - 1:
+            denom = score[k - 1] - 2 * score[k] + score[k + 1]
+            if denom < 0:
+                shift += 0.5 * 0.5 * (score[k - 1] - score[k + 1]) / denom
+        out[j] = pred[j] + shift * normal[None, :]
+    return out
+
+
+def _refine_one(
+    fine: NDArray[np.float32], lap: NDArray[np.float32], pred: FloatArray, settings: ReidentifySettings
+) -> FloatArray:
+    """One marker's ends from its predicted ends: local end fits (``local_ends``) or the
+    first pass's profile refinement with a tightened length prior."""
+    if settings.local_ends:
+        return refine_ends_local(fine, pred, search_px=settings.end_search_px)
+    length = float(np.linalg.norm(pred[1] - pred[0]))
+    cols, rows = _segment_pixels(pred, fine.shape)
+    new, _, ok = refine_endpoints_profile(
+        fine, lap, cols, rows, pred, extension_px=6.0, min_length_px=max(2.0, 0.85 * length - 2.0),
+        max_length_px=1.15 * length + 2.0,
+    )  # fmt: skip
+    return _name_ends(new, pred) if ok else pred.copy()
+
+
+def _name_ends(ends: FloatArray, predicted: FloatArray) -> FloatArray:
+    """The two ends in the order of the predicted ones (the nearer permutation)."""
+    straight = np.linalg.norm(ends - predicted, axis=1).sum()
+    swapped = np.linalg.norm(ends[::-1] - predicted, axis=1).sum()
+    return ends if straight <= swapped else ends[::-1]
+
+
+def reidentify(
+    fine: NDArray[np.float32],
+    lap: NDArray[np.float32],
+    ridge: NDArray[np.float32],
+    predicted_px: FloatArray,
+    settings: ReidentifySettings | None = None,
+    first_px: FloatArray | None = None,
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Re-identify both markers from their predicted ends (module notes), box coordinates.
+
+    Parameters
+    ----------
+    fine, lap, ridge : ndarray of float32, shape (h, w)
+        The box's lightly smoothed attenuation image, its Laplacian and ridge image.
+    predicted_px : ndarray, shape (4, 2)
+    first_px : ndarray, shape (4, 2), optional
+        The first pass's ends (NaN where not found). A marker whose first-pass ends both lie
+        within ``gate_px`` of the prediction keeps them (refined jointly if the markers
+        touch); the others are found again from the prediction.
+
+    Returns
+    -------
+    ends : ndarray, shape (4, 2)
+        In the reference order.
+    kept : ndarray of bool, shape (2,)
+        Whether each marker kept its first-pass ends.
+    """
+    settings = settings or ReidentifySettings()
+    pred = np.asarray(predicted_px, dtype=float).reshape(2, 2, 2)
+    first = np.full((2, 2, 2), np.nan) if first_px is None else np.asarray(first_px, dtype=float).reshape(2, 2, 2)
+    with np.errstate(invalid="ignore"):
+        kept = np.all(np.linalg.norm(first - pred, axis=-1) <= settings.gate_px, axis=1)
+    start = pred
+    if settings.search_px > 0:
+        start = _shift_search(ridge, pred, settings.search_px)
+    start = np.where(kept[:, None, None], first, start)
+    ends = start.copy()
+    long = np.linalg.norm(start[:, 1] - start[:, 0], axis=1) >= settings.short_px
+    for j in np.flatnonzero(~kept):
+        ends[j] = _refine_one(fine, lap, start[j], settings) if long[j] else _centroid_shift(ridge, start[j])
+    if kept.all() and not settings.refit_kept:
+        return ends.reshape(4, 2), kept
+    if long.all() and float(segment_distance_px(ends[0], ends[1])) <= settings.joint_refinement_px:
+        for _ in range(2):
+            for j in np.flatnonzero(~kept):
+                ends[j] = _refine_one(subtract_marker(fine, ends[1 - j]), lap, start[j], settings)
+        if settings.joint_fit:
+            ends = _joint_fit(fine, ends, settings.end_search_px)
+    return ends.reshape(4, 2), kept
+
+
+def _joint_fit(fine: NDArray[np.float32], ends: FloatArray, max_move_px: float) -> FloatArray:
+    """Touching or crossing markers: the two-marker model (:func:`~.joint.fit_marker_pair`)
+    fitted from the separately refined ends, kept when no end moves more than ``max_move_px``."""
+    from .filters import ridge_image
+    from .joint import fit_marker_pair
+
+    fit = fit_marker_pair(ridge_image(fine, 7), ends, reach_px=3.0)
+    if fit.ok and float(np.max(np.linalg.norm(fit.ends_px - ends, axis=-1))) <= max_move_px:
+        return np.asarray(fit.ends_px, dtype=float)
+    return ends
+
+
+def reidentify_frame(
+    image: ArrayLike,
+    predicted_px: ArrayLike,
+    *,
+    first_px: ArrayLike | None = None,
+    smoothing_px: float = 1.5,
+    refine_smoothing_px: float = 0.7,
+    tophat_px: int = 7,
+    settings: ReidentifySettings | None = None,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
+    """The second pass on one whole image (image pixel coordinates).
+
+    Returns
+    -------
+    pixels : ndarray, shape (4, 2)
+    sd_px : ndarray, shape (4, 2)
+        Standard deviations (col, row) from the two-marker model.
+    kept : ndarray of bool, shape (2,)
+        Whether each marker kept its first-pass ends.
+    moved_px : ndarray, shape (4,)
+        Distance of each end from its prediction.
+    """
+    from .filters import attenuation_image, laplacian, ridge_image, smooth_image
+    from .joint import end_uncertainty
+
+    settings = settings or ReidentifySettings()
+    img = np.asarray(image)
+    pred = np.asarray(predicted_px, dtype=float).reshape(4, 2)
+    pad = settings.window_px + 12
+    lo = np.floor(pred.min(axis=0) - pad).astype(int)
+    hi = np.ceil(pred.max(axis=0) + pad).astype(int)
+    c0, r0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    c1, r1 = min(int(hi[0]), img.shape[1] - 1), min(int(hi[1]), img.shape[0] - 1)
+    nan4 = np.full((4, 2), np.nan)
+    if c1 - c0 < 16 or r1 - r0 < 16 or not np.all(np.isfinite(pred)):
+        return nan4, nan4, np.zeros(2, bool), np.full(4, np.nan)
+    box = img[r0 : r1 + 1, c0 : c1 + 1]
+    raw = attenuation_image(box, 0.0)
+    ridge = ridge_image(smooth_image(raw, smoothing_px), tophat_px)
+    fine = smooth_image(raw, refine_smoothing_px)
+    lap = laplacian(ridge)
+    origin = np.array([c0, r0], dtype=float)
+    first = None if first_px is None else np.asarray(first_px, dtype=float).reshape(4, 2) - origin
+    ends, refined = reidentify(fine, lap, ridge, pred - origin, settings, first)
+    sd, _ = end_uncertainty(ridge_image(fine, tophat_px), ends.reshape(2, 2, 2))
+    pixels = ends + origin
+    return pixels, sd.reshape(4, 2), refined, np.linalg.norm(pixels - pred, axis=1)
+
+
+@dataclass(frozen=True)
+class ArcReidentification:
+    """The second pass over an arc (geometry pixel coordinates).
+
+    Attributes
+    ----------
+    pixels, sd_px, predicted : ndarray, shape (N, 4, 2)
+    confidence : ndarray, shape (N, 4)
+        Calibrated (:mod:`.confidence`), NaN where not found.
+    seconds : ndarray, shape (N,)
+        Re-identification time per frame (the reconstruction's share included).
+    """
+
+    pixels: FloatArray
+    sd_px: FloatArray
+    predicted: FloatArray
+    confidence: FloatArray
+    seconds: FloatArray
+
+
+def reidentify_arc(
+    images: Sequence[Callable[[], NDArray[Any]]],
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    first_px: ArrayLike,
+    first_confidence: ArrayLike,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None = None,
+    *,
+    shifts: Sequence[FloatArray | None] | None = None,
+    settings: ReidentifySettings | None = None,
+) -> ArcReidentification:
+    """Predict every frame's endpoints from the first pass and re-identify each frame around
+    them (module notes). ``images`` give each frame's image (callables, called once each);
+    ``shifts`` each image's pixel shift from the geometry (DICOM piercing points)."""
+    import time
+
+    from .confidence import calibrated_confidence, end_features
+
+    settings = settings or ReidentifySettings()
+    first = np.asarray(first_px, dtype=float)
+    conf = np.asarray(first_confidence, dtype=float)
+    start = time.perf_counter()
+    usable = np.isfinite(conf) & (conf >= settings.min_confidence)
+    pred = predict_endpoints(geometry, reference_mm, first, time_s, gantry_deg, kv_source_deg, usable=usable)
+    share = (time.perf_counter() - start) / max(len(images), 1)
+    n = len(images)
+    pixels, sd, seconds = np.full((n, 4, 2), np.nan), np.full((n, 4, 2), np.nan), np.zeros(n)
+    for k, load in enumerate(images):
+        image = load()
+        t0 = time.perf_counter()
+        shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
+        px, sd[k], _, _ = reidentify_frame(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
+        pixels[k] = px - shift
+        seconds[k] = time.perf_counter() - t0 + share
+    confidence = calibrated_confidence(end_features(pixels, sd, pred, first, conf))
+    confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
+    return ArcReidentification(pixels, sd, pred, confidence, seconds)
+
+
+def second_pass(
+    run: Any,
+    loaders: Sequence[Callable[[], NDArray[Any]]],
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    *,
+    shifts: Sequence[FloatArray | None] | None = None,
+    settings: ReidentifySettings | None = None,
+) -> Any:
+    """The tracking-aided second pass over a first pass's :class:`~.pipeline.DetectionRun`
+    (:func:`reidentify_arc`); returns a new run whose detections are the second pass's,
+    with ``first_pass`` and ``predicted`` kept. A run of fewer than 3 frames or 6 usable
+    endpoints is returned unchanged."""
+    from dataclasses import replace
+
+    from .pipeline import FrameDetection
+
+    settings = settings or ReidentifySettings()
+    first, conf = run.pixels, run.confidence
+    if first.shape[0] < 3 or np.sum(np.isfinite(conf) & (conf >= settings.min_confidence)) < 6:
+        return run
+    arc = reidentify_arc(loaders, geometry, reference_mm, first, conf, run.time_s, run.gantry_deg,
+                         run.kv_source_deg, shifts=shifts, settings=settings)  # fmt: skip
+    detections = []
+    for k in range(first.shape[0]):
+        found = np.all(np.isfinite(arc.pixels[k]), axis=1).reshape(2, 2).all(axis=1)
+        detections.append(FrameDetection(
+            pixels=arc.pixels[k], confidence=arc.confidence[k], found=found, threshold=np.nan, n_groups=0,
+            seconds=float(arc.seconds[k]), sd_px=arc.sd_px[k],
+        ))  # fmt: skip
+    return replace(run, detections=detections, first_pass=first, predicted=arc.predicted)
