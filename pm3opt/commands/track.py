@@ -15,8 +15,11 @@ from rich.console import Console
 
 from ..errors import InputError
 from ..geometry import Geometry
-from ..io import read_detections, read_reference
+from ..io import ResultFolder, read_detections, read_reference
 from ..online import OnlineEstimator, OnlineSettings, write_online
+
+#: The files of one online run, written as one set (:class:`~pm3opt.io.ResultFolder`).
+ONLINE_FILES = ("trajectory_causal.csv", "poses_causal.csv", "trajectory.csv", "poses.csv", "summary.json")
 
 HELP = "online reconstruction: replay detections or images frame by frame (causal and smoothed trajectories)"
 
@@ -287,8 +290,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name):g}")
     estimator = OnlineEstimator(reference.points_mm, _settings(args), geometry=geometry)
     out = args.out
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
+    folder = ResultFolder(out, ONLINE_FILES)  # checked before any work; written as one set at the end
 
     def report(message: str) -> None:
         print(f"pm3opt track: error: {message}", file=sys.stderr)
@@ -302,7 +304,8 @@ def run(args: argparse.Namespace) -> int:
         replay_images(estimator, args.images, report, args.guided_roi)
     if estimator.n_frames == 0:
         raise InputError("no frame was processed; nothing written")
-    info = write_online(out, estimator, {"source": str(args.detections or args.images), "follow": args.follow})
+    with folder.writing() as tmp:
+        info = write_online(tmp, estimator, {"source": str(args.detections or args.images), "follow": args.follow})
     latency = estimator.causal().latency_ms
     console.print(
         f"{estimator.n_frames} frames, latency median {np.median(latency):.2f} ms, p99 "
