@@ -141,6 +141,11 @@ class StatisticalSettings:
         Floor of ``q_w`` (degrees per ``dt_ref``).
     rotation_step_fraction : float
         Floor of ``q_w^2`` as a fraction of its estimate uncorrected for the noise.
+    min_rigid_weight : float
+        Floor of the rigid weight ``sigma_d^2 / sigma_r^2``: the deformation is never
+        believed larger than ``sigma_d / sqrt(min_rigid_weight)`` (a tenth of the noise).
+        On nearly exact rays (Simulation I) a fixed ``sigma_r`` would let the pose prior
+        move the poorly observed depth; the floor keeps such arcs fitted exactly.
     """
 
     deformation_mm: float = 0.01
@@ -151,6 +156,7 @@ class StatisticalSettings:
     min_std_mm: float = 0.05
     min_rotation_step_deg: float = 0.1
     rotation_step_fraction: float = 0.1
+    min_rigid_weight: float = 100.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
@@ -159,6 +165,8 @@ class StatisticalSettings:
             raise InputError(f"random_walk_scale must be >= 0, got {self.random_walk_scale!r}")
         if not self.robust_threshold > 0:
             raise InputError(f"robust_threshold must be > 0, got {self.robust_threshold!r}")
+        if not (np.isfinite(self.min_rigid_weight) and self.min_rigid_weight > 0):
+            raise InputError(f"min_rigid_weight must be positive, got {self.min_rigid_weight!r}")
         if int(self.rounds) < 1:
             raise InputError(f"rounds must be >= 1, got {self.rounds!r}")
 
@@ -351,6 +359,22 @@ def _lever_mm(problem: Problem, temporal_weight: float, noise2: float, rotation_
     return float(np.sqrt(max(wanted - spread / 3.0, 0.0) * 0.75))
 
 
+def _rotation_cap(problem: Problem, noise2: float, rotation_step_rad2: float | None) -> float:
+    """The largest ``w_t`` whose rotation walk through the real points is not stronger than ``q_w`` asks.
+
+    The real points carry ``w_t (S / 3) |R_{k+1} - R_k|_F^2`` (``S = sum_i |x_i - x_c|^2``); with a
+    translation walk floored at :attr:`StatisticalSettings.min_std_mm` (a target that does not
+    translate, Simulation I's RM) that is a far stronger rotation walk than the estimated
+    ``sigma_d^2 / (2 q_w^2)``, and it holds the rotation back. The cap lets the estimated
+    rotation walk decide (the translation walk is then weaker than estimated).
+    """
+    if rotation_step_rad2 is None:
+        return np.inf
+    x = problem.reference_mm
+    spread = float(np.sum((x - x.mean(axis=0)) ** 2))
+    return noise2 / (2.0 * rotation_step_rad2) / max(spread / 3.0, 1e-12)
+
+
 def statistical_problem(
     problem: Problem,
     model: PoseGaussian,
@@ -382,6 +406,7 @@ def statistical_problem(
     n_total = problem.n_points + N_VIRTUAL
     walk = problem.n_frames > 1 and settings.random_walk_scale > 0
     temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
+    temporal = min(temporal, _rotation_cap(problem, noise2, rotation_step_rad2))
     lever = _lever_mm(problem, temporal, noise2, rotation_step_rad2)
     augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
     precision = np.zeros((n_total, 3, 3))
@@ -390,7 +415,7 @@ def statistical_problem(
     means = np.zeros((n_total, 3))
     means[problem.n_points] = model.mean_mm
     changes: dict[str, Any] = {
-        "rigid_weight": noise2 / settings.deformation_mm**2,
+        "rigid_weight": max(noise2 / settings.deformation_mm**2, settings.min_rigid_weight),
         "motion_prior_mean_mm": means,
         "motion_prior_precision": precision,
         "temporal_weight": temporal,
@@ -510,6 +535,7 @@ def fit_statistical(
     gaussian: PoseGaussian | None = None
     previous_noise = np.inf
     rounds = 0
+    frame_noise = max(frame_fit_noise_mm(base, solve, **solver_options), settings.min_noise_mm)
     for round_ in range(int(settings.rounds)):
         current = base.with_options(data_weights=weights)
         # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
@@ -518,6 +544,11 @@ def fit_statistical(
             current, rotations, rotation_dof=round_ > 0, min_std_mm=settings.min_std_mm,
             min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise, start=gaussian,
         )  # fmt: skip
+        if round_ == 1 and frame_noise < gaussian.noise_mm:  # never above the per-frame rigid fits' residual
+            gaussian = estimate_pose_gaussian(
+                current, rotations, rotation_dof=True, min_std_mm=settings.min_std_mm,
+                min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
+            )  # fmt: skip
         previous_noise, rounds = gaussian.noise_mm, round_ + 1
         rotation_step = None
         if result is not None:  # from the last solution, with this round's sigma_d
@@ -535,6 +566,20 @@ def fit_statistical(
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
     assert result is not None and gaussian is not None
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start)
+
+
+def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_options: Any) -> float:
+    """``sigma_d`` from rigid fits of each frame alone: the data residual per direction, minus 6 per frame.
+
+    No motion model enters (temporal weight 1e-6, rigid weight 1e4 per mm^2 of the data),
+    so the residual is the noise and not a model's bias: on noise-free rays it is zero,
+    and the statistical model then fits them exactly (its prior terms scale with
+    ``sigma_d^2``).
+    """
+    from .pm3 import solve_pm3
+
+    rigid = problem.with_options(temporal_weight=1e-6, rigid_weight=1e4)
+    return residual_noise_mm(rigid, solve(rigid, initial=solve_pm3(rigid), **solver_options))
 
 
 def _initial(problem: Problem, gaussian: PoseGaussian, result: Result | None) -> Any:
