@@ -111,6 +111,22 @@ def test_statistical_noise_free_trm_recovers_truth():
     assert fit.problem.n_points == sim.problem.n_points + N_VIRTUAL
 
 
+@pytest.mark.parametrize("scenario", ["RM-all", "RM-si"])
+def test_statistical_fits_a_noise_free_rotation_exactly(scenario):
+    """Simulation I, RM: the priors scale with sigma_d^2, so exact rays are fitted exactly."""
+    sim = simulate(scenario, seed=3, n_frames=30)
+    fit = fit_model(sim.problem, "statistical")
+    err = fit.result.points_mm - sim.truth_points_mm
+    assert np.sqrt(np.mean(np.sum(err**2, axis=-1))) < 0.01
+    assert _rotation_rms_deg(fit.result.rotations, sim.truth_rotations) < 0.01
+    assert fit.noise_mm < 1e-3
+
+
+def test_min_rigid_weight_must_be_positive():
+    with pytest.raises(InputError, match="min_rigid_weight"):
+        StatisticalSettings(min_rigid_weight=0.0)
+
+
 def test_statistical_final_problem_is_solved_exactly():
     """The final problem is an ordinary Problem: its objective matches, the alternation agrees."""
     sim = simulate("TRM", noise_mm=0.388, seed=2, n_frames=20)
