@@ -312,6 +312,10 @@ def _step_variance(time_s: FloatArray, si_mm: FloatArray, si_var: FloatArray, fl
 #: Unit vectors to the vertices of a regular tetrahedron: ``sum_j v_j = 0``, ``sum_j v_j v_j^T = 4/3 I``.
 TETRAHEDRON = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]]) / np.sqrt(3.0)
 
+#: The per-frame fits' residual replaces the EM's ``sigma_d`` when it is below this share of it
+#: (under noise the two agree to about 20 %, see docs/accuracy.md).
+NOISE_BIAS_RATIO = 0.5
+
 #: Virtual points: the centroid, then four lever points ``x_c + L v_j`` (:data:`TETRAHEDRON`).
 N_VIRTUAL = 5
 
@@ -359,22 +363,6 @@ def _lever_mm(problem: Problem, temporal_weight: float, noise2: float, rotation_
     return float(np.sqrt(max(wanted - spread / 3.0, 0.0) * 0.75))
 
 
-def _rotation_cap(problem: Problem, noise2: float, rotation_step_rad2: float | None) -> float:
-    """The largest ``w_t`` whose rotation walk through the real points is not stronger than ``q_w`` asks.
-
-    The real points carry ``w_t (S / 3) |R_{k+1} - R_k|_F^2`` (``S = sum_i |x_i - x_c|^2``); with a
-    translation walk floored at :attr:`StatisticalSettings.min_std_mm` (a target that does not
-    translate, Simulation I's RM) that is a far stronger rotation walk than the estimated
-    ``sigma_d^2 / (2 q_w^2)``, and it holds the rotation back. The cap lets the estimated
-    rotation walk decide (the translation walk is then weaker than estimated).
-    """
-    if rotation_step_rad2 is None:
-        return np.inf
-    x = problem.reference_mm
-    spread = float(np.sum((x - x.mean(axis=0)) ** 2))
-    return noise2 / (2.0 * rotation_step_rad2) / max(spread / 3.0, 1e-12)
-
-
 def statistical_problem(
     problem: Problem,
     model: PoseGaussian,
@@ -406,7 +394,6 @@ def statistical_problem(
     n_total = problem.n_points + N_VIRTUAL
     walk = problem.n_frames > 1 and settings.random_walk_scale > 0
     temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
-    temporal = min(temporal, _rotation_cap(problem, noise2, rotation_step_rad2))
     lever = _lever_mm(problem, temporal, noise2, rotation_step_rad2)
     augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
     precision = np.zeros((n_total, 3, 3))
@@ -544,7 +531,9 @@ def fit_statistical(
             current, rotations, rotation_dof=round_ > 0, min_std_mm=settings.min_std_mm,
             min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise, start=gaussian,
         )  # fmt: skip
-        if round_ == 1 and frame_noise < gaussian.noise_mm:  # never above the per-frame rigid fits' residual
+        # A per-frame rigid fit's residual far below the EM's sigma_d means the EM read the model's
+        # bias (the shrunk rotations of round 1) as noise, as on exact rays: take the residual then.
+        if round_ == 1 and frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm:
             gaussian = estimate_pose_gaussian(
                 current, rotations, rotation_dof=True, min_std_mm=settings.min_std_mm,
                 min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
