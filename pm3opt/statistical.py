@@ -563,10 +563,17 @@ def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_
     No motion model enters (temporal weight 1e-6, rigid weight 1e4 per mm^2 of the data),
     so the residual is the noise and not a model's bias: on noise-free rays it is zero,
     and the statistical model then fits them exactly (its prior terms scale with
-    ``sigma_d^2``).
+    ``sigma_d^2``). ``inf`` when the frames have less than one redundant direction each
+    on average (three points a frame determine a rigid pose exactly: the residual would
+    be zero whatever the noise).
     """
     from .pm3 import solve_pm3
 
+    used = problem.mask & (problem.data_weights > 0)
+    counts = used.sum(axis=1)
+    redundant = float(np.sum(np.where(counts >= 3, 2 * counts - 6, 0)))
+    if redundant < problem.n_frames:  # three points a frame (KIM): a rigid fit is exact, no noise left
+        return np.inf
     rigid = problem.with_options(temporal_weight=1e-6, rigid_weight=1e4)
     return residual_noise_mm(rigid, solve(rigid, initial=solve_pm3(rigid), **solver_options))
 
