@@ -48,11 +48,15 @@ with ``mu_i = R_bar x_i + m_T``:
   the other axes follow the shape of ``Sigma_T``: ``a_j = Sigma_si / Sigma_jj``,
   ``w_t = gamma sigma_d^2 / (n q_si^2)`` (``gamma``: :attr:`StatisticalSettings.random_walk_scale`).
   On rigid points it is a random walk of the pose (translation and rotation together);
-- **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`);
+- **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`),
+  never above ``sigma_d / sqrt(min_rigid_weight)`` (:attr:`StatisticalSettings.min_rigid_weight`);
 - **data**: ``sigma_d`` from the EM (the expected residual per direction, corrected for
   the three rotation parameters per frame); ``d_ki`` are robust (Cauchy) weights of the
   distance to the ray, ``1 / (1 + (r / (c sigma_d))^2)``, ``c`` =
   :attr:`StatisticalSettings.robust_threshold`: an outlier is down-weighted, not deleted.
+  When the residual of rigid fits of each frame alone (:func:`frame_fit_noise_mm`) is
+  below :data:`NOISE_BIAS_RATIO` of the EM's ``sigma_d``, the EM has read the model's bias
+  as noise (exact rays) and that residual is taken: exact rays are then fitted exactly.
 
 The outer loop (:func:`fit_statistical`) alternates *estimation* (EM of ``sigma_d``,
 ``m_T``, ``Sigma_T``, ``q`` given the current rotations; robust weights given the
