@@ -122,6 +122,23 @@ def test_statistical_fits_a_noise_free_rotation_exactly(scenario):
     assert fit.noise_mm < 1e-3
 
 
+def test_frame_fit_noise_needs_redundant_frames():
+    """Four points a frame: the per-frame residual estimates the noise; three: a rigid fit is exact (inf)."""
+    from dataclasses import replace
+
+    from pm3opt.fast import solve_fast
+    from pm3opt.statistical import frame_fit_noise_mm
+
+    sim = simulate("TRM", noise_mm=0.388, seed=13, n_frames=30)
+    p = sim.problem
+    assert frame_fit_noise_mm(p, solve_fast) == pytest.approx(0.388 / 1.5, rel=0.25)
+    three = replace(
+        p, reference_mm=p.reference_mm[:3], directions=p.directions[:, :3], mask=p.mask[:, :3],
+        pixels=None if p.pixels is None else p.pixels[:, :3], data_weights=p.data_weights[:, :3],
+    )  # fmt: skip
+    assert frame_fit_noise_mm(three, solve_fast) == np.inf
+
+
 def test_min_rigid_weight_must_be_positive():
     with pytest.raises(InputError, match="min_rigid_weight"):
         StatisticalSettings(min_rigid_weight=0.0)
