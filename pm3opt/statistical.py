@@ -48,11 +48,15 @@ with ``mu_i = R_bar x_i + m_T``:
   the other axes follow the shape of ``Sigma_T``: ``a_j = Sigma_si / Sigma_jj``,
   ``w_t = gamma sigma_d^2 / (n q_si^2)`` (``gamma``: :attr:`StatisticalSettings.random_walk_scale`).
   On rigid points it is a random walk of the pose (translation and rotation together);
-- **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`);
+- **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`),
+  never above ``sigma_d / sqrt(min_rigid_weight)`` (:attr:`StatisticalSettings.min_rigid_weight`);
 - **data**: ``sigma_d`` from the EM (the expected residual per direction, corrected for
   the three rotation parameters per frame); ``d_ki`` are robust (Cauchy) weights of the
   distance to the ray, ``1 / (1 + (r / (c sigma_d))^2)``, ``c`` =
   :attr:`StatisticalSettings.robust_threshold`: an outlier is down-weighted, not deleted.
+  When the residual of rigid fits of each frame alone (:func:`frame_fit_noise_mm`) is
+  below :data:`NOISE_BIAS_RATIO` of the EM's ``sigma_d``, the EM has read the model's bias
+  as noise (exact rays) and that residual is taken: exact rays are then fitted exactly.
 
 The outer loop (:func:`fit_statistical`) alternates *estimation* (EM of ``sigma_d``,
 ``m_T``, ``Sigma_T``, ``q`` given the current rotations; robust weights given the
@@ -141,6 +145,11 @@ class StatisticalSettings:
         Floor of ``q_w`` (degrees per ``dt_ref``).
     rotation_step_fraction : float
         Floor of ``q_w^2`` as a fraction of its estimate uncorrected for the noise.
+    min_rigid_weight : float
+        Floor of the rigid weight ``sigma_d^2 / sigma_r^2``: the deformation is never
+        believed larger than ``sigma_d / sqrt(min_rigid_weight)`` (a tenth of the noise).
+        On nearly exact rays (Simulation I) a fixed ``sigma_r`` would let the pose prior
+        move the poorly observed depth; the floor keeps such arcs fitted exactly.
     """
 
     deformation_mm: float = 0.01
@@ -151,6 +160,7 @@ class StatisticalSettings:
     min_std_mm: float = 0.05
     min_rotation_step_deg: float = 0.1
     rotation_step_fraction: float = 0.1
+    min_rigid_weight: float = 100.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
@@ -159,6 +169,8 @@ class StatisticalSettings:
             raise InputError(f"random_walk_scale must be >= 0, got {self.random_walk_scale!r}")
         if not self.robust_threshold > 0:
             raise InputError(f"robust_threshold must be > 0, got {self.robust_threshold!r}")
+        if not (np.isfinite(self.min_rigid_weight) and self.min_rigid_weight > 0):
+            raise InputError(f"min_rigid_weight must be positive, got {self.min_rigid_weight!r}")
         if int(self.rounds) < 1:
             raise InputError(f"rounds must be >= 1, got {self.rounds!r}")
 
@@ -304,6 +316,10 @@ def _step_variance(time_s: FloatArray, si_mm: FloatArray, si_var: FloatArray, fl
 #: Unit vectors to the vertices of a regular tetrahedron: ``sum_j v_j = 0``, ``sum_j v_j v_j^T = 4/3 I``.
 TETRAHEDRON = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]]) / np.sqrt(3.0)
 
+#: The per-frame fits' residual replaces the EM's ``sigma_d`` when it is below this share of it
+#: (under noise the two agree to about 20 %, see docs/accuracy.md).
+NOISE_BIAS_RATIO = 0.5
+
 #: Virtual points: the centroid, then four lever points ``x_c + L v_j`` (:data:`TETRAHEDRON`).
 N_VIRTUAL = 5
 
@@ -390,7 +406,7 @@ def statistical_problem(
     means = np.zeros((n_total, 3))
     means[problem.n_points] = model.mean_mm
     changes: dict[str, Any] = {
-        "rigid_weight": noise2 / settings.deformation_mm**2,
+        "rigid_weight": max(noise2 / settings.deformation_mm**2, settings.min_rigid_weight),
         "motion_prior_mean_mm": means,
         "motion_prior_precision": precision,
         "temporal_weight": temporal,
@@ -510,6 +526,7 @@ def fit_statistical(
     gaussian: PoseGaussian | None = None
     previous_noise = np.inf
     rounds = 0
+    frame_noise = max(frame_fit_noise_mm(base, solve, **solver_options), settings.min_noise_mm)
     for round_ in range(int(settings.rounds)):
         current = base.with_options(data_weights=weights)
         # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
@@ -518,6 +535,13 @@ def fit_statistical(
             current, rotations, rotation_dof=round_ > 0, min_std_mm=settings.min_std_mm,
             min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise, start=gaussian,
         )  # fmt: skip
+        # A per-frame rigid fit's residual far below the EM's sigma_d means the EM read the model's
+        # bias (the shrunk rotations of round 1) as noise, as on exact rays: take the residual then.
+        if round_ == 1 and frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm:
+            gaussian = estimate_pose_gaussian(
+                current, rotations, rotation_dof=True, min_std_mm=settings.min_std_mm,
+                min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
+            )  # fmt: skip
         previous_noise, rounds = gaussian.noise_mm, round_ + 1
         rotation_step = None
         if result is not None:  # from the last solution, with this round's sigma_d
@@ -535,6 +559,27 @@ def fit_statistical(
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
     assert result is not None and gaussian is not None
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start)
+
+
+def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_options: Any) -> float:
+    """``sigma_d`` from rigid fits of each frame alone: the data residual per direction, minus 6 per frame.
+
+    No motion model enters (temporal weight 1e-6, rigid weight 1e4 per mm^2 of the data),
+    so the residual is the noise and not a model's bias: on noise-free rays it is zero,
+    and the statistical model then fits them exactly (its prior terms scale with
+    ``sigma_d^2``). ``inf`` when the frames have less than one redundant direction each
+    on average (three points a frame determine a rigid pose exactly: the residual would
+    be zero whatever the noise).
+    """
+    from .pm3 import solve_pm3
+
+    used = problem.mask & (problem.data_weights > 0)
+    counts = used.sum(axis=1)
+    redundant = float(np.sum(np.where(counts >= 3, 2 * counts - 6, 0)))
+    if redundant < problem.n_frames:  # three points a frame (KIM): a rigid fit is exact, no noise left
+        return np.inf
+    rigid = problem.with_options(temporal_weight=1e-6, rigid_weight=1e4)
+    return residual_noise_mm(rigid, solve(rigid, initial=solve_pm3(rigid), **solver_options))
 
 
 def _initial(problem: Problem, gaussian: PoseGaussian, result: Result | None) -> Any:
