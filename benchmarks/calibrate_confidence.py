@@ -44,7 +44,7 @@ def main() -> None:
         first_px, first_conf = np.stack([d.pixels for d in first]), np.stack([d.confidence for d in first])
         result = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, first_conf,
                                 sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
-        f = end_features(result.pixels, result.sd_px, result.predicted, first_px, first_conf)
+        f = end_features(result.pixels, result.sd_px, result.predicted, first_px, first_conf, result.snr)
         features.append(f.reshape(-1, len(FEATURES)))
         err = np.abs(np.nan_to_num(result.pixels - sim.pixels_exact, nan=99.0))
         within.append(np.all(err <= 1.0, axis=-1).ravel())

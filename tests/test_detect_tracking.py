@@ -8,8 +8,8 @@ import pytest
 from pm3opt.cli import main
 from pm3opt.detect.confidence import FEATURES, calibrated_confidence, end_features, fit_logistic
 from pm3opt.detect.endpoints import order_ends
-from pm3opt.detect.joint import end_uncertainty, fit_marker_pair, marker_model
-from pm3opt.detect.tracking import reidentify_frame
+from pm3opt.detect.joint import end_uncertainty, fit_marker_pair, marker_model, model_residuals
+from pm3opt.detect.tracking import ReidentifySettings, consistent_with_prediction, reidentify_frame
 from pm3opt.geometry import Geometry
 from pm3opt.io import read_detections
 from pm3opt.simulate import simulate
@@ -55,7 +55,7 @@ def test_ends_are_ordered_by_the_planned_direction_at_any_inclination():
 
 def test_confidence_fit_recovers_a_known_logistic_model(rng):
     features = rng.uniform(0, 1, size=(4000, len(FEATURES)))
-    truth = np.array([1.0, -3.0, -1.0, 0.5, 0.0, 2.0, 1.0])
+    truth = np.array([1.0, -3.0, -1.0, 0.5, 0.0, 2.0, 1.0, -1.5, 0.5, 0.0])
     p = calibrated_confidence(features, truth)
     within = rng.uniform(size=p.shape) < p
     coef = fit_logistic(features, within)
@@ -74,6 +74,39 @@ def test_reidentification_from_a_rough_prediction_lands_within_a_pixel():
     assert np.abs(pixels - truth).max() < 1.0
     assert np.all(np.isfinite(sd)) and np.all(sd < 1.0)
     assert np.all(moved > 0.3)
+
+
+def test_the_image_model_prefers_the_true_ends_and_consistency_checks_length_and_direction(rng):
+    ends = np.array([[[15.0, 10.0], [40.0, 48.0]], [[45.0, 12.0], [18.0, 50.0]]])
+    image = _pair_image(ends, 0.02, rng)
+    wrong = ends.copy()
+    wrong[1] += np.array([2.5, 1.0])
+    rss = model_residuals(image, np.stack([ends, wrong]))
+    assert rss[0] < rss[1]
+    settings = ReidentifySettings()
+    half = ends.copy()
+    half[0, 1] = 0.5 * (ends[0, 0] + ends[0, 1])  # marker A split: half its length
+    turned = ends.copy()
+    turned[1] = ends[1, 0] + np.array([[0.0, 0.0], [45.0, 0.0]])  # marker B pointing elsewhere
+    assert consistent_with_prediction(ends + 3.0, ends, settings).all()
+    assert not consistent_with_prediction(half, ends, settings)[0]
+    assert not consistent_with_prediction(turned, ends, settings)[1]
+    assert not consistent_with_prediction(np.full((2, 2, 2), np.nan), ends, settings).any()
+
+
+@pytest.mark.parametrize("offset", [6.0, 9.0])
+def test_a_consistent_first_pass_survives_a_prediction_beyond_the_gate(offset):
+    phi = 20.0
+    image = render_projection(GEOMETRY, X, phi, anatomy=Anatomy.phantom(0), settings=ImageSettings(i0_quanta=160000))
+    truth = GEOMETRY.project(X, phi)
+    first = truth + np.array([[0.2, -0.1], [0.1, 0.2], [-0.2, 0.1], [0.0, -0.2]])
+    predicted = truth + np.array([offset, -0.6 * offset])  # a poor prediction, same layout
+    pixels, _, kept, _ = reidentify_frame(image, predicted, first_px=first)
+    assert kept.any()  # a marker keeps its first-pass ends unless the image fits the new ones better
+    assert np.abs(pixels - truth).max() <= np.abs(first - truth).max() + 1e-9
+    unchecked = ReidentifySettings(keep_consistent=False)
+    old, _, _, _ = reidentify_frame(image, predicted, first_px=first, settings=unchecked)
+    assert np.abs(old - truth).max() > 2.0  # without the check the poor prediction wins (the defect)
 
 
 def test_detect_second_pass_writes_uncertainties_and_is_not_worse(tmp_path):

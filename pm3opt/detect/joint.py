@@ -34,6 +34,7 @@ __all__ = [
     "end_uncertainty",
     "fit_marker_pair",
     "marker_model",
+    "model_residuals",
     "ridge_height",
     "subtract_model",
 ]
@@ -245,6 +246,36 @@ def subtract_model(image: NDArray[np.float32], params: FloatArray, reach_px: flo
     return out
 
 
+def _shapes(ends: FloatArray, x: FloatArray, y: FloatArray, log_s: float) -> FloatArray:
+    """The two markers' unit-amplitude straight models at pixels ``(x, y)``, shape (n, 2)."""
+    return np.column_stack([marker_model(np.r_[ends[j].ravel(), 0.0, 0.0, log_s], x, y) for j in range(2)])
+
+
+def model_residuals(
+    image: NDArray[np.float32], candidates: FloatArray, reach_px: float = 4.0, blur_px: float = 1.0
+) -> FloatArray:
+    """Residual sum of squares of the two-marker model for each candidate set of ends.
+
+    ``candidates`` (m, 2, 2, 2): m candidate ``[marker, end, (col, row)]`` sets. All are
+    scored on the same pixels (within ``reach_px`` of any candidate's segments), with the
+    ends and the blur held and the two amplitudes and the offset fitted by linear least
+    squares; the lower residual is the candidate the image supports better. Returns
+    shape (m,), ``inf`` where there are too few pixels.
+    """
+    cand = np.asarray(candidates, dtype=float).reshape(-1, 2, 2, 2)
+    x, y = _pixels_near(cand.reshape(-1, 2, 2), image.shape, reach_px)
+    if x.size < 30:
+        return np.full(cand.shape[0], np.inf)
+    data = image[y.astype(int), x.astype(int)].astype(float)
+    log_s = float(np.log(blur_px))
+    out = np.empty(cand.shape[0])
+    for i, ends in enumerate(cand):
+        basis = np.column_stack([_shapes(ends, x, y, log_s), np.ones(x.size)])
+        coef, *_ = np.linalg.lstsq(basis, data, rcond=None)
+        out[i] = float(np.sum((data - basis @ coef) ** 2))
+    return out
+
+
 def end_uncertainty(
     image: NDArray[np.float32], ends_px: FloatArray, reach_px: float = 4.0, blur_px: float = 1.0
 ) -> tuple[FloatArray, FloatArray]:
@@ -270,7 +301,7 @@ def end_uncertainty(
     log_s = float(np.log(blur_px))
 
     def shapes(e: FloatArray) -> FloatArray:
-        return np.column_stack([marker_model(np.r_[e[j].ravel(), 0.0, 0.0, log_s], x, y) for j in range(2)])
+        return _shapes(e, x, y, log_s)
 
     basis = np.column_stack([shapes(ends), np.ones(x.size)])
     coef, *_ = np.linalg.lstsq(basis, data, rcond=None)

@@ -16,9 +16,13 @@ predicted ends instead of the groups of step 4:
 3. a marker seen nearly end-on (predicted length below ``short_px``) or whose refinement
    fails is placed by shifting its predicted ends to the ridge's centroid near the
    predicted centre;
-4. the ends are named by the prediction (the permutation nearer to the predicted ends),
+4. a marker found again although its first-pass ends are self-consistent (length,
+   direction and position as predicted) gets them back when the two-marker image model
+   fits them at least as well (the second pass never overrules a consistent first pass on
+   a poor prediction alone);
+5. the ends are named by the prediction (the permutation nearer to the predicted ends),
    so markers cannot be swapped;
-5. each end's uncertainty and confidence come from the two-marker model
+6. each end's uncertainty and confidence come from the two-marker model
    (:mod:`.joint`) and the distance from the prediction (:mod:`.confidence`).
 """
 
@@ -36,11 +40,14 @@ from .endpoints import refine_endpoints_profile, refine_ends_local, subtract_mar
 
 __all__ = [
     "ArcReidentification",
+    "FrameReidentification",
     "ReidentifySettings",
+    "consistent_with_prediction",
     "predict_endpoints",
     "reidentify",
     "reidentify_arc",
     "reidentify_frame",
+    "reidentify_image",
     "second_pass",
 ]
 
@@ -77,6 +84,11 @@ class ReidentifySettings:
     refit_kept : bool
         Whether touching markers that both kept their first-pass ends are still refined
         jointly (else they are left as the first pass found them).
+    keep_consistent, length_tol_px, angle_tol_deg : bool, float, float
+        A marker found again from the prediction gets its first-pass ends back when they
+        are self-consistent (length within ``max(length_tol_px, 15 %)`` of the predicted
+        length, direction within ``angle_tol_deg``, centre within ``window_px``) and the
+        two-marker image model fits them at least as well as the re-identified ends.
     """
 
     window_px: float = 12.0
@@ -89,6 +101,9 @@ class ReidentifySettings:
     joint_fit: bool = True
     gate_px: float = 5.0
     refit_kept: bool = True
+    keep_consistent: bool = True
+    length_tol_px: float = 2.5
+    angle_tol_deg: float = 15.0
 
 
 def predict_endpoints(
@@ -253,7 +268,53 @@ def reidentify(
                 ends[j] = _refine_one(subtract_marker(fine, ends[1 - j]), lap, start[j], settings)
         if settings.joint_fit:
             ends = _joint_fit(fine, ends, settings.end_search_px)
+    if settings.keep_consistent:
+        ends, kept = _prefer_first(fine, ends, first, pred, kept, settings)
     return ends.reshape(4, 2), kept
+
+
+def consistent_with_prediction(first: FloatArray, pred: FloatArray, settings: ReidentifySettings) -> NDArray[np.bool_]:
+    """Whether each first-pass marker (2, 2, 2) is self-consistent with the predicted layout:
+    found, its projected length within ``max(length_tol_px, 15 %)`` of the predicted one, its
+    centre within ``window_px`` of the predicted centre and (markers longer than 15 px) its
+    direction within ``angle_tol_deg`` of the predicted direction."""
+    with np.errstate(invalid="ignore"):
+        d1, dp = first[:, 1] - first[:, 0], pred[:, 1] - pred[:, 0]
+        l1, lp = np.linalg.norm(d1, axis=1), np.linalg.norm(dp, axis=1)
+        ok_len = np.abs(l1 - lp) <= np.maximum(settings.length_tol_px, 0.15 * lp)
+        ok_pos = np.linalg.norm(first.mean(axis=1) - pred.mean(axis=1), axis=1) <= settings.window_px
+        cos = np.abs(np.sum(d1 * dp, axis=1)) / np.maximum(l1 * lp, 1e-9)
+        ok_dir = (lp < 15.0) | (cos >= np.cos(np.radians(settings.angle_tol_deg)))
+        return np.all(np.isfinite(first), axis=(1, 2)) & ok_len & ok_pos & ok_dir
+
+
+def _prefer_first(
+    fine: NDArray[np.float32],
+    ends: FloatArray,
+    first: FloatArray,
+    pred: FloatArray,
+    kept: NDArray[np.bool_],
+    settings: ReidentifySettings,
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """A re-identified marker whose first-pass ends are self-consistent
+    (:func:`consistent_with_prediction`) gets them back when the two-marker image model
+    fits them at least as well (:func:`~.joint.model_residuals`): the second pass does not
+    overrule a consistent first pass on the strength of a poor prediction alone."""
+    from .filters import ridge_image
+    from .joint import model_residuals
+
+    candidates = np.flatnonzero(~kept & consistent_with_prediction(first, pred, settings))
+    if candidates.size == 0:
+        return ends, kept
+    image = ridge_image(fine, 7)
+    ends, kept = ends.copy(), kept.copy()
+    for j in candidates:
+        trial = ends.copy()
+        trial[j] = first[j]
+        rss = model_residuals(image, np.stack([ends, trial]))
+        if np.isfinite(rss[1]) and rss[1] <= rss[0]:
+            ends, kept[j] = trial, True
+    return ends, kept
 
 
 def _joint_fit(fine: NDArray[np.float32], ends: FloatArray, max_move_px: float) -> FloatArray:
@@ -268,7 +329,30 @@ def _joint_fit(fine: NDArray[np.float32], ends: FloatArray, max_move_px: float) 
     return ends
 
 
-def reidentify_frame(
+@dataclass(frozen=True)
+class FrameReidentification:
+    """The second pass on one image (image pixel coordinates).
+
+    Attributes
+    ----------
+    pixels, sd_px : ndarray, shape (4, 2)
+        Ends and their standard deviations (col, row) from the two-marker model.
+    kept : ndarray of bool, shape (2,)
+        Whether each marker kept its first-pass ends.
+    moved_px : ndarray, shape (4,)
+        Distance of each end from its prediction.
+    snr : ndarray, shape (2,)
+        Each marker's amplitude over the residual level of the two-marker model.
+    """
+
+    pixels: FloatArray
+    sd_px: FloatArray
+    kept: NDArray[np.bool_]
+    moved_px: FloatArray
+    snr: FloatArray
+
+
+def reidentify_image(
     image: ArrayLike,
     predicted_px: ArrayLike,
     *,
@@ -277,19 +361,8 @@ def reidentify_frame(
     refine_smoothing_px: float = 0.7,
     tophat_px: int = 7,
     settings: ReidentifySettings | None = None,
-) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
-    """The second pass on one whole image (image pixel coordinates).
-
-    Returns
-    -------
-    pixels : ndarray, shape (4, 2)
-    sd_px : ndarray, shape (4, 2)
-        Standard deviations (col, row) from the two-marker model.
-    kept : ndarray of bool, shape (2,)
-        Whether each marker kept its first-pass ends.
-    moved_px : ndarray, shape (4,)
-        Distance of each end from its prediction.
-    """
+) -> FrameReidentification:
+    """The second pass on one whole image (:class:`FrameReidentification`)."""
     from .filters import attenuation_image, laplacian, ridge_image, smooth_image
     from .joint import end_uncertainty
 
@@ -303,7 +376,7 @@ def reidentify_frame(
     c1, r1 = min(int(hi[0]), img.shape[1] - 1), min(int(hi[1]), img.shape[0] - 1)
     nan4 = np.full((4, 2), np.nan)
     if c1 - c0 < 16 or r1 - r0 < 16 or not np.all(np.isfinite(pred)):
-        return nan4, nan4, np.zeros(2, bool), np.full(4, np.nan)
+        return FrameReidentification(nan4, nan4, np.zeros(2, bool), np.full(4, np.nan), np.zeros(2))
     box = img[r0 : r1 + 1, c0 : c1 + 1]
     raw = attenuation_image(box, 0.0)
     ridge = ridge_image(smooth_image(raw, smoothing_px), tophat_px)
@@ -311,10 +384,23 @@ def reidentify_frame(
     lap = laplacian(ridge)
     origin = np.array([c0, r0], dtype=float)
     first = None if first_px is None else np.asarray(first_px, dtype=float).reshape(4, 2) - origin
-    ends, refined = reidentify(fine, lap, ridge, pred - origin, settings, first)
-    sd, _ = end_uncertainty(ridge_image(fine, tophat_px), ends.reshape(2, 2, 2))
+    ends, kept = reidentify(fine, lap, ridge, pred - origin, settings, first)
+    sd, snr = end_uncertainty(ridge_image(fine, tophat_px), ends.reshape(2, 2, 2))
     pixels = ends + origin
-    return pixels, sd.reshape(4, 2), refined, np.linalg.norm(pixels - pred, axis=1)
+    return FrameReidentification(pixels, sd.reshape(4, 2), kept, np.linalg.norm(pixels - pred, axis=1), snr)
+
+
+def reidentify_frame(
+    image: ArrayLike,
+    predicted_px: ArrayLike,
+    *,
+    first_px: ArrayLike | None = None,
+    settings: ReidentifySettings | None = None,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
+    """The second pass on one whole image (image pixel coordinates): ``pixels`` (4, 2),
+    ``sd_px`` (4, 2), ``kept`` (2,) and ``moved_px`` (4,) of :func:`reidentify_image`."""
+    r = reidentify_image(image, predicted_px, first_px=first_px, settings=settings)
+    return r.pixels, r.sd_px, r.kept, r.moved_px
 
 
 @dataclass(frozen=True)
@@ -326,6 +412,8 @@ class ArcReidentification:
     pixels, sd_px, predicted : ndarray, shape (N, 4, 2)
     confidence : ndarray, shape (N, 4)
         Calibrated (:mod:`.confidence`), NaN where not found.
+    snr : ndarray, shape (N, 2)
+        Each marker's signal-to-noise ratio under the two-marker model.
     seconds : ndarray, shape (N,)
         Re-identification time per frame (the reconstruction's share included).
     """
@@ -335,6 +423,7 @@ class ArcReidentification:
     predicted: FloatArray
     confidence: FloatArray
     seconds: FloatArray
+    snr: FloatArray
 
 
 def reidentify_arc(
@@ -366,16 +455,17 @@ def reidentify_arc(
     share = (time.perf_counter() - start) / max(len(images), 1)
     n = len(images)
     pixels, sd, seconds = np.full((n, 4, 2), np.nan), np.full((n, 4, 2), np.nan), np.zeros(n)
+    snr = np.zeros((n, 2))
     for k, load in enumerate(images):
         image = load()
         t0 = time.perf_counter()
         shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
-        px, sd[k], _, _ = reidentify_frame(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
-        pixels[k] = px - shift
+        r = reidentify_image(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
+        pixels[k], sd[k], snr[k] = r.pixels - shift, r.sd_px, r.snr
         seconds[k] = time.perf_counter() - t0 + share
-    confidence = calibrated_confidence(end_features(pixels, sd, pred, first, conf))
+    confidence = calibrated_confidence(end_features(pixels, sd, pred, first, conf, snr))
     confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
-    return ArcReidentification(pixels, sd, pred, confidence, seconds)
+    return ArcReidentification(pixels, sd, pred, confidence, seconds, snr)
 
 
 def second_pass(
