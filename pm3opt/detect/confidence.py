@@ -46,7 +46,7 @@ FloatArray = NDArray[np.float64]
 FEATURES = ("moved", "log_sd", "close", "short", "change", "first", "length_dev", "marker_moved", "log_snr")
 
 #: Intercept and one coefficient per feature (order of :data:`FEATURES`).
-COEFFICIENTS = np.array([-1.3574, -0.1978, -1.0138, 0.0255, 0.0421, -0.1105, 1.0382, 0.0, 0.0, 0.0])
+COEFFICIENTS = np.array([-0.9818, -0.0547, -0.5051, 0.0408, 0.0420, -0.1195, 0.6278, -0.3362, -0.0703, 0.5377])
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
