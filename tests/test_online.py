@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import selectors
 import shutil
 import signal
 import subprocess
@@ -135,6 +136,22 @@ def test_track_command_errors(breathing_arc: Path, tmp_path: Path, capsys: pytes
     assert "folder not found" in capsys.readouterr().err
 
 
+def _wait_for_line(process: subprocess.Popen[str], needle: str, timeout_s: float) -> bool:
+    """Read the process's standard output until a line holds ``needle`` (False at the deadline or at its end)."""
+    assert process.stdout is not None
+    selector = selectors.DefaultSelector()
+    selector.register(process.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        if selector.select(timeout=left):
+            line = process.stdout.readline()
+            if not line:
+                return False
+            if needle in line:
+                return True
+    return False
+
+
 def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: Path) -> None:
     """Images written one by one (in two parts with a pause longer than --settle, so the first read of a
     half-written file fails and is retried) into a watched folder; SIGTERM ends it."""
@@ -146,7 +163,7 @@ def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: P
     command = [sys.executable, "-m", "pm3opt", "track", "--geometry", str(staging / "geometry.toml"),
                "--reference", str(staging / "reference.csv"), "--images", str(watched), "--follow",
                "--poll", "0.05", "--settle", "0.2", "--idle-timeout", "120", "--out", str(out)]  # fmt: skip
-    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for image in sorted((staging / "images").iterdir()):
             if image.suffix == ".csv":
@@ -158,7 +175,8 @@ def test_follow_processes_images_as_they_arrive_and_stops_on_sigterm(tmp_path: P
                 time.sleep(0.3)
                 handle.write(data[len(data) // 2 :])
             time.sleep(0.05)
-        time.sleep(3.0)  # let the last images be processed
+        # The live line of the last frame says it has been processed (no fixed wait: the machine may be busy).
+        assert _wait_for_line(process, "frame 7 ", timeout_s=120.0), "the last frame was never reported"
         process.send_signal(signal.SIGTERM)
         _, err = process.communicate(timeout=60)
     finally:

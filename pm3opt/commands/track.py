@@ -16,7 +16,7 @@ from rich.console import Console
 from ..errors import InputError
 from ..geometry import Geometry
 from ..io import ResultFolder, read_detections, read_reference
-from ..online import OnlineEstimator, OnlineSettings, write_online
+from ..online import OnlineEstimator, OnlinePose, OnlineSettings, write_online
 
 #: The files of one online run, written as one set (:class:`~pm3opt.io.ResultFolder`).
 ONLINE_FILES = ("trajectory_causal.csv", "poses_causal.csv", "trajectory.csv", "poses.csv", "summary.json")
@@ -34,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "the time from detections in, or from the image read, to pose out). After the last frame the "
             "whole arc is smoothed with the learnt model (trajectory.csv, poses.csv, summary.json). "
             "--follow watches an image folder and processes each new image once it is completely "
-            "written (unchanged for --settle seconds), until SIGINT/SIGTERM or --idle-timeout; the "
-            "files are then written complete."
+            "written (unchanged for --settle seconds), printing one line per new pose as it becomes known, "
+            "until SIGINT/SIGTERM or --idle-timeout; the files are then written complete."
         ),
     )
     p.add_argument("--geometry", type=Path, required=True, metavar="G", help="geometry.toml")
@@ -107,8 +107,8 @@ class ImageTracker:
         #: ``(col, row)`` per point of each projection processed, NaN where not found.
         self.pixels: list[np.ndarray] = []
 
-    def process(self, item: Any) -> None:
-        """One projection (an ImageFrame of the detector's readers) into the estimator."""
+    def process(self, item: Any) -> OnlinePose:
+        """One projection (an ImageFrame of the detector's readers) into the estimator; its current pose."""
         from ..detect import identify_endpoints
 
         start = time.perf_counter()
@@ -127,6 +127,7 @@ class ImageTracker:
             item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
         )
         self._predicted = pose.points_mm if bool(np.all(det.found)) else None
+        return pose
 
 
 def replay_images(
@@ -241,9 +242,12 @@ def _new_frames(
 
 def follow_images(
     estimator: OnlineEstimator, folder: Path, idle_timeout_s: float, poll_s: float, report: Callable[[str], None],
-    guided_roi_mm: float | None = 10.0, settle_s: float = 0.5,
+    guided_roi_mm: float | None = 10.0, settle_s: float = 0.5, live: Callable[[OnlinePose], None] = lambda pose: None,
 ) -> int:  # fmt: skip
-    """Watch ``folder``; process each new projection once completely written; stop on a signal or when idle."""
+    """Watch ``folder``; process each new projection once completely written; stop on a signal or when idle.
+
+    ``live`` is called with each new pose as soon as it is known (the command prints it).
+    """
     if not folder.is_dir():
         raise InputError(f"{folder}: folder not found (--images with --follow)")
     assert estimator.geometry is not None
@@ -264,17 +268,28 @@ def follow_images(
                     report(f"{item.file}: frame {item.frame} arrived after a later frame; skipped")
                     continue
                 try:
-                    tracker.process(item)
+                    pose = tracker.process(item)
                 except InputError as exc:
                     if watch.failed(item.file):
                         report(str(exc))
                     break  # keep the time order: this frame is tried again first
                 watch.done.add(item.file.name)
                 last_frame, last_new = item.frame, time.monotonic()
+                live(pose)
                 if stop.requested:
                     break
             time.sleep(poll_s)
     return estimator.n_frames
+
+
+def _print_pose(pose: OnlinePose) -> None:
+    """One line per new pose on standard output, as it becomes known (--follow)."""
+    t = pose.translation_mm
+    print(
+        f"frame {pose.frame} t={pose.time_s:.3f} s: T = ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}) mm, "
+        f"latency {pose.latency_ms:.1f} ms",
+        flush=True,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -299,7 +314,8 @@ def run(args: argparse.Namespace) -> int:
         replay_detections(estimator, args.detections)
     elif args.follow:
         console.print(f"following {args.images} (stop with Ctrl-C, or after {args.idle_timeout:g} s idle)")
-        follow_images(estimator, args.images, args.idle_timeout, args.poll, report, args.guided_roi, args.settle)
+        follow_images(estimator, args.images, args.idle_timeout, args.poll, report, args.guided_roi, args.settle,
+                      live=_print_pose)  # fmt: skip
     else:
         replay_images(estimator, args.images, report, args.guided_roi)
     if estimator.n_frames == 0:
