@@ -9,7 +9,10 @@ On a simulated TRM arc of N = 60 projections (2D noise 0.388 mm, 3 s apart; seed
   of each, their ratio measured side by side in the same run, and the relative difference
   of the objectives they reach.
 
-Medians over the repetitions are printed. No timed assertion anywhere: this prints figures.
+Medians over the repetitions are printed, of the wall-clock time and of the process's CPU
+time (``time.process_time``, all threads): on a shared, loaded machine the wall-clock time
+also counts the time the process waited for a core, the CPU time does not. No timed
+assertion anywhere: this prints figures.
 
 Usage (from the repository root)::
 
@@ -22,10 +25,23 @@ import argparse
 import statistics
 import sys
 import time
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from pm3opt.fast import solve_fast
 from pm3opt.simulate import simulate
 from pm3opt.statistical import fit_model
+
+T = TypeVar("T")
+
+
+def _timed(wall_ms: list[float], cpu_ms: list[float], run: Callable[..., T], *args: Any) -> T:
+    """``run(*args)``, appending its wall-clock and CPU time in ms."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = run(*args)
+    wall_ms.append(1e3 * (time.perf_counter() - wall))
+    cpu_ms.append(1e3 * (time.process_time() - cpu))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,27 +53,25 @@ def main(argv: list[str] | None = None) -> int:
     from formulations.ipopt_joint import solve_ipopt
 
     fit_ms, fast_ms, ipopt_ms, rel, fast_obj = [], [], [], [], []
+    fit_cpu, fast_cpu, ipopt_cpu = [], [], []
     fit_model(simulate("TRM", noise_mm=args.noise_mm, seed=99, n_frames=args.frames).problem, "statistical")  # warm
     for seed in range(args.repeats):
         problem = simulate("TRM", noise_mm=args.noise_mm, seed=seed, n_frames=args.frames).problem
-        start = time.perf_counter()
-        fit = fit_model(problem, "statistical")
-        fit_ms.append(1e3 * (time.perf_counter() - start))
+        fit = _timed(fit_ms, fit_cpu, fit_model, problem, "statistical")
         final = fit.problem
-        start = time.perf_counter()
-        fast = solve_fast(final)
-        fast_ms.append(1e3 * (time.perf_counter() - start))
-        start = time.perf_counter()
-        ipopt = solve_ipopt(final)
-        ipopt_ms.append(1e3 * (time.perf_counter() - start))
+        fast = _timed(fast_ms, fast_cpu, solve_fast, final)
+        ipopt = _timed(ipopt_ms, ipopt_cpu, solve_ipopt, final)
         rel.append(abs(fast.objective - ipopt.objective) / abs(ipopt.objective))
         fast_obj.append((fast.objective, ipopt.objective, fit.solution.objective, ipopt.status, fast.status))
     med = statistics.median
     print(f"statistical model, TRM, N = {args.frames}, 2D noise {args.noise_mm} mm, {args.repeats} seeds (medians)")
-    print(f"  whole model (outer rounds, covariances):   {med(fit_ms):8.1f} ms   (max {max(fit_ms):.1f})")
-    print(f"  fast solver on the final problem (PM3 start): {med(fast_ms):6.1f} ms   (max {max(fast_ms):.1f})")
-    print(f"  IPOPT build + solve, same problem and start:   {med(ipopt_ms):6.1f} ms")
-    print(f"  IPOPT / fast time ratio (side by side):        {med([i / f for i, f in zip(ipopt_ms, fast_ms)]):6.0f}x")
+    print("                                                  wall ms    CPU ms")
+    print(f"  whole model (outer rounds, covariances):       {med(fit_ms):8.1f}  {med(fit_cpu):8.1f}")
+    print(f"  fast solver on the final problem (PM3 start):  {med(fast_ms):8.1f}  {med(fast_cpu):8.1f}")
+    print(f"  IPOPT build + solve, same problem and start:   {med(ipopt_ms):8.1f}  {med(ipopt_cpu):8.1f}")
+    ratio = med([i / f for i, f in zip(ipopt_ms, fast_ms)])
+    ratio_cpu = med([i / f for i, f in zip(ipopt_cpu, fast_cpu)])
+    print(f"  IPOPT / fast time ratio (side by side):        {ratio:7.0f}x  {ratio_cpu:7.0f}x")
     print(f"  |F_fast - F_ipopt| / F_ipopt: median {med(rel):.2e}, max {max(rel):.2e}")
     for seed, (f, i, m, status_i, status_f) in enumerate(fast_obj):
         print(f"    seed {seed}: fast {f:.12g} ({status_f}), ipopt {i:.12g} ({status_i}), model's own {m:.12g}")

@@ -9,11 +9,19 @@ for per-frame uncertainty: a sequential recursion of N small inversions).
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
+from typing import Any
+
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-__all__ = ["block_tridiagonal_inverse_diagonal", "inverse_cholesky_factor", "solve_block_tridiagonal"]
+__all__ = [
+    "block_tridiagonal_inverse_diagonal",
+    "inverse_cholesky_factor",
+    "single_threaded_blas",
+    "solve_block_tridiagonal",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -24,6 +32,25 @@ LEAF_SIZE = 6
 #: Systems of at most this many blocks are solved by one dense Cholesky in
 #: :func:`solve_block_tridiagonal` (the last levels of the reduction).
 DENSE_BLOCKS = 4
+
+_CONTROLLER: Any = None
+
+
+def single_threaded_blas() -> AbstractContextManager[Any]:
+    """A context in which BLAS and LAPACK (numpy's and scipy's OpenBLAS) run on one thread.
+
+    The systems here are small (a banded Cholesky of a few thousand unknowns with tens of
+    super-diagonals takes about a millisecond on one core): splitting their many small
+    level-2 and level-3 operations over threads only adds synchronisation, and on a shared,
+    loaded machine OpenBLAS's spinning threads made the same factorisation up to a thousand
+    times slower. The limit is lifted on leaving (``threadpoolctl``).
+    """
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER.limit(limits=1, user_api="blas")  # type: ignore[no-any-return]
 
 
 def _inverse_cholesky_augmented(blocks: FloatArray) -> FloatArray:

@@ -95,11 +95,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from . import so3
 from .alternation import Initial, check_stopping, check_tolerance, initial_pose, relative_change
-from .blocktridiag import inverse_cholesky_factor, solve_block_tridiagonal
+from .blocktridiag import inverse_cholesky_factor, single_threaded_blas, solve_block_tridiagonal
 from .errors import InputError
 from .model import QuadraticModel, temporal_diagonal
 from .pm3 import PM3_TEMPORAL_WEIGHT
@@ -177,6 +178,9 @@ class JointHessian:
         self._off = -np.tile(self._coupling, (1, n))  # (N-1, 3n)
         self._data_rhs = model.point_rhs().transpose(1, 0, 2)  # m_ki P_ki s_k (+ Lambda_i mu_i), (N, n, 3)
         self._upper_points: FloatArray | None = None
+        self._banded_template: FloatArray | None = None
+        self._pose_rows = self._pose_cols = np.zeros(0, dtype=int)
+        self._work = np.zeros((0, 0))
 
     def gradient_and_blocks(
         self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
@@ -189,8 +193,56 @@ class JointHessian:
         rotations : ndarray, shape (N, 3, 3)
         translations_mm : ndarray, shape (N, 3)
         """
+        grad, columns = self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
+        blocks = self._const.copy()
+        w0 = 3 * self.n_points
+        blocks[:, :, w0:] = columns
+        blocks[:, w0:, :w0] = columns[:, :w0].transpose(0, 2, 1)
+        return grad, blocks
+
+    def gradient_and_banded(
+        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Gradient (N, m) and the whole Hessian of ``F / 2`` in upper banded storage, shape (m + 1, N m).
+
+        The same matrix as :meth:`gradient_and_blocks` with :meth:`upper_blocks`, stored as
+        :meth:`banded` stores it (without damping).
+        """
+        grad, columns = self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
+        return grad, np.ascontiguousarray(self._fill_banded(columns, np.zeros((self.n_frames, self.block))))
+
+    def _fill_banded(self, columns: FloatArray, damping: FloatArray) -> FloatArray:
+        """``H + diag(damping)`` in upper banded storage (Fortran order, a reused buffer), from the pose columns.
+
+        Only the entries in the pose columns change with the point; the rest is copied
+        from a template made once. The buffer is LAPACK's layout, so ``dpbtrf`` factors it
+        in place without a copy.
+        """
+        m, w0 = self.block, 3 * self.n_points
+        if self._banded_template is None:
+            template = self.banded(self._const, np.zeros((self.n_frames, m)))
+            rows, cols = np.triu_indices(m)
+            keep = cols >= w0  # the upper entries of the pose columns
+            self._pose_rows, self._pose_cols = rows[keep], cols[keep]
+            self._banded_template = np.ascontiguousarray(template.T)  # (N m, m + 1): one unknown's band a row
+            self._work = np.empty_like(self._banded_template)
+        rows, cols = self._pose_rows, self._pose_cols
+        np.copyto(self._work, self._banded_template)
+        band = self._work.reshape(self.n_frames, m, m + 1)  # band[k, c, m + r - c] = H[km + r, km + c]
+        band[:, cols, m + rows - cols] = columns[:, rows, cols - w0]
+        band[:, :, m] += damping
+        return self._work.T
+
+    def gradient(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
+        """Gradient of ``F / 2`` at ``w = 0``, shape (N, m)."""
+        return self._gradient(points_mm, rotations, translations_mm)[0]
+
+    def _gradient(
+        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Gradient (N, m) and ``u_ki = R_k^T r_ki`` (N, n, 3)."""
         p = self.problem
-        n, w_r, x = self.n_points, p.rigid_weight, p.reference_mm
+        w_r, x = p.rigid_weight, p.reference_mm
         y, rot, t = points_mm, rotations, translations_mm
         residual = y - np.einsum("kab,ib->kia", rot, x) - t[:, None, :]  # r_ki
         g_y = np.einsum("kiab,kib->kia", self._projectors, y) - self._data_rhs + w_r * residual
@@ -203,23 +255,28 @@ class JointHessian:
         u = np.einsum("kba,kib->kia", rot, residual)  # R_k^T r_ki
         g_w = w_r * np.cross(u, x[None]).sum(axis=1)
         g_t = -w_r * residual.sum(axis=1)
-        grad = np.concatenate([g_y.reshape(self.n_frames, -1), g_w, g_t], axis=1)
+        return np.concatenate([g_y.reshape(self.n_frames, -1), g_w, g_t], axis=1), u
 
-        blocks = self._const.copy()
+    def _gradient_and_pose_columns(
+        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Gradient (N, m) and the Hessian's last six columns per frame, (N, m, 6): ``H[:, (w, T)]``."""
+        grad, u = self._gradient(points_mm, rotations, translations_mm)
+        n, w_r, x, rot = self.n_points, self.problem.rigid_weight, self.problem.reference_mm, rotations
         w0, t0 = 3 * n, 3 * n + 3
+        columns = self._const[:, :, w0:].copy()  # H_yT = -w_r I and H_TT = n w_r I
         h_yw = np.einsum("kab,ibc->kiac", rot, self._cross_x)  # (N, n, 3, 3): w_r R_k [x_i]_x
-        blocks[:, :w0, w0:t0] = h_yw.reshape(self.n_frames, w0, 3)
-        blocks[:, w0:t0, :w0] = h_yw.transpose(0, 3, 1, 2).reshape(self.n_frames, 3, w0)
+        columns[:, :w0, :3] = h_yw.reshape(self.n_frames, w0, 3)
         h_wt = self._cross_sum @ rot.transpose(0, 2, 1)  # w_r [sum x]_x R_k^T
-        blocks[:, w0:t0, t0:] = h_wt
-        blocks[:, t0:, w0:t0] = h_wt.transpose(0, 2, 1)
+        columns[:, w0:t0, 3:] = h_wt
+        columns[:, t0:, :3] = h_wt.transpose(0, 2, 1)
         h_ww = np.broadcast_to(self._gram, (self.n_frames, 3, 3))
         if self.exact:
             ux = np.einsum("kia,ib->kab", u, x)  # sum_i u_ki x_i^T
             trace = np.einsum("kaa->k", ux)
             h_ww = h_ww - w_r * (0.5 * (ux + ux.transpose(0, 2, 1)) - trace[:, None, None] * np.eye(3))
-        blocks[:, w0:t0, w0:t0] = h_ww
-        return grad, blocks
+        columns[:, w0:t0, :3] = h_ww
+        return grad, columns
 
     def gauss_newton_diagonal(self) -> FloatArray:
         """Diagonal of the Gauss-Newton Hessian, shape (N, m): the damping scale ``D``.
@@ -257,25 +314,42 @@ class JointHessian:
         upper[:, idx, idx] = self._off
         return upper
 
-    def step(self, grad: FloatArray, blocks: FloatArray, damping: FloatArray, linear_solver: str) -> FloatArray | None:
+    def gradient_and_hessian(
+        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray, linear_solver: str
+    ) -> tuple[FloatArray, FloatArray]:
+        """Gradient and Hessian in the storage ``linear_solver`` takes in :meth:`step`.
+
+        For ``"banded"`` only the pose columns (N, m, 6) (the rest of the banded matrix is
+        constant, see :meth:`gradient_and_banded`), for ``"cyclic-reduction"`` the diagonal
+        blocks (:meth:`gradient_and_blocks`).
+        """
+        if linear_solver == "banded":
+            return self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
+        return self.gradient_and_blocks(points_mm, rotations, translations_mm)
+
+    def step(self, grad: FloatArray, hessian: FloatArray, damping: FloatArray, linear_solver: str) -> FloatArray | None:
         """``delta = -(H + diag(damping))^{-1} g``, shape (N, m); None if not positive definite.
 
-        ``linear_solver`` is ``"cyclic-reduction"`` or ``"banded"`` (LAPACK's banded
-        Cholesky of the whole matrix, :func:`scipy.linalg.cholesky_banded`). Cyclic
-        reduction first eliminates each frame's pose ``p_k = (w_k, T_k)``, which couples
+        ``hessian`` comes from :meth:`gradient_and_hessian` with the same ``linear_solver``.
+        ``"banded"`` factors the whole banded matrix by LAPACK's banded Cholesky
+        (``dpbtrf``, ``m`` super-diagonals, O(N m^2)) and back-substitutes (``dpbtrs``).
+        ``"cyclic-reduction"`` first eliminates each frame's pose ``p_k = (w_k, T_k)``, which couples
         only to that frame's points: with ``H_pp = L_p L_p^T``, ``W = L_p^{-1} H_py`` and
         ``v = L_p^{-1} g_p``, the points solve the block-tridiagonal Schur complement
         ``(H_yy - W^T W) dy = -(g_y - W^T v)`` (blocks of ``3 n``, by
         :func:`solve_block_tridiagonal`), and then ``dp = -L_p^{-T} (v + W dy)``.
         """
+        if linear_solver == "banded":
+            factor, info = dpbtrf(self._fill_banded(hessian, damping), lower=0, overwrite_ab=1)
+            if info != 0:
+                return None
+            solution, info = dpbtrs(factor, grad.reshape(-1), lower=0)
+            return None if info != 0 else -solution.reshape(grad.shape)
         m, a = self.block, 3 * self.n_points
         try:
-            if linear_solver == "banded":
-                factor = cholesky_banded(self.banded(blocks, damping), lower=False, check_finite=False)
-                return -cho_solve_banded((factor, False), grad.reshape(-1), check_finite=False).reshape(grad.shape)
             if self._upper_points is None:
                 self._upper_points = self.upper_blocks()[:, :a, :a]
-            diagonal = blocks.copy()
+            diagonal = hessian.copy()
             diagonal[:, np.arange(m), np.arange(m)] += damping
             inv_pose = inverse_cholesky_factor(diagonal[:, a:, a:])  # L_p^{-1}, (N, 6, 6)
             w = inv_pose @ diagonal[:, a:, :a]  # (N, 6, 3n)
@@ -353,10 +427,10 @@ def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterat
     tol, ftol, max_iterations = options["tol"], options["ftol"], options["max_iterations"]
     eliminate_points, linear_solver = options["eliminate_points"], options["linear_solver"]
     scale = model.gauss_newton_diagonal()
-    grad, blocks = model.gradient_and_blocks(state.points, state.rotations, state.translations)
+    grad, hessian = model.gradient_and_hessian(state.points, state.rotations, state.translations, linear_solver)
     while state.iterations < max_iterations:
         state.iterations += 1
-        step = model.step(grad, blocks, state.lam * scale, linear_solver)
+        step = model.step(grad, hessian, state.lam * scale, linear_solver)
         if step is None:  # H + lambda D not positive definite: damp more
             state.history.append(state.value)
             if state.damp_more():
@@ -383,7 +457,7 @@ def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterat
             if negligible or (state.decrease <= ftol and state.change <= tol):
                 state.status = "converged"
                 return
-            grad, blocks = model.gradient_and_blocks(state.points, state.rotations, state.translations)
+            grad, hessian = model.gradient_and_hessian(state.points, state.rotations, state.translations, linear_solver)
         else:
             state.history.append(value)
             if negligible:
@@ -417,7 +491,7 @@ def solve_fast(
     damping: float = 1e-8,
     pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
     eliminate_points: bool = True,
-    linear_solver: str = "cyclic-reduction",
+    linear_solver: str = "banded",
 ) -> Result:
     """Minimise F by damped Newton steps on the joint problem (see the module docstring).
 
@@ -460,18 +534,19 @@ def solve_fast(
     cap = check_stopping(tol, max_iterations, MAX_ITERATIONS)
     _check_fast_options(ftol, hessian, linear_solver, damping)
     start = time.perf_counter()
-    ystep = YStep(problem)
-    points, rotations, translations, history, start_name = _start(
-        problem, initial, pm3_temporal_weight, ystep, eliminate_points
-    )
-    model = JointHessian(problem, exact=hessian == "exact")
-    state = _Iterate(points, rotations, translations, history[-1], history, float(damping))
     options: dict[str, Any] = {"tol": tol, "ftol": ftol, "max_iterations": cap}
-    _iterate(problem, model, ystep, state, {**options, "eliminate_points": eliminate_points,
-                                             "linear_solver": linear_solver})  # fmt: skip
+    with single_threaded_blas():
+        ystep = YStep(problem)
+        points, rotations, translations, history, start_name = _start(
+            problem, initial, pm3_temporal_weight, ystep, eliminate_points
+        )
+        model = JointHessian(problem, exact=hessian == "exact")
+        state = _Iterate(points, rotations, translations, history[-1], history, float(damping))
+        _iterate(problem, model, ystep, state, {**options, "eliminate_points": eliminate_points,
+                                                 "linear_solver": linear_solver})  # fmt: skip
+        grad = model.gradient(state.points, state.rotations, state.translations)
     if state.status == "stalled" and state.value <= ZERO_OBJECTIVE * max(history[0], 1.0):
         state.status = "converged"  # F is zero to rounding (exact data): nothing is left to lower
-    grad, _ = model.gradient_and_blocks(state.points, state.rotations, state.translations)
     info = {**options, "initial": start_name, "hessian": hessian, **_state_info(state, grad)}
     status, iterations = state.status, state.iterations
     return build_result(

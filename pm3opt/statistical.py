@@ -213,11 +213,11 @@ def chordal_mean(rotations: FloatArray) -> FloatArray:
 
 
 def _em_step(
-    projectors: FloatArray, rhs: FloatArray, mean: FloatArray, cov: FloatArray, noise2: float
+    summed: FloatArray, rhs: FloatArray, mean: FloatArray, cov: FloatArray, noise2: float
 ) -> tuple[FloatArray, FloatArray]:
-    """Posterior means (N, 3) and covariances (N, 3, 3) of ``T_k`` given the rays."""
+    """Posterior means (N, 3) and covariances (N, 3, 3) of ``T_k`` given the rays (``summed``: ``sum_i d_ki P_ki``)."""
     prior = np.linalg.inv(cov)
-    a_inv = np.linalg.inv(projectors.sum(axis=1) / noise2 + prior[None])
+    a_inv = np.linalg.inv(summed / noise2 + prior[None])
     post = np.einsum("kab,kb->ka", a_inv, rhs / noise2 + prior @ mean)
     return post, a_inv
 
@@ -273,23 +273,27 @@ def estimate_pose_gaussian(
         mean, cov, noise2 = start.mean_mm, start.covariance_mm2, start.noise_mm**2
     if noise_mm is not None:
         noise2 = float(noise_mm) ** 2
-    done = 0
+    summed = projectors.sum(axis=1)  # sum_i d_ki P_ki, (N, 3, 3)
+    projected = np.einsum("kiab,kib->kia", projectors, offsets)  # d_ki P_ki (s_k - R_k x_i)
+    min_var, done = min_std_mm**2, 0
     for done in range(1, iterations + 1):  # noqa: B007
-        post, a_inv = _em_step(projectors, rhs, mean, cov, noise2)
+        post, a_inv = _em_step(summed, rhs, mean, cov, noise2)
         new_mean = post.mean(axis=0)
         dev = post - new_mean
-        new_cov = np.mean(a_inv + dev[:, :, None] * dev[:, None, :], axis=0)
+        new_cov = a_inv.mean(axis=0) + dev.T @ dev / n_frames
         w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.T))
-        new_cov = (v * np.maximum(w, min_std_mm**2)) @ v.T
-        resid = offsets - post[:, None, :]  # s_k - R_k x_i - T_k
-        expected = np.einsum("kia,kiab,kib->", resid, projectors, resid) + np.einsum("kiab,kba->", projectors, a_inv)
-        new_noise2 = max(float(expected) / n_dirs, min_noise_mm**2) if noise_mm is None else noise2
+        new_cov = (v * np.maximum(w, min_var)) @ v.T
+        new_noise2 = noise2
+        if noise_mm is None:  # expected weighted squared ray distance: |r|^2_P + tr(P A^{-1}), r = s - R x - T
+            resid_p = projected - np.einsum("kiab,kb->kia", projectors, post)
+            expected = np.vdot(offsets - post[:, None, :], resid_p) + np.vdot(summed, a_inv.transpose(0, 2, 1))
+            new_noise2 = max(float(expected) / n_dirs, min_noise_mm**2)
         change = max(float(np.max(np.abs(new_mean - mean))), float(np.max(np.abs(new_cov - cov))))
         change = max(change / (1.0 + float(np.max(np.abs(new_cov)))), abs(new_noise2 - noise2) / new_noise2)
         mean, cov, noise2 = new_mean, new_cov, new_noise2
         if change < tol:
             break
-    post, a_inv = _em_step(projectors, rhs, mean, cov, noise2)
+    post, a_inv = _em_step(summed, rhs, mean, cov, noise2)
     dt_ref, q2 = _step_variance(problem.time_s, post[:, 2], a_inv[:, 2, 2], min_std_mm)
     return PoseGaussian(
         noise_mm=float(np.sqrt(noise2)), mean_mm=mean, covariance_mm2=cov, step_variance_mm2=q2,
