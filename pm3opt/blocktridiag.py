@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpotrf, dtrtri
 
 __all__ = [
     "block_tridiagonal_inverse_diagonal",
@@ -184,13 +185,30 @@ def block_tridiagonal_inverse_diagonal(diagonal: FloatArray, upper: FloatArray) 
     s_inv = np.empty_like(diagonal)
     current = diagonal[0]
     for k in range(n_frames):  # the recursion is sequential; N small matrices
-        if k > 0:
-            current = diagonal[k] - upper[k - 1].T @ s_inv[k - 1] @ upper[k - 1]
-        np.linalg.cholesky(current)  # raises if not positive definite
-        s_inv[k] = np.linalg.inv(current)
+        inv_factor = _inverse_cholesky_factor_one(current)  # S_k = L L^T, L^{-1}
+        s_inv[k] = inv_factor.T @ inv_factor
+        if k + 1 < n_frames:
+            w = inv_factor @ upper[k]
+            current = diagonal[k + 1] - w.T @ w  # D_{k+1} - U_k^T S_k^{-1} U_k
     out = np.empty_like(diagonal)
     out[-1] = s_inv[-1]
     for k in range(n_frames - 2, -1, -1):
         gain = s_inv[k] @ upper[k]
         out[k] = s_inv[k] + gain @ out[k + 1] @ gain.T
     return 0.5 * (out + out.transpose(0, 2, 1))
+
+
+def _inverse_cholesky_factor_one(matrix: FloatArray) -> FloatArray:
+    """``L^{-1}`` of one symmetric positive definite matrix ``A = L L^T`` (LAPACK potrf, trtri: no Python overhead).
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If it is not positive definite.
+    """
+    factor, info = dpotrf(matrix, lower=1, clean=1)
+    if info == 0:
+        factor, info = dtrtri(factor, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("the matrix is not positive definite")
+    return np.asarray(factor)

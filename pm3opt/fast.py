@@ -253,9 +253,11 @@ class JointHessian:
             g_y[:-1] -= flow
             g_y[1:] += flow
         u = np.einsum("kba,kib->kia", rot, residual)  # R_k^T r_ki
-        g_w = w_r * np.cross(u, x[None]).sum(axis=1)
-        g_t = -w_r * residual.sum(axis=1)
-        return np.concatenate([g_y.reshape(self.n_frames, -1), g_w, g_t], axis=1), u
+        grad = np.empty((self.n_frames, self.block))
+        grad[:, : 3 * self.n_points] = g_y.reshape(self.n_frames, -1)
+        grad[:, 3 * self.n_points : -3] = -np.einsum("iab,kib->ka", self._cross_x, u)  # w_r sum_i u_ki x x_i
+        grad[:, -3:] = -w_r * residual.sum(axis=1)
+        return grad, u
 
     def _gradient_and_pose_columns(
         self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray

@@ -212,13 +212,32 @@ def chordal_mean(rotations: FloatArray) -> FloatArray:
     return np.asarray(u @ np.diag([1.0, 1.0, d]) @ vt, dtype=np.float64)
 
 
+#: Symmetric 3x3 matrices as their six entries (00, 01, 02, 11, 12, 22) along the first axis, in the EM.
+_SYM_ROWS, _SYM_COLS = np.triu_indices(3)
+_SYM_FULL = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+#: Cofactor c_j = a[p] a[q] - a[r] a[s] of each entry j, for the closed-form symmetric 3x3 inverse.
+_COFACTOR = tuple(
+    np.array(i) for i in zip((3, 5, 4, 4), (2, 4, 1, 5), (1, 4, 2, 3), (0, 5, 2, 2), (1, 2, 0, 4), (0, 3, 1, 1))
+)
+#: Weights that make ``sum_j w_j a_j b_j`` the trace of ``A B`` for symmetric A, B.
+_SYM_TRACE = np.array([1.0, 2.0, 2.0, 1.0, 2.0, 1.0])
+
+
 def _em_step(
     summed: FloatArray, rhs: FloatArray, mean: FloatArray, cov: FloatArray, noise2: float
 ) -> tuple[FloatArray, FloatArray]:
-    """Posterior means (N, 3) and covariances (N, 3, 3) of ``T_k`` given the rays (``summed``: ``sum_i d_ki P_ki``)."""
+    """Posterior means (3, N) and covariances (6, N) of ``T_k`` given the rays, batched over frames.
+
+    ``summed`` (6, N): ``sum_i d_ki P_ki``; ``rhs`` (3, N). Covariances as six entries per
+    frame (see :data:`_SYM_FULL`), by the closed-form inverse of the symmetric 3x3
+    ``A_k = summed_k / sigma^2 + Sigma^{-1}`` (cofactors over the determinant).
+    """
     prior = np.linalg.inv(cov)
-    a_inv = np.linalg.inv(summed / noise2 + prior[None])
-    post = np.einsum("kab,kb->ka", a_inv, rhs / noise2 + prior @ mean)
+    a = summed / noise2 + prior[_SYM_ROWS, _SYM_COLS][:, None]
+    p, q, r, s = _COFACTOR
+    cof = a[p] * a[q] - a[r] * a[s]
+    a_inv = cof / np.einsum("jk,jk->k", a[:3], cof[:3])
+    post = np.einsum("abk,bk->ak", a_inv[_SYM_FULL], rhs / noise2 + (prior @ mean)[:, None])
     return post, a_inv
 
 
@@ -273,28 +292,31 @@ def estimate_pose_gaussian(
         mean, cov, noise2 = start.mean_mm, start.covariance_mm2, start.noise_mm**2
     if noise_mm is not None:
         noise2 = float(noise_mm) ** 2
-    summed = projectors.sum(axis=1)  # sum_i d_ki P_ki, (N, 3, 3)
+    summed = projectors.sum(axis=1)[:, _SYM_ROWS, _SYM_COLS].T  # sum_i d_ki P_ki, (6, N)
+    summed_trace = summed * _SYM_TRACE[:, None]
     projected = np.einsum("kiab,kib->kia", projectors, offsets)  # d_ki P_ki (s_k - R_k x_i)
+    rhs_t = rhs.T
     min_var, done = min_std_mm**2, 0
     for done in range(1, iterations + 1):  # noqa: B007
-        post, a_inv = _em_step(summed, rhs, mean, cov, noise2)
-        new_mean = post.mean(axis=0)
-        dev = post - new_mean
-        new_cov = a_inv.mean(axis=0) + dev.T @ dev / n_frames
+        post, a_inv = _em_step(summed, rhs_t, mean, cov, noise2)
+        new_mean = post.mean(axis=1)
+        dev = post - new_mean[:, None]
+        new_cov = a_inv.mean(axis=1)[_SYM_FULL] + dev @ dev.T / n_frames
         w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.T))
         new_cov = (v * np.maximum(w, min_var)) @ v.T
         new_noise2 = noise2
         if noise_mm is None:  # expected weighted squared ray distance: |r|^2_P + tr(P A^{-1}), r = s - R x - T
-            resid_p = projected - np.einsum("kiab,kb->kia", projectors, post)
-            expected = np.vdot(offsets - post[:, None, :], resid_p) + np.vdot(summed, a_inv.transpose(0, 2, 1))
+            resid_p = projected - np.einsum("kiab,bk->kia", projectors, post)
+            expected = np.vdot(offsets - post.T[:, None, :], resid_p) + np.vdot(summed_trace, a_inv)
             new_noise2 = max(float(expected) / n_dirs, min_noise_mm**2)
         change = max(float(np.max(np.abs(new_mean - mean))), float(np.max(np.abs(new_cov - cov))))
         change = max(change / (1.0 + float(np.max(np.abs(new_cov)))), abs(new_noise2 - noise2) / new_noise2)
         mean, cov, noise2 = new_mean, new_cov, new_noise2
         if change < tol:
             break
-    post, a_inv = _em_step(summed, rhs, mean, cov, noise2)
-    dt_ref, q2 = _step_variance(problem.time_s, post[:, 2], a_inv[:, 2, 2], min_std_mm)
+    post_t, a_inv = _em_step(summed, rhs_t, mean, cov, noise2)
+    post = np.ascontiguousarray(post_t.T)
+    dt_ref, q2 = _step_variance(problem.time_s, post[:, 2], a_inv[5], min_std_mm)
     return PoseGaussian(
         noise_mm=float(np.sqrt(noise2)), mean_mm=mean, covariance_mm2=cov, step_variance_mm2=q2,
         reference_interval_s=dt_ref, posterior_mean_mm=post, iterations=done,

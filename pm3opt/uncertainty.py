@@ -29,7 +29,7 @@ import numpy as np
 from numpy.linalg import LinAlgError
 from numpy.typing import NDArray
 
-from .blocktridiag import block_tridiagonal_inverse_diagonal
+from .blocktridiag import block_tridiagonal_inverse_diagonal, single_threaded_blas
 from .errors import InputError
 from .problem import Problem
 from .result import Result
@@ -64,7 +64,8 @@ def pose_covariances(problem: Problem, result: Result, noise_mm: float) -> Float
         _, diagonal = hessian.gradient_and_blocks(result.points_mm, result.rotations, result.translations_mm)
         upper = hessian.upper_blocks() if problem.n_frames > 1 else np.zeros((0, hessian.block, hessian.block))
         try:
-            blocks = block_tridiagonal_inverse_diagonal(diagonal, upper)[:, a:, a:]
+            with single_threaded_blas():  # N small matrices: threads only add overhead
+                blocks = block_tridiagonal_inverse_diagonal(diagonal, upper)[:, a:, a:]
             break
         except LinAlgError:
             continue
