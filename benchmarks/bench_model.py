@@ -7,7 +7,10 @@ On a simulated TRM arc of N = 60 projections (2D noise 0.388 mm, 3 s apart; seed
 - on its final fixed-weight problem, the fast solver from the translation-only PM3 start
   (the cold start a cross-check uses) and IPOPT (casadi build + solve, same start): time
   of each, their ratio measured side by side in the same run, and the relative difference
-  of the objectives they reach.
+  of the objectives they reach;
+- one Newton step of the fast solver on that problem (factorisation and solve of the
+  banded system) with the default banded LAPACK Cholesky and with block cyclic reduction
+  (``linear_solver="cyclic-reduction"``), side by side.
 
 Medians over the repetitions are printed, of the wall-clock time and of the process's CPU
 time (``time.process_time``, all threads): on a shared, loaded machine the wall-clock time
@@ -28,7 +31,8 @@ import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-from pm3opt.fast import solve_fast
+from pm3opt.fast import JointHessian, solve_fast
+from pm3opt.problem import Problem
 from pm3opt.simulate import simulate
 from pm3opt.statistical import fit_model
 
@@ -41,6 +45,34 @@ def _timed(wall_ms: list[float], cpu_ms: list[float], run: Callable[..., T], *ar
     out = run(*args)
     wall_ms.append(1e3 * (time.perf_counter() - wall))
     cpu_ms.append(1e3 * (time.process_time() - cpu))
+    return out
+
+
+def _step_times(problem: Problem, repeats: int = 50) -> dict[str, float]:
+    """Median CPU time (ms) of one damped Newton step at the optimum, per linear solver.
+
+    Empty when the code base predates the banded default (to run this script on an older
+    commit for a side-by-side comparison).
+    """
+    try:
+        from pm3opt.blocktridiag import single_threaded_blas
+    except ImportError:
+        return {}
+    result = solve_fast(problem)
+    model = JointHessian(problem)
+    damping = 1e-8 * model.gauss_newton_diagonal()
+    out = {}
+    with single_threaded_blas():  # as solve_fast runs it
+        for solver in ("banded", "cyclic-reduction"):
+            grad, hessian = model.gradient_and_hessian(
+                result.points_mm, result.rotations, result.translations_mm, solver
+            )
+            times = []
+            for _ in range(repeats):
+                cpu = time.process_time()
+                model.step(grad, hessian, damping, solver)
+                times.append(1e3 * (time.process_time() - cpu))
+            out[solver] = statistics.median(times)
     return out
 
 
@@ -73,6 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     ratio_cpu = med([i / f for i, f in zip(ipopt_cpu, fast_cpu)])
     print(f"  IPOPT / fast time ratio (side by side):        {ratio:7.0f}x  {ratio_cpu:7.0f}x")
     print(f"  |F_fast - F_ipopt| / F_ipopt: median {med(rel):.2e}, max {max(rel):.2e}")
+    step_ms = _step_times(final)
+    if step_ms:
+        steps = ", ".join(f"{k} {v:.2f}" for k, v in step_ms.items())
+        print(f"  one Newton step on the final problem, CPU ms: {steps}")
     for seed, (f, i, m, status_i, status_f) in enumerate(fast_obj):
         print(f"    seed {seed}: fast {f:.12g} ({status_f}), ipopt {i:.12g} ({status_i}), model's own {m:.12g}")
     return 0

@@ -38,11 +38,16 @@ last two terms of ``H_ww`` are the second-order part of the rotation (the exact 
 ``hessian="gauss-newton"`` drops them. Only the temporal term couples frames, and only
 ``y_k`` with ``y_{k+1}`` through diagonal entries, so with the unknowns ordered frame by
 frame the Hessian is block tridiagonal (banded with ``m`` super-diagonals) and a step
-costs O(N m^3): by default each frame's pose is eliminated (a 6 x 6 Schur complement)
-and the points' block-tridiagonal system is solved by block cyclic reduction
-(:func:`solve_block_tridiagonal`, batched over frames); ``linear_solver="banded"``
-factors the whole band with LAPACK instead (:func:`scipy.linalg.cholesky_banded`), which
-gives the same step but suffers from BLAS thread contention on a loaded machine.
+costs O(N m^3): by default (``linear_solver="banded"``) the whole band is factored by
+LAPACK's banded Cholesky (``dpbtrf``, in place, from a template of the constant entries:
+only the pose columns change with the point), with BLAS on one thread
+(:func:`~pm3opt.blocktridiag.single_threaded_blas`: threads only add synchronisation on
+systems this small, and on a loaded machine they made the same factorisation up to a
+thousand times slower); ``linear_solver="cyclic-reduction"`` eliminates each frame's pose
+(a 6 x 6 Schur complement) and solves the points' block-tridiagonal system by block cyclic
+reduction (:func:`solve_block_tridiagonal`, batched over frames), the same step in more,
+smaller numpy operations (the default until the statistical model's 9-point problems made
+it the slower one).
 
 Points eliminated
 -----------------

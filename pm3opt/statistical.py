@@ -299,9 +299,9 @@ def estimate_pose_gaussian(
     min_var, done = min_std_mm**2, 0
     for done in range(1, iterations + 1):  # noqa: B007
         post, a_inv = _em_step(summed, rhs_t, mean, cov, noise2)
-        new_mean = post.mean(axis=1)
+        new_mean = post.sum(axis=1) / n_frames
         dev = post - new_mean[:, None]
-        new_cov = a_inv.mean(axis=1)[_SYM_FULL] + dev @ dev.T / n_frames
+        new_cov = (a_inv.sum(axis=1) / n_frames)[_SYM_FULL] + dev @ dev.T / n_frames
         w, v = np.linalg.eigh(0.5 * (new_cov + new_cov.T))
         new_cov = (v * np.maximum(w, min_var)) @ v.T
         new_noise2 = noise2
@@ -309,8 +309,8 @@ def estimate_pose_gaussian(
             resid_p = projected - np.einsum("kiab,bk->kia", projectors, post)
             expected = np.vdot(offsets - post.T[:, None, :], resid_p) + np.vdot(summed_trace, a_inv)
             new_noise2 = max(float(expected) / n_dirs, min_noise_mm**2)
-        change = max(float(np.max(np.abs(new_mean - mean))), float(np.max(np.abs(new_cov - cov))))
-        change = max(change / (1.0 + float(np.max(np.abs(new_cov)))), abs(new_noise2 - noise2) / new_noise2)
+        change = max(float(np.abs(new_mean - mean).max()), float(np.abs(new_cov - cov).max()))
+        change = max(change / (1.0 + float(np.abs(new_cov).max())), abs(new_noise2 - noise2) / new_noise2)
         mean, cov, noise2 = new_mean, new_cov, new_noise2
         if change < tol:
             break
