@@ -177,11 +177,17 @@ class JointHessian:
         self._const = const
         self._gram = w_r * (np.sum(x**2) * eye - x.T @ x)  # sum_i [x_i]_x^T [x_i]_x, weighted
         self._cross_x = w_r * so3.hat(x)  # (n, 3, 3)
+        self._cross_wide = np.ascontiguousarray(self._cross_x.transpose(1, 0, 2).reshape(3, 3 * n))  # [a, 3i + c]
         self._cross_sum = w_r * so3.hat(x.sum(axis=0))
         self._upper = np.triu_indices(m)
         # Temporal coupling of y_{k,i,j} with y_{k+1,i,j}, m places off the diagonal.
         self._off = -np.tile(self._coupling, (1, n))  # (N-1, 3n)
         self._data_rhs = model.point_rhs().transpose(1, 0, 2)  # m_ki P_ki s_k (+ Lambda_i mu_i), (N, n, 3)
+        # Points with data and points with a prior (the statistical model's virtual points have no data,
+        # and only its centroid point a prior): the gradient's sums skip the zero blocks of the others.
+        self._data_points = np.flatnonzero(np.any(self._projectors != 0.0, axis=(0, 2, 3)))
+        self._data_projectors = np.ascontiguousarray(self._projectors[:, self._data_points])
+        self._prior_points = np.flatnonzero(np.any(self._prior != 0.0, axis=(1, 2)))
         self._upper_points: FloatArray | None = None
         self._banded_template: FloatArray | None = None
         self._pose_rows = self._pose_cols = np.zeros(0, dtype=int)
@@ -249,18 +255,21 @@ class JointHessian:
         p = self.problem
         w_r, x = p.rigid_weight, p.reference_mm
         y, rot, t = points_mm, rotations, translations_mm
-        residual = y - np.einsum("kab,ib->kia", rot, x) - t[:, None, :]  # r_ki
-        g_y = np.einsum("kiab,kib->kia", self._projectors, y) - self._data_rhs + w_r * residual
+        residual = y - np.matmul(rot, x.T).transpose(0, 2, 1) - t[:, None, :]  # r_ki
+        data, prior = self._data_points, self._prior_points
+        g_y = -self._data_rhs  # P y - data_rhs, with P y = 0 for the points without data
+        g_y[:, data] += (self._data_projectors @ y[:, data, :, None])[..., 0]
+        g_y += w_r * residual
         if self._has_prior:
-            g_y += np.einsum("iab,kib->kia", self._prior, y)
+            g_y[:, prior] += np.einsum("iab,kib->kia", self._prior[prior], y[:, prior])
         if self.n_frames > 1:
             flow = self._coupling[:, None, :] * np.diff(y, axis=0)  # (N-1, n, 3)
             g_y[:-1] -= flow
             g_y[1:] += flow
-        u = np.einsum("kba,kib->kia", rot, residual)  # R_k^T r_ki
+        u = residual @ rot  # u_ki = R_k^T r_ki
         grad = np.empty((self.n_frames, self.block))
         grad[:, : 3 * self.n_points] = g_y.reshape(self.n_frames, -1)
-        grad[:, 3 * self.n_points : -3] = -np.einsum("iab,kib->ka", self._cross_x, u)  # w_r sum_i u_ki x x_i
+        grad[:, 3 * self.n_points : -3] = -(u.reshape(self.n_frames, -1) @ self._cross_wide.T)  # w_r sum u_ki x x_i
         grad[:, -3:] = -w_r * residual.sum(axis=1)
         return grad, u
 
@@ -272,14 +281,14 @@ class JointHessian:
         n, w_r, x, rot = self.n_points, self.problem.rigid_weight, self.problem.reference_mm, rotations
         w0, t0 = 3 * n, 3 * n + 3
         columns = self._const[:, :, w0:].copy()  # H_yT = -w_r I and H_TT = n w_r I
-        h_yw = np.einsum("kab,ibc->kiac", rot, self._cross_x)  # (N, n, 3, 3): w_r R_k [x_i]_x
-        columns[:, :w0, :3] = h_yw.reshape(self.n_frames, w0, 3)
+        h_yw = (rot @ self._cross_wide).reshape(self.n_frames, 3, n, 3)  # w_r R_k [x_i]_x as [k, a, i, c]
+        columns[:, :w0, :3] = h_yw.transpose(0, 2, 1, 3).reshape(self.n_frames, w0, 3)
         h_wt = self._cross_sum @ rot.transpose(0, 2, 1)  # w_r [sum x]_x R_k^T
         columns[:, w0:t0, 3:] = h_wt
         columns[:, t0:, :3] = h_wt.transpose(0, 2, 1)
         h_ww = np.broadcast_to(self._gram, (self.n_frames, 3, 3))
         if self.exact:
-            ux = np.einsum("kia,ib->kab", u, x)  # sum_i u_ki x_i^T
+            ux = u.transpose(0, 2, 1) @ x  # sum_i u_ki x_i^T
             trace = np.einsum("kaa->k", ux)
             h_ww = h_ww - w_r * (0.5 * (ux + ux.transpose(0, 2, 1)) - trace[:, None, None] * np.eye(3))
         columns[:, w0:t0, :3] = h_ww

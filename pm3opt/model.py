@@ -259,7 +259,10 @@ class QuadraticModel:
             ``sum_i M_ki (s_k - x_i) (+ sum_i Lambda_i (mu_i - x_i))``.
         """
         problem = self.problem
-        coupling = problem.n_points * problem.with_weights(temporal_weight=temporal_weight).temporal_coupling()
+        # Problem.temporal_coupling() with another temporal weight (without building a second Problem).
+        coupling = problem.n_points * (
+            temporal_weight * problem.interval_weights[:, None] * problem.temporal_axis_weights[None, :]
+        )
         degree = temporal_diagonal(coupling, problem.n_frames)
         blocks = self.projectors.sum(axis=1) + degree[:, :, None] * np.eye(3)
         rel = problem.sources_mm[:, None, :] - problem.reference_mm[None, :, :]
