@@ -231,11 +231,16 @@ class JointHessian:
         """
         m, w0 = self.block, 3 * self.n_points
         if self._banded_template is None:
-            template = self.banded(self._const, np.zeros((self.n_frames, m)))
             rows, cols = np.triu_indices(m)
             keep = cols >= w0  # the upper entries of the pose columns
             self._pose_rows, self._pose_cols = rows[keep], cols[keep]
-            self._banded_template = np.ascontiguousarray(template.T)  # (N m, m + 1): one unknown's band a row
+            # The constant entries outside them: each point's 3x3 y-y block, and the coupling of
+            # y_{k-1, j} with y_{k, j} (m places off the diagonal, row 0 of the band).
+            within = (~keep) & (rows // 3 == cols // 3)
+            template = np.zeros((self.n_frames, m, m + 1))  # template[k, c, m + r - c] = H[km + r, km + c]
+            template[:, cols[within], m + rows[within] - cols[within]] = self._const[:, rows[within], cols[within]]
+            template[1:, :w0, 0] = self._off
+            self._banded_template = template.reshape(self.n_frames * m, m + 1)  # one unknown's band a row
             self._work = np.empty_like(self._banded_template)
         rows, cols = self._pose_rows, self._pose_cols
         np.copyto(self._work, self._banded_template)

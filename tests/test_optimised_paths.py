@@ -103,3 +103,21 @@ def test_whole_model_agrees_with_either_linear_solver(statistical_fit):
     np.testing.assert_allclose(fast.result.translations_mm, reduction.result.translations_mm, rtol=0, atol=1e-6)
     np.testing.assert_allclose(fast.result.rotations, reduction.result.rotations, rtol=0, atol=1e-7)
     np.testing.assert_allclose(fast.pose_sd, reduction.pose_sd, rtol=1e-6)
+
+
+@pytest.mark.parametrize("statistical", [False, True])
+def test_banded_template_assembles_the_same_matrix(statistical, rng):
+    """The step's band (template and pose columns) equals the band of the dense blocks, entry for entry."""
+    from pm3opt.fast import JointHessian
+
+    problem = simulate("TRM", noise_mm=0.388, seed=2, n_frames=12, missing_fraction=0.1).problem
+    if statistical:
+        problem = fit_model(problem, "statistical").problem
+    result = solve_fast(problem)
+    model = JointHessian(problem)
+    state = (result.points_mm, result.rotations, result.translations_mm)
+    grad, blocks = model.gradient_and_blocks(*state)
+    damping = rng.uniform(size=(problem.n_frames, model.block))
+    band_grad, columns = model.gradient_and_hessian(*state, "banded")
+    np.testing.assert_array_equal(band_grad, grad)
+    np.testing.assert_array_equal(model._fill_banded(columns, damping), model.banded(blocks, damping))
