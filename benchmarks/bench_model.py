@@ -17,9 +17,15 @@ time (``time.process_time``, all threads): on a shared, loaded machine the wall-
 also counts the time the process waited for a core, the CPU time does not. No timed
 assertion anywhere: this prints figures.
 
+``--dump FILE`` saves each seed's model output (final objective, poses, standard
+deviations) to an ``.npz`` file and ``--against FILE`` prints how far this run's outputs
+are from such a file, so that two commits can be compared side by side (run this script
+on the older commit's tree with ``PYTHONPATH`` and ``--dump``, then here with
+``--against``).
+
 Usage (from the repository root)::
 
-    python benchmarks/bench_model.py [--frames 60] [--repeats 5]
+    python benchmarks/bench_model.py [--frames 60] [--repeats 5] [--dump FILE] [--against FILE]
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ import sys
 import time
 from collections.abc import Callable
 from typing import Any, TypeVar
+
+import numpy as np
 
 from pm3opt.fast import JointHessian, solve_fast
 from pm3opt.problem import Problem
@@ -76,16 +84,45 @@ def _step_times(problem: Problem, repeats: int = 50) -> dict[str, float]:
     return out
 
 
+def _outputs(seed: int, fit: Any) -> dict[str, np.ndarray]:
+    """The model's output for one seed, as arrays named ``seed/what``."""
+    return {
+        f"{seed}/objective": np.array([fit.solution.objective]),
+        f"{seed}/translations_mm": fit.result.translations_mm,
+        f"{seed}/rotations": fit.result.rotations,
+        f"{seed}/pose_sd": fit.pose_sd,
+    }
+
+
+def _compare(mine: dict[str, np.ndarray], other: dict[str, np.ndarray]) -> None:
+    """Largest differences between two runs' outputs, per seed."""
+    print("  against the other commit's outputs (largest differences):")
+    for seed in sorted({int(key.split("/")[0]) for key in mine}):
+
+        def diff(what: str, seed: int = seed) -> np.ndarray:
+            return np.abs(mine[f"{seed}/{what}"] - other[f"{seed}/{what}"])
+
+        f_rel = diff("objective")[0] / abs(other[f"{seed}/objective"][0])
+        sd_rel = np.max(diff("pose_sd") / other[f"{seed}/pose_sd"])
+        print(
+            f"    seed {seed}: F {f_rel:.1e} relative, T {np.max(diff('translations_mm')):.1e} mm, "
+            f"R {np.degrees(np.max(diff('rotations'))):.1e} deg (matrix entries), sd {sd_rel:.1e} relative"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--noise-mm", type=float, default=0.388)
+    parser.add_argument("--dump", help="save the model's outputs per seed to this .npz file")
+    parser.add_argument("--against", help="compare the model's outputs with a --dump file of another commit")
     args = parser.parse_args(argv)
     from formulations.ipopt_joint import solve_ipopt
 
     fit_ms, fast_ms, ipopt_ms, rel, fast_obj = [], [], [], [], []
     fit_cpu, fast_cpu, ipopt_cpu = [], [], []
+    outputs: dict[str, np.ndarray] = {}
     fit_model(simulate("TRM", noise_mm=args.noise_mm, seed=99, n_frames=args.frames).problem, "statistical")  # warm
     for seed in range(args.repeats):
         problem = simulate("TRM", noise_mm=args.noise_mm, seed=seed, n_frames=args.frames).problem
@@ -95,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         ipopt = _timed(ipopt_ms, ipopt_cpu, solve_ipopt, final)
         rel.append(abs(fast.objective - ipopt.objective) / abs(ipopt.objective))
         fast_obj.append((fast.objective, ipopt.objective, fit.solution.objective, ipopt.status, fast.status))
+        outputs.update(_outputs(seed, fit))
     med = statistics.median
     print(f"statistical model, TRM, N = {args.frames}, 2D noise {args.noise_mm} mm, {args.repeats} seeds (medians)")
     print("                                                  wall ms    CPU ms")
@@ -111,6 +149,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  one Newton step on the final problem, CPU ms: {steps}")
     for seed, (f, i, m, status_i, status_f) in enumerate(fast_obj):
         print(f"    seed {seed}: fast {f:.12g} ({status_f}), ipopt {i:.12g} ({status_i}), model's own {m:.12g}")
+    if args.dump:
+        np.savez(args.dump, **outputs)
+    if args.against:
+        _compare(outputs, dict(np.load(args.against)))
     return 0
 
 

@@ -216,9 +216,7 @@ def chordal_mean(rotations: FloatArray) -> FloatArray:
 _SYM_ROWS, _SYM_COLS = np.triu_indices(3)
 _SYM_FULL = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 #: Cofactor c_j = a[p] a[q] - a[r] a[s] of each entry j, for the closed-form symmetric 3x3 inverse.
-_COFACTOR = tuple(
-    np.array(i) for i in zip((3, 5, 4, 4), (2, 4, 1, 5), (1, 4, 2, 3), (0, 5, 2, 2), (1, 2, 0, 4), (0, 3, 1, 1))
-)
+_COFACTOR = np.array([(3, 5, 4, 4), (2, 4, 1, 5), (1, 4, 2, 3), (0, 5, 2, 2), (1, 2, 0, 4), (0, 3, 1, 1)]).T.ravel()
 #: Weights that make ``sum_j w_j a_j b_j`` the trace of ``A B`` for symmetric A, B.
 _SYM_TRACE = np.array([1.0, 2.0, 2.0, 1.0, 2.0, 1.0])
 
@@ -234,8 +232,8 @@ def _em_step(
     """
     prior = np.linalg.inv(cov)
     a = summed / noise2 + prior[_SYM_ROWS, _SYM_COLS][:, None]
-    p, q, r, s = _COFACTOR
-    cof = a[p] * a[q] - a[r] * a[s]
+    p, q, r, s = a[_COFACTOR].reshape(4, 6, -1)  # one gather: a[p_j], a[q_j], a[r_j], a[s_j]
+    cof = p * q - r * s
     a_inv = cof / np.einsum("jk,jk->k", a[:3], cof[:3])
     post = np.einsum("abk,bk->ak", a_inv[_SYM_FULL], rhs / noise2 + (prior @ mean)[:, None])
     return post, a_inv
