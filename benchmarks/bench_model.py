@@ -17,6 +17,7 @@ time (``time.process_time``, all threads): on a shared, loaded machine the wall-
 also counts the time the process waited for a core, the CPU time does not. No timed
 assertion anywhere: this prints figures.
 
+``--linear-solver`` chooses the fast solver's linear algebra (in the model and alone);
 ``--dump FILE`` saves each seed's model output (final objective, poses, standard
 deviations) to an ``.npz`` file and ``--against FILE`` prints how far this run's outputs
 are from such a file, so that two commits can be compared side by side (run this script
@@ -35,6 +36,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any, TypeVar
 
 import numpy as np
@@ -115,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--noise-mm", type=float, default=0.388)
+    parser.add_argument("--linear-solver", help="the fast solver's linear_solver (its default when not given)")
     parser.add_argument("--dump", help="save the model's outputs per seed to this .npz file")
     parser.add_argument("--against", help="compare the model's outputs with a --dump file of another commit")
     args = parser.parse_args(argv)
@@ -123,12 +126,14 @@ def main(argv: list[str] | None = None) -> int:
     fit_ms, fast_ms, ipopt_ms, rel, fast_obj = [], [], [], [], []
     fit_cpu, fast_cpu, ipopt_cpu = [], [], []
     outputs: dict[str, np.ndarray] = {}
-    fit_model(simulate("TRM", noise_mm=args.noise_mm, seed=99, n_frames=args.frames).problem, "statistical")  # warm
+    options = {} if args.linear_solver is None else {"linear_solver": args.linear_solver}
+    warm = simulate("TRM", noise_mm=args.noise_mm, seed=99, n_frames=args.frames).problem
+    fit_model(warm, "statistical", **options)
     for seed in range(args.repeats):
         problem = simulate("TRM", noise_mm=args.noise_mm, seed=seed, n_frames=args.frames).problem
-        fit = _timed(fit_ms, fit_cpu, fit_model, problem, "statistical")
+        fit = _timed(fit_ms, fit_cpu, partial(fit_model, **options), problem, "statistical")
         final = fit.problem
-        fast = _timed(fast_ms, fast_cpu, solve_fast, final)
+        fast = _timed(fast_ms, fast_cpu, partial(solve_fast, **options), final)
         ipopt = _timed(ipopt_ms, ipopt_cpu, solve_ipopt, final)
         rel.append(abs(fast.objective - ipopt.objective) / abs(ipopt.objective))
         fast_obj.append((fast.objective, ipopt.objective, fit.solution.objective, ipopt.status, fast.status))
