@@ -10,7 +10,9 @@ the inverse for per-frame uncertainty (a sequential recursion of N small factori
 
 from __future__ import annotations
 
-from contextlib import AbstractContextManager
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -35,24 +37,38 @@ LEAF_SIZE = 6
 #: :func:`solve_block_tridiagonal` (the last levels of the reduction).
 DENSE_BLOCKS = 4
 
-_CONTROLLER: Any = None
+_BLAS_LOCK = threading.Lock()
+_BLAS_STATE: dict[str, Any] = {"controller": None, "depth": 0, "limit": None}
 
 
-def single_threaded_blas() -> AbstractContextManager[Any]:
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
     """A context in which BLAS and LAPACK (numpy's and scipy's OpenBLAS) run on one thread.
 
     The systems here are small (a banded Cholesky of a few thousand unknowns with tens of
     super-diagonals takes about a millisecond on one core): splitting their many small
     level-2 and level-3 operations over threads only adds synchronisation, and on a shared,
     loaded machine OpenBLAS's spinning threads made the same factorisation up to a thousand
-    times slower. The limit is lifted on leaving (``threadpoolctl``).
+    times slower. The limit (``threadpoolctl``) is set on the first entry and lifted on the
+    last exit, also when several Python threads or nested calls use it at once.
     """
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        from threadpoolctl import ThreadpoolController
+    state = _BLAS_STATE
+    with _BLAS_LOCK:
+        if state["depth"] == 0:
+            if state["controller"] is None:
+                from threadpoolctl import ThreadpoolController
 
-        _CONTROLLER = ThreadpoolController()
-    return _CONTROLLER.limit(limits=1, user_api="blas")  # type: ignore[no-any-return]
+                state["controller"] = ThreadpoolController()
+            state["limit"] = state["controller"].limit(limits=1, user_api="blas")
+        state["depth"] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            state["depth"] -= 1
+            if state["depth"] == 0:
+                state["limit"].restore_original_limits()
+                state["limit"] = None
 
 
 def _inverse_cholesky_augmented(blocks: FloatArray) -> FloatArray:

@@ -121,3 +121,34 @@ def test_banded_template_assembles_the_same_matrix(statistical, rng):
     band_grad, columns = model.gradient_and_hessian(*state, "banded")
     np.testing.assert_array_equal(band_grad, grad)
     np.testing.assert_array_equal(model._fill_banded(columns, damping), model.banded(blocks, damping))
+
+
+def test_single_threaded_blas_nests_and_restores():
+    """One BLAS thread inside (also nested and from several threads), the original count after."""
+    import threading
+
+    from threadpoolctl import threadpool_info
+
+    from pm3opt.blocktridiag import single_threaded_blas
+
+    def counts():
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    before = counts()
+    with single_threaded_blas():
+        with single_threaded_blas():
+            assert set(counts()) <= {1}
+        assert set(counts()) <= {1}  # the inner exit does not lift the outer limit
+    assert counts() == before
+
+    def work():
+        for _ in range(50):
+            with single_threaded_blas():
+                pass
+
+    threads = [threading.Thread(target=work) for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert counts() == before
