@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_solve_banded
+from scipy.linalg.lapack import dpbtrs
 
 from .model import (
     BANDWIDTH,
@@ -100,7 +100,9 @@ class YStep:
         points_mm : ndarray, shape (N, n, 3)
         """
         x = self.problem.reference_mm
-        fitted = np.einsum("kab,ib->ika", rotations, x) + translations_mm[None, :, :]
+        fitted = np.matmul(rotations, x.T).transpose(2, 0, 1) + translations_mm[None, :, :]  # R_k x_i + T_k, (i, k, a)
         rhs = self.data_rhs + self.problem.rigid_weight * fitted
-        y = cho_solve_banded((self.factor, False), rhs.reshape(-1), check_finite=False)
+        y, info = dpbtrs(self.factor, rhs.reshape(-1), lower=0)  # cho_solve_banded without its wrapper
+        if info != 0:
+            raise ValueError(f"dpbtrs: illegal value in argument {-info}")
         return y.reshape(self._shape).transpose(1, 0, 2)
