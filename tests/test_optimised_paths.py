@@ -124,15 +124,22 @@ def test_banded_template_assembles_the_same_matrix(statistical, rng):
 
 
 def test_single_threaded_blas_nests_and_restores():
-    """One BLAS thread inside (also nested and from several threads), the original count after."""
+    """One BLAS thread inside (also nested and from several threads), the original count after.
+
+    Counted on numpy's and scipy's BLAS (the libraries loaded with the core, those the
+    solves use); a BLAS another package loads later is not limited and not counted.
+    """
     import threading
 
-    from threadpoolctl import threadpool_info
-
+    from pm3opt import blocktridiag
     from pm3opt.blocktridiag import single_threaded_blas
 
+    with single_threaded_blas():
+        pass  # creates the controller
+    controller = blocktridiag._BLAS_STATE["controller"]
+
     def counts():
-        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+        return [lib["num_threads"] for lib in controller.info() if lib["user_api"] == "blas"]
 
     before = counts()
     with single_threaded_blas():
