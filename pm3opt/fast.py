@@ -211,42 +211,32 @@ class JointHessian:
         blocks[:, w0:, :w0] = columns[:, :w0].transpose(0, 2, 1)
         return grad, blocks
 
-    def gradient_and_banded(
-        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """Gradient (N, m) and the whole Hessian of ``F / 2`` in upper banded storage, shape (m + 1, N m).
-
-        The same matrix as :meth:`gradient_and_blocks` with :meth:`upper_blocks`, stored as
-        :meth:`banded` stores it (without damping).
-        """
-        grad, columns = self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
-        return grad, np.ascontiguousarray(self._fill_banded(columns, np.zeros((self.n_frames, self.block))))
-
     def _fill_banded(self, columns: FloatArray, damping: FloatArray) -> FloatArray:
-        """``H + diag(damping)`` in upper banded storage (Fortran order, a reused buffer), from the pose columns.
+        """``H + diag(damping)`` in lower banded storage (Fortran order, a reused buffer), from the pose columns.
 
-        Only the entries in the pose columns change with the point; the rest is copied
-        from a template made once. The buffer is LAPACK's layout, so ``dpbtrf`` factors it
-        in place without a copy.
+        ``ab[r - c, c] = H[r, c]`` for ``0 <= r - c <= m`` (LAPACK's ``uplo = "L"``, which
+        factored these matrices faster than the upper storage). Only the entries of the pose
+        rows and columns change with the point; the rest is copied from a template made
+        once. The buffer is LAPACK's layout, so ``dpbtrf`` factors it in place without a copy.
         """
         m, w0 = self.block, 3 * self.n_points
         if self._banded_template is None:
-            rows, cols = np.triu_indices(m)
-            keep = cols >= w0  # the upper entries of the pose columns
+            rows, cols = np.triu_indices(m)  # the upper entries H[r, c], r <= c; stored as H[c, r]
+            keep = cols >= w0  # those of the pose columns (the pose rows of the lower part)
             self._pose_rows, self._pose_cols = rows[keep], cols[keep]
             # The constant entries outside them: each point's 3x3 y-y block, and the coupling of
-            # y_{k-1, j} with y_{k, j} (m places off the diagonal, row 0 of the band).
+            # y_{k, j} with y_{k+1, j} (m places below the diagonal, the band's last row).
             within = (~keep) & (rows // 3 == cols // 3)
-            template = np.zeros((self.n_frames, m, m + 1))  # template[k, c, m + r - c] = H[km + r, km + c]
-            template[:, cols[within], m + rows[within] - cols[within]] = self._const[:, rows[within], cols[within]]
-            template[1:, :w0, 0] = self._off
+            template = np.zeros((self.n_frames, m, m + 1))  # template[k, c, r - c] = H[km + r, km + c]
+            template[:, rows[within], cols[within] - rows[within]] = self._const[:, cols[within], rows[within]]
+            template[:-1, :w0, m] = self._off
             self._banded_template = template.reshape(self.n_frames * m, m + 1)  # one unknown's band a row
             self._work = np.empty_like(self._banded_template)
         rows, cols = self._pose_rows, self._pose_cols
         np.copyto(self._work, self._banded_template)
-        band = self._work.reshape(self.n_frames, m, m + 1)  # band[k, c, m + r - c] = H[km + r, km + c]
-        band[:, cols, m + rows - cols] = columns[:, rows, cols - w0]
-        band[:, :, m] += damping
+        band = self._work.reshape(self.n_frames, m, m + 1)  # band[k, c, r - c] = H[km + r, km + c]
+        band[:, rows, cols - rows] = columns[:, rows, cols - w0]  # H[col, row] = H[row, col] (symmetric)
+        band[:, :, 0] += damping
         return self._work.T
 
     def gradient(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
@@ -341,8 +331,8 @@ class JointHessian:
         """Gradient and Hessian in the storage ``linear_solver`` takes in :meth:`step`.
 
         For ``"banded"`` only the pose columns (N, m, 6) (the rest of the banded matrix is
-        constant, see :meth:`gradient_and_banded`), for ``"cyclic-reduction"`` the diagonal
-        blocks (:meth:`gradient_and_blocks`).
+        constant, see :meth:`_fill_banded`), for ``"cyclic-reduction"`` the diagonal blocks
+        (:meth:`gradient_and_blocks`).
         """
         if linear_solver == "banded":
             return self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
@@ -361,10 +351,10 @@ class JointHessian:
         :func:`solve_block_tridiagonal`), and then ``dp = -L_p^{-T} (v + W dy)``.
         """
         if linear_solver == "banded":
-            factor, info = dpbtrf(self._fill_banded(hessian, damping), lower=0, overwrite_ab=1)
+            factor, info = dpbtrf(self._fill_banded(hessian, damping), lower=1, overwrite_ab=1)
             if info != 0:
                 return None
-            solution, info = dpbtrs(factor, grad.reshape(-1), lower=0)
+            solution, info = dpbtrs(factor, grad.reshape(-1), lower=1)
             return None if info != 0 else -solution.reshape(grad.shape)
         m, a = self.block, 3 * self.n_points
         try:

@@ -107,7 +107,7 @@ def test_whole_model_agrees_with_either_linear_solver(statistical_fit):
 
 @pytest.mark.parametrize("statistical", [False, True])
 def test_banded_template_assembles_the_same_matrix(statistical, rng):
-    """The step's band (template and pose columns) equals the band of the dense blocks, entry for entry."""
+    """The step's lower band (template and pose columns) holds the dense blocks' entries, each one exactly."""
     from pm3opt.fast import JointHessian
 
     problem = simulate("TRM", noise_mm=0.388, seed=2, n_frames=12, missing_fraction=0.1).problem
@@ -120,7 +120,12 @@ def test_banded_template_assembles_the_same_matrix(statistical, rng):
     damping = rng.uniform(size=(problem.n_frames, model.block))
     band_grad, columns = model.gradient_and_hessian(*state, "banded")
     np.testing.assert_array_equal(band_grad, grad)
-    np.testing.assert_array_equal(model._fill_banded(columns, damping), model.banded(blocks, damping))
+    upper = model.banded(blocks, damping)  # ab[m + r - c, c] = H[r, c], r <= c
+    m, size = model.block, upper.shape[1]
+    lower = np.zeros_like(upper)  # ab[r - c, c] = H[r, c], r >= c
+    for offset in range(m + 1):
+        lower[offset, : size - offset] = upper[m - offset, offset:]
+    np.testing.assert_array_equal(model._fill_banded(columns, damping), lower)
 
 
 def test_single_threaded_blas_nests_and_restores():
