@@ -106,11 +106,15 @@ __all__ = [
     "MODEL_NAMES",
     "ModelFit",
     "PoseGaussian",
+    "RotationGaussian",
     "StatisticalSettings",
+    "ar1_rotation_terms",
     "chordal_mean",
     "estimate_pose_gaussian",
+    "estimate_rotation_gaussian",
     "fit_model",
     "fit_statistical",
+    "rotation_prior_terms",
     "statistical_problem",
 ]
 
@@ -150,6 +154,11 @@ class StatisticalSettings:
         believed larger than ``sigma_d / sqrt(min_rigid_weight)`` (a tenth of the noise).
         On nearly exact rays (Simulation I) a fixed ``sigma_r`` would let the pose prior
         move the poorly observed depth; the floor keeps such arcs fitted exactly.
+    rotation_prior : bool
+        The stationary rotation Gaussian about ``R_bar`` (:class:`RotationGaussian`), its
+        spread estimated by EM from round 1's rotations; False: none.
+    min_rotation_sd_deg : float
+        Floor of its ``s`` (degrees per axis).
     """
 
     deformation_mm: float = 0.01
@@ -161,6 +170,8 @@ class StatisticalSettings:
     min_rotation_step_deg: float = 0.1
     rotation_step_fraction: float = 0.1
     min_rigid_weight: float = 100.0
+    rotation_prior: bool = True
+    min_rotation_sd_deg: float = 0.02
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
@@ -210,6 +221,79 @@ def chordal_mean(rotations: FloatArray) -> FloatArray:
     u, _, vt = np.linalg.svd(np.mean(rotations, axis=0))
     d = np.sign(np.linalg.det(u @ vt))
     return np.asarray(u @ np.diag([1.0, 1.0, d]) @ vt, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class RotationGaussian:
+    """The stationary rotation model learnt from an arc: ``R_k = Exp(w_k) R_bar``, ``w_k ~ N(0, s^2 I)``.
+
+    Attributes
+    ----------
+    mean : ndarray, shape (3, 3)
+        ``R_bar``.
+    variance_rad2 : float
+        ``s^2``, variance per axis of the rotation vector about ``R_bar`` (rad^2).
+    iterations : int
+        EM iterations.
+    """
+
+    mean: FloatArray
+    variance_rad2: float
+    iterations: int = 0
+
+
+#: The weak rotation prior of round 1 (sd per axis, deg): it keeps every frame's rotation
+#: defined (frames with fewer than three detections) and shrinks a few degrees by about 1 %;
+#: :func:`estimate_rotation_gaussian` removes it from the information it reads.
+VAGUE_ROTATION_SD_DEG = 180.0
+
+
+def estimate_rotation_gaussian(
+    rotations: FloatArray,
+    covariances_rad2: FloatArray,
+    prior: RotationGaussian,
+    *,
+    floor_rad2: float,
+    iterations: int = 500,
+    tol: float = 1e-10,
+) -> RotationGaussian:
+    """EM fit of ``w_k ~ N(mu, s^2 I)`` to the rotations of a fit, corrected for their posterior variance.
+
+    ``rotations`` and ``covariances_rad2`` (rotation block of :func:`pose_covariances`,
+    patient axes) are the posterior of each frame's rotation under the Gaussian ``prior``
+    (round 1's vague one). Removing the prior gives each frame's likelihood information
+    ``J_k = C_k^{-1} - I / s_0^2`` (clipped at zero) and ``h_k = C_k^{-1} w_k - w_0 / s_0^2``;
+    then the EM of the linear-Gaussian model ``w_k = N(mu, s^2 I)`` observed with
+    information ``J_k`` (E-step ``A_k = J_k + I / s^2``, M-step ``mu`` the mean of the
+    posterior means, ``s^2`` their scatter plus the mean posterior variance, per axis)
+    converges to the maximum-likelihood spread: a target that does not rotate gets a
+    small ``s`` (a strong prior), one that rotates a large one. ``R_bar = Exp(mu) R_0``
+    about the chordal mean ``R_0``. ``s^2`` is never below ``floor_rad2``.
+    """
+    from .so3 import exp, log
+
+    base = chordal_mean(rotations)
+    w = log(np.einsum("kab,cb->kac", rotations, base))  # R_k = Exp(w_k) R_0
+    w0 = log(prior.mean @ base.T)
+    eye = np.eye(3)
+    posterior_info = np.linalg.inv(covariances_rad2)
+    h = np.einsum("kab,kb->ka", posterior_info, w) - w0 / prior.variance_rad2
+    info = posterior_info - eye / prior.variance_rad2
+    val, vec = np.linalg.eigh(0.5 * (info + info.transpose(0, 2, 1)))
+    info = np.einsum("kab,kb,kcb->kac", vec, np.maximum(val, 0.0), vec)
+    mu, s2 = np.zeros(3), max(float(np.mean(w**2)), floor_rad2)
+    count = 0
+    while count < iterations:
+        count += 1
+        cov = np.linalg.inv(info + eye / s2)
+        post = np.einsum("kab,kb->ka", cov, h + mu / s2)
+        mu = post.mean(axis=0)
+        new = max(float(np.mean(np.sum((post - mu) ** 2, axis=1) + np.trace(cov, axis1=1, axis2=2))) / 3.0, floor_rad2)
+        done = abs(new - s2) <= tol * s2
+        s2 = new
+        if done:
+            break
+    return RotationGaussian(np.asarray(exp(mu) @ base, dtype=np.float64), s2, count)
 
 
 def _em_step(
@@ -367,12 +451,72 @@ def _lever_mm(problem: Problem, temporal_weight: float, noise2: float, rotation_
     return float(np.sqrt(max(wanted - spread / 3.0, 0.0) * 0.75))
 
 
+def ar1_rotation_terms(step_rad2: float, rotation: RotationGaussian) -> tuple[float | None, RotationGaussian]:
+    """The walk and stationary terms of a first-order autoregressive rotation with this spread and step.
+
+    For ``w_{k+1} = rho w_k + e_k`` with stationary variance ``s^2`` per axis the step
+    variance is ``d^2 = 2 s^2 (1 - rho)``, and the precision of the path splits exactly
+    (up to the ends) into a random walk ``rho / q^2 |w_{k+1} - w_k|^2`` and a stationary term
+    ``(1 - rho)^2 / q^2 |w_k|^2`` (``q^2 = s^2 (1 - rho^2)``, the innovation variance).
+    Adding the full ``|w_k|^2 / s^2`` to a walk learnt alone would count the spread twice
+    and shrink a smooth rotation far too much. So, with ``1 - rho = min(d^2 / (2 s^2), 1)``:
+    the walk's step variance ``d^2 (1 + rho) / (2 rho)`` (None, no rotation walk, when
+    ``rho = 0``) and the stationary variance ``s^2 (1 + rho) / (1 - rho)``. A smooth
+    rotation (``rho`` near 1) keeps its walk and gets a weak stationary prior; a target
+    whose rotation does not persist from frame to frame (nothing but noise) gets the full
+    ``1 / s^2`` and no walk.
+    """
+    s2 = rotation.variance_rad2
+    a = min(step_rad2 / (2.0 * s2), 1.0)  # 1 - rho
+    walk = None if a >= 1.0 else step_rad2 * (2.0 - a) / (2.0 * (1.0 - a))
+    return walk, replace(rotation, variance_rad2=s2 * (2.0 - a) / a)
+
+
+def _prior_lever_mm(covariance_mm2: FloatArray, variance_rad2: float) -> float:
+    """The smallest lever ``L`` at which the rotation prior uses at most half of the pose Gaussian's precision.
+
+    ``L^2 >= 3 Sigma_max / s^2`` (:func:`rotation_prior_terms`).
+    """
+    return float(np.sqrt(3.0 * float(np.linalg.eigvalsh(covariance_mm2)[-1]) / variance_rad2))
+
+
+def rotation_prior_terms(
+    model: PoseGaussian, rotation: RotationGaussian | None, lever_mm: float
+) -> tuple[FloatArray, FloatArray]:
+    """Motion-prior precisions (5, 3, 3) and means (5, 3) of the virtual points: pose and rotation Gaussians.
+
+    The centroid point ``c`` carries the pose Gaussian ``sigma_d^2 |c_k - m|^2_{Sigma^{-1}}``.
+    The rotation Gaussian ``R_k = Exp(w) R_bar``, ``w ~ N(0, s^2 I)`` is
+    ``sigma_d^2 |w|^2 / s^2 ~ sigma_d^2 |R_k - R_bar|_F^2 / (2 s^2)``, chordal; on the
+    four lever points ``y_kj = c_k + R_k L v_j`` a prior ``lambda |y_kj - (m + R_bar L v_j)|^2``
+    gives exactly ``4 lambda |c_k - m|^2 + (4/3) L^2 lambda |R_k - R_bar|_F^2``
+    (``sum_j v_j = 0``, ``sum_j v_j v_j^T = 4/3 I``), so ``lambda = 3 sigma_d^2 / (8 L^2 s^2)``
+    and the centroid's precision is lowered by ``4 lambda I`` to keep the translation
+    Gaussian as estimated. With ``L^2 >= 3 Sigma_max / s^2`` (:func:`_prior_lever_mm`)
+    that leaves it positive definite.
+    """
+    noise2 = model.noise_mm**2
+    inverse = noise2 * np.linalg.inv(model.covariance_mm2)
+    precision = np.zeros((N_VIRTUAL, 3, 3))
+    means = np.zeros((N_VIRTUAL, 3))
+    precision[0] = 0.5 * (inverse + inverse.T)
+    means[0] = model.mean_mm
+    if rotation is None or lever_mm <= 0:
+        return precision, means
+    lam = 3.0 * noise2 / (8.0 * lever_mm**2 * rotation.variance_rad2)
+    precision[0] -= 4.0 * lam * np.eye(3)
+    precision[1:] = lam * np.eye(3)
+    means[1:] = model.mean_mm + lever_mm * TETRAHEDRON @ rotation.mean.T
+    return precision, means
+
+
 def statistical_problem(
     problem: Problem,
     model: PoseGaussian,
     settings: StatisticalSettings,
     data_weights: FloatArray | None = None,
     rotation_step_rad2: float | None = None,
+    rotation: RotationGaussian | None = None,
 ) -> Problem:
     """The fixed-weight problem ``F_stat`` of the module docstring for an estimated pose model.
 
@@ -387,6 +531,9 @@ def statistical_problem(
     rotation_step_rad2 : float, optional
         ``q_w^2``, variance per axis of the rotation step over ``dt_ref`` (rad^2); None:
         no rotation random walk beyond the one the real points imply.
+    rotation : RotationGaussian, optional
+        The stationary rotation prior, carried by the lever points (:func:`rotation_prior_terms`);
+        None: none.
 
     Returns
     -------
@@ -398,13 +545,15 @@ def statistical_problem(
     n_total = problem.n_points + N_VIRTUAL
     walk = problem.n_frames > 1 and settings.random_walk_scale > 0
     temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
+    if rotation is not None and rotation_step_rad2 is not None:
+        rotation_step_rad2, rotation = ar1_rotation_terms(rotation_step_rad2, rotation)
     lever = _lever_mm(problem, temporal, noise2, rotation_step_rad2)
+    if rotation is not None:
+        lever = max(lever, _prior_lever_mm(model.covariance_mm2, rotation.variance_rad2))
     augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
-    precision = np.zeros((n_total, 3, 3))
-    inverse = noise2 * np.linalg.inv(model.covariance_mm2)
-    precision[problem.n_points] = 0.5 * (inverse + inverse.T)
-    means = np.zeros((n_total, 3))
-    means[problem.n_points] = model.mean_mm
+    precision, means = rotation_prior_terms(model, rotation, lever)
+    precision = np.concatenate([np.zeros((problem.n_points, 3, 3)), precision])
+    means = np.concatenate([np.zeros((problem.n_points, 3)), means])
     changes: dict[str, Any] = {
         "rigid_weight": max(noise2 / settings.deformation_mm**2, settings.min_rigid_weight),
         "motion_prior_mean_mm": means,
@@ -527,6 +676,9 @@ def fit_statistical(
     previous_noise = np.inf
     rounds = 0
     frame_noise = max(frame_fit_noise_mm(base, solve, **solver_options), settings.min_noise_mm)
+    vague = RotationGaussian(np.eye(3), np.radians(VAGUE_ROTATION_SD_DEG) ** 2)
+    rotation: RotationGaussian | None = vague if settings.rotation_prior else None
+    kept_step: float | None = None
     for round_ in range(int(settings.rounds)):
         current = base.with_options(data_weights=weights)
         # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
@@ -542,23 +694,74 @@ def fit_statistical(
                 current, rotations, rotation_dof=True, min_std_mm=settings.min_std_mm,
                 min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
             )  # fmt: skip
-        previous_noise, rounds = gaussian.noise_mm, round_ + 1
         rotation_step = None
-        if result is not None:  # from the last solution, with this round's sigma_d
+        if result is not None and (round_ == 1 or rotation is None):  # from the last solution
             floor = np.radians(settings.min_rotation_step_deg) ** 2
             rotation_step = rotation_step_variance(
                 final, result, gaussian.reference_interval_s, floor, settings.rotation_step_fraction
             )
+        # The rotation model (spread and step) is learnt from round 1's per-frame rotations only,
+        # then kept: re-estimated from a solution it has smoothed, it would read its own smoothing.
+        if round_ == 1 and rotation is not None and result is not None:
+            rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian.noise_mm, settings)
+            kept_step = rotation_step
+        elif round_ > 1 and rotation is not None:
+            rotation_step = kept_step
+        previous_noise, rounds = gaussian.noise_mm, round_ + 1
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
         # walk there, so that the first rotations come from each frame's own rays.
         round_settings = settings if round_ > 0 else replace(settings, random_walk_scale=0.0)
-        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step)
+        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step, rotation)
         result = solve(final, initial=_initial(problem, gaussian, result), **solver_options)
         rotations = result.rotations
         real = result.points_mm[:, : problem.n_points]
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
     assert result is not None and gaussian is not None
-    return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start)
+    extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
+    return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
+
+
+def rotation_model_info(rotation: RotationGaussian | None, step_rad2: float | None) -> dict[str, Any]:
+    """The learnt rotation model as JSON-ready figures (degrees): spread, step, and the final problem's terms."""
+    if rotation is None or step_rad2 is None:
+        return {"rotation_prior": None}
+    from .so3 import log
+
+    walk, stationary = ar1_rotation_terms(step_rad2, rotation)
+    return {
+        "rotation_prior": {
+            "spread_deg": float(np.degrees(np.sqrt(rotation.variance_rad2))),
+            "step_deg": float(np.degrees(np.sqrt(step_rad2))),
+            "mean_angle_deg": float(np.degrees(np.linalg.norm(log(rotation.mean)))),
+            "stationary_sd_deg": float(np.degrees(np.sqrt(stationary.variance_rad2))),
+            "walk_step_deg": None if walk is None else float(np.degrees(np.sqrt(walk))),
+        }
+    }
+
+
+def _learn_rotation(
+    final: Problem,
+    result: Result,
+    prior: RotationGaussian,
+    fit_noise_mm: float,
+    noise_mm: float,
+    settings: StatisticalSettings,
+) -> RotationGaussian | None:
+    """The rotation Gaussian from round 1's solution (per-frame rotations under the vague prior).
+
+    Its covariances are scaled with this round's ``sigma_d``; the vague prior's share of the
+    information was ``sigma_fit^2 / s_0^2`` in these units. None (no rotation prior) when the
+    Hessian there is singular.
+    """
+    from .uncertainty import pose_covariances
+
+    try:
+        cov = pose_covariances(final, result, noise_mm)[:, :3, :3]
+    except InputError:
+        return None
+    seen = replace(prior, variance_rad2=prior.variance_rad2 * noise_mm**2 / fit_noise_mm**2)
+    floor = np.radians(settings.min_rotation_sd_deg) ** 2
+    return estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor)
 
 
 def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_options: Any) -> float:
@@ -598,6 +801,7 @@ def _finish_fit(
     settings: StatisticalSettings,
     rounds: int,
     seconds: float,
+    extra: dict[str, Any] | None = None,
 ) -> ModelFit:
     from .uncertainty import pose_standard_deviations
 
@@ -613,6 +817,7 @@ def _finish_fit(
         "downweighted": int(np.sum(final.data_weights[final.mask] < 0.5)),
         "rounds": rounds,
         "settings": {k: float(v) for k, v in vars(settings).items()},
+        **(extra or {}),
     }
     sd = pose_standard_deviations(final, result, gaussian.noise_mm)
     full = replace(
