@@ -159,6 +159,8 @@ class StatisticalSettings:
         spread estimated by EM from round 1's rotations; False: none.
     min_rotation_sd_deg : float
         Floor of its ``s`` (degrees per axis).
+    rotation_coupling : bool
+        Let the rotation's mean follow the centroid (:attr:`RotationGaussian.coupling`).
     """
 
     deformation_mm: float = 0.01
@@ -172,6 +174,7 @@ class StatisticalSettings:
     min_rigid_weight: float = 100.0
     rotation_prior: bool = True
     min_rotation_sd_deg: float = 0.02
+    rotation_coupling: bool = True
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
@@ -235,11 +238,16 @@ class RotationGaussian:
         ``s^2``, variance per axis of the rotation vector about ``R_bar`` (rad^2).
     iterations : int
         EM iterations.
+    coupling : ndarray, shape (3, 3), optional
+        ``B`` (rad per mm): the rotation's mean follows the centroid, ``w_k ~ N(B (c_k - m), s^2 I)``
+        (the 6-DoF pose Gaussian with a translation-rotation cross-covariance, written as the
+        translation's marginal and the rotation's conditional); None: no coupling.
     """
 
     mean: FloatArray
     variance_rad2: float
     iterations: int = 0
+    coupling: FloatArray | None = None
 
 
 #: The weak rotation prior of round 1 (sd per axis, deg): it keeps every frame's rotation
@@ -254,6 +262,7 @@ def estimate_rotation_gaussian(
     prior: RotationGaussian,
     *,
     floor_rad2: float,
+    covariates_mm: FloatArray | None = None,
     iterations: int = 500,
     tol: float = 1e-10,
 ) -> RotationGaussian:
@@ -268,7 +277,10 @@ def estimate_rotation_gaussian(
     posterior means, ``s^2`` their scatter plus the mean posterior variance, per axis)
     converges to the maximum-likelihood spread: a target that does not rotate gets a
     small ``s`` (a strong prior), one that rotates a large one. ``R_bar = Exp(mu) R_0``
-    about the chordal mean ``R_0``. ``s^2`` is never below ``floor_rad2``.
+    about the chordal mean ``R_0``. ``s^2`` is never below ``floor_rad2``. With
+    ``covariates_mm`` (the centroids' departures ``c_k - m``, shape (N, 3)) the mean is
+    ``mu + B (c_k - m)`` and the M-step regresses the posterior means on ``(1, c_k - m)``:
+    ``B`` is the coupling of :class:`RotationGaussian`, ``s^2`` the residual spread.
     """
     from .so3 import exp, log
 
@@ -281,19 +293,25 @@ def estimate_rotation_gaussian(
     info = posterior_info - eye / prior.variance_rad2
     val, vec = np.linalg.eigh(0.5 * (info + info.transpose(0, 2, 1)))
     info = np.einsum("kab,kb,kcb->kac", vec, np.maximum(val, 0.0), vec)
-    mu, s2 = np.zeros(3), max(float(np.mean(w**2)), floor_rad2)
+    design = np.ones((w.shape[0], 1))
+    if covariates_mm is not None:
+        design = np.column_stack([design, covariates_mm])
+    coef = np.zeros((design.shape[1], 3))
+    s2 = max(float(np.mean(w**2)), floor_rad2)
     count = 0
     while count < iterations:
         count += 1
         cov = np.linalg.inv(info + eye / s2)
-        post = np.einsum("kab,kb->ka", cov, h + mu / s2)
-        mu = post.mean(axis=0)
-        new = max(float(np.mean(np.sum((post - mu) ** 2, axis=1) + np.trace(cov, axis1=1, axis2=2))) / 3.0, floor_rad2)
+        post = np.einsum("kab,kb->ka", cov, h + design @ coef / s2)
+        coef = np.linalg.lstsq(design, post, rcond=None)[0]
+        resid = post - design @ coef
+        new = max(float(np.mean(np.sum(resid**2, axis=1) + np.trace(cov, axis1=1, axis2=2))) / 3.0, floor_rad2)
         done = abs(new - s2) <= tol * s2
         s2 = new
         if done:
             break
-    return RotationGaussian(np.asarray(exp(mu) @ base, dtype=np.float64), s2, count)
+    coupling = None if covariates_mm is None else np.ascontiguousarray(coef[1:].T)
+    return RotationGaussian(np.asarray(exp(coef[0]) @ base, dtype=np.float64), s2, count, coupling)
 
 
 def _em_step(
@@ -472,17 +490,22 @@ def ar1_rotation_terms(step_rad2: float, rotation: RotationGaussian) -> tuple[fl
     return walk, replace(rotation, variance_rad2=s2 * (2.0 - a) / a)
 
 
-def _prior_lever_mm(covariance_mm2: FloatArray, variance_rad2: float) -> float:
-    """The smallest lever ``L`` at which the rotation prior uses at most half of the pose Gaussian's precision.
+def _prior_lever_mm(model: PoseGaussian, rotation: RotationGaussian) -> float:
+    """The smallest lever ``L`` at which the rotation prior uses at most half of the centroid's precision.
 
-    ``L^2 >= 3 Sigma_max / s^2`` (:func:`rotation_prior_terms`).
+    ``4 lambda <= eig_min(sigma_d^2 Sigma^{-1} + q B^T B) / 2`` with ``lambda = 3 q / (8 L^2)``,
+    ``q = sigma_d^2 / s^2`` (:func:`rotation_prior_terms`); without coupling ``L^2 >= 3 Sigma_max / s^2``.
     """
-    return float(np.sqrt(3.0 * float(np.linalg.eigvalsh(covariance_mm2)[-1]) / variance_rad2))
+    q = model.noise_mm**2 / rotation.variance_rad2
+    joint = model.noise_mm**2 * np.linalg.inv(model.covariance_mm2)
+    if rotation.coupling is not None:
+        joint = joint + q * rotation.coupling.T @ rotation.coupling
+    return float(np.sqrt(3.0 * q / float(np.linalg.eigvalsh(0.5 * (joint + joint.T))[0])))
 
 
 def rotation_prior_terms(
     model: PoseGaussian, rotation: RotationGaussian | None, lever_mm: float
-) -> tuple[FloatArray, FloatArray]:
+) -> tuple[FloatArray | None, FloatArray]:
     """Motion-prior precisions (5, 3, 3) and means (5, 3) of the virtual points: pose and rotation Gaussians.
 
     The centroid point ``c`` carries the pose Gaussian ``sigma_d^2 |c_k - m|^2_{Sigma^{-1}}``.
@@ -504,10 +527,108 @@ def rotation_prior_terms(
     if rotation is None or lever_mm <= 0:
         return precision, means
     lam = 3.0 * noise2 / (8.0 * lever_mm**2 * rotation.variance_rad2)
+    levers = lever_mm * TETRAHEDRON @ rotation.mean.T  # u_j = R_bar L v_j
     precision[0] -= 4.0 * lam * np.eye(3)
     precision[1:] = lam * np.eye(3)
-    means[1:] = model.mean_mm + lever_mm * TETRAHEDRON @ rotation.mean.T
+    means[1:] = model.mean_mm + levers
+    if rotation.coupling is not None:
+        return _coupled_lever_precisions(precision, levers, rotation.coupling, noise2 / rotation.variance_rad2), means
     return precision, means
+
+
+def _lever_cross_map(levers: FloatArray) -> FloatArray:
+    """The linear map from four symmetric ``Delta_j`` (24 numbers) to three 3 x 3 sums (27 rows).
+
+    ``sum_j Delta_j [u_j]x``, ``sum_j [u_j]x^T Delta_j [u_j]x`` and ``sum_j Delta_j``.
+    """
+    from .so3 import hat
+
+    cross = hat(levers)
+    columns = []
+    for j in range(4):
+        for a, b in zip(*np.triu_indices(3), strict=True):
+            delta = np.zeros((3, 3))
+            delta[a, b] = delta[b, a] = 1.0
+            columns.append(
+                np.concatenate([(delta @ cross[j]).ravel(), (cross[j].T @ delta @ cross[j]).ravel(), delta.ravel()])
+            )
+    return np.array(columns).T
+
+
+def _coupled_lever_precisions(
+    precision: FloatArray, levers: FloatArray, coupling: FloatArray, rotation_precision: float
+) -> FloatArray | None:
+    """The virtual points' precisions with the coupling ``q |w - B (c - m)|^2`` (``q = sigma_d^2 / s^2``).
+
+    On the lever points ``e_j = y_j - mu_j = c~ - [u_j]x w~`` (small angles), so per-point
+    precisions ``lambda I + Delta_j`` give the cross term ``-2 c~^T (sum_j Delta_j [u_j]x) w~``:
+    ``Delta_j`` (symmetric, the least-norm solution) with ``sum_j Delta_j [u_j]x = q B^T``
+    and ``sum_j [u_j]x^T Delta_j [u_j]x = 0`` leaves the rotation block as it was; the
+    centroid's precision becomes ``sigma_d^2 Sigma^{-1} + q B^T B - 4 lambda I - sum_j Delta_j``,
+    so that the translation block is the joint one. ``tr(Delta_j [u_j]x) = 0`` for any
+    symmetric ``Delta_j``: ``B`` must be traceless. None where the result is not positive
+    semi-definite (a coupling too strong for the lever).
+    """
+    matrix = _lever_cross_map(levers)[:18]
+    target = np.concatenate([(rotation_precision * coupling.T).ravel(), np.zeros(9)])
+    solution, *_ = np.linalg.lstsq(matrix, target, rcond=None)
+    if np.linalg.norm(matrix @ solution - target) > 1e-9 * max(float(np.linalg.norm(target)), 1e-300):
+        return None
+    rows, cols = np.triu_indices(3)
+    delta = np.zeros((4, 3, 3))
+    delta[:, rows, cols] = solution.reshape(4, 6)
+    delta[:, cols, rows] = solution.reshape(4, 6)
+    out = precision.copy()
+    out[1:] += delta
+    out[0] += rotation_precision * coupling.T @ coupling - delta.sum(axis=0)
+    if np.all(np.linalg.eigvalsh(out) >= -1e-12 * float(np.max(np.abs(out)))):
+        return out
+    return None
+
+
+#: Shares of the coupling ``B`` tried, largest first, until the virtual points can carry it.
+COUPLING_SHARES = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
+
+
+def virtual_point_terms(
+    problem: Problem,
+    model: PoseGaussian,
+    temporal_weight: float,
+    rotation_step_rad2: float | None,
+    rotation: RotationGaussian | None,
+) -> tuple[float, FloatArray, FloatArray]:
+    """Lever ``L``, precisions (5, 3, 3) and means (5, 3) of the virtual points for the pose and rotation models.
+
+    The rotation model is split into walk and stationary terms (:func:`ar1_rotation_terms`);
+    ``L`` is the walk's (:func:`_lever_mm`), raised where the stationary term needs more
+    (:func:`_prior_lever_mm`). A coupling ``B`` that the lever points cannot carry at that
+    ``L`` (their precisions would not be positive semi-definite) is shrunk to the largest
+    share ``f`` in :data:`COUPLING_SHARES` they can; its trace (a rotation about the
+    direction of the translation, which no per-point term can couple) is dropped. The part
+    given up, ``B - B_used``, is added to the residual spread,
+    ``s^2 + tr((B - B_used) Sigma (B - B_used)^T) / 3``, so that the rotation is not held
+    tighter than the model can say.
+    """
+    noise2 = model.noise_mm**2
+    shares = COUPLING_SHARES if rotation is not None and rotation.coupling is not None else (0.0,)
+    for share in shares:
+        current, step = rotation, rotation_step_rad2
+        if rotation is not None and rotation.coupling is not None:
+            b = rotation.coupling
+            used = share * (b - np.diag(np.diag(b)))  # traceless: a screw about an axis is not representable
+            lost = float(np.trace((b - used) @ model.covariance_mm2 @ (b - used).T))
+            current = replace(
+                rotation, variance_rad2=rotation.variance_rad2 + lost / 3.0, coupling=used if share > 0 else None
+            )
+        if current is not None and step is not None:
+            step, current = ar1_rotation_terms(step, current)
+        lever = _lever_mm(problem, temporal_weight, noise2, step)
+        if current is not None:
+            lever = max(lever, _prior_lever_mm(model, current))
+        precision, means = rotation_prior_terms(model, current, lever)
+        if precision is not None:
+            return lever, precision, means
+    raise AssertionError("an uncoupled rotation prior is always representable")  # pragma: no cover
 
 
 def statistical_problem(
@@ -545,13 +666,8 @@ def statistical_problem(
     n_total = problem.n_points + N_VIRTUAL
     walk = problem.n_frames > 1 and settings.random_walk_scale > 0
     temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
-    if rotation is not None and rotation_step_rad2 is not None:
-        rotation_step_rad2, rotation = ar1_rotation_terms(rotation_step_rad2, rotation)
-    lever = _lever_mm(problem, temporal, noise2, rotation_step_rad2)
-    if rotation is not None:
-        lever = max(lever, _prior_lever_mm(model.covariance_mm2, rotation.variance_rad2))
+    lever, precision, means = virtual_point_terms(problem, model, temporal, rotation_step_rad2, rotation)
     augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
-    precision, means = rotation_prior_terms(model, rotation, lever)
     precision = np.concatenate([np.zeros((problem.n_points, 3, 3)), precision])
     means = np.concatenate([np.zeros((problem.n_points, 3)), means])
     changes: dict[str, Any] = {
@@ -703,7 +819,7 @@ def fit_statistical(
         # The rotation model (spread and step) is learnt from round 1's per-frame rotations only,
         # then kept: re-estimated from a solution it has smoothed, it would read its own smoothing.
         if round_ == 1 and rotation is not None and result is not None:
-            rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian.noise_mm, settings)
+            rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian, settings)
             kept_step = rotation_step
         elif round_ > 1 and rotation is not None:
             rotation_step = kept_step
@@ -744,16 +860,19 @@ def _learn_rotation(
     result: Result,
     prior: RotationGaussian,
     fit_noise_mm: float,
-    noise_mm: float,
+    gaussian: PoseGaussian,
     settings: StatisticalSettings,
 ) -> RotationGaussian | None:
     """The rotation Gaussian from round 1's solution (per-frame rotations under the vague prior).
 
     Its covariances are scaled with this round's ``sigma_d``; the vague prior's share of the
     information was ``sigma_fit^2 / s_0^2`` in these units. None (no rotation prior) when the
-    Hessian there is singular.
+    Hessian there is singular. With :attr:`StatisticalSettings.rotation_coupling` the
+    rotation's mean follows the pose Gaussian's posterior centroids (``B``).
     """
     from .uncertainty import pose_covariances
+
+    noise_mm = gaussian.noise_mm
 
     try:
         cov = pose_covariances(final, result, noise_mm)[:, :3, :3]
@@ -761,7 +880,13 @@ def _learn_rotation(
         return None
     seen = replace(prior, variance_rad2=prior.variance_rad2 * noise_mm**2 / fit_noise_mm**2)
     floor = np.radians(settings.min_rotation_sd_deg) ** 2
-    return estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor)
+    if not settings.rotation_coupling:
+        return estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor)
+    # The si motion is seen by every projection; lr and ap are partly depth, poorly known per frame.
+    si = (gaussian.posterior_mean_mm - gaussian.mean_mm)[:, 2:]
+    fit = estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor, covariates_mm=si)
+    assert fit.coupling is not None
+    return replace(fit, coupling=np.column_stack([np.zeros((3, 2)), fit.coupling]))
 
 
 def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_options: Any) -> float:
