@@ -537,21 +537,16 @@ def rotation_prior_terms(
 
 
 def _lever_cross_map(levers: FloatArray) -> FloatArray:
-    """The linear map from four symmetric ``Delta_j`` (24 numbers) to three 3 x 3 sums (27 rows).
-
-    ``sum_j Delta_j [u_j]x``, ``sum_j [u_j]x^T Delta_j [u_j]x`` and ``sum_j Delta_j``.
-    """
+    """The linear map from four vectors ``a_j`` (12 numbers) to ``sum_j u_j a_j^T [u_j]x`` (9 numbers)."""
     from .so3 import hat
 
     cross = hat(levers)
     columns = []
     for j in range(4):
-        for a, b in zip(*np.triu_indices(3), strict=True):
-            delta = np.zeros((3, 3))
-            delta[a, b] = delta[b, a] = 1.0
-            columns.append(
-                np.concatenate([(delta @ cross[j]).ravel(), (cross[j].T @ delta @ cross[j]).ravel(), delta.ravel()])
-            )
+        for a in range(3):
+            vector = np.zeros(3)
+            vector[a] = 1.0
+            columns.append(np.outer(levers[j], vector @ cross[j]).ravel())
     return np.array(columns).T
 
 
@@ -560,24 +555,30 @@ def _coupled_lever_precisions(
 ) -> FloatArray | None:
     """The virtual points' precisions with the coupling ``q |w - B (c - m)|^2`` (``q = sigma_d^2 / s^2``).
 
-    On the lever points ``e_j = y_j - mu_j = c~ - [u_j]x w~`` (small angles), so per-point
-    precisions ``lambda I + Delta_j`` give the cross term ``-2 c~^T (sum_j Delta_j [u_j]x) w~``:
-    ``Delta_j`` (symmetric, the least-norm solution) with ``sum_j Delta_j [u_j]x = q B^T``
-    and ``sum_j [u_j]x^T Delta_j [u_j]x = 0`` leaves the rotation block as it was; the
-    centroid's precision becomes ``sigma_d^2 Sigma^{-1} + q B^T B - 4 lambda I - sum_j Delta_j``,
-    so that the translation block is the joint one. ``tr(Delta_j [u_j]x) = 0`` for any
-    symmetric ``Delta_j``: ``B`` must be traceless. None where the result is not positive
-    semi-definite (a coupling too strong for the lever).
+    On the lever points ``e_j = y_j - mu_j = c~ - [u_j]x w~`` (small angles), per-point
+    precisions ``lambda I + Delta_j`` give the cross term ``-2 c~^T (sum_j Delta_j [u_j]x) w~``
+    and the rotation block ``sum_j [u_j]x^T (lambda I + Delta_j) [u_j]x``. With
+    ``Delta_j = a_j u_j^T + u_j a_j^T + alpha u_j u_j^T`` (``a_j`` orthogonal to ``u_j``, the
+    least-norm solution of ``sum_j u_j a_j^T [u_j]x = q B^T``) the rotation block is left
+    as it was (``u_j^T [u_j]x = 0``), the cross term is the wanted one, and
+    ``alpha = 2 max_j |a_j|^2 / lambda`` keeps every ``lambda I + Delta_j`` positive definite
+    (its smallest eigenvalue is about ``lambda - |a_j|^2 / alpha``). The centroid's precision
+    becomes ``sigma_d^2 Sigma^{-1} + q B^T B - 4 lambda I - sum_j Delta_j``, so that the
+    translation block is the joint one. ``B`` must be traceless (``tr(u a^T [u]x) = 0``).
+    None where the centroid's precision is not positive semi-definite (a coupling too strong
+    for the pose Gaussian to give up the precision it needs).
     """
-    matrix = _lever_cross_map(levers)[:18]
-    target = np.concatenate([(rotation_precision * coupling.T).ravel(), np.zeros(9)])
-    solution, *_ = np.linalg.lstsq(matrix, target, rcond=None)
-    if np.linalg.norm(matrix @ solution - target) > 1e-9 * max(float(np.linalg.norm(target)), 1e-300):
-        return None
-    rows, cols = np.triu_indices(3)
-    delta = np.zeros((4, 3, 3))
-    delta[:, rows, cols] = solution.reshape(4, 6)
-    delta[:, cols, rows] = solution.reshape(4, 6)
+    target = (rotation_precision * coupling.T).ravel()
+    solution, *_ = np.linalg.lstsq(_lever_cross_map(levers), target, rcond=None)
+    a = solution.reshape(4, 3)
+    unit = levers / np.linalg.norm(levers, axis=1, keepdims=True)
+    a = a - np.sum(a * unit, axis=1, keepdims=True) * unit
+    lam = float(precision[1, 0, 0])
+    alpha = 2.0 * float(np.max(np.sum(a**2, axis=1))) / lam
+    delta = (
+        np.einsum("ja,jb->jab", a, levers) + np.einsum("ja,jb->jab", levers, a)
+        + alpha * np.einsum("ja,jb->jab", levers, levers)
+    )  # fmt: skip
     out = precision.copy()
     out[1:] += delta
     out[0] += rotation_precision * coupling.T @ coupling - delta.sum(axis=0)
