@@ -48,6 +48,17 @@ with ``mu_i = R_bar x_i + m_T``:
   the other axes follow the shape of ``Sigma_T``: ``a_j = Sigma_si / Sigma_jj``,
   ``w_t = gamma sigma_d^2 / (n q_si^2)`` (``gamma``: :attr:`StatisticalSettings.random_walk_scale`).
   On rigid points it is a random walk of the pose (translation and rotation together);
+- **rotation Gaussian** (stationary, about the chordal mean ``R_bar``): ``R_k = Exp(w_k) R_bar``,
+  ``w_k ~ N(B (c_k - m_T), s^2 I)``, the term ``sigma_d^2 |R_k - R_bar|_F^2 / (2 s^2)``
+  (chordal) with the coupling ``B`` on top (:class:`RotationGaussian`). ``R_bar``, ``s^2``
+  and ``B`` (the rotation's mean following the si motion) are learnt by EM from round 1's
+  per-frame rotations, corrected for their posterior variances
+  (:func:`estimate_rotation_gaussian`): a target that does not rotate gets a small ``s``
+  (a strong prior), one that rotates a large one. Together with the rotation walk it is a
+  first-order autoregression (:func:`ar1_rotation_terms`: the spread is not counted twice).
+  It is carried by the four lever points (:func:`rotation_prior_terms`, exact in the
+  chordal form); ``B`` only as far as their precisions stay positive semi-definite
+  (:func:`virtual_point_terms`), the rest counted as spread;
 - **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`),
   never above ``sigma_d / sqrt(min_rigid_weight)`` (:attr:`StatisticalSettings.min_rigid_weight`);
 - **data**: ``sigma_d`` from the EM (the expected residual per direction, corrected for
@@ -72,6 +83,12 @@ Y-step's banded system only (``Lambda`` on the diagonal blocks, ``Lambda mu_i`` 
 right-hand side). A prior written directly on ``T_k`` with an anisotropic ``Sigma_T``,
 or a term ``|R_{k+1} - R_k|^2`` coupling rotations, would break that closed form (the
 per-frame problem would be a generalised Procrustes problem); the model avoids both.
+The rotation Gaussian ``|R_k - R_bar|_F^2`` is, on the lever points, a prior
+``lambda |y_kj - (m_T + R_bar L v_j)|^2`` per point: the Y-step pulls the lever points
+towards the rotated configuration, and they reach ``R_k`` through Horn's cross-covariance
+of all ``n + 5`` points, like the markers; the coupling ``B`` is a full 3 x 3 precision per lever point, still a per-point term
+in the Y-step. Nothing new reaches the solvers: every formulation sees an ordinary
+motion prior.
 
 Python API (for online use)
 ---------------------------
@@ -597,8 +614,8 @@ def virtual_point_terms(
     temporal_weight: float,
     rotation_step_rad2: float | None,
     rotation: RotationGaussian | None,
-) -> tuple[float, FloatArray, FloatArray]:
-    """Lever ``L``, precisions (5, 3, 3) and means (5, 3) of the virtual points for the pose and rotation models.
+) -> tuple[float, FloatArray, FloatArray, float]:
+    """Lever ``L``, precisions (5, 3, 3), means (5, 3) of the virtual points, and the share of ``B`` carried.
 
     The rotation model is split into walk and stationary terms (:func:`ar1_rotation_terms`);
     ``L`` is the walk's (:func:`_lever_mm`), raised where the stationary term needs more
@@ -628,7 +645,7 @@ def virtual_point_terms(
             lever = max(lever, _prior_lever_mm(model, current))
         precision, means = rotation_prior_terms(model, current, lever)
         if precision is not None:
-            return lever, precision, means
+            return lever, precision, means, share if current is not None and current.coupling is not None else 0.0
     raise AssertionError("an uncoupled rotation prior is always representable")  # pragma: no cover
 
 
@@ -667,7 +684,7 @@ def statistical_problem(
     n_total = problem.n_points + N_VIRTUAL
     walk = problem.n_frames > 1 and settings.random_walk_scale > 0
     temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
-    lever, precision, means = virtual_point_terms(problem, model, temporal, rotation_step_rad2, rotation)
+    lever, precision, means, _ = virtual_point_terms(problem, model, temporal, rotation_step_rad2, rotation)
     augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
     precision = np.concatenate([np.zeros((problem.n_points, 3, 3)), precision])
     means = np.concatenate([np.zeros((problem.n_points, 3)), means])
@@ -835,6 +852,9 @@ def fit_statistical(
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
     assert result is not None and gaussian is not None
     extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
+    if rotation is not None and rotation.coupling is not None and rounds > 1:
+        share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
+        extra["rotation_prior"].update(coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share)
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
 
 

@@ -91,3 +91,48 @@ def test_rotation_prior_does_not_freeze_a_smooth_rotation():
     info = fit.info["rotation_prior"]
     assert info["spread_deg"] > 4.0 and info["stationary_sd_deg"] > 3 * info["spread_deg"]
     assert _rotation_rms_deg(fit.result.rotations, sim.truth_rotations) < 2.3  # per-frame bound at 0.22 mm
+
+
+def _linearised_pose(final, gaussian, mean_rotation, rng, frames):
+    """Rigid points at small rotations ``R_bar + [w]x R_bar`` (the lever terms' own linearisation)."""
+    from pm3opt.so3 import hat
+
+    w = rng.normal(scale=0.01, size=(frames, 3))
+    rot = mean_rotation[None] + np.einsum("kab,bc->kac", hat(w), mean_rotation)
+    offset = rng.normal(scale=2.0, size=(frames, 3))
+    centre = final.reference_mm[final.n_points - 5]
+    t = gaussian.mean_mm + offset - np.einsum("kab,b->ka", rot, centre)
+    y = np.einsum("kab,ib->kia", rot, final.reference_mm) + t[:, None]
+    return w, offset, rot, t, y
+
+
+def test_coupling_on_the_lever_points_is_the_conditional_rotation_gaussian():
+    """With a coupling the virtual points carry sigma^2 |c~|^2_{Sigma^-1} + sigma^2 |w - B c~|^2 / s^2 exactly."""
+    from pm3opt.statistical import virtual_point_terms
+
+    sim = simulate("TRM", noise_mm=0.388, seed=3, n_frames=6)
+    gaussian = estimate_pose_gaussian(sim.problem)
+    rng = np.random.default_rng(4)
+    coupling = np.zeros((3, 3))
+    coupling[:2, 2] = [2e-4, -1e-4]  # rotation about lr and ap following the si motion
+    rotation = RotationGaussian(exp(np.array([0.05, -0.02, 0.03])), 1e-4, coupling=coupling)
+    assert virtual_point_terms(sim.problem, gaussian, 0.0, None, rotation)[3] == 1.0
+    final = statistical_problem(sim.problem, gaussian, StatisticalSettings(), rotation=rotation)
+    w, offset, rot, t, y = _linearised_pose(final, gaussian, rotation.mean, rng, 6)
+    noise2 = gaussian.noise_mm**2
+    expected = noise2 * np.einsum("ka,ab,kb->", offset, np.linalg.inv(gaussian.covariance_mm2), offset)
+    expected += noise2 * np.sum((w - offset @ coupling.T) ** 2) / rotation.variance_rad2
+    assert objective_terms(final, y, rot, t)["prior"] == pytest.approx(expected, rel=1e-10)
+
+
+def test_a_coupling_the_points_cannot_carry_is_shrunk_and_counted_as_spread():
+    from pm3opt.statistical import virtual_point_terms
+
+    sim = simulate("TRM", noise_mm=0.388, seed=3, n_frames=6)
+    gaussian = estimate_pose_gaussian(sim.problem)
+    coupling = np.zeros((3, 3))
+    coupling[:2, 2] = [0.05, 0.05]
+    rotation = RotationGaussian(np.eye(3), 1e-6, coupling=coupling)
+    _, precision, _, share = virtual_point_terms(sim.problem, gaussian, 0.0, None, rotation)
+    assert share < 1.0
+    assert np.all(np.linalg.eigvalsh(precision) >= -1e-12 * np.abs(precision).max())
