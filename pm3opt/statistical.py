@@ -86,9 +86,9 @@ per-frame problem would be a generalised Procrustes problem); the model avoids b
 The rotation Gaussian ``|R_k - R_bar|_F^2`` is, on the lever points, a prior
 ``lambda |y_kj - (m_T + R_bar L v_j)|^2`` per point: the Y-step pulls the lever points
 towards the rotated configuration, and they reach ``R_k`` through Horn's cross-covariance
-of all ``n + 5`` points, like the markers; the coupling ``B`` is a full 3 x 3 precision per lever point, still a per-point term
-in the Y-step. Nothing new reaches the solvers: every formulation sees an ordinary
-motion prior.
+of all ``n + 5`` points, like the markers; the coupling ``B`` is a full 3 x 3 precision
+per lever point, still a per-point term in the Y-step. Nothing new reaches the solvers:
+every formulation sees an ordinary motion prior.
 
 Python API (for online use)
 ---------------------------
