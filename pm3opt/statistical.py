@@ -267,9 +267,11 @@ class RotationGaussian:
     coupling: FloatArray | None = None
 
 
-#: The weak rotation prior of round 1 (sd per axis, deg): it keeps every frame's rotation
-#: defined (frames with fewer than three detections) and shrinks a few degrees by about 1 %;
-#: :func:`estimate_rotation_gaussian` removes it from the information it reads.
+#: The vague rotation prior of round 1 (sd per axis, deg): it keeps every frame's rotation
+#: defined (frames with fewer than three detections) and shrinks a well-observed rotation by
+#: well under 1 % (round 1's inflated ``sigma_d`` makes it several times stronger than its
+#: nominal sd; at 30 deg it held TRM's 11 deg back); :func:`estimate_rotation_gaussian`
+#: removes it from the information it reads.
 VAGUE_ROTATION_SD_DEG = 180.0
 
 
