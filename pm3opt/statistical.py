@@ -523,7 +523,7 @@ def _prior_lever_mm(model: PoseGaussian, rotation: RotationGaussian) -> float:
 
 
 def rotation_prior_terms(
-    model: PoseGaussian, rotation: RotationGaussian | None, lever_mm: float
+    model: PoseGaussian, rotation: RotationGaussian | None, lever_mm: float, excess: float = 0.0
 ) -> tuple[FloatArray | None, FloatArray]:
     """Motion-prior precisions (5, 3, 3) and means (5, 3) of the virtual points: pose and rotation Gaussians.
 
@@ -551,7 +551,8 @@ def rotation_prior_terms(
     precision[1:] = lam * np.eye(3)
     means[1:] = model.mean_mm + levers
     if rotation.coupling is not None:
-        return _coupled_lever_precisions(precision, levers, rotation.coupling, noise2 / rotation.variance_rad2), means
+        q = noise2 / rotation.variance_rad2
+        return _coupled_lever_precisions(precision, levers, rotation.coupling, q, excess), means
     return precision, means
 
 
@@ -570,7 +571,7 @@ def _lever_cross_map(levers: FloatArray) -> FloatArray:
 
 
 def _coupled_lever_precisions(
-    precision: FloatArray, levers: FloatArray, coupling: FloatArray, rotation_precision: float
+    precision: FloatArray, levers: FloatArray, coupling: FloatArray, rotation_precision: float, excess: float = 0.0
 ) -> FloatArray | None:
     """The virtual points' precisions with the coupling ``q |w - B (c - m)|^2`` (``q = sigma_d^2 / s^2``).
 
@@ -601,13 +602,26 @@ def _coupled_lever_precisions(
     out = precision.copy()
     out[1:] += delta
     out[0] += rotation_precision * coupling.T @ coupling - delta.sum(axis=0)
-    if np.all(np.linalg.eigvalsh(out) >= -1e-12 * float(np.max(np.abs(out)))):
-        return out
-    return None
+    val, vec = np.linalg.eigh(0.5 * (out[0] + out[0].T))
+    if val[0] < -excess:
+        return None
+    out[0] = (vec * np.maximum(val, 0.0)) @ vec.T  # at most ``excess`` more translation precision
+    return out
 
 
 #: Shares of the coupling ``B`` tried, largest first, until the virtual points can carry it.
 COUPLING_SHARES = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
+
+
+#: Largest translation precision the coupling may add beyond the pose Gaussian's, as a share
+#: of one frame's data information (the median number of detections of a frame).
+COUPLING_EXCESS_SHARE = 0.01
+
+
+def _excess_precision(problem: Problem) -> float:
+    """:data:`COUPLING_EXCESS_SHARE` of the median weighted detections per frame (the data's information per axis)."""
+    weights = np.where(problem.mask, problem.data_weights, 0.0)
+    return COUPLING_EXCESS_SHARE * float(np.median(weights.sum(axis=1)))
 
 
 def virtual_point_terms(
@@ -645,7 +659,7 @@ def virtual_point_terms(
         lever = _lever_mm(problem, temporal_weight, noise2, step)
         if current is not None:
             lever = max(lever, _prior_lever_mm(model, current))
-        precision, means = rotation_prior_terms(model, current, lever)
+        precision, means = rotation_prior_terms(model, current, lever, _excess_precision(problem))
         if precision is not None:
             return lever, precision, means, share if current is not None and current.coupling is not None else 0.0
     raise AssertionError("an uncoupled rotation prior is always representable")  # pragma: no cover
