@@ -259,12 +259,15 @@ class RotationGaussian:
         ``B`` (rad per mm): the rotation's mean follows the centroid, ``w_k ~ N(B (c_k - m), s^2 I)``
         (the 6-DoF pose Gaussian with a translation-rotation cross-covariance, written as the
         translation's marginal and the rotation's conditional); None: no coupling.
+    coupling_sd : ndarray, optional
+        Standard deviations of the estimated coupling's entries.
     """
 
     mean: FloatArray
     variance_rad2: float
     iterations: int = 0
     coupling: FloatArray | None = None
+    coupling_sd: FloatArray | None = None
 
 
 #: The vague rotation prior of round 1 (sd per axis, deg): it keeps every frame's rotation
@@ -329,8 +332,25 @@ def estimate_rotation_gaussian(
         s2 = new
         if done:
             break
-    coupling = None if covariates_mm is None else np.ascontiguousarray(coef[1:].T)
-    return RotationGaussian(np.asarray(exp(coef[0]) @ base, dtype=np.float64), s2, count, coupling)
+    coupling = sd = None
+    if covariates_mm is not None:
+        coupling = np.ascontiguousarray(coef[1:].T)
+        sd = _coefficient_sd(design, info, s2)[:, 1:]
+    return RotationGaussian(np.asarray(exp(coef[0]) @ base, dtype=np.float64), s2, count, coupling, sd)
+
+
+def _coefficient_sd(design: FloatArray, info: FloatArray, s2: float) -> FloatArray:
+    """Standard deviations (3, p) of the regression coefficients of the rotation's mean, by generalised least squares.
+
+    Marginally ``w_k ~ N(coef^T x_k, V_k)``, ``V_k^{-1} = J_k (I + s^2 J_k)^{-1}`` (defined
+    for a singular ``J_k``); the information of ``vec(coef)`` is ``sum_k Z_k^T V_k^{-1} Z_k``
+    with ``Z_k = I_3 kron x_k^T``.
+    """
+    eye = np.eye(3)
+    v_inv = np.einsum("kab,kbc->kac", info, np.linalg.inv(eye + s2 * info))
+    z = np.einsum("ab,kj->kabj", eye, design).reshape(design.shape[0], 3, -1)
+    fisher = np.einsum("kax,kab,kby->xy", z, v_inv, z)
+    return np.sqrt(np.diag(np.linalg.pinv(fisher))).reshape(3, design.shape[1])
 
 
 def _em_step(
@@ -602,26 +622,57 @@ def _coupled_lever_precisions(
     out = precision.copy()
     out[1:] += delta
     out[0] += rotation_precision * coupling.T @ coupling - delta.sum(axis=0)
-    val, vec = np.linalg.eigh(0.5 * (out[0] + out[0].T))
-    if val[0] < -excess:
+    centroid = _with_si_precision(0.5 * (out[0] + out[0].T), excess)
+    if centroid is None:
         return None
-    out[0] = (vec * np.maximum(val, 0.0)) @ vec.T  # at most ``excess`` more translation precision
+    out[0] = centroid
     return out
 
+
+def _with_si_precision(precision: FloatArray, excess: float) -> FloatArray | None:
+    """``precision + e e_si e_si^T`` with the least ``0 <= e <= excess`` that makes it positive semi-definite.
+
+    Only along si (which every projection measures): the lr-ap block must be positive
+    definite already, then ``e = max(0, b^T C^{-1} b - a)`` (Schur complement, ``a`` the si
+    entry, ``b`` its coupling to lr-ap, ``C`` the lr-ap block). None when no such ``e`` exists.
+    """
+    block, cross, si = precision[:2, :2], precision[:2, 2], precision[2, 2]
+    scale = max(float(np.max(np.abs(precision))), 1e-300)
+    if np.linalg.eigvalsh(block)[0] <= 1e-12 * scale:
+        return None
+    extra = max(0.0, float(cross @ np.linalg.solve(block, cross)) - float(si))
+    if extra > excess:
+        return None
+    out = precision.copy()
+    out[2, 2] += extra
+    return out
+
+
+#: A coupling entry is kept when it is this many standard deviations from zero.
+COUPLING_SIGNIFICANCE = 2.0
 
 #: Shares of the coupling ``B`` tried, largest first, until the virtual points can carry it.
 COUPLING_SHARES = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
 
 
-#: Largest translation precision the coupling may add beyond the pose Gaussian's, as a share
-#: of one frame's data information (the median number of detections of a frame).
-COUPLING_EXCESS_SHARE = 0.01
+#: The si bias that the coupling's extra translation precision may cause, as a share of
+#: one frame's si noise (:func:`_excess_precision`).
+COUPLING_BIAS_SHARE = 1.0
 
 
-def _excess_precision(problem: Problem) -> float:
-    """:data:`COUPLING_EXCESS_SHARE` of the median weighted detections per frame (the data's information per axis)."""
+def _excess_precision(problem: Problem, model: PoseGaussian) -> float:
+    """The translation precision the coupling may add beyond the pose Gaussian's (objective units).
+
+    An extra precision ``e`` (against ``n_d``, the median weighted detections of a frame, the
+    data's information per axis) pulls a departure ``D`` from the mean by about
+    ``e D / n_d``; with ``D`` at the pose Gaussian's largest sd and the bias held below
+    :data:`COUPLING_BIAS_SHARE` ``c`` of a frame's noise ``sigma_d / sqrt(n_d)``:
+    ``e = c sigma_d sqrt(n_d / Sigma_max)``. It scales with ``sigma_d``: exact rays get none.
+    """
     weights = np.where(problem.mask, problem.data_weights, 0.0)
-    return COUPLING_EXCESS_SHARE * float(np.median(weights.sum(axis=1)))
+    detections = float(np.median(weights.sum(axis=1)))
+    spread = float(np.linalg.eigvalsh(model.covariance_mm2)[-1])
+    return COUPLING_BIAS_SHARE * model.noise_mm * float(np.sqrt(detections / spread))
 
 
 def virtual_point_terms(
@@ -659,7 +710,7 @@ def virtual_point_terms(
         lever = _lever_mm(problem, temporal_weight, noise2, step)
         if current is not None:
             lever = max(lever, _prior_lever_mm(model, current))
-        precision, means = rotation_prior_terms(model, current, lever, _excess_precision(problem))
+        precision, means = rotation_prior_terms(model, current, lever, _excess_precision(problem, model))
         if precision is not None:
             return lever, precision, means, share if current is not None and current.coupling is not None else 0.0
     raise AssertionError("an uncoupled rotation prior is always representable")  # pragma: no cover
@@ -922,8 +973,12 @@ def _learn_rotation(
     # The si motion is seen by every projection; lr and ap are partly depth, poorly known per frame.
     si = (gaussian.posterior_mean_mm - gaussian.mean_mm)[:, 2:]
     fit = estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor, covariates_mm=si)
-    assert fit.coupling is not None
-    return replace(fit, coupling=np.column_stack([np.zeros((3, 2)), fit.coupling]))
+    assert fit.coupling is not None and fit.coupling_sd is not None
+    # Keep only what the arc shows (|b| > 2 sd): a coupling learnt from noise would invent rotation.
+    keep = np.where(np.abs(fit.coupling) > COUPLING_SIGNIFICANCE * fit.coupling_sd, fit.coupling, 0.0)
+    lost = float(np.sum((fit.coupling - keep) ** 2)) * float(gaussian.covariance_mm2[2, 2]) / 3.0
+    full = np.column_stack([np.zeros((3, 2)), keep])
+    return replace(fit, variance_rad2=fit.variance_rad2 + lost, coupling=full if np.any(keep) else None)
 
 
 def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_options: Any) -> float:

@@ -136,3 +136,28 @@ def test_a_coupling_the_points_cannot_carry_is_shrunk_and_counted_as_spread():
     _, precision, _, share = virtual_point_terms(sim.problem, gaussian, 0.0, None, rotation)
     assert share < 1.0
     assert np.all(np.linalg.eigvalsh(precision) >= -1e-12 * np.abs(precision).max())
+
+
+def test_coupling_adds_at_most_the_allowed_translation_precision():
+    """Where the centroid cannot give up the precision the coupling costs, at most the allowance is added."""
+    from pm3opt.statistical import _excess_precision, virtual_point_terms
+
+    sim = simulate("TRM", noise_mm=0.388, seed=3, n_frames=6)
+    gaussian = estimate_pose_gaussian(sim.problem)
+    coupling = np.zeros((3, 3))
+    coupling[:2, 2] = [0.01, 0.002]
+    rotation = RotationGaussian(np.eye(3), np.radians(1.0) ** 2, coupling=coupling)
+    _, _, _, share = virtual_point_terms(sim.problem, gaussian, 0.0, None, rotation)
+    assert share > 0.0  # carried only thanks to the allowance (without it: none)
+    final = statistical_problem(sim.problem, gaussian, StatisticalSettings(), rotation=rotation)
+    used = share * coupling
+    lost = np.trace((coupling - used) @ gaussian.covariance_mm2 @ (coupling - used).T)
+    q = gaussian.noise_mm**2 / (rotation.variance_rad2 + lost / 3.0)
+    rng = np.random.default_rng(6)
+    w, offset, rot, t, y = _linearised_pose(final, gaussian, rotation.mean, rng, 6)
+    noise2 = gaussian.noise_mm**2
+    wanted = noise2 * np.einsum("ka,ab,kb->", offset, np.linalg.inv(gaussian.covariance_mm2), offset)
+    wanted += q * np.sum((w - offset @ used.T) ** 2)
+    got = objective_terms(final, y, rot, t)["prior"]
+    allowed = _excess_precision(sim.problem, gaussian) * np.sum(offset**2)
+    assert wanted - 1e-9 * wanted <= got <= wanted + allowed
