@@ -161,3 +161,28 @@ def test_coupling_adds_at_most_the_allowed_translation_precision():
     got = objective_terms(final, y, rot, t)["prior"]
     allowed = _excess_precision(sim.problem, gaussian) * np.sum(offset**2)
     assert wanted - 1e-9 * wanted <= got <= wanted + allowed
+
+
+def test_every_formulation_agrees_on_the_coupled_final_problem():
+    """The final problem with the rotation Gaussian and a carried coupling: alternation, QP alternation,
+    IPOPT and the fast solver agree at 1e-9 from the model's solution; the NLP's objective is F."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from rotation_model_tuning import ray_arc
+
+    from formulations.ipopt_joint import solve_ipopt
+    from formulations.qp_ystep import solve_qp_alternation
+    from pm3opt.alternation import solve_alternation
+    from pm3opt.fast import solve_fast
+
+    problem, _, _ = ray_arc(24, 0.5, 1.2, seed=130, still=False)
+    fit = fit_model(problem, "statistical")
+    assert fit.info["rotation_prior"]["coupling_share"] > 0  # the coupling is in the problem
+    full = fit.solution
+    reference = objective_terms(fit.problem, full.points_mm, full.rotations, full.translations_mm)["objective"]
+    assert reference == pytest.approx(full.objective, rel=1e-12)
+    for solve in (solve_fast, solve_alternation, solve_qp_alternation, solve_ipopt):
+        again = solve(fit.problem, initial=full)
+        assert again.objective == pytest.approx(full.objective, rel=1e-9), solve.__name__
