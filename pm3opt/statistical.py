@@ -895,19 +895,9 @@ def fit_statistical(
                 current, rotations, rotation_dof=True, min_std_mm=settings.min_std_mm,
                 min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
             )  # fmt: skip
-        rotation_step = None
-        if result is not None and (round_ == 1 or rotation is None):  # from the last solution
-            floor = np.radians(settings.min_rotation_step_deg) ** 2
-            rotation_step = rotation_step_variance(
-                final, result, gaussian.reference_interval_s, floor, settings.rotation_step_fraction
-            )
-        # The rotation model (spread and step) is learnt from round 1's per-frame rotations only,
-        # then kept: re-estimated from a solution it has smoothed, it would read its own smoothing.
-        if round_ == 1 and rotation is not None and result is not None:
-            rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian, settings)
-            kept_step = rotation_step
-        elif round_ > 1 and rotation is not None:
-            rotation_step = kept_step
+        rotation_step, rotation, kept_step = _rotation_round(
+            round_, final, result, rotation, kept_step, previous_noise, gaussian, settings
+        )
         previous_noise, rounds = gaussian.noise_mm, round_ + 1
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
         # walk there, so that the first rotations come from each frame's own rays.
@@ -919,10 +909,39 @@ def fit_statistical(
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
     assert result is not None and gaussian is not None
     extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
-    if rotation is not None and rotation.coupling is not None and rounds > 1:
+    if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
         share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
         extra["rotation_prior"].update(coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share)
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
+
+
+def _rotation_round(
+    round_: int,
+    final: Problem,
+    result: Result | None,
+    rotation: RotationGaussian | None,
+    kept_step: float | None,
+    previous_noise: float,
+    gaussian: PoseGaussian,
+    settings: StatisticalSettings,
+) -> tuple[float | None, RotationGaussian | None, float | None]:
+    """This round's rotation step ``q_w^2``, rotation model and the step kept for later rounds.
+
+    The rotation model (spread, coupling and step) is learnt from round 1's per-frame
+    rotations only, then kept: re-estimated from a solution it has smoothed, it would read
+    its own smoothing. Without a rotation model the step is re-estimated every round.
+    """
+    step = None
+    if result is not None and (round_ == 1 or rotation is None):  # from the last solution
+        floor = np.radians(settings.min_rotation_step_deg) ** 2
+        interval = gaussian.reference_interval_s
+        step = rotation_step_variance(final, result, interval, floor, settings.rotation_step_fraction)
+    if round_ == 1 and rotation is not None and result is not None:
+        rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian, settings)
+        kept_step = step
+    elif round_ > 1 and rotation is not None:
+        step = kept_step
+    return step, rotation, kept_step
 
 
 def rotation_model_info(rotation: RotationGaussian | None, step_rad2: float | None) -> dict[str, Any]:
