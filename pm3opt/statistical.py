@@ -48,6 +48,17 @@ with ``mu_i = R_bar x_i + m_T``:
   the other axes follow the shape of ``Sigma_T``: ``a_j = Sigma_si / Sigma_jj``,
   ``w_t = gamma sigma_d^2 / (n q_si^2)`` (``gamma``: :attr:`StatisticalSettings.random_walk_scale`).
   On rigid points it is a random walk of the pose (translation and rotation together);
+- **rotation Gaussian** (stationary, about the chordal mean ``R_bar``): ``R_k = Exp(w_k) R_bar``,
+  ``w_k ~ N(B (c_k - m_T), s^2 I)``, the term ``sigma_d^2 |R_k - R_bar|_F^2 / (2 s^2)``
+  (chordal) with the coupling ``B`` on top (:class:`RotationGaussian`). ``R_bar``, ``s^2``
+  and ``B`` (the rotation's mean following the si motion) are learnt by EM from round 1's
+  per-frame rotations, corrected for their posterior variances
+  (:func:`estimate_rotation_gaussian`): a target that does not rotate gets a small ``s``
+  (a strong prior), one that rotates a large one. Together with the rotation walk it is a
+  first-order autoregression (:func:`ar1_rotation_terms`: the spread is not counted twice).
+  It is carried by the four lever points (:func:`rotation_prior_terms`, exact in the
+  chordal form); ``B`` only as far as their precisions stay positive semi-definite
+  (:func:`virtual_point_terms`), the rest counted as spread;
 - **rigid**: markers deform with sd ``sigma_r`` (:attr:`StatisticalSettings.deformation_mm`),
   never above ``sigma_d / sqrt(min_rigid_weight)`` (:attr:`StatisticalSettings.min_rigid_weight`);
 - **data**: ``sigma_d`` from the EM (the expected residual per direction, corrected for
@@ -72,6 +83,12 @@ Y-step's banded system only (``Lambda`` on the diagonal blocks, ``Lambda mu_i`` 
 right-hand side). A prior written directly on ``T_k`` with an anisotropic ``Sigma_T``,
 or a term ``|R_{k+1} - R_k|^2`` coupling rotations, would break that closed form (the
 per-frame problem would be a generalised Procrustes problem); the model avoids both.
+The rotation Gaussian ``|R_k - R_bar|_F^2`` is, on the lever points, a prior
+``lambda |y_kj - (m_T + R_bar L v_j)|^2`` per point: the Y-step pulls the lever points
+towards the rotated configuration, and they reach ``R_k`` through Horn's cross-covariance
+of all ``n + 5`` points, like the markers; the coupling ``B`` is a full 3 x 3 precision
+per lever point, still a per-point term in the Y-step. Nothing new reaches the solvers:
+every formulation sees an ordinary motion prior.
 
 Python API (for online use)
 ---------------------------
@@ -106,11 +123,15 @@ __all__ = [
     "MODEL_NAMES",
     "ModelFit",
     "PoseGaussian",
+    "RotationGaussian",
     "StatisticalSettings",
+    "ar1_rotation_terms",
     "chordal_mean",
     "estimate_pose_gaussian",
+    "estimate_rotation_gaussian",
     "fit_model",
     "fit_statistical",
+    "rotation_prior_terms",
     "statistical_problem",
 ]
 
@@ -150,6 +171,13 @@ class StatisticalSettings:
         believed larger than ``sigma_d / sqrt(min_rigid_weight)`` (a tenth of the noise).
         On nearly exact rays (Simulation I) a fixed ``sigma_r`` would let the pose prior
         move the poorly observed depth; the floor keeps such arcs fitted exactly.
+    rotation_prior : bool
+        The stationary rotation Gaussian about ``R_bar`` (:class:`RotationGaussian`), its
+        spread estimated by EM from round 1's rotations; False: none.
+    min_rotation_sd_deg : float
+        Floor of its ``s`` (degrees per axis).
+    rotation_coupling : bool
+        Let the rotation's mean follow the centroid (:attr:`RotationGaussian.coupling`).
     """
 
     deformation_mm: float = 0.01
@@ -161,6 +189,9 @@ class StatisticalSettings:
     min_rotation_step_deg: float = 0.1
     rotation_step_fraction: float = 0.1
     min_rigid_weight: float = 100.0
+    rotation_prior: bool = True
+    min_rotation_sd_deg: float = 0.02
+    rotation_coupling: bool = True
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
@@ -219,6 +250,116 @@ _SYM_FULL = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 _COFACTOR = np.array([(3, 5, 4, 4), (2, 4, 1, 5), (1, 4, 2, 3), (0, 5, 2, 2), (1, 2, 0, 4), (0, 3, 1, 1)]).T.ravel()
 #: Weights that make ``sum_j w_j a_j b_j`` the trace of ``A B`` for symmetric A, B.
 _SYM_TRACE = np.array([1.0, 2.0, 2.0, 1.0, 2.0, 1.0])
+
+
+@dataclass(frozen=True)
+class RotationGaussian:
+    """The stationary rotation model learnt from an arc: ``R_k = Exp(w_k) R_bar``, ``w_k ~ N(0, s^2 I)``.
+
+    Attributes
+    ----------
+    mean : ndarray, shape (3, 3)
+        ``R_bar``.
+    variance_rad2 : float
+        ``s^2``, variance per axis of the rotation vector about ``R_bar`` (rad^2).
+    iterations : int
+        EM iterations.
+    coupling : ndarray, shape (3, 3), optional
+        ``B`` (rad per mm): the rotation's mean follows the centroid, ``w_k ~ N(B (c_k - m), s^2 I)``
+        (the 6-DoF pose Gaussian with a translation-rotation cross-covariance, written as the
+        translation's marginal and the rotation's conditional); None: no coupling.
+    coupling_sd : ndarray, optional
+        Standard deviations of the estimated coupling's entries.
+    """
+
+    mean: FloatArray
+    variance_rad2: float
+    iterations: int = 0
+    coupling: FloatArray | None = None
+    coupling_sd: FloatArray | None = None
+
+
+#: The vague rotation prior of round 1 (sd per axis, deg): it keeps every frame's rotation
+#: defined (frames with fewer than three detections) and shrinks a well-observed rotation by
+#: well under 1 % (round 1's inflated ``sigma_d`` makes it several times stronger than its
+#: nominal sd; at 30 deg it held TRM's 11 deg back); :func:`estimate_rotation_gaussian`
+#: removes it from the information it reads.
+VAGUE_ROTATION_SD_DEG = 180.0
+
+
+def estimate_rotation_gaussian(
+    rotations: FloatArray,
+    covariances_rad2: FloatArray,
+    prior: RotationGaussian,
+    *,
+    floor_rad2: float,
+    covariates_mm: FloatArray | None = None,
+    iterations: int = 500,
+    tol: float = 1e-10,
+) -> RotationGaussian:
+    """EM fit of ``w_k ~ N(mu, s^2 I)`` to the rotations of a fit, corrected for their posterior variance.
+
+    ``rotations`` and ``covariances_rad2`` (rotation block of :func:`pose_covariances`,
+    patient axes) are the posterior of each frame's rotation under the Gaussian ``prior``
+    (round 1's vague one). Removing the prior gives each frame's likelihood information
+    ``J_k = C_k^{-1} - I / s_0^2`` (clipped at zero) and ``h_k = C_k^{-1} w_k - w_0 / s_0^2``;
+    then the EM of the linear-Gaussian model ``w_k = N(mu, s^2 I)`` observed with
+    information ``J_k`` (E-step ``A_k = J_k + I / s^2``, M-step ``mu`` the mean of the
+    posterior means, ``s^2`` their scatter plus the mean posterior variance, per axis)
+    converges to the maximum-likelihood spread: a target that does not rotate gets a
+    small ``s`` (a strong prior), one that rotates a large one. ``R_bar = Exp(mu) R_0``
+    about the chordal mean ``R_0``. ``s^2`` is never below ``floor_rad2``. With
+    ``covariates_mm`` (the centroids' departures ``c_k - m``, shape (N, 3)) the mean is
+    ``mu + B (c_k - m)`` and the M-step regresses the posterior means on ``(1, c_k - m)``:
+    ``B`` is the coupling of :class:`RotationGaussian`, ``s^2`` the residual spread.
+    """
+    from .so3 import exp, log
+
+    base = chordal_mean(rotations)
+    w = log(np.einsum("kab,cb->kac", rotations, base))  # R_k = Exp(w_k) R_0
+    w0 = log(prior.mean @ base.T)
+    eye = np.eye(3)
+    posterior_info = np.linalg.inv(covariances_rad2)
+    h = np.einsum("kab,kb->ka", posterior_info, w) - w0 / prior.variance_rad2
+    info = posterior_info - eye / prior.variance_rad2
+    val, vec = np.linalg.eigh(0.5 * (info + info.transpose(0, 2, 1)))
+    info = np.einsum("kab,kb,kcb->kac", vec, np.maximum(val, 0.0), vec)
+    design = np.ones((w.shape[0], 1))
+    if covariates_mm is not None:
+        design = np.column_stack([design, covariates_mm])
+    coef = np.zeros((design.shape[1], 3))
+    s2 = max(float(np.mean(w**2)), floor_rad2)
+    count = 0
+    while count < iterations:
+        count += 1
+        cov = np.linalg.inv(info + eye / s2)
+        post = np.einsum("kab,kb->ka", cov, h + design @ coef / s2)
+        coef = np.linalg.lstsq(design, post, rcond=None)[0]
+        resid = post - design @ coef
+        new = max(float(np.mean(np.sum(resid**2, axis=1) + np.trace(cov, axis1=1, axis2=2))) / 3.0, floor_rad2)
+        done = abs(new - s2) <= tol * s2
+        s2 = new
+        if done:
+            break
+    coupling = sd = None
+    if covariates_mm is not None:
+        coupling = np.ascontiguousarray(coef[1:].T)
+        sd = _coefficient_sd(design, info, s2)[:, 1:]
+    return RotationGaussian(np.asarray(exp(coef[0]) @ base, dtype=np.float64), s2, count, coupling, sd)
+
+
+def _coefficient_sd(design: FloatArray, info: FloatArray, s2: float) -> FloatArray:
+    """Standard deviations (3, p) of the regression coefficients of the rotation's mean, by generalised least squares.
+
+    Marginally ``w_k ~ N(coef^T x_k, V_k)``, ``V_k^{-1} = J_k (I + s^2 J_k)^{-1}`` (defined
+    for a singular ``J_k``); the information of ``vec(coef)`` is ``sum_k Z_k^T V_k^{-1} Z_k``
+    with ``Z_k = I_3 kron x_k^T``.
+    """
+    eye = np.eye(3)
+    v_inv = np.einsum("kab,kbc->kac", info, np.linalg.inv(eye + s2 * info))
+    z = np.einsum("ab,kj->kabj", eye, design).reshape(design.shape[0], 3, -1)
+    fisher = np.einsum("kax,kab,kby->xy", z, v_inv, z)
+    return np.sqrt(np.diag(np.linalg.pinv(fisher))).reshape(3, design.shape[1])
 
 
 def _em_step(
@@ -391,12 +532,221 @@ def _lever_mm(problem: Problem, temporal_weight: float, noise2: float, rotation_
     return float(np.sqrt(max(wanted - spread / 3.0, 0.0) * 0.75))
 
 
+def ar1_rotation_terms(step_rad2: float, rotation: RotationGaussian) -> tuple[float | None, RotationGaussian]:
+    """The walk and stationary terms of a first-order autoregressive rotation with this spread and step.
+
+    For ``w_{k+1} = rho w_k + e_k`` with stationary variance ``s^2`` per axis the step
+    variance is ``d^2 = 2 s^2 (1 - rho)``, and the precision of the path splits exactly
+    (up to the ends) into a random walk ``rho / q^2 |w_{k+1} - w_k|^2`` and a stationary term
+    ``(1 - rho)^2 / q^2 |w_k|^2`` (``q^2 = s^2 (1 - rho^2)``, the innovation variance).
+    Adding the full ``|w_k|^2 / s^2`` to a walk learnt alone would count the spread twice
+    and shrink a smooth rotation far too much. So, with ``1 - rho = min(d^2 / (2 s^2), 1)``:
+    the walk's step variance ``d^2 (1 + rho) / (2 rho)`` (None, no rotation walk, when
+    ``rho = 0``) and the stationary variance ``s^2 (1 + rho) / (1 - rho)``. A smooth
+    rotation (``rho`` near 1) keeps its walk and gets a weak stationary prior; a target
+    whose rotation does not persist from frame to frame (nothing but noise) gets the full
+    ``1 / s^2`` and no walk.
+    """
+    s2 = rotation.variance_rad2
+    a = min(step_rad2 / (2.0 * s2), 1.0)  # 1 - rho
+    walk = None if a >= 1.0 else step_rad2 * (2.0 - a) / (2.0 * (1.0 - a))
+    return walk, replace(rotation, variance_rad2=s2 * (2.0 - a) / a)
+
+
+def _prior_lever_mm(model: PoseGaussian, rotation: RotationGaussian) -> float:
+    """The smallest lever ``L`` at which the rotation prior uses at most half of the centroid's precision.
+
+    ``4 lambda <= eig_min(sigma_d^2 Sigma^{-1} + q B^T B) / 2`` with ``lambda = 3 q / (8 L^2)``,
+    ``q = sigma_d^2 / s^2`` (:func:`rotation_prior_terms`); without coupling ``L^2 >= 3 Sigma_max / s^2``.
+    """
+    q = model.noise_mm**2 / rotation.variance_rad2
+    joint = model.noise_mm**2 * np.linalg.inv(model.covariance_mm2)
+    if rotation.coupling is not None:
+        joint = joint + q * rotation.coupling.T @ rotation.coupling
+    return float(np.sqrt(3.0 * q / float(np.linalg.eigvalsh(0.5 * (joint + joint.T))[0])))
+
+
+def rotation_prior_terms(
+    model: PoseGaussian, rotation: RotationGaussian | None, lever_mm: float, excess: float = 0.0
+) -> tuple[FloatArray | None, FloatArray]:
+    """Motion-prior precisions (5, 3, 3) and means (5, 3) of the virtual points: pose and rotation Gaussians.
+
+    The centroid point ``c`` carries the pose Gaussian ``sigma_d^2 |c_k - m|^2_{Sigma^{-1}}``.
+    The rotation Gaussian ``R_k = Exp(w) R_bar``, ``w ~ N(0, s^2 I)`` is
+    ``sigma_d^2 |w|^2 / s^2 ~ sigma_d^2 |R_k - R_bar|_F^2 / (2 s^2)``, chordal; on the
+    four lever points ``y_kj = c_k + R_k L v_j`` a prior ``lambda |y_kj - (m + R_bar L v_j)|^2``
+    gives exactly ``4 lambda |c_k - m|^2 + (4/3) L^2 lambda |R_k - R_bar|_F^2``
+    (``sum_j v_j = 0``, ``sum_j v_j v_j^T = 4/3 I``), so ``lambda = 3 sigma_d^2 / (8 L^2 s^2)``
+    and the centroid's precision is lowered by ``4 lambda I`` to keep the translation
+    Gaussian as estimated. With ``L^2 >= 3 Sigma_max / s^2`` (:func:`_prior_lever_mm`)
+    that leaves it positive definite.
+    """
+    noise2 = model.noise_mm**2
+    inverse = noise2 * np.linalg.inv(model.covariance_mm2)
+    precision = np.zeros((N_VIRTUAL, 3, 3))
+    means = np.zeros((N_VIRTUAL, 3))
+    precision[0] = 0.5 * (inverse + inverse.T)
+    means[0] = model.mean_mm
+    if rotation is None or lever_mm <= 0:
+        return precision, means
+    lam = 3.0 * noise2 / (8.0 * lever_mm**2 * rotation.variance_rad2)
+    levers = lever_mm * TETRAHEDRON @ rotation.mean.T  # u_j = R_bar L v_j
+    precision[0] -= 4.0 * lam * np.eye(3)
+    precision[1:] = lam * np.eye(3)
+    means[1:] = model.mean_mm + levers
+    if rotation.coupling is not None:
+        q = noise2 / rotation.variance_rad2
+        return _coupled_lever_precisions(precision, levers, rotation.coupling, q, excess), means
+    return precision, means
+
+
+def _lever_cross_map(levers: FloatArray) -> FloatArray:
+    """The linear map from four vectors ``a_j`` (12 numbers) to ``sum_j u_j a_j^T [u_j]x`` (9 numbers)."""
+    from .so3 import hat
+
+    cross = hat(levers)
+    columns = []
+    for j in range(4):
+        for a in range(3):
+            vector = np.zeros(3)
+            vector[a] = 1.0
+            columns.append(np.outer(levers[j], vector @ cross[j]).ravel())
+    return np.array(columns).T
+
+
+def _coupled_lever_precisions(
+    precision: FloatArray, levers: FloatArray, coupling: FloatArray, rotation_precision: float, excess: float = 0.0
+) -> FloatArray | None:
+    """The virtual points' precisions with the coupling ``q |w - B (c - m)|^2`` (``q = sigma_d^2 / s^2``).
+
+    On the lever points ``e_j = y_j - mu_j = c~ - [u_j]x w~`` (small angles), per-point
+    precisions ``lambda I + Delta_j`` give the cross term ``-2 c~^T (sum_j Delta_j [u_j]x) w~``
+    and the rotation block ``sum_j [u_j]x^T (lambda I + Delta_j) [u_j]x``. With
+    ``Delta_j = a_j u_j^T + u_j a_j^T + alpha u_j u_j^T`` (``a_j`` orthogonal to ``u_j``, the
+    least-norm solution of ``sum_j u_j a_j^T [u_j]x = q B^T``) the rotation block is left
+    as it was (``u_j^T [u_j]x = 0``), the cross term is the wanted one, and
+    ``alpha = 2 max_j |a_j|^2 / lambda`` keeps every ``lambda I + Delta_j`` positive definite
+    (its smallest eigenvalue is about ``lambda - |a_j|^2 / alpha``). The centroid's precision
+    becomes ``sigma_d^2 Sigma^{-1} + q B^T B - 4 lambda I - sum_j Delta_j``, so that the
+    translation block is the joint one. ``B`` must be traceless (``tr(u a^T [u]x) = 0``).
+    None where the centroid's precision is not positive semi-definite (a coupling too strong
+    for the pose Gaussian to give up the precision it needs).
+    """
+    target = (rotation_precision * coupling.T).ravel()
+    solution, *_ = np.linalg.lstsq(_lever_cross_map(levers), target, rcond=None)
+    a = solution.reshape(4, 3)
+    unit = levers / np.linalg.norm(levers, axis=1, keepdims=True)
+    a = a - np.sum(a * unit, axis=1, keepdims=True) * unit
+    lam = float(precision[1, 0, 0])
+    alpha = 2.0 * float(np.max(np.sum(a**2, axis=1))) / lam
+    delta = (
+        np.einsum("ja,jb->jab", a, levers) + np.einsum("ja,jb->jab", levers, a)
+        + alpha * np.einsum("ja,jb->jab", levers, levers)
+    )  # fmt: skip
+    out = precision.copy()
+    out[1:] += delta
+    out[0] += rotation_precision * coupling.T @ coupling - delta.sum(axis=0)
+    centroid = _with_si_precision(0.5 * (out[0] + out[0].T), excess)
+    if centroid is None:
+        return None
+    out[0] = centroid
+    return out
+
+
+def _with_si_precision(precision: FloatArray, excess: float) -> FloatArray | None:
+    """``precision + e e_si e_si^T`` with the least ``0 <= e <= excess`` that makes it positive semi-definite.
+
+    Only along si (which every projection measures): the lr-ap block must be positive
+    definite already, then ``e = max(0, b^T C^{-1} b - a)`` (Schur complement, ``a`` the si
+    entry, ``b`` its coupling to lr-ap, ``C`` the lr-ap block). None when no such ``e`` exists.
+    """
+    block, cross, si = precision[:2, :2], precision[:2, 2], precision[2, 2]
+    scale = max(float(np.max(np.abs(precision))), 1e-300)
+    if np.linalg.eigvalsh(block)[0] <= 1e-12 * scale:
+        return None
+    extra = max(0.0, float(cross @ np.linalg.solve(block, cross)) - float(si))
+    if extra > excess:
+        return None
+    out = precision.copy()
+    out[2, 2] += extra
+    return out
+
+
+#: A coupling entry is kept when it is this many standard deviations from zero.
+COUPLING_SIGNIFICANCE = 2.0
+
+#: Shares of the coupling ``B`` tried, largest first, until the virtual points can carry it.
+COUPLING_SHARES = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
+
+
+#: The si bias that the coupling's extra translation precision may cause, as a share of
+#: one frame's si noise (:func:`_excess_precision`).
+COUPLING_BIAS_SHARE = 1.0
+
+
+def _excess_precision(problem: Problem, model: PoseGaussian) -> float:
+    """The translation precision the coupling may add beyond the pose Gaussian's (objective units).
+
+    An extra precision ``e`` (against ``n_d``, the median weighted detections of a frame, the
+    data's information per axis) pulls a departure ``D`` from the mean by about
+    ``e D / n_d``; with ``D`` at the pose Gaussian's largest sd and the bias held below
+    :data:`COUPLING_BIAS_SHARE` ``c`` of a frame's noise ``sigma_d / sqrt(n_d)``:
+    ``e = c sigma_d sqrt(n_d / Sigma_max)``. It scales with ``sigma_d``: exact rays get none.
+    """
+    weights = np.where(problem.mask, problem.data_weights, 0.0)
+    detections = float(np.median(weights.sum(axis=1)))
+    spread = float(np.linalg.eigvalsh(model.covariance_mm2)[-1])
+    return COUPLING_BIAS_SHARE * model.noise_mm * float(np.sqrt(detections / spread))
+
+
+def virtual_point_terms(
+    problem: Problem,
+    model: PoseGaussian,
+    temporal_weight: float,
+    rotation_step_rad2: float | None,
+    rotation: RotationGaussian | None,
+) -> tuple[float, FloatArray, FloatArray, float]:
+    """Lever ``L``, precisions (5, 3, 3), means (5, 3) of the virtual points, and the share of ``B`` carried.
+
+    The rotation model is split into walk and stationary terms (:func:`ar1_rotation_terms`);
+    ``L`` is the walk's (:func:`_lever_mm`), raised where the stationary term needs more
+    (:func:`_prior_lever_mm`). A coupling ``B`` that the lever points cannot carry at that
+    ``L`` (their precisions would not be positive semi-definite) is shrunk to the largest
+    share ``f`` in :data:`COUPLING_SHARES` they can; its trace (a rotation about the
+    direction of the translation, which no per-point term can couple) is dropped. The part
+    given up, ``B - B_used``, is added to the residual spread,
+    ``s^2 + tr((B - B_used) Sigma (B - B_used)^T) / 3``, so that the rotation is not held
+    tighter than the model can say.
+    """
+    noise2 = model.noise_mm**2
+    shares = COUPLING_SHARES if rotation is not None and rotation.coupling is not None else (0.0,)
+    for share in shares:
+        current, step = rotation, rotation_step_rad2
+        if rotation is not None and rotation.coupling is not None:
+            b = rotation.coupling
+            used = share * (b - np.diag(np.diag(b)))  # traceless: a screw about an axis is not representable
+            lost = float(np.trace((b - used) @ model.covariance_mm2 @ (b - used).T))
+            current = replace(
+                rotation, variance_rad2=rotation.variance_rad2 + lost / 3.0, coupling=used if share > 0 else None
+            )
+        if current is not None and step is not None:
+            step, current = ar1_rotation_terms(step, current)
+        lever = _lever_mm(problem, temporal_weight, noise2, step)
+        if current is not None:
+            lever = max(lever, _prior_lever_mm(model, current))
+        precision, means = rotation_prior_terms(model, current, lever, _excess_precision(problem, model))
+        if precision is not None:
+            return lever, precision, means, share if current is not None and current.coupling is not None else 0.0
+    raise AssertionError("an uncoupled rotation prior is always representable")  # pragma: no cover
+
+
 def statistical_problem(
     problem: Problem,
     model: PoseGaussian,
     settings: StatisticalSettings,
     data_weights: FloatArray | None = None,
     rotation_step_rad2: float | None = None,
+    rotation: RotationGaussian | None = None,
 ) -> Problem:
     """The fixed-weight problem ``F_stat`` of the module docstring for an estimated pose model.
 
@@ -411,6 +761,9 @@ def statistical_problem(
     rotation_step_rad2 : float, optional
         ``q_w^2``, variance per axis of the rotation step over ``dt_ref`` (rad^2); None:
         no rotation random walk beyond the one the real points imply.
+    rotation : RotationGaussian, optional
+        The stationary rotation prior, carried by the lever points (:func:`rotation_prior_terms`);
+        None: none.
 
     Returns
     -------
@@ -422,13 +775,10 @@ def statistical_problem(
     n_total = problem.n_points + N_VIRTUAL
     walk = problem.n_frames > 1 and settings.random_walk_scale > 0
     temporal = settings.random_walk_scale * noise2 / (n_total * model.step_variance_mm2) if walk else 0.0
-    lever = _lever_mm(problem, temporal, noise2, rotation_step_rad2)
+    lever, precision, means, _ = virtual_point_terms(problem, model, temporal, rotation_step_rad2, rotation)
     augmented = with_virtual_points(problem.with_options(data_weights=weights), lever)
-    precision = np.zeros((n_total, 3, 3))
-    inverse = noise2 * np.linalg.inv(model.covariance_mm2)
-    precision[problem.n_points] = 0.5 * (inverse + inverse.T)
-    means = np.zeros((n_total, 3))
-    means[problem.n_points] = model.mean_mm
+    precision = np.concatenate([np.zeros((problem.n_points, 3, 3)), precision])
+    means = np.concatenate([np.zeros((problem.n_points, 3)), means])
     changes: dict[str, Any] = {
         "rigid_weight": max(noise2 / settings.deformation_mm**2, settings.min_rigid_weight),
         "motion_prior_mean_mm": means,
@@ -551,6 +901,9 @@ def fit_statistical(
     previous_noise = np.inf
     rounds = 0
     frame_noise = max(frame_fit_noise_mm(base, solve, **solver_options), settings.min_noise_mm)
+    vague = RotationGaussian(np.eye(3), np.radians(VAGUE_ROTATION_SD_DEG) ** 2)
+    rotation: RotationGaussian | None = vague if settings.rotation_prior else None
+    kept_step: float | None = None
     for round_ in range(int(settings.rounds)):
         current = base.with_options(data_weights=weights)
         # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
@@ -566,23 +919,109 @@ def fit_statistical(
                 current, rotations, rotation_dof=True, min_std_mm=settings.min_std_mm,
                 min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
             )  # fmt: skip
+        rotation_step, rotation, kept_step = _rotation_round(
+            round_, final, result, rotation, kept_step, previous_noise, gaussian, settings
+        )
         previous_noise, rounds = gaussian.noise_mm, round_ + 1
-        rotation_step = None
-        if result is not None:  # from the last solution, with this round's sigma_d
-            floor = np.radians(settings.min_rotation_step_deg) ** 2
-            rotation_step = rotation_step_variance(
-                final, result, gaussian.reference_interval_s, floor, settings.rotation_step_fraction
-            )
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
         # walk there, so that the first rotations come from each frame's own rays.
         round_settings = settings if round_ > 0 else replace(settings, random_walk_scale=0.0)
-        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step)
+        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step, rotation)
         result = solve(final, initial=_initial(problem, gaussian, result), **solver_options)
         rotations = result.rotations
         real = result.points_mm[:, : problem.n_points]
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
     assert result is not None and gaussian is not None
-    return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start)
+    extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
+    if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
+        share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
+        extra["rotation_prior"].update(coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share)
+    return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
+
+
+def _rotation_round(
+    round_: int,
+    final: Problem,
+    result: Result | None,
+    rotation: RotationGaussian | None,
+    kept_step: float | None,
+    previous_noise: float,
+    gaussian: PoseGaussian,
+    settings: StatisticalSettings,
+) -> tuple[float | None, RotationGaussian | None, float | None]:
+    """This round's rotation step ``q_w^2``, rotation model and the step kept for later rounds.
+
+    The rotation model (spread, coupling and step) is learnt from round 1's per-frame
+    rotations only, then kept: re-estimated from a solution it has smoothed, it would read
+    its own smoothing. Without a rotation model the step is re-estimated every round.
+    """
+    step = None
+    if result is not None and (round_ == 1 or rotation is None):  # from the last solution
+        floor = np.radians(settings.min_rotation_step_deg) ** 2
+        interval = gaussian.reference_interval_s
+        step = rotation_step_variance(final, result, interval, floor, settings.rotation_step_fraction)
+    if round_ == 1 and rotation is not None and result is not None:
+        rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian, settings)
+        kept_step = step
+    elif round_ > 1 and rotation is not None:
+        step = kept_step
+    return step, rotation, kept_step
+
+
+def rotation_model_info(rotation: RotationGaussian | None, step_rad2: float | None) -> dict[str, Any]:
+    """The learnt rotation model as JSON-ready figures (degrees): spread, step, and the final problem's terms."""
+    if rotation is None or step_rad2 is None:
+        return {"rotation_prior": None}
+    from .so3 import log
+
+    walk, stationary = ar1_rotation_terms(step_rad2, rotation)
+    return {
+        "rotation_prior": {
+            "spread_deg": float(np.degrees(np.sqrt(rotation.variance_rad2))),
+            "step_deg": float(np.degrees(np.sqrt(step_rad2))),
+            "mean_angle_deg": float(np.degrees(np.linalg.norm(log(rotation.mean)))),
+            "stationary_sd_deg": float(np.degrees(np.sqrt(stationary.variance_rad2))),
+            "walk_step_deg": None if walk is None else float(np.degrees(np.sqrt(walk))),
+        }
+    }
+
+
+def _learn_rotation(
+    final: Problem,
+    result: Result,
+    prior: RotationGaussian,
+    fit_noise_mm: float,
+    gaussian: PoseGaussian,
+    settings: StatisticalSettings,
+) -> RotationGaussian | None:
+    """The rotation Gaussian from round 1's solution (per-frame rotations under the vague prior).
+
+    Its covariances are scaled with this round's ``sigma_d``; the vague prior's share of the
+    information was ``sigma_fit^2 / s_0^2`` in these units. None (no rotation prior) when the
+    Hessian there is singular. With :attr:`StatisticalSettings.rotation_coupling` the
+    rotation's mean follows the pose Gaussian's posterior centroids (``B``).
+    """
+    from .uncertainty import pose_covariances
+
+    noise_mm = gaussian.noise_mm
+
+    try:
+        cov = pose_covariances(final, result, noise_mm)[:, :3, :3]
+    except InputError:
+        return None
+    seen = replace(prior, variance_rad2=prior.variance_rad2 * noise_mm**2 / fit_noise_mm**2)
+    floor = np.radians(settings.min_rotation_sd_deg) ** 2
+    if not settings.rotation_coupling:
+        return estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor)
+    # The si motion is seen by every projection; lr and ap are partly depth, poorly known per frame.
+    si = (gaussian.posterior_mean_mm - gaussian.mean_mm)[:, 2:]
+    fit = estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor, covariates_mm=si)
+    assert fit.coupling is not None and fit.coupling_sd is not None
+    # Keep only what the arc shows (|b| > 2 sd): a coupling learnt from noise would invent rotation.
+    keep = np.where(np.abs(fit.coupling) > COUPLING_SIGNIFICANCE * fit.coupling_sd, fit.coupling, 0.0)
+    lost = float(np.sum((fit.coupling - keep) ** 2)) * float(gaussian.covariance_mm2[2, 2]) / 3.0
+    full = np.column_stack([np.zeros((3, 2)), keep])
+    return replace(fit, variance_rad2=fit.variance_rad2 + lost, coupling=full if np.any(keep) else None)
 
 
 def frame_fit_noise_mm(problem: Problem, solve: Callable[..., Result], **solver_options: Any) -> float:
@@ -622,6 +1061,7 @@ def _finish_fit(
     settings: StatisticalSettings,
     rounds: int,
     seconds: float,
+    extra: dict[str, Any] | None = None,
 ) -> ModelFit:
     from .uncertainty import pose_standard_deviations
 
@@ -637,6 +1077,7 @@ def _finish_fit(
         "downweighted": int(np.sum(final.data_weights[final.mask] < 0.5)),
         "rounds": rounds,
         "settings": {k: float(v) for k, v in vars(settings).items()},
+        **(extra or {}),
     }
     sd = pose_standard_deviations(final, result, gaussian.noise_mm)
     full = replace(
