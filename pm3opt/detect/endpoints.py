@@ -74,6 +74,11 @@ FloatArray = NDArray[np.float64]
 #: (0.6-0.9 px) combined with the refinement smoothing (0.7 px).
 EDGE_WIDTHS_PX = (0.9, 1.2)
 
+#: The background beside the marker (median of the samples at 4-6 px each side) is
+#: smoothed along the axis by a Gaussian of this (px) before it is subtracted: unsmoothed,
+#: its noise adds to the profile's (0: unsmoothed, the second round's detector).
+BACKGROUND_SMOOTHING_PX = 3.0
+
 
 @dataclass(frozen=True)
 class MarkerFit:
@@ -439,9 +444,9 @@ _GAUSS_ACROSS = np.exp(-0.5 * (np.arange(-2.0, 2.01, 0.5) / 1.0) ** 2)
 _GAUSS_ACROSS /= _GAUSS_ACROSS.sum()
 
 
-def _smooth_along(p: FloatArray, step_px: float) -> FloatArray:
-    """A profile smoothed along the axis by a 1 px Gaussian (samples ``step_px`` apart)."""
-    sigma = 1.0 / step_px
+def _smooth_along(p: FloatArray, step_px: float, sigma_px: float = 1.0) -> FloatArray:
+    """A profile smoothed along the axis by a Gaussian of ``sigma_px`` (samples ``step_px`` apart)."""
+    sigma = sigma_px / step_px
     taps = np.arange(-3 * int(sigma), 3 * int(sigma) + 1)
     kernel = np.exp(-0.5 * (taps / sigma) ** 2)
     kernel /= kernel.sum()
@@ -464,6 +469,8 @@ def _strip(
     pts = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
     values = _sample(image, pts[..., 0], pts[..., 1])
     background = np.sort(values[:, _ACROSS.size :], axis=1)[:, 2:4].mean(axis=1)  # median of the six
+    if BACKGROUND_SMOOTHING_PX > 0 and t.size > 1:
+        background = _smooth_along(background, float(t[1] - t[0]), BACKGROUND_SMOOTHING_PX)
     return values[:, : _ACROSS.size] - background[:, None], shift
 
 
@@ -478,7 +485,11 @@ def _ridge_offsets(ridge: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def refine_ends_local(
-    attenuation: NDArray[np.float32], ends_px: FloatArray, *, search_px: float = 3.0, step_px: float = 0.25
+    attenuation: NDArray[np.float32],
+    ends_px: FloatArray,
+    *,
+    search_px: float = 3.0,
+    step_px: float = 0.25,
 ) -> FloatArray:
     """Sub-pixel ends of a marker whose ends are known to within ``search_px`` (the second
     pass): the centre curve fitted on the ridge between the given ends, the profile along

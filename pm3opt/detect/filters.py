@@ -100,7 +100,7 @@ def match_orientations(
 
     with ``T'`` the template minus its mean. It is computed for all templates at once:
     the numerators by one real FFT of the image and one inverse FFT per template
-    (``scipy.fft``), the window sums of the denominator by box filters; this gives the
+    (OpenCV's packed real DFT), the window sums of the denominator by box filters; this gives the
     same scores as ``cv2.matchTemplate`` (to float32 rounding) in about a third of the
     time of eight calls of it. Windows whose variance is negligible (flat) score 0.
 
@@ -118,7 +118,6 @@ def match_orientations(
         Index of the best template (angle ``index * 180 / len(templates)`` deg).
     """
     import cv2
-    from scipy import fft
 
     t = templates[0].shape[0]
     half = t // 2
@@ -127,20 +126,24 @@ def match_orientations(
     orientation = np.zeros((h, w), dtype=np.int8)
     if h < t or w < t:
         return score, orientation
-    shape = (fft.next_fast_len(h, real=True), fft.next_fast_len(w, real=True))
+    shape = (cv2.getOptimalDFTSize(h), cv2.getOptimalDFTSize(w))
     key = tuple((k.shape, np.ascontiguousarray(k, np.float32).tobytes()) for k in templates)
-    kernels, _ = _template_spectra(key, shape)
+    kernels = _template_spectra_ccs(key, shape)
     img = np.ascontiguousarray(image, dtype=np.float32)
     # Circular convolution with the flipped zero-mean template; the valid part does not wrap.
-    spectrum = fft.rfft2(img, s=shape).astype(np.complex64)
-    numer = fft.irfft2(spectrum[None] * kernels, s=shape)[:, t - 1 : h, t - 1 : w]
+    # OpenCV's real DFT in its packed (CCS) layout: about twice as fast as scipy.fft here.
+    padded = np.zeros(shape, dtype=np.float32)
+    padded[:h, :w] = img
+    spectrum = cv2.dft(padded, nonzeroRows=h)
+    flags = cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
     # Best template per pixel (a running maximum: faster than argmax over the first axis);
     # the spectra are already divided by the templates' norms.
-    top = numer[0].copy()
+    top = cv2.idft(cv2.mulSpectrums(spectrum, kernels[0], 0), flags=flags)[t - 1 : h, t - 1 : w].copy()
     best = np.zeros(top.shape, dtype=np.int8)
     for k in range(1, len(templates)):
-        np.putmask(best, numer[k] > top, k)
-        np.maximum(top, numer[k], out=top)
+        numer = cv2.idft(cv2.mulSpectrums(spectrum, kernels[k], 0), flags=flags)[t - 1 : h, t - 1 : w]
+        np.putmask(best, numer > top, k)
+        np.maximum(top, numer, out=top)
     n = float(t * t)
     mean = cv2.boxFilter(img, cv2.CV_64F, (t, t), normalize=True, borderType=cv2.BORDER_ISOLATED)
     mean_sq = cv2.boxFilter(img.astype(np.float64) ** 2, cv2.CV_64F, (t, t), normalize=True,
@@ -152,6 +155,21 @@ def match_orientations(
     score[half : h - half, half : w - half] = np.clip(r, -1.0, 1.0)
     orientation[half : h - half, half : w - half] = best
     return score, orientation
+
+
+@lru_cache(maxsize=32)
+def _template_spectra_ccs(key: tuple[tuple[tuple[int, ...], bytes], ...], shape: tuple[int, int]) -> list[Float32Array]:
+    """As :func:`_template_spectra`, in OpenCV's packed real-DFT (CCS) layout, float32."""
+    import cv2
+
+    _, norms = _template_spectra(key, shape)
+    out = []
+    for (shp, raw), norm in zip(key, norms):
+        k = np.frombuffer(raw, dtype=np.float32).reshape(shp).astype(np.float64)
+        padded = np.zeros(shape, dtype=np.float32)
+        padded[: shp[0], : shp[1]] = ((k - k.mean())[::-1, ::-1] / norm).astype(np.float32)
+        out.append(cv2.dft(padded))
+    return out
 
 
 @lru_cache(maxsize=32)

@@ -96,6 +96,9 @@ class DetectorSettings:
     joint_refinement_px : float
         When the two found markers come within this distance (px), each is refined again
         with a model of the other subtracted (0: never).
+    max_rotation_deg : float
+        Largest rotation of a marker from its planned orientation that the length checks
+        allow for (:func:`length_range`; 0: the fractions of the planned length only).
     """
 
     motion_range_mm: float = 30.0
@@ -124,6 +127,7 @@ class DetectorSettings:
     joint_refinement_px: float = 6.0
     confident_group_px: int = 15
     tophat_laplacian: bool = True
+    max_rotation_deg: float = 30.0
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -246,6 +250,7 @@ def identify_endpoints(
     origin = np.array([roi.col0, roi.row0], dtype=float)
     planned_px = np.linalg.norm(roi.endpoints_px[:, 1] - roi.endpoints_px[:, 0], axis=1)
     shortest_px = settings.min_length_px
+    full_px = length_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
     fits: list[MarkerFit] = []
     profile_args: dict[int, tuple[Any, ...]] = {}
     for g in largest.tolist():
@@ -262,13 +267,17 @@ def identify_endpoints(
             extension = max(max_length_px - float(np.linalg.norm(coarse[1] - coarse[0])), 0.0) + 4.0
             if settings.profile_ends:
                 j_near = int(np.argmin(np.linalg.norm(roi.centres_px - (coarse.mean(axis=0) + origin), axis=1)))
-                lo = max(shortest_px, settings.min_length_fraction * planned_px[j_near])
-                hi = min(
-                    max_length_px + settings.length_slack_px, settings.max_length_fraction * planned_px[j_near] + 2
-                )
+                lo, hi = length_range(planned_px[j_near], full_px, max_length_px, settings)
                 profile_args[g + 1] = (cols, rows, coarse, extension, lo, hi)
                 ends_box, cnr, refined_ok = refine_endpoints_profile(
-                    fine, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
+                    fine,
+                    lap,
+                    cols,
+                    rows,
+                    coarse,
+                    extension_px=extension,
+                    min_length_px=lo,
+                    max_length_px=hi,
                 )
             else:
                 ends_box, cnr, refined_ok = refine_endpoints(
@@ -284,11 +293,8 @@ def identify_endpoints(
         if near.min() > radius:
             continue
         j = int(np.argmin(near))  # the length check against the nearer marker's planned projection
-        if (
-            not settings.min_length_fraction * planned_px[j]
-            <= length
-            <= settings.max_length_fraction * planned_px[j] + 2
-        ):
+        lo_j, hi_j = length_range(planned_px[j], full_px, max_length_px, settings)
+        if not lo_j <= length <= hi_j:
             continue
         candidate = MarkerFit(
             endpoints_px=ends_box + origin, coarse_px=coarse + origin, group_id=g + 1,
@@ -327,6 +333,26 @@ def identify_endpoints(
     return _finish(result, start)
 
 
+def length_range(
+    planned_px: float, full_px: float, max_length_px: float, settings: DetectorSettings
+) -> tuple[float, float]:
+    """Plausible projected length (px) of a marker whose planned projection is ``planned_px``
+    long (``full_px`` its length seen side-on): ``min_length_fraction`` to
+    ``max_length_fraction`` of the planned length (``+2`` px), widened to what a rotation of
+    up to ``max_rotation_deg`` can make of it (``full sin(alpha -+ theta)``, ``alpha`` the
+    planned angle to the ray, within 2 px), and within ``[min_length_px, max_length_px +
+    length_slack_px]``. Without the widening a marker planned nearly end-on and turned by
+    the motion was rejected as too long."""
+    lo = settings.min_length_fraction * planned_px
+    hi = settings.max_length_fraction * planned_px + 2.0
+    if settings.max_rotation_deg > 0 and full_px > 0:
+        alpha = float(np.arcsin(np.clip(planned_px / full_px, 0.0, 1.0)))
+        theta = np.radians(settings.max_rotation_deg)
+        lo = min(lo, full_px * float(np.sin(max(alpha - theta, 0.0))) - 2.0)
+        hi = max(hi, full_px * float(np.sin(min(alpha + theta, np.pi / 2))) + 2.0)
+    return max(settings.min_length_px, lo), min(max_length_px + settings.length_slack_px, hi)
+
+
 def _refine_touching(
     fits: list[MarkerFit],
     fine: NDArray[np.float32],
@@ -352,7 +378,14 @@ def _refine_touching(
             cols, rows, coarse, extension, lo, hi = profile_args[fits[j].group_id]
             clean = subtract_marker(fine, other)
             new_ends, cnr, ok = refine_endpoints_profile(
-                clean, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
+                clean,
+                lap,
+                cols,
+                rows,
+                coarse,
+                extension_px=extension,
+                min_length_px=lo,
+                max_length_px=hi,
             )
             if ok:
                 ends[j] = new_ends

@@ -50,6 +50,7 @@ __all__ = [
     "TWO_MARKER_REFERENCE_MM",
     "Anatomy",
     "ImageSettings",
+    "expected_projection",
     "iter_arc_images",
     "marker_polylines",
     "marker_separation_px",
@@ -452,6 +453,53 @@ def marker_transmission(
 
 
 # ---------------------------------------------------------------------------- projection
+def expected_projection(
+    geometry: Geometry,
+    endpoints_mm: ArrayLike,
+    phi_deg: float,
+    *,
+    anatomy: Anatomy | None = None,
+    settings: ImageSettings | None = None,
+    bend_directions: ArrayLike | None = None,
+) -> FloatArray:
+    """The expected detected quanta per pixel of one projection (before noise, gain and
+    offset), float64, shape (rows, columns); arguments as :func:`render_projection`.
+
+    The Poisson variance of a pixel is this value (plus ``(electronic_noise / gain)^2``):
+    what the Cramer-Rao bound of the endpoints needs
+    (``benchmarks/endpoint_bound.py``)."""
+    import cv2
+
+    settings = settings or ImageSettings()
+    anatomy = anatomy or Anatomy.random(0)
+    ends = np.asarray(endpoints_mm, dtype=float).reshape(-1, 2, 3)
+    phi = float(phi_deg)
+    # Body attenuation on a half-resolution grid (pixel centres of 2x2 blocks).
+    half_cols = (np.arange((geometry.columns + 1) // 2) * 2 + 0.5).astype(float)
+    half_rows = (np.arange((geometry.rows + 1) // 2) * 2 + 0.5).astype(float)
+    grid = np.stack(np.meshgrid(half_cols, half_rows, indexing="xy"), axis=-1)
+    source, directions = geometry.backproject(grid, phi)
+    body = anatomy.line_integrals(source[0, 0], directions).astype(np.float32)
+    body_full = cv2.resize(body, (geometry.columns, geometry.rows), interpolation=cv2.INTER_LINEAR)
+    primary = settings.i0_quanta * np.exp(-body_full.astype(np.float64))
+    pieces = 6 if settings.bend_mm > 0 and bend_directions is not None else 1
+    polylines = marker_polylines(ends, settings.bend_mm, bend_directions, pieces=pieces)
+    for transmission, (row0, col0) in marker_transmission(geometry, polylines, phi, settings):
+        h, w = transmission.shape
+        primary[row0 : row0 + h, col0 : col0 + w] *= transmission
+    if settings.blur_px > 0:
+        primary = np.asarray(cv2.GaussianBlur(primary, (0, 0), settings.blur_px), dtype=float)
+    expected = primary
+    if settings.scatter_fraction > 0:
+        small = cv2.resize(
+            primary, (geometry.columns // 16 or 1, geometry.rows // 16 or 1), interpolation=cv2.INTER_AREA
+        )
+        small = cv2.GaussianBlur(small, (0, 0), 4.0)
+        scatter = cv2.resize(small, (geometry.columns, geometry.rows), interpolation=cv2.INTER_LINEAR)
+        expected = primary + settings.scatter_fraction * scatter
+    return np.asarray(expected, dtype=np.float64)
+
+
 def render_projection(
     geometry: Geometry,
     endpoints_mm: ArrayLike,
@@ -487,36 +535,11 @@ def render_projection(
     image : ndarray of uint16, shape (rows, columns)
         Detector intensities, row 0 the top row.
     """
-    import cv2
-
     settings = settings or ImageSettings()
-    anatomy = anatomy or Anatomy.random(0)
     rng = rng or np.random.default_rng(0)
-    ends = np.asarray(endpoints_mm, dtype=float).reshape(-1, 2, 3)
-    phi = float(phi_deg)
-    # Body attenuation on a half-resolution grid (pixel centres of 2x2 blocks).
-    half_cols = (np.arange((geometry.columns + 1) // 2) * 2 + 0.5).astype(float)
-    half_rows = (np.arange((geometry.rows + 1) // 2) * 2 + 0.5).astype(float)
-    grid = np.stack(np.meshgrid(half_cols, half_rows, indexing="xy"), axis=-1)
-    source, directions = geometry.backproject(grid, phi)
-    body = anatomy.line_integrals(source[0, 0], directions).astype(np.float32)
-    body_full = cv2.resize(body, (geometry.columns, geometry.rows), interpolation=cv2.INTER_LINEAR)
-    primary = settings.i0_quanta * np.exp(-body_full.astype(np.float64))
-    pieces = 6 if settings.bend_mm > 0 and bend_directions is not None else 1
-    polylines = marker_polylines(ends, settings.bend_mm, bend_directions, pieces=pieces)
-    for transmission, (row0, col0) in marker_transmission(geometry, polylines, phi, settings):
-        h, w = transmission.shape
-        primary[row0 : row0 + h, col0 : col0 + w] *= transmission
-    if settings.blur_px > 0:
-        primary = np.asarray(cv2.GaussianBlur(primary, (0, 0), settings.blur_px), dtype=float)
-    expected = primary
-    if settings.scatter_fraction > 0:
-        small = cv2.resize(
-            primary, (geometry.columns // 16 or 1, geometry.rows // 16 or 1), interpolation=cv2.INTER_AREA
-        )
-        small = cv2.GaussianBlur(small, (0, 0), 4.0)
-        scatter = cv2.resize(small, (geometry.columns, geometry.rows), interpolation=cv2.INTER_LINEAR)
-        expected = primary + settings.scatter_fraction * scatter
+    expected = expected_projection(
+        geometry, endpoints_mm, phi_deg, anatomy=anatomy, settings=settings, bend_directions=bend_directions
+    )
     if noise:
         counts = rng.poisson(expected).astype(np.float64)
         counts = counts * settings.gain + rng.normal(0.0, settings.electronic_noise, counts.shape)

@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..errors import InputError
 from ..geometry import Geometry
 
-__all__ = ["IndependentScene", "render_independent"]
+__all__ = ["NOISE_MODEL", "IndependentScene", "expected_independent", "render_independent"]
 
 FloatArray = NDArray[np.float64]
 
@@ -228,40 +228,21 @@ def _marker_chords(
     return 2 * np.sqrt(inside) * ((a >= 0) & (a <= axial_length))
 
 
-def render_independent(
+def expected_independent(
     geometry: Geometry,
     endpoints_mm: ArrayLike,
     phi_deg: float,
     scene: IndependentScene | None = None,
     *,
     bend_directions: ArrayLike | None = None,
-    noise: bool = True,
-    _cache: dict[tuple[IndependentScene, int], _Arc] = {},  # noqa: B006 - one arc's drawing per scene
-) -> NDArray[np.uint16]:
-    """Render one projection (detector intensities, markers dark, 14-bit values in uint16).
-
-    Parameters
-    ----------
-    geometry : Geometry
-    endpoints_mm : array_like, shape (2m, 3)
-        Marker endpoints (points ``2j, 2j+1`` the ends of marker j).
-    phi_deg : float
-        kV source angle.
-    scene : IndependentScene, optional
-    bend_directions : array_like, shape (m, 3), optional
-        Bend direction per marker (used when ``scene.bend_mm > 0``).
-    noise : bool
-        False: the expected image.
-    """
+) -> FloatArray:
+    """The expected detected quanta per pixel (before noise, gain pattern and the 14-bit
+    scaling), float64, shape (rows, columns); arguments as :func:`render_independent`.
+    The noise :func:`render_independent` adds is :func:`noise_terms` of this image."""
     import cv2
 
     scene = scene or IndependentScene()
-    key = (scene, id(geometry))
-    if key not in _cache:
-        if len(_cache) > 4:
-            _cache.clear()
-        _cache[key] = _Arc(scene, geometry)
-    arc = _cache[key]
+    arc = _arc(scene, geometry)
     ends = np.asarray(endpoints_mm, dtype=float).reshape(-1, 2, 3)
     body = arc.attenuation(float(phi_deg))
     mean_path = float(np.median(body[:, geometry.columns // 3 : 2 * geometry.columns // 3]))
@@ -288,14 +269,65 @@ def render_independent(
     yy, xx = np.mgrid[0:48, 0:64]
     falloff = 1.0 - 0.35 * (((xx - 31.5) / 32) ** 2 + ((yy - 23.5) / 24) ** 2)
     scatter = cv2.resize(small * falloff, (geometry.columns, geometry.rows), interpolation=cv2.INTER_LINEAR)
-    expected = blurred + arc.spr * scatter + 0.02 * scene.quanta
+    return np.asarray(blurred + arc.spr * scatter + 0.02 * scene.quanta, dtype=np.float64)
+
+
+#: The noise model of :func:`render_independent`, in quanta: quantum noise of variance
+#: ``expected / SWANK`` split into a white part (weight ``WHITE``) and a part blurred by
+#: ``CORRELATED_SIGMA_PX`` (weight ``CORRELATED``), a fixed gain pattern of relative sd
+#: ``GAIN_SD``, column stripes of sd ``STRIPE_SD`` times the quanta, electronic noise of
+#: sd ``ELECTRONIC_SD``.
+NOISE_MODEL = {"swank": 0.8, "white": 0.85, "correlated": 0.5 * 2.4, "correlated_sigma_px": 0.7,
+               "gain_sd": 0.004, "stripe_sd": 0.003, "electronic_sd": 2.0}  # fmt: skip
+
+
+def _arc(scene: IndependentScene, geometry: Geometry, _cache: dict[tuple[IndependentScene, int], _Arc] = {}) -> _Arc:  # noqa: B006 - one arc's drawing per scene
+    key = (scene, id(geometry))
+    if key not in _cache:
+        if len(_cache) > 4:
+            _cache.clear()
+        _cache[key] = _Arc(scene, geometry)
+    return _cache[key]
+
+
+def render_independent(
+    geometry: Geometry,
+    endpoints_mm: ArrayLike,
+    phi_deg: float,
+    scene: IndependentScene | None = None,
+    *,
+    bend_directions: ArrayLike | None = None,
+    noise: bool = True,
+) -> NDArray[np.uint16]:
+    """Render one projection (detector intensities, markers dark, 14-bit values in uint16).
+
+    Parameters
+    ----------
+    geometry : Geometry
+    endpoints_mm : array_like, shape (2m, 3)
+        Marker endpoints (points ``2j, 2j+1`` the ends of marker j).
+    phi_deg : float
+        kV source angle.
+    scene : IndependentScene, optional
+    bend_directions : array_like, shape (m, 3), optional
+        Bend direction per marker (used when ``scene.bend_mm > 0``).
+    noise : bool
+        False: the expected image.
+    """
+    import cv2
+
+    scene = scene or IndependentScene()
+    arc = _arc(scene, geometry)
+    expected = expected_independent(geometry, endpoints_mm, phi_deg, scene, bend_directions=bend_directions)
+    m = NOISE_MODEL
     if noise:
         rng = arc.rng_noise
         white = rng.normal(size=expected.shape)
-        correlated = cv2.GaussianBlur(rng.normal(size=expected.shape), (0, 0), 0.7) * 2.4
-        quantum = np.sqrt(expected / 0.8) * (0.85 * white + 0.5 * correlated)
-        stripes = rng.normal(0, 0.003 * scene.quanta, size=(1, geometry.columns))
-        observed = (expected + quantum) * arc.gain_pattern + stripes + rng.normal(0, 2.0, expected.shape)
+        correlated = cv2.GaussianBlur(rng.normal(size=expected.shape), (0, 0), m["correlated_sigma_px"])
+        quantum = np.sqrt(expected / m["swank"]) * (m["white"] * white + m["correlated"] * correlated)
+        stripes = rng.normal(0, m["stripe_sd"] * scene.quanta, size=(1, geometry.columns))
+        electronic = rng.normal(0, m["electronic_sd"], expected.shape)
+        observed = (expected + quantum) * arc.gain_pattern + stripes + electronic
     else:
         observed = expected
     counts = observed * (4000.0 / scene.quanta) + 300.0

@@ -1,0 +1,121 @@
+"""First-pass accuracy on the tuning scenes only, for choosing detector settings (slow once).
+
+The tuning scenes are those of ``calibrate_confidence.py``: the project's simulator,
+seed 7, arc numbers 50-53 (demo dose on even arcs, a quarter of it on odd ones); none of
+them is used by the reported studies (seeds 0 and 1, arcs from 0). The images are
+rendered once and cached in ``--cache``; each ``--set name=value`` variant of
+:class:`~pm3opt.detect.DetectorSettings` is then scored: within 1 px (u and v) where the
+markers are apart (demo dose, quarter dose), touching or crossing, end-on, and the
+along-axis error split of ``error_decomposition.py`` (demo dose, apart).
+
+Run::
+
+    nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache
+    nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --set refine_smoothing_px=0.5
+    nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --constant BACKGROUND_SMOOTHING_PX=0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+from error_decomposition import decompose
+from hard_detection_study import arc_images, within
+
+from pm3opt.detect import DetectorSettings, identify_endpoints
+from pm3opt.geometry import Geometry
+from pm3opt.simulate import simulate
+from pm3opt.simulate.images import marker_separation_px, random_marker_pair
+
+
+def tuning_arcs(cache: Path, arcs: int, seed: int = 7) -> list[dict[str, np.ndarray]]:
+    """The tuning arcs (rendered and saved on first use)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    geometry = Geometry()
+    rng = np.random.default_rng(seed)
+    out = []
+    for arc in range(arcs):
+        ref = random_marker_pair(rng)
+        trace = "lujan" if arc % 2 == 0 else "liver"
+        start = float(rng.uniform(0, 360))
+        sim = simulate("TRM", reference_mm=ref, n_frames=100, interval_s=0.6, gantry_start_deg=start, trace=trace)
+        path = cache / f"tuning_{arc + 50:03d}.npz"
+        if not path.exists():
+            images = np.stack(list(arc_images("project", geometry, sim, arc + 50, rng)))
+            np.savez_compressed(path, images=images)
+        else:
+            rng.uniform(0, 0.4)  # the bend drawn by arc_images
+        out.append({"images": np.load(path)["images"], "ref": ref, "phi": sim.problem.kv_source_deg,
+                    "truth": sim.pixels_exact, "number": arc + 50})  # fmt: skip
+    return out
+
+
+def _value(text: str) -> object:
+    if text in ("True", "False"):
+        return text == "True"
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+def score(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings) -> dict:
+    geometry = Geometry()
+    found, truths, low, times = [], [], [], []
+    for a in arcs:
+        det = [identify_endpoints(im, geometry, a["ref"], a["phi"][k], settings) for k, im in enumerate(a["images"])]
+        found.append(np.stack([d.pixels for d in det]))
+        times += [d.seconds for d in det]
+        truths.append(a["truth"])
+        low.append(np.full(a["truth"].shape[:2], a["number"] % 2 == 1))
+    px, truth, low_dose = np.concatenate(found), np.concatenate(truths), np.concatenate(low).ravel()
+    sep = marker_separation_px(truth)
+    length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
+    touch = np.repeat(sep[:, None] < 3.0, 4, axis=1).ravel()
+    endon = np.repeat(length < 15.0, 2, axis=1).ravel()
+    ok = within(np.nan_to_num(px - truth, nan=99.0), 1.0).ravel()
+    masks = {"apart_demo": ~touch & ~low_dose, "apart_quarter": ~touch & low_dose, "touching": touch, "end_on": endon}
+    out = {f"within_1px_{k}_pct": 100 * float(ok[m].mean()) for k, m in masks.items() if m.any()}
+    out["ms_median"] = 1000 * float(np.median(times))
+    arrays = [{"first": p, "truth": t} for p, t in zip(found, truths)]
+    numbers = [a["number"] for a in arcs]
+    out["demo_apart_along"] = decompose(arrays, numbers, "demo", "first")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", type=Path, required=True, help="folder for the rendered tuning images")
+    parser.add_argument("--arcs", type=int, default=4)
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a DetectorSettings field")
+    parser.add_argument("--constant", action="append", default=[], metavar="NAME=VALUE",
+                        help="a module constant of pm3opt.detect.endpoints (e.g. BACKGROUND_SMOOTHING_PX)")  # fmt: skip
+    args = parser.parse_args()
+    import pm3opt.detect.endpoints as endpoints
+
+    for item in args.constant:
+        name, _, text = item.partition("=")
+        if not hasattr(endpoints, name):
+            parser.error(f"--constant: no constant {name!r} in pm3opt.detect.endpoints")
+        setattr(endpoints, name, _value(text))
+    names = {f.name for f in fields(DetectorSettings)}
+    changes = {}
+    for item in args.set:
+        name, _, text = item.partition("=")
+        if name not in names:
+            parser.error(f"--set: no DetectorSettings field {name!r}")
+        changes[name] = _value(text)
+    arcs = tuning_arcs(args.cache, args.arcs)
+    print(
+        json.dumps(
+            {"settings": changes, "constants": args.constant, **score(arcs, DetectorSettings(**changes))}, indent=1
+        )
+    )  # type: ignore[arg-type]
+
+
+if __name__ == "__main__":
+    main()
