@@ -22,7 +22,12 @@ set of derivatives serves both.
 
 Run::
 
-    nice -n 10 python benchmarks/endpoint_bound.py --configs 12 --out bound.json
+    nice -n 10 python benchmarks/endpoint_bound.py --configs 8 --noise-free 40 --out bound.json
+
+``--noise-free N`` also runs the detector on N noise-free scenes per generator (markers
+apart): its error there is what photon noise does not explain (anatomical clutter at the
+marker's scale, which the bound's smooth background leaves out, and any mismatch between
+the detector's end model and the renderer).
 """
 
 from __future__ import annotations
@@ -175,11 +180,49 @@ def summarise(sel: list[dict]) -> dict:
     return out
 
 
+def noise_free_errors(generator: str, geometry: Geometry, configs: int, seed: int) -> dict:
+    """The detector's along/across errors on noise-free images (markers apart, projected
+    longer than 12 px): the part of its error that is not photon noise (anatomical clutter
+    at the marker's scale, and any mismatch between its end model and the renderer)."""
+    from pm3opt.detect import identify_endpoints
+    from pm3opt.simulate.images import render_projection
+    from pm3opt.simulate.independent import render_independent
+
+    rng = np.random.default_rng([seed, 99, len(generator)])
+    errors = []
+    for c in range(configs):
+        points, phi = random_marker_pair(rng), float(rng.uniform(0, 360))
+        px = geometry.project(points, phi)
+        lengths = np.linalg.norm(px[[1, 3]] - px[[0, 2]], axis=1)
+        if lengths.min() < 12 or np.linalg.norm(px[:2].mean(0) - px[2:].mean(0)) < 0.5 * lengths.sum() + 8:
+            continue
+        if generator == "project":
+            image = render_projection(geometry, points, phi, anatomy=Anatomy.near_markers(5000 + c), noise=False)
+        else:
+            image = render_independent(geometry, points, phi, IndependentScene(seed=5000 + c), noise=False)
+        found = identify_endpoints(image, geometry, points, phi).pixels
+        for i in range(4):
+            j = i // 2
+            outward = (px[2 * j + 1] - px[2 * j]) / lengths[j] * (1 if i % 2 else -1)
+            e = found[i] - px[i]
+            errors.append((float(e @ outward), float(e @ np.array([-outward[1], outward[0]]))))
+    err = np.array(errors)
+    ok = np.all(np.isfinite(err), axis=1)
+    good = ok & (np.abs(err[:, 0]) <= 3)
+    return {
+        "ends": len(err), "missing_or_beyond_3px": int(np.sum(~good)),
+        "along_mean_px": float(err[good, 0].mean()), "along_sd_px": float(err[good, 0].std()),
+        "across_sd_px": float(err[good, 1].std()),
+    }  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", type=int, default=12, help="scenes (random pair and angle) per generator")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--out", type=Path, default=Path("endpoint_bound.json"))
+    parser.add_argument("--noise-free", type=int, default=0, metavar="N",
+                        help="also score the detector on N noise-free scenes per generator")  # fmt: skip
     args = parser.parse_args()
     geometry = Geometry()
     rows = []
@@ -198,6 +241,16 @@ def main() -> None:
                 f"{key:22s} ends {s['ends']:3d} sd along {s['sd_along_px_median']:.3f} (p90 {s['sd_along_px_p90']:.3f})"
                 f"  across {s['sd_across_px_median']:.3f}  P(within 1 px) mean {s['p_within_1px_mean_pct']:.2f}%"
                 f"  min {s['p_within_1px_min_pct']:.2f}%"
+            )
+    if args.noise_free:
+        for generator in ("project", "independent"):
+            summary[f"{generator}_noise_free_detector"] = nf = noise_free_errors(
+                generator, geometry, args.noise_free, args.seed
+            )
+            print(
+                f"{generator}: detector on noise-free images, {nf['ends']} ends,"
+                f" along mean {nf['along_mean_px']:+.3f} sd {nf['along_sd_px']:.3f},"
+                f" across sd {nf['across_sd_px']:.3f}, missing or > 3 px {nf['missing_or_beyond_3px']}"
             )
     args.out.write_text(json.dumps({"summary": summary, "ends": rows}, indent=1) + "\n")
 

@@ -46,7 +46,7 @@ FloatArray = NDArray[np.float64]
 FEATURES = ("moved", "log_sd", "close", "short", "change", "first", "length_dev", "marker_moved", "log_snr")
 
 #: Intercept and one coefficient per feature (order of :data:`FEATURES`).
-COEFFICIENTS = np.array([-0.9818, -0.0547, -0.5051, 0.0408, 0.0420, -0.1195, 0.6278, -0.3362, -0.0703, 0.5377])
+COEFFICIENTS = np.array([-0.8993, -0.0797, -0.4798, 0.0660, 0.0324, -0.1418, 0.8248, -0.3250, -0.0187, 0.5308])
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
