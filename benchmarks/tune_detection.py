@@ -6,7 +6,8 @@ them is used by the reported studies (seeds 0 and 1, arcs from 0). The images ar
 rendered once and cached in ``--cache``; each ``--set name=value`` variant of
 :class:`~pm3opt.detect.DetectorSettings` is then scored: within 1 px (u and v) where the
 markers are apart (demo dose, quarter dose), touching or crossing, end-on, and the
-along-axis error split of ``error_decomposition.py`` (demo dose, apart).
+along-axis error split of ``error_decomposition.py`` (demo dose, apart); with
+``--misses``, why markers apart go missing at a quarter dose (every other frame).
 
 Run::
 
@@ -87,6 +88,40 @@ def score(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings) -> dict
     return out
 
 
+def miss_causes(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings, dose: str = "quarter") -> dict:
+    """Why markers apart go missing at a dose: for each missed marker (every other frame),
+    whether step 4 left no group on it, or which rank and size its largest group had."""
+    from collections import Counter
+
+    geometry = Geometry()
+    causes: Counter[str] = Counter()
+    for a in arcs:
+        if (a["number"] % 2 == 1) != (dose == "quarter"):
+            continue
+        for k in range(0, len(a["images"]), 2):
+            truth = a["truth"][k]
+            if marker_separation_px(truth[None])[0] < 3.0:
+                continue
+            det = identify_endpoints(a["images"][k], geometry, a["ref"], a["phi"][k], settings, keep_diagnostics=True)
+            labels = det.diagnostics["labels"]
+            origin = np.array(det.diagnostics["origin"], dtype=float)[::-1]  # (col, row)
+            for j in range(2):
+                if det.found[j]:
+                    causes["found"] += 1
+                    continue
+                seg = truth[2 * j : 2 * j + 2] - origin
+                pts = np.rint(seg[0] + np.linspace(0, 1, 30)[:, None] * (seg[1] - seg[0])).astype(int)
+                pts = np.clip(pts, 0, np.array(labels.shape[::-1]) - 1)
+                on = labels[pts[:, 1], pts[:, 0]]
+                on = on[on > 0]
+                if on.size == 0:
+                    causes["missed: no group on the marker"] += 1
+                    continue
+                size = int(np.sum(labels == np.bincount(on).argmax()))
+                causes[f"missed: its largest group {'< 15' if size < 15 else '>= 15'} px"] += 1
+    return dict(causes)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, required=True, help="folder for the rendered tuning images")
@@ -94,6 +129,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a DetectorSettings field")
     parser.add_argument("--constant", action="append", default=[], metavar="NAME=VALUE",
                         help="a module constant of pm3opt.detect.endpoints (e.g. BACKGROUND_SMOOTHING_PX)")  # fmt: skip
+    parser.add_argument("--misses", action="store_true", help="also: why markers apart go missing at a quarter dose")
     args = parser.parse_args()
     import pm3opt.detect.endpoints as endpoints
 
@@ -110,11 +146,11 @@ def main() -> None:
             parser.error(f"--set: no DetectorSettings field {name!r}")
         changes[name] = _value(text)
     arcs = tuning_arcs(args.cache, args.arcs)
-    print(
-        json.dumps(
-            {"settings": changes, "constants": args.constant, **score(arcs, DetectorSettings(**changes))}, indent=1
-        )
-    )  # type: ignore[arg-type]
+    settings = DetectorSettings(**changes)  # type: ignore[arg-type]
+    out = {"settings": changes, "constants": args.constant, **score(arcs, settings)}
+    if args.misses:
+        out["quarter_dose_misses"] = miss_causes(arcs, settings)
+    print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -163,12 +163,12 @@ def _template_spectra_ccs(key: tuple[tuple[tuple[int, ...], bytes], ...], shape:
     import cv2
 
     _, norms = _template_spectra(key, shape)
-    out = []
+    out: list[Float32Array] = []
     for (shp, raw), norm in zip(key, norms):
         k = np.frombuffer(raw, dtype=np.float32).reshape(shp).astype(np.float64)
         padded = np.zeros(shape, dtype=np.float32)
         padded[: shp[0], : shp[1]] = ((k - k.mean())[::-1, ::-1] / norm).astype(np.float32)
-        out.append(cv2.dft(padded))
+        out.append(np.asarray(cv2.dft(padded), dtype=np.float32))
     return out
 
 

@@ -270,14 +270,7 @@ def identify_endpoints(
                 lo, hi = length_range(planned_px[j_near], full_px, max_length_px, settings)
                 profile_args[g + 1] = (cols, rows, coarse, extension, lo, hi)
                 ends_box, cnr, refined_ok = refine_endpoints_profile(
-                    fine,
-                    lap,
-                    cols,
-                    rows,
-                    coarse,
-                    extension_px=extension,
-                    min_length_px=lo,
-                    max_length_px=hi,
+                    fine, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
                 )
             else:
                 ends_box, cnr, refined_ok = refine_endpoints(
@@ -378,14 +371,7 @@ def _refine_touching(
             cols, rows, coarse, extension, lo, hi = profile_args[fits[j].group_id]
             clean = subtract_marker(fine, other)
             new_ends, cnr, ok = refine_endpoints_profile(
-                clean,
-                lap,
-                cols,
-                rows,
-                coarse,
-                extension_px=extension,
-                min_length_px=lo,
-                max_length_px=hi,
+                clean, lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
             )
             if ok:
                 ends[j] = new_ends
