@@ -32,6 +32,13 @@ from pm3opt.simulate.images import marker_separation_px
 
 def decompose(arcs: list[dict[str, np.ndarray]], numbers: list[int], dose: str, which: str) -> dict:
     """The decomposition (module notes) of the ends of ``which`` pass at ``dose``."""
+    return _summarise(classified_ends(arcs, numbers, dose, which))
+
+
+def classified_ends(
+    arcs: list[dict[str, np.ndarray]], numbers: list[int], dose: str, which: str
+) -> list[tuple[str, float, float]]:
+    """``(class, along, across)`` of every end counted by :func:`decompose`."""
     rows = []
     for arc, n in zip(arcs, numbers):
         if (n % 2 == 1) != (dose == "quarter"):
@@ -49,7 +56,7 @@ def decompose(arcs: list[dict[str, np.ndarray]], numbers: list[int], dose: str, 
                 axis = (b - a) / length
                 for e, outward in ((0, -axis), (1, axis)):
                     rows.append(_classify(found[k], truth[k], 2 * j + e, outward))
-    return _summarise(rows)
+    return rows
 
 
 def _classify(found: np.ndarray, truth: np.ndarray, i: int, outward: np.ndarray) -> tuple[str, float, float]:
@@ -96,18 +103,58 @@ def _summarise(rows: list[tuple[str, float, float]]) -> dict:
     return out
 
 
+def along_figure(path: Path, curves: dict[str, np.ndarray], bound_sd_px: float | None, title: str) -> None:
+    """Histograms of the along-axis errors (ends within 3 px) with the bound's normal density."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pm3opt.figures import save_figure
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), constrained_layout=True)
+    bins = np.linspace(-3, 3, 61)
+    for name, along in curves.items():
+        ax.hist(
+            along,
+            bins=bins,
+            density=True,
+            histtype="step",
+            lw=1.5,
+            label=f"{name} (sd {1.4826 * np.median(np.abs(along - np.median(along))):.2f} px)",
+        )
+    if bound_sd_px:
+        x = np.linspace(-3, 3, 301)
+        ax.plot(x, np.exp(-0.5 * (x / bound_sd_px) ** 2) / (bound_sd_px * np.sqrt(2 * np.pi)), "k--", lw=1,
+                label=f"Cramer-Rao bound (sd {bound_sd_px:.2f} px)")  # fmt: skip
+    ax.axvspan(-1, 1, color="0.9", zorder=0)
+    ax.set_xlabel("along-axis error of the end (px, + outward)")
+    ax.set_ylabel("density")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", type=Path, nargs="+", required=True, help="folders of a hard study")
     parser.add_argument("--dose", choices=("demo", "quarter"), default="demo")
     parser.add_argument("--pass", dest="which", choices=("first", "second"), default="first")
+    parser.add_argument("--figure", type=Path, help="also draw the along-axis error histograms here")
+    parser.add_argument("--bound-sd", type=float, help="the bound's along-axis sd (px) drawn on the figure")
     args = parser.parse_args()
-    result = {}
+    result, curves = {}, {}
     for folder in args.study:
         files = sorted(folder.glob("arc_*.npz"))
         numbers = [int(f.stem.split("_")[1]) for f in files]
-        result[str(folder.name)] = decompose([dict(np.load(f)) for f in files], numbers, args.dose, args.which)
+        rows = classified_ends([dict(np.load(f)) for f in files], numbers, args.dose, args.which)
+        result[str(folder.name)] = _summarise(rows)
+        curves[str(folder.name)] = np.array([r[1] for r in rows if r[0] == "within 3 px"])
     print(json.dumps(result, indent=1))
+    if args.figure:
+        title = f"{args.which} pass, {args.dose} dose, markers apart: along-axis errors of the ends within 3 px"
+        along_figure(args.figure, curves, args.bound_sd, title)
 
 
 if __name__ == "__main__":
