@@ -159,31 +159,16 @@ def match_orientations(
 
 @lru_cache(maxsize=32)
 def _template_spectra_ccs(key: tuple[tuple[tuple[int, ...], bytes], ...], shape: tuple[int, int]) -> list[Float32Array]:
-    """As :func:`_template_spectra`, in OpenCV's packed real-DFT (CCS) layout, float32."""
+    """Spectra of the flipped zero-mean templates at a DFT size, divided by the templates'
+    norms, in OpenCV's packed real-DFT (CCS) layout, float32 (``key``: each template's
+    shape and float32 bytes, so that the cache sees equal templates as equal)."""
     import cv2
 
-    _, norms = _template_spectra(key, shape)
     out: list[Float32Array] = []
-    for (shp, raw), norm in zip(key, norms):
+    for shp, raw in key:
         k = np.frombuffer(raw, dtype=np.float32).reshape(shp).astype(np.float64)
+        zero_mean = k - k.mean()
         padded = np.zeros(shape, dtype=np.float32)
-        padded[: shp[0], : shp[1]] = ((k - k.mean())[::-1, ::-1] / norm).astype(np.float32)
+        padded[: shp[0], : shp[1]] = (zero_mean[::-1, ::-1] / np.sqrt(np.sum(zero_mean * zero_mean))).astype(np.float32)
         out.append(np.asarray(cv2.dft(padded), dtype=np.float32))
     return out
-
-
-@lru_cache(maxsize=32)
-def _template_spectra(
-    key: tuple[tuple[tuple[int, ...], bytes], ...], shape: tuple[int, int]
-) -> tuple[NDArray[np.complex64], FloatArray]:
-    """Spectra of the flipped zero-mean templates at an FFT size, divided by the templates'
-    norms, and the norms (``key``: each template's shape and float32 bytes, so that the cache
-    sees equal templates as equal)."""
-    from scipy import fft
-
-    templates = [np.frombuffer(raw, dtype=np.float32).reshape(shp) for shp, raw in key]
-    zero_mean = [np.asarray(k, dtype=np.float64) - float(np.mean(k)) for k in templates]
-    norms = np.array([np.sqrt(np.sum(k * k)) for k in zero_mean])
-    flipped = np.stack([k[::-1, ::-1] for k in zero_mean])
-    spectra = fft.rfft2(flipped, s=shape) / norms[:, None, None]
-    return spectra.astype(np.complex64), norms
