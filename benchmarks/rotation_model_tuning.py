@@ -28,16 +28,57 @@ from pm3opt.geometry import Geometry
 from pm3opt.problem import Problem
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
-from pm3opt.statistical import StatisticalSettings, fit_model
+from pm3opt.statistical import StatisticalSettings, fit_model, layout_gauge_basis
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import image_arc_truth, rms_3d_mm, rotation_rms_deg
 
-SETTINGS = {
-    "no rotation prior": StatisticalSettings(rotation_prior=False),
-    "rotation Gaussian": StatisticalSettings(rotation_coupling=False),
-    "with coupling (default)": StatisticalSettings(),
+ROTATION_SETTINGS = {
+    "no rotation prior": StatisticalSettings(rotation_prior=False, layout_sd_mm=0.0),
+    "rotation Gaussian": StatisticalSettings(rotation_coupling=False, layout_sd_mm=0.0),
+    "with coupling": StatisticalSettings(layout_sd_mm=0.0),
 }
+
+#: The layout study: the prior sd of the layout offsets (0: the plan's layout taken as exact).
+LAYOUT_SETTINGS = {f"layout sd {sd:g} mm": StatisticalSettings(layout_sd_mm=sd) for sd in (0.0, 0.1, 0.2, 0.3, 0.5)}
+
+#: sd per coordinate (mm) of the true layout's difference from the plan in the "layout" cases.
+LAYOUT_ERROR_MM = 0.25
+
+
+def layout_error_mm(reference_mm: np.ndarray, seed: int) -> np.ndarray:
+    """A random difference of the true marker layout from the plan, with no net translation or rotation.
+
+    Gaussian, ``LAYOUT_ERROR_MM`` per coordinate, projected on the gauge of
+    :func:`pm3opt.statistical.layout_gauge_basis` (so the true pose of the plan's layout is
+    the simulated one) and rescaled to that sd.
+    """
+    basis = layout_gauge_basis(reference_mm)
+    raw = np.random.default_rng(10_000 + seed).normal(scale=LAYOUT_ERROR_MM, size=reference_mm.size)
+    offsets = basis @ (basis.T @ raw)
+    offsets *= LAYOUT_ERROR_MM / np.sqrt(np.mean(offsets**2))
+    return np.asarray(offsets.reshape(reference_mm.shape))
+
+
+def with_layout_error(
+    geometry: Geometry,
+    x: np.ndarray,
+    problem: Problem,
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    noise_px: float,
+    seed: int,
+) -> tuple[Problem, np.ndarray]:
+    """Rays of markers whose true layout differs from the plan ``x`` (:func:`layout_error_mm`); the problem has ``x``.
+
+    Returns the problem and the true marker points.
+    """
+    true = x + layout_error_mm(x, seed)
+    points = np.einsum("kab,ib->kia", rotations, true) + translations[:, None]
+    pixels = geometry.project(points, problem.kv_source_deg[:, None])
+    pixels = pixels + np.random.default_rng(seed).normal(scale=noise_px, size=pixels.shape)
+    gantry = problem.kv_source_deg - geometry.kv_offset_deg
+    return Problem.from_detections(geometry, x, pixels, problem.time_s, gantry), points
 
 
 def ray_arc(
@@ -54,37 +95,65 @@ def ray_arc(
     return Problem.from_detections(geometry, x, pixels, time_s, gantry), points, rotations
 
 
-def cases(seeds: range) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray]]:
+def cases(seeds: range, layout: bool) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray, np.ndarray]]:
+    """(label, problem, true points, true rotations, the plan's layout moved by the true pose) per case."""
     for seed in seeds:
-        for noise in (0.22, 0.776):
-            sim = simulate("TRM", noise_mm=noise, seed=seed)
-            yield f"TRM {noise} mm", sim.problem, sim.truth_points_mm, sim.truth_rotations
-        sim = simulate("TM", noise_mm=0.388, seed=seed)
-        yield "TM 0.388 mm", sim.problem, sim.truth_points_mm, sim.truth_rotations
+        for name, noise in (("TRM", 0.22), ("TRM", 0.776), ("TM", 0.388)) if not layout else (("TRM", 0.388),):
+            sim = simulate(name, noise_mm=noise, seed=seed)
+            plan = sim.truth_points_mm
+            yield f"{name} {noise} mm", sim.problem, plan, sim.truth_rotations, plan
+            if layout:
+                x, t = sim.problem.reference_mm, sim.truth_translations_mm
+                problem, points = with_layout_error(
+                    sim.geometry, x, sim.problem, sim.truth_rotations, t, noise / sim.geometry.pixel_mm, seed
+                )
+                yield f"{name} {noise} mm, layout", problem, points, sim.truth_rotations, plan
         for n_frames, interval, noise_px in ((60, 0.5, 1.2), (40, 3.0, 0.85)):
             for still in (False, True):
                 label = f"{'still ' if still else ''}arc {interval:g} s"
-                yield (label, *ray_arc(n_frames, interval, noise_px, seed, still))
+                problem, points, rotations = ray_arc(n_frames, interval, noise_px, seed, still)
+                yield label, problem, points, rotations, points
+                if layout:
+                    translations = points.mean(axis=1) - np.einsum("kab,b->ka", rotations, problem.reference_mm.mean(0))
+                    wrong, true_points = with_layout_error(
+                        Geometry(), problem.reference_mm, problem, rotations, translations, noise_px, seed
+                    )
+                    yield f"{label}, layout", wrong, true_points, rotations, points
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=3, help="tuning seeds 100, 101, ... (default 3; at most 100)")
+    parser.add_argument(
+        "--study", choices=["rotation", "layout"], default="layout",
+        help="rotation: the rotation model's settings; layout: the prior sd of the layout offsets, on cases "
+        "with and without a layout mismatch (default)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if not 1 <= args.seeds <= 100:
         parser.error("--seeds must be between 1 and 100 (tuning seeds are 100-199)")
+    settings = LAYOUT_SETTINGS if args.study == "layout" else ROTATION_SETTINGS
     table: dict[str, dict[str, list[list[float]]]] = {}
-    for name, problem, points, rotations in cases(range(100, 100 + args.seeds)):
-        for label, settings in SETTINGS.items():
-            r = fit_model(problem, "statistical", settings=settings).result
-            row = [rms_3d_mm(r.points_mm, points, False), rotation_rms_deg(r.rotations, rotations)]
+    for name, problem, points, rotations, plan in cases(range(100, 100 + args.seeds), args.study == "layout"):
+        for label, setting in settings.items():
+            r = fit_model(problem, "statistical", settings=setting).result
+            posed = np.einsum("kab,ib->kia", r.rotations, problem.reference_mm) + r.translations_mm[:, None]
+            row = [rms_3d_mm(r.points_mm, points, False), rotation_rms_deg(r.rotations, rotations),
+                   rms_3d_mm(posed, plan, False)]  # fmt: skip
             table.setdefault(name, {}).setdefault(label, []).append(row)
-    print(f"mean over tuning seeds 100-{99 + args.seeds}: 3D RMS mm / rotation RMS deg")
-    print(f"{'case':<16}" + "".join(f"{label:>26}" for label in SETTINGS))
+    print(
+        f"mean over tuning seeds 100-{99 + args.seeds}: 3D RMS of the fitted points against the true markers mm / "
+        "rotation RMS deg / 3D RMS of the pose applied to the plan's layout against the plan moved truly mm"
+    )
+    width = 24
+    print(f"{'case':<22}" + "".join(f"{label:>{width}}" for label in settings))
     for name, row in table.items():
-        means = {label: np.mean(row[label], axis=0) for label in SETTINGS}
-        cells = "".join(f"{f'{m[0]:.3f} / {m[1]:.2f}':>26}" for m in means.values())
-        print(f"{name:<16}{cells}")
+        means = {label: np.mean(row[label], axis=0) for label in settings}
+        cells = "".join(f"{f'{m[0]:.3f}/{m[1]:.2f}/{m[2]:.3f}':>{width}}" for m in means.values())
+        print(f"{name:<22}{cells}")
+    overall = {label: np.mean([np.mean(row[label], axis=0) for row in table.values()], axis=0) for label in settings}
+    cells = "".join(f"{f'{m[0]:.3f}/{m[1]:.2f}/{m[2]:.3f}':>{width}}" for m in overall.values())
+    print(f"{'mean of the cases':<22}{cells}")
     return 0
 
 

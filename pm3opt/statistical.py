@@ -127,10 +127,12 @@ __all__ = [
     "StatisticalSettings",
     "ar1_rotation_terms",
     "chordal_mean",
+    "estimate_layout_offsets",
     "estimate_pose_gaussian",
     "estimate_rotation_gaussian",
     "fit_model",
     "fit_statistical",
+    "layout_gauge_basis",
     "rotation_prior_terms",
     "statistical_problem",
 ]
@@ -178,6 +180,10 @@ class StatisticalSettings:
         Floor of its ``s`` (degrees per axis).
     rotation_coupling : bool
         Let the rotation's mean follow the centroid (:attr:`RotationGaussian.coupling`).
+    layout_sd_mm : float
+        Prior sd per coordinate of the offsets ``delta_i`` of the true marker layout from
+        the plan's reference (:func:`estimate_layout_offsets`); 0: the plan's layout is taken
+        as exact (no offsets).
     """
 
     deformation_mm: float = 0.01
@@ -192,8 +198,11 @@ class StatisticalSettings:
     rotation_prior: bool = True
     min_rotation_sd_deg: float = 0.02
     rotation_coupling: bool = True
+    layout_sd_mm: float = 0.2
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.layout_sd_mm) and self.layout_sd_mm >= 0):
+            raise InputError(f"layout_sd_mm must be >= 0, got {self.layout_sd_mm!r}")
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
             raise InputError(f"deformation_mm must be positive, got {self.deformation_mm!r}")
         if not (np.isfinite(self.random_walk_scale) and self.random_walk_scale >= 0):
@@ -867,6 +876,104 @@ class ModelFit:
         return self.result if self.final_result is None else self.final_result
 
 
+def layout_gauge_basis(reference_mm: FloatArray) -> FloatArray:
+    """Orthonormal basis (3n, m) of the layout offsets with no net translation and no net rotation.
+
+    The gauge: ``sum_i delta_i = 0`` and ``sum_i (x_i - x_c) x delta_i = 0`` (to first order, a
+    rigid motion of all offsets is a change of the pose, which the offsets must not take
+    over). For ``n`` points in general position ``m = 3n - 6`` (the layout's shape); a
+    collinear layout has one rotation fewer to remove.
+    """
+    from .so3 import hat
+
+    x = np.asarray(reference_mm, dtype=np.float64)
+    n = x.shape[0]
+    arm = hat(x - x.mean(axis=0))  # [r_i]x: r_i x delta_i = [r_i]x delta_i
+    constraints = np.vstack([np.tile(np.eye(3), n), np.hstack(list(arm))])
+    _, sv, vt = np.linalg.svd(constraints)
+    rank = int(np.sum(sv > 1e-9 * sv[0]))
+    return np.ascontiguousarray(vt[rank:].T)
+
+
+def estimate_layout_offsets(
+    problem: Problem,
+    result: Result,
+    noise_mm: float,
+    sd_mm: float,
+    offsets_mm: FloatArray | None = None,
+    pose_precision: FloatArray | None = None,
+) -> FloatArray:
+    """MAP offsets ``delta_i`` (n, 3) of the true marker layout from the plan's ``x_i``, each frame's pose marginalised.
+
+    The rigid points ``y_ki = R_k (x_i + delta_i) + T_k``; the data term (robust weights
+    honoured), a Gaussian prior ``sigma_d^2 |delta_i|^2 / sd^2`` per point and, per frame,
+    a Gaussian prior on the pose about the centroid (``pose_precision``, 6 x 6 in
+    objective units on (body rotation, centroid translation), centred on ``pose_mean`` =
+    (``R_bar``, ``m_T``); none by default). One Gauss-Newton step of this objective
+    jointly in ``delta`` and every frame's pose, from ``result``'s poses and
+    ``offsets_mm`` (the layout they were fitted with), each frame's pose eliminated
+    (Schur complement), the step kept in the gauge of :func:`layout_gauge_basis` (no net
+    translation or rotation: the pose keeps its meaning for the plan's layout). So an
+    offset is what no pose of a frame explains: exact rays of an exact layout give zero
+    offsets even where the poses are a little off (a motion prior's pull), and with three
+    points a frame (a pose fits any layout) only the pose prior tells the layout.
+    """
+    from .so3 import hat
+
+    x = problem.reference_mm
+    old = np.zeros_like(x) if offsets_mm is None else np.asarray(offsets_mm, dtype=np.float64)
+    if sd_mm <= 0:
+        return np.zeros_like(x)
+    n, rot = x.shape[0], result.rotations
+    centre = x.mean(axis=0)
+    arm = x + old - centre  # r_i, the layout about the centroid
+    centroid = np.einsum("kab,b->ka", rot, centre) + result.translations_mm
+    proj = ray_projectors(problem)  # D_ki
+    resid = problem.sources_mm[:, None, :] - centroid[:, None, :] - np.einsum("kab,ib->kia", rot, arm)
+    resid = resid - np.einsum("kia,kia->ki", resid, problem.directions)[..., None] * problem.directions
+    eye = np.broadcast_to(np.eye(3), (rot.shape[0], n, 3, 3))
+    j_pose = np.concatenate([-np.einsum("kab,ibc->kiac", rot, hat(arm)), eye], axis=3)  # d y / d (w, t)
+    dj = np.einsum("kiab,kibc->kiac", proj, j_pose)  # D J, (N, n, 3, 6)
+    h_bb = np.einsum("kiab,kiac->kbc", j_pose, dj)
+    g_b = np.einsum("kiab,kia->kb", dj, resid)
+    if pose_precision is not None:  # curvature only: the poses are stationary for the whole objective
+        h_bb = h_bb + pose_precision
+    h_ab = np.einsum("kab,kibc->kiac", rot.transpose(0, 2, 1), dj)  # R^T D J, (N, n, 3, 6)
+    h_aa = np.einsum("kba,kibc,kcd->kiad", rot, proj, rot).sum(axis=0)  # (n, 3, 3)
+    g_a = np.einsum("kba,kibc,kic->ia", rot, proj, resid) - (noise_mm / sd_mm) ** 2 * old
+    solved = np.linalg.solve(
+        h_bb + 1e-12 * np.eye(6) * np.trace(h_bb, axis1=1, axis2=2)[:, None, None],
+        np.concatenate([h_ab.reshape(-1, 3 * n, 6).transpose(0, 2, 1), g_b[:, :, None]], axis=2),
+    )
+    cross = h_ab.reshape(-1, 3 * n, 6)
+    schur = -np.einsum("kab,kbc->ac", cross, solved[:, :, :-1])
+    for i in range(n):
+        schur[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += h_aa[i] + (noise_mm / sd_mm) ** 2 * np.eye(3)
+    rhs = g_a.ravel() - np.einsum("kab,kb->a", cross, solved[:, :, -1])
+    basis = layout_gauge_basis(x)
+    if basis.shape[1] == 0:
+        return np.zeros_like(x)
+    z = np.linalg.solve(basis.T @ schur @ basis, basis.T @ rhs)
+    return np.asarray(old + (basis @ z).reshape(n, 3), dtype=np.float64)
+
+
+def _next_layout(
+    problem: Problem,
+    result: Result,
+    layout: FloatArray,
+    gaussian: PoseGaussian,
+    rotation: RotationGaussian | None,
+    settings: StatisticalSettings,
+) -> FloatArray:
+    """The layout offsets for the next round, each frame's pose marginalised under the pose and rotation Gaussians."""
+    noise2 = gaussian.noise_mm**2
+    precision = np.zeros((6, 6))
+    precision[3:, 3:] = noise2 * np.linalg.inv(gaussian.covariance_mm2)
+    if rotation is not None:
+        precision[:3, :3] = noise2 / rotation.variance_rad2 * np.eye(3)
+    return estimate_layout_offsets(problem, result, gaussian.noise_mm, settings.layout_sd_mm, layout, precision)
+
+
 def fit_statistical(
     problem: Problem,
     *,
@@ -904,8 +1011,10 @@ def fit_statistical(
     vague = RotationGaussian(np.eye(3), np.radians(VAGUE_ROTATION_SD_DEG) ** 2)
     rotation: RotationGaussian | None = vague if settings.rotation_prior else None
     kept_step: float | None = None
+    layout = np.zeros_like(problem.reference_mm)
     for round_ in range(int(settings.rounds)):
-        current = base.with_options(data_weights=weights)
+        planned = replace(problem, reference_mm=problem.reference_mm + layout) if np.any(layout) else problem
+        current = planned.with_options(data_weights=weights)
         # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
         # re-estimated from a smoothed solution it would grow with the smoothing it causes.
         gaussian = estimate_pose_gaussian(
@@ -926,13 +1035,17 @@ def fit_statistical(
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
         # walk there, so that the first rotations come from each frame's own rays.
         round_settings = settings if round_ > 0 else replace(settings, random_walk_scale=0.0)
-        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step, rotation)
+        final = statistical_problem(planned, gaussian, round_settings, weights, rotation_step, rotation)
         result = solve(final, initial=_initial(problem, gaussian, result), **solver_options)
         rotations = result.rotations
         real = result.points_mm[:, : problem.n_points]
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
+        if 0 < round_ < settings.rounds - 1:  # the next round's layout, from these poses (round 1's have no walk)
+            seen = problem.with_options(data_weights=weights)
+            layout = _next_layout(seen, result, layout, gaussian, rotation, settings)
     assert result is not None and gaussian is not None
     extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
+    extra["layout_offsets_mm"] = (final.reference_mm[: problem.n_points] - problem.reference_mm).tolist()
     if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
         share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
         extra["rotation_prior"].update(coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share)

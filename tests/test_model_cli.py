@@ -38,6 +38,8 @@ def test_reconstruct_statistical_writes_sd_columns(arc: Path, tmp_path: Path) ->
     assert sd.shape == (20, 6) and np.all(sd > 0) and np.all(np.isfinite(sd))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model"] == "statistical" and summary["points"] == 4
+    offsets = np.array(summary["model_info"]["layout_offsets_mm"])  # the learnt layout's offsets from the plan
+    assert offsets.shape == (4, 3) and np.all(np.isfinite(offsets))
     assert (out / "poses.png").exists()
     with open(out / "trajectory.csv", newline="") as handle:
         points = {int(r["point"]) for r in csv.DictReader(handle)}
