@@ -28,7 +28,7 @@ from pm3opt.geometry import Geometry
 from pm3opt.problem import Problem
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
-from pm3opt.statistical import StatisticalSettings, fit_model, layout_gauge_basis
+from pm3opt.statistical import StatisticalSettings, fit_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import image_arc_truth, rms_3d_mm, rotation_rms_deg
@@ -49,15 +49,18 @@ LAYOUT_ERROR_MM = 0.25
 def layout_error_mm(reference_mm: np.ndarray, seed: int) -> np.ndarray:
     """A random difference of the true marker layout from the plan, with no net translation or rotation.
 
-    Gaussian, ``LAYOUT_ERROR_MM`` per coordinate, projected on the gauge of
-    :func:`pm3opt.statistical.layout_gauge_basis` (so the true pose of the plan's layout is
-    the simulated one) and rescaled to that sd.
+    Gaussian, ``LAYOUT_ERROR_MM`` per coordinate, its net translation and (first-order) net
+    rotation removed by least squares (so the true pose of the plan's layout is the
+    simulated one; its size may change) and rescaled to that sd.
     """
-    basis = layout_gauge_basis(reference_mm)
-    raw = np.random.default_rng(10_000 + seed).normal(scale=LAYOUT_ERROR_MM, size=reference_mm.size)
-    offsets = basis @ (basis.T @ raw)
+    x = reference_mm - reference_mm.mean(axis=0)
+    n = x.shape[0]
+    arm = np.stack([np.cross(np.eye(3)[a], x) for a in range(3)], axis=2).reshape(3 * n, 3)  # d/dw of w x r_i
+    rigid = np.hstack([np.tile(np.eye(3), (n, 1)), arm])  # (3n, 6): net translation and rotation
+    raw = np.random.default_rng(10_000 + seed).normal(scale=LAYOUT_ERROR_MM, size=3 * n)
+    offsets = raw - rigid @ np.linalg.lstsq(rigid, raw, rcond=None)[0]
     offsets *= LAYOUT_ERROR_MM / np.sqrt(np.mean(offsets**2))
-    return np.asarray(offsets.reshape(reference_mm.shape))
+    return np.asarray(offsets.reshape(n, 3))
 
 
 def with_layout_error(

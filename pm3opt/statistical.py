@@ -877,19 +877,23 @@ class ModelFit:
 
 
 def layout_gauge_basis(reference_mm: FloatArray) -> FloatArray:
-    """Orthonormal basis (3n, m) of the layout offsets with no net translation and no net rotation.
+    """Orthonormal basis (3n, m) of the layout offsets with no net translation, rotation or scale.
 
     The gauge: ``sum_i delta_i = 0`` and ``sum_i (x_i - x_c) x delta_i = 0`` (to first order, a
     rigid motion of all offsets is a change of the pose, which the offsets must not take
-    over). For ``n`` points in general position ``m = 3n - 6`` (the layout's shape); a
-    collinear layout has one rotation fewer to remove.
+    over), and ``sum_i (x_i - x_c) . delta_i = 0``: the layout keeps the plan's size, which
+    a projection confuses with depth (the magnification; with each frame's pose free the
+    size is all but unidentifiable, and a size error moves the depth of every frame). For
+    ``n`` points in general position ``m = 3n - 7`` (the layout's shape); a collinear
+    layout has one rotation fewer to remove.
     """
     from .so3 import hat
 
     x = np.asarray(reference_mm, dtype=np.float64)
     n = x.shape[0]
     arm = hat(x - x.mean(axis=0))  # [r_i]x: r_i x delta_i = [r_i]x delta_i
-    constraints = np.vstack([np.tile(np.eye(3), n), np.hstack(list(arm))])
+    scale = (x - x.mean(axis=0)).ravel()[None, :]  # sum_i (x_i - x_c) . delta_i: the layout's size
+    constraints = np.vstack([np.tile(np.eye(3), n), np.hstack(list(arm)), scale])
     _, sv, vt = np.linalg.svd(constraints)
     rank = int(np.sum(sv > 1e-9 * sv[0]))
     return np.ascontiguousarray(vt[rank:].T)
@@ -918,43 +922,67 @@ def estimate_layout_offsets(
     offsets even where the poses are a little off (a motion prior's pull), and with three
     points a frame (a pose fits any layout) only the pose prior tells the layout.
     """
-    from .so3 import hat
+    from .so3 import exp
 
     x = problem.reference_mm
     old = np.zeros_like(x) if offsets_mm is None else np.asarray(offsets_mm, dtype=np.float64)
-    if sd_mm <= 0:
+    basis = layout_gauge_basis(x)
+    if sd_mm <= 0 or basis.shape[1] == 0:
         return np.zeros_like(x)
-    n, rot = x.shape[0], result.rotations
-    centre = x.mean(axis=0)
-    arm = x + old - centre  # r_i, the layout about the centroid
-    centroid = np.einsum("kab,b->ka", rot, centre) + result.translations_mm
+    rot = np.array(result.rotations, dtype=np.float64)
+    centroid = np.einsum("kab,b->ka", rot, x.mean(axis=0)) + result.translations_mm
+    precision = np.zeros((6, 6)) if pose_precision is None else np.asarray(pose_precision, dtype=np.float64)
+    moved = np.zeros((rot.shape[0], 6))  # each frame's pose change from the result's (its prior's mean)
+    for _ in range(LAYOUT_ITERATIONS):
+        step, pose_step = _layout_step(problem, rot, centroid, old, moved, precision, (noise_mm / sd_mm) ** 2, basis)
+        old = old + step
+        rot = np.einsum("kab,kbc->kac", rot, exp(pose_step[:, :3]))
+        centroid = centroid + pose_step[:, 3:]
+        moved = moved + pose_step
+        if float(np.abs(step).max()) < 1e-10:
+            break
+    return np.asarray(old, dtype=np.float64)
+
+
+#: Gauss-Newton iterations of :func:`estimate_layout_offsets` (at most; it stops when a step is below 1e-10 mm).
+LAYOUT_ITERATIONS = 10
+
+
+def _layout_step(
+    problem: Problem,
+    rot: FloatArray,
+    centroid: FloatArray,
+    offsets: FloatArray,
+    moved: FloatArray,
+    pose_precision: FloatArray,
+    layout_precision: float,
+    basis: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """One Gauss-Newton step (layout (n, 3), poses (N, 6) as body rotation and centroid shift), poses eliminated."""
+    from .so3 import hat
+
+    x = problem.reference_mm
+    n = x.shape[0]
+    arm = x + offsets - x.mean(axis=0)  # r_i, the layout about the centroid
     proj = ray_projectors(problem)  # D_ki
     resid = problem.sources_mm[:, None, :] - centroid[:, None, :] - np.einsum("kab,ib->kia", rot, arm)
-    resid = resid - np.einsum("kia,kia->ki", resid, problem.directions)[..., None] * problem.directions
     eye = np.broadcast_to(np.eye(3), (rot.shape[0], n, 3, 3))
     j_pose = np.concatenate([-np.einsum("kab,ibc->kiac", rot, hat(arm)), eye], axis=3)  # d y / d (w, t)
     dj = np.einsum("kiab,kibc->kiac", proj, j_pose)  # D J, (N, n, 3, 6)
-    h_bb = np.einsum("kiab,kiac->kbc", j_pose, dj)
-    g_b = np.einsum("kiab,kia->kb", dj, resid)
-    if pose_precision is not None:  # curvature only: the poses are stationary for the whole objective
-        h_bb = h_bb + pose_precision
-    h_ab = np.einsum("kab,kibc->kiac", rot.transpose(0, 2, 1), dj)  # R^T D J, (N, n, 3, 6)
+    h_bb = np.einsum("kiab,kiac->kbc", j_pose, dj) + pose_precision
+    g_b = np.einsum("kiab,kia->kb", dj, resid) - moved @ pose_precision.T
+    cross = np.einsum("kab,kibc->kiac", rot.transpose(0, 2, 1), dj).reshape(-1, 3 * n, 6)  # R^T D J
     h_aa = np.einsum("kba,kibc,kcd->kiad", rot, proj, rot).sum(axis=0)  # (n, 3, 3)
-    g_a = np.einsum("kba,kibc,kic->ia", rot, proj, resid) - (noise_mm / sd_mm) ** 2 * old
-    solved = np.linalg.solve(
-        h_bb + 1e-12 * np.eye(6) * np.trace(h_bb, axis1=1, axis2=2)[:, None, None],
-        np.concatenate([h_ab.reshape(-1, 3 * n, 6).transpose(0, 2, 1), g_b[:, :, None]], axis=2),
-    )
-    cross = h_ab.reshape(-1, 3 * n, 6)
+    g_a = np.einsum("kba,kibc,kic->ia", rot, proj, resid) - layout_precision * offsets
+    regular = 1e-12 * np.eye(6) * np.trace(h_bb, axis1=1, axis2=2)[:, None, None]
+    solved = np.linalg.solve(h_bb + regular, np.concatenate([cross.transpose(0, 2, 1), g_b[:, :, None]], axis=2))
     schur = -np.einsum("kab,kbc->ac", cross, solved[:, :, :-1])
     for i in range(n):
-        schur[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += h_aa[i] + (noise_mm / sd_mm) ** 2 * np.eye(3)
+        schur[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += h_aa[i] + layout_precision * np.eye(3)
     rhs = g_a.ravel() - np.einsum("kab,kb->a", cross, solved[:, :, -1])
-    basis = layout_gauge_basis(x)
-    if basis.shape[1] == 0:
-        return np.zeros_like(x)
-    z = np.linalg.solve(basis.T @ schur @ basis, basis.T @ rhs)
-    return np.asarray(old + (basis @ z).reshape(n, 3), dtype=np.float64)
+    step = basis @ np.linalg.solve(basis.T @ schur @ basis, basis.T @ rhs)
+    pose_step = solved[:, :, -1] - np.einsum("kab,b->ka", solved[:, :, :-1], step)
+    return step.reshape(n, 3), pose_step
 
 
 def _next_layout(
@@ -1040,9 +1068,10 @@ def fit_statistical(
         rotations = result.rotations
         real = result.points_mm[:, : problem.n_points]
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
-        if 0 < round_ < settings.rounds - 1:  # the next round's layout, from these poses (round 1's have no walk)
+        if round_ < settings.rounds - 1:  # the next round's layout, from these poses
             seen = problem.with_options(data_weights=weights)
-            layout = _next_layout(seen, result, layout, gaussian, rotation, settings)
+            noise = frame_noise if frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm else gaussian.noise_mm
+            layout = _next_layout(seen, result, layout, replace(gaussian, noise_mm=noise), rotation, settings)
     assert result is not None and gaussian is not None
     extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
     extra["layout_offsets_mm"] = (final.reference_mm[: problem.n_points] - problem.reference_mm).tolist()

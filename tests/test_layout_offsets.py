@@ -17,6 +17,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from rotation_model_tuning import layout_error_mm, with_layout_error
 
 
+def _in_gauge(x: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    basis = layout_gauge_basis(x)
+    return (basis @ (basis.T @ offsets.ravel())).reshape(x.shape)
+
+
 def _gauge_residual(x: np.ndarray, offsets: np.ndarray) -> float:
     """Largest net translation or (first-order) net rotation of the offsets."""
     net = offsets.sum(axis=0)
@@ -40,13 +45,14 @@ def _rms(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.mark.parametrize("n_points", [3, 4, 6])
 def test_gauge_basis_spans_the_shape_changes(n_points):
-    """3n - 6 directions, orthonormal, none of them a net translation or rotation."""
+    """3n - 7 directions, orthonormal, none of them a net translation, rotation or change of size."""
     x = np.random.default_rng(n_points).normal(scale=10.0, size=(n_points, 3))
     basis = layout_gauge_basis(x)
-    assert basis.shape == (3 * n_points, 3 * n_points - 6)
+    assert basis.shape == (3 * n_points, 3 * n_points - 7)
     np.testing.assert_allclose(basis.T @ basis, np.eye(basis.shape[1]), atol=1e-12)
     for column in basis.T:
         assert _gauge_residual(x, column.reshape(n_points, 3)) < 1e-12
+        assert abs(np.sum((x - x.mean(axis=0)) * column.reshape(n_points, 3))) < 1e-12
 
 
 def test_exact_layout_and_exact_rays_give_no_offsets():
@@ -54,20 +60,23 @@ def test_exact_layout_and_exact_rays_give_no_offsets():
     sim = simulate("RM-all", seed=3, n_frames=30)
     fit = fit_model(sim.problem, "statistical")
     offsets = np.array(fit.info["layout_offsets_mm"])
-    assert np.abs(offsets).max() < 1e-5  # mm: the poses are 0.003 mm off, the layout is not read into that
+    assert np.abs(offsets).max() < 1e-4  # mm (the prior sd is 0.2 mm): round 1's poses are not read as a layout
     assert _rms(fit.result.points_mm, sim.truth_points_mm) < 0.01
 
 
 def test_offsets_from_the_true_poses_are_the_true_layout_error():
-    """Exact rays of a mismatched layout, at the true poses: the step recovers the mismatch (it is in
-    the gauge), whether each frame's pose is free or held by a pose prior; a prior sd shrinks it."""
+    """Exact rays of a layout off the plan within the gauge, from the true poses: the estimate recovers
+    it, whether each frame's pose is free or held by a pose prior; a prior sd shrinks it."""
     from dataclasses import replace
 
-    sim, problem, _, truth = _mismatched(0.0, seed=21, n_frames=24)
+    sim = simulate("TRM", seed=21, n_frames=24)
+    x, p = sim.problem.reference_mm, sim.problem
+    truth = _in_gauge(x, layout_error_mm(x, 21))
+    points = np.einsum("kab,ib->kia", sim.truth_rotations, x + truth) + sim.truth_translations_mm[:, None]
+    pixels = sim.geometry.project(points, p.kv_source_deg[:, None])
+    problem = type(p).from_detections(sim.geometry, x, pixels, p.time_s, p.kv_source_deg - sim.geometry.kv_offset_deg)
     some = fit_model(problem, "paper-rigid", solver="fast").result  # a Result of this arc, its poses replaced:
     at_truth = replace(some, rotations=sim.truth_rotations, translations_mm=sim.truth_translations_mm)
-    x = problem.reference_mm
-    assert _gauge_residual(x, truth) < 1e-9
     for precision in (None, np.eye(6)):
         found = estimate_layout_offsets(problem, at_truth, 1e-3, 1e3, pose_precision=precision)
         np.testing.assert_allclose(found, truth, atol=1e-6)
@@ -78,13 +87,15 @@ def test_offsets_from_the_true_poses_are_the_true_layout_error():
 
 def test_offsets_recover_a_true_layout_mismatch():
     """Nearly exact rays of markers 0.25 mm per coordinate off the plan: the offsets find the mismatch,
-    and the fitted points follow the true markers far closer than with the plan's layout taken as exact."""
+    and the fitted points follow the true markers closer than with the plan's layout taken as exact (the
+    size error, outside the gauge, stays)."""
     _, problem, points, truth = _mismatched(0.02, seed=22)
     with_offsets = fit_model(problem, "statistical")
     without = fit_model(problem, "statistical", settings=StatisticalSettings(layout_sd_mm=0.0))
     found = np.array(with_offsets.info["layout_offsets_mm"])
-    assert _rms(found, truth) < 0.3 * _rms(np.zeros_like(truth), truth)
-    assert _rms(with_offsets.result.points_mm, points) < 0.6 * _rms(without.result.points_mm, points)
+    wanted = _in_gauge(problem.reference_mm, truth)  # the layout's size is the plan's (the gauge)
+    assert _rms(found, wanted) < 0.3 * _rms(np.zeros_like(wanted), wanted)
+    assert _rms(with_offsets.result.points_mm, points) < 0.7 * _rms(without.result.points_mm, points)
     assert np.abs(np.array(without.info["layout_offsets_mm"])).max() == 0.0
 
 
