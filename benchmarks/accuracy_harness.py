@@ -45,7 +45,7 @@ from pm3opt.bound import pose_bound
 from pm3opt.metrics import angle_differences_deg
 from pm3opt.pm3 import solve_pm3
 from pm3opt.problem import Problem
-from pm3opt.statistical import ModelFit, fit_model
+from pm3opt.statistical import LAYOUT_SD_MM, ModelFit, StatisticalSettings, fit_model
 
 #: Settings of the table, by label: a function problem -> ModelFit.
 SETTINGS: dict[str, Callable[[Problem], ModelFit]] = {
@@ -55,6 +55,9 @@ SETTINGS: dict[str, Callable[[Problem], ModelFit]] = {
     "real-data (T only)": lambda p: fit_model(p, "real-data"),
     "real-data-6dof": lambda p: fit_model(p, "real-data-6dof"),
     "statistical": lambda p: fit_model(p, "statistical"),
+    "statistical+layout": lambda p: fit_model(
+        p, "statistical", settings=StatisticalSettings(layout_sd_mm=LAYOUT_SD_MM)
+    ),
 }
 
 PAPER_TABLE3 = {0.22: (0.65, 0.49, 0.59), 0.388: (1.1, 1.2, 0.9), 0.44: (1.1, 1.1, 1.1), 0.776: (2.51, 1.90, 1.93)}
@@ -115,6 +118,9 @@ def coverage(fit: ModelFit, case: Case) -> list[float] | None:
 def evaluate(fit: ModelFit, case: Case, bound: float | None) -> dict[str, Any]:
     r = fit.result
     row: dict[str, Any] = {"rms_3d_mm": rms_3d_mm(r.points_mm, case.truth_points_mm, case.remove_bias)}
+    # The pose applied to the plan's layout (the fitted points follow the learnt layout instead).
+    posed = np.einsum("kab,ib->kia", r.rotations, case.problem.reference_mm) + r.translations_mm[:, None]
+    row["rms_plan_layout_mm"] = rms_3d_mm(posed, case.truth_points_mm, case.remove_bias)
     if case.truth_rotations is not None:
         rot = rotation_rms_deg(r.rotations, case.truth_rotations)
         row.update(
@@ -287,6 +293,10 @@ def print_kim(results: dict[str, dict[str, dict[str, Any]]]) -> None:
         print(f"  {label:<20} mean {ours.mean():.3f} mm (KIM {kim.mean():.3f}) = {ours.mean() / kim.mean():.2f}x; "
               f"6 plain {ours[plain].mean() / kim[plain].mean():.2f}x; wins {int(np.sum(ratio < 1))}/{len(ratio)}; "
               f"worst ratio {ratio.max():.2f}")  # fmt: skip
+    ours = np.array([row["statistical+layout"]["rms_plan_layout_mm"] for row in results.values()])
+    print(f"  statistical+layout, its pose on the plan's layout (not its points): mean {ours.mean():.3f} mm = "
+          f"{ours.mean() / kim.mean():.2f}x; 6 plain {ours[plain].mean() / kim[plain].mean():.2f}x; "
+          f"wins {int(np.sum(ours < kim))}/{len(ours)}")  # fmt: skip
 
 
 def print_summary(all_rows: dict[str, dict[str, dict[str, Any]]]) -> None:

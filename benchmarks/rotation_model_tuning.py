@@ -71,12 +71,14 @@ def with_layout_error(
     translations: np.ndarray,
     noise_px: float,
     seed: int,
+    scale: float = 1.0,
 ) -> tuple[Problem, np.ndarray]:
     """Rays of markers whose true layout differs from the plan ``x`` (:func:`layout_error_mm`); the problem has ``x``.
 
+    ``scale`` multiplies the mismatch (0: the plan is the true layout, the same noise).
     Returns the problem and the true marker points.
     """
-    true = x + layout_error_mm(x, seed)
+    true = x + scale * layout_error_mm(x, seed)
     points = np.einsum("kab,ib->kia", rotations, true) + translations[:, None]
     pixels = geometry.project(points, problem.kv_source_deg[:, None])
     pixels = pixels + np.random.default_rng(seed).normal(scale=noise_px, size=pixels.shape)
@@ -98,6 +100,25 @@ def ray_arc(
     return Problem.from_detections(geometry, x, pixels, time_s, gantry), points, rotations
 
 
+def three_point_cases(seed: int) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray, np.ndarray]]:
+    """TM and TRM at 0.388 mm with the first three reference points only, exact layout and mismatched."""
+    for name in ("TM", "TRM"):
+        sim = simulate(name, noise_mm=0.388, seed=seed)
+        p = sim.problem
+        x = p.reference_mm[:3]
+        three = Problem.from_detections(
+            sim.geometry, x, sim.geometry.project(sim.truth_points_mm[:, :3], p.kv_source_deg[:, None]),
+            p.time_s, p.kv_source_deg - sim.geometry.kv_offset_deg,
+        )  # fmt: skip
+        plan = sim.truth_points_mm[:, :3]
+        rotations, translations = sim.truth_rotations, sim.truth_translations_mm
+        noise_px = 0.388 / sim.geometry.pixel_mm
+        exact, _ = with_layout_error(sim.geometry, x, three, rotations, translations, noise_px, seed, scale=0.0)
+        yield f"{name} 3 points", exact, plan, rotations, plan
+        wrong, points = with_layout_error(sim.geometry, x, three, rotations, translations, noise_px, seed)
+        yield f"{name} 3 points, layout", wrong, points, rotations, plan
+
+
 def cases(seeds: range, layout: bool) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray, np.ndarray]]:
     """(label, problem, true points, true rotations, the plan's layout moved by the true pose) per case."""
     for seed in seeds:
@@ -111,6 +132,8 @@ def cases(seeds: range, layout: bool) -> Iterator[tuple[str, Problem, np.ndarray
                     sim.geometry, x, sim.problem, sim.truth_rotations, t, noise / sim.geometry.pixel_mm, seed
                 )
                 yield f"{name} {noise} mm, layout", problem, points, sim.truth_rotations, plan
+        if layout:  # three points a frame (as KIM's three markers): a pose fits any layout in one frame
+            yield from three_point_cases(seed)
         for n_frames, interval, noise_px in ((60, 0.5, 1.2), (40, 3.0, 0.85)):
             for still in (False, True):
                 label = f"{'still ' if still else ''}arc {interval:g} s"

@@ -120,6 +120,7 @@ from .result import Result
 
 __all__ = [
     "DEFAULT_MODEL",
+    "LAYOUT_SD_MM",
     "MODEL_NAMES",
     "ModelFit",
     "PoseGaussian",
@@ -138,6 +139,10 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: The prior sd (mm per coordinate) of the layout offsets chosen on the tuning simulations
+#: (``benchmarks/rotation_model_tuning.py --study layout``); ``StatisticalSettings(layout_sd_mm=LAYOUT_SD_MM)``.
+LAYOUT_SD_MM = 0.2
 
 #: Names accepted by :func:`fit_model` (and ``--model``).
 MODEL_NAMES = ("paper-temporal", "paper-rigid", "real-data", "real-data-6dof", "statistical")
@@ -182,8 +187,10 @@ class StatisticalSettings:
         Let the rotation's mean follow the centroid (:attr:`RotationGaussian.coupling`).
     layout_sd_mm : float
         Prior sd per coordinate of the offsets ``delta_i`` of the true marker layout from
-        the plan's reference (:func:`estimate_layout_offsets`); 0: the plan's layout is taken
-        as exact (no offsets).
+        the plan's reference (:func:`estimate_layout_offsets`); 0 (the default): the plan's
+        layout is taken as exact (no offsets). :data:`LAYOUT_SD_MM` is the value chosen on
+        the tuning simulations; it is not the default because it did not pay on the
+        acceptance cases (docs/accuracy.md, "The layout model").
     """
 
     deformation_mm: float = 0.01
@@ -198,7 +205,7 @@ class StatisticalSettings:
     rotation_prior: bool = True
     min_rotation_sd_deg: float = 0.02
     rotation_coupling: bool = True
-    layout_sd_mm: float = 0.2
+    layout_sd_mm: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.layout_sd_mm) and self.layout_sd_mm >= 0):

@@ -11,10 +11,19 @@ import pytest
 from pm3opt.errors import InputError
 from pm3opt.simulate import simulate
 from pm3opt.so3 import hat
-from pm3opt.statistical import StatisticalSettings, estimate_layout_offsets, fit_model, layout_gauge_basis
+from pm3opt.statistical import (
+    LAYOUT_SD_MM,
+    StatisticalSettings,
+    estimate_layout_offsets,
+    fit_model,
+    layout_gauge_basis,
+)
+
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from rotation_model_tuning import layout_error_mm, with_layout_error
+
+LAYOUT = StatisticalSettings(layout_sd_mm=LAYOUT_SD_MM)
 
 
 def _in_gauge(x: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -58,7 +67,7 @@ def test_gauge_basis_spans_the_shape_changes(n_points):
 def test_exact_layout_and_exact_rays_give_no_offsets():
     """Simulation I with the true layout: the offsets stay zero and the fit stays exact."""
     sim = simulate("RM-all", seed=3, n_frames=30)
-    fit = fit_model(sim.problem, "statistical")
+    fit = fit_model(sim.problem, "statistical", settings=LAYOUT)
     offsets = np.array(fit.info["layout_offsets_mm"])
     assert np.abs(offsets).max() < 1e-4  # mm (the prior sd is 0.2 mm): round 1's poses are not read as a layout
     assert _rms(fit.result.points_mm, sim.truth_points_mm) < 0.01
@@ -90,7 +99,7 @@ def test_offsets_recover_a_true_layout_mismatch():
     and the fitted points follow the true markers closer than with the plan's layout taken as exact (the
     size error, outside the gauge, stays)."""
     _, problem, points, truth = _mismatched(0.02, seed=22)
-    with_offsets = fit_model(problem, "statistical")
+    with_offsets = fit_model(problem, "statistical", settings=LAYOUT)
     without = fit_model(problem, "statistical", settings=StatisticalSettings(layout_sd_mm=0.0))
     found = np.array(with_offsets.info["layout_offsets_mm"])
     wanted = _in_gauge(problem.reference_mm, truth)  # the layout's size is the plan's (the gauge)
@@ -108,7 +117,7 @@ def test_every_formulation_agrees_on_the_final_problem_with_offsets():
     from pm3opt.fast import solve_fast
 
     _, problem, _, _ = _mismatched(0.388, seed=23, n_frames=24)
-    fit = fit_model(problem, "statistical")
+    fit = fit_model(problem, "statistical", settings=LAYOUT)
     offsets = np.array(fit.info["layout_offsets_mm"])
     assert np.abs(offsets).max() > 1e-3  # the offsets are in the final problem
     np.testing.assert_allclose(fit.problem.reference_mm[: problem.n_points], problem.reference_mm + offsets)
@@ -116,6 +125,15 @@ def test_every_formulation_agrees_on_the_final_problem_with_offsets():
     for solve in (solve_fast, solve_alternation, solve_qp_alternation, solve_ipopt):
         again = solve(fit.problem, initial=full)
         assert again.objective == pytest.approx(full.objective, rel=1e-9), solve.__name__
+
+
+def test_the_default_takes_the_plan_as_exact():
+    """Off by default (it did not pay on the acceptance cases): the final problem has the plan's layout."""
+    _, problem, _, _ = _mismatched(0.388, seed=24, n_frames=20)
+    fit = fit_model(problem, "statistical")
+    assert StatisticalSettings().layout_sd_mm == 0.0
+    np.testing.assert_array_equal(fit.problem.reference_mm[: problem.n_points], problem.reference_mm)
+    assert not np.any(fit.info["layout_offsets_mm"])
 
 
 def test_layout_sd_must_not_be_negative():
