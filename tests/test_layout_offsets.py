@@ -19,7 +19,6 @@ from pm3opt.statistical import (
     layout_gauge_basis,
 )
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from rotation_model_tuning import layout_error_mm, with_layout_error
 
