@@ -69,6 +69,16 @@ with ``mu_i = R_bar x_i + m_T``:
   below :data:`NOISE_BIAS_RATIO` of the EM's ``sigma_d``, the EM has read the model's bias
   as noise (exact rays) and that residual is taken: exact rays are then fitted exactly.
 
+**Layout offsets** (optional, :attr:`StatisticalSettings.layout_sd_mm`, off by default): the
+true marker layout may differ from the plan's ``x_i``. After each round but the last,
+:func:`estimate_layout_offsets` gives the MAP offsets ``delta_i`` (Gaussian prior, sd
+``layout_sd_mm`` per coordinate) by Gauss-Newton jointly with every frame's pose, the
+poses eliminated per frame under the curvature of the pose and rotation Gaussians, in the
+gauge of :func:`layout_gauge_basis` (no net translation, rotation or size: the pose keeps
+its meaning for the plan's layout); the next round's problem has the reference
+``x_i + delta_i``, an ordinary fixed-weight problem of the same form. The fitted points
+then follow the learnt layout; the pose is the plan layout's. ``fit.info["layout_offsets_mm"]``.
+
 The outer loop (:func:`fit_statistical`) alternates *estimation* (EM of ``sigma_d``,
 ``m_T``, ``Sigma_T``, ``q`` given the current rotations; robust weights given the
 current points) and *solving* the fixed-weight problem, for
