@@ -69,6 +69,16 @@ with ``mu_i = R_bar x_i + m_T``:
   below :data:`NOISE_BIAS_RATIO` of the EM's ``sigma_d``, the EM has read the model's bias
   as noise (exact rays) and that residual is taken: exact rays are then fitted exactly.
 
+**Layout offsets** (optional, :attr:`StatisticalSettings.layout_sd_mm`, off by default): the
+true marker layout may differ from the plan's ``x_i``. After each round but the last,
+:func:`estimate_layout_offsets` gives the MAP offsets ``delta_i`` (Gaussian prior, sd
+``layout_sd_mm`` per coordinate) by Gauss-Newton jointly with every frame's pose, the
+poses eliminated per frame under the curvature of the pose and rotation Gaussians, in the
+gauge of :func:`layout_gauge_basis` (no net translation, rotation or size: the pose keeps
+its meaning for the plan's layout); the next round's problem has the reference
+``x_i + delta_i``, an ordinary fixed-weight problem of the same form. The fitted points
+then follow the learnt layout; the pose is the plan layout's. ``fit.info["layout_offsets_mm"]``.
+
 The outer loop (:func:`fit_statistical`) alternates *estimation* (EM of ``sigma_d``,
 ``m_T``, ``Sigma_T``, ``q`` given the current rotations; robust weights given the
 current points) and *solving* the fixed-weight problem, for
@@ -120,6 +130,7 @@ from .result import Result
 
 __all__ = [
     "DEFAULT_MODEL",
+    "LAYOUT_SD_MM",
     "MODEL_NAMES",
     "ModelFit",
     "PoseGaussian",
@@ -127,15 +138,21 @@ __all__ = [
     "StatisticalSettings",
     "ar1_rotation_terms",
     "chordal_mean",
+    "estimate_layout_offsets",
     "estimate_pose_gaussian",
     "estimate_rotation_gaussian",
     "fit_model",
     "fit_statistical",
+    "layout_gauge_basis",
     "rotation_prior_terms",
     "statistical_problem",
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: The prior sd (mm per coordinate) of the layout offsets chosen on the tuning simulations
+#: (``benchmarks/rotation_model_tuning.py --study layout``); ``StatisticalSettings(layout_sd_mm=LAYOUT_SD_MM)``.
+LAYOUT_SD_MM = 0.2
 
 #: Names accepted by :func:`fit_model` (and ``--model``).
 MODEL_NAMES = ("paper-temporal", "paper-rigid", "real-data", "real-data-6dof", "statistical")
@@ -178,6 +195,12 @@ class StatisticalSettings:
         Floor of its ``s`` (degrees per axis).
     rotation_coupling : bool
         Let the rotation's mean follow the centroid (:attr:`RotationGaussian.coupling`).
+    layout_sd_mm : float
+        Prior sd per coordinate of the offsets ``delta_i`` of the true marker layout from
+        the plan's reference (:func:`estimate_layout_offsets`); 0 (the default): the plan's
+        layout is taken as exact (no offsets). :data:`LAYOUT_SD_MM` is the value chosen on
+        the tuning simulations; it is not the default because it did not pay on the
+        acceptance cases (docs/accuracy.md, "The layout model").
     """
 
     deformation_mm: float = 0.01
@@ -192,8 +215,11 @@ class StatisticalSettings:
     rotation_prior: bool = True
     min_rotation_sd_deg: float = 0.02
     rotation_coupling: bool = True
+    layout_sd_mm: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.layout_sd_mm) and self.layout_sd_mm >= 0):
+            raise InputError(f"layout_sd_mm must be >= 0, got {self.layout_sd_mm!r}")
         if not (np.isfinite(self.deformation_mm) and self.deformation_mm > 0):
             raise InputError(f"deformation_mm must be positive, got {self.deformation_mm!r}")
         if not (np.isfinite(self.random_walk_scale) and self.random_walk_scale >= 0):
@@ -867,6 +893,132 @@ class ModelFit:
         return self.result if self.final_result is None else self.final_result
 
 
+def layout_gauge_basis(reference_mm: FloatArray) -> FloatArray:
+    """Orthonormal basis (3n, m) of the layout offsets with no net translation, rotation or scale.
+
+    The gauge: ``sum_i delta_i = 0`` and ``sum_i (x_i - x_c) x delta_i = 0`` (to first order, a
+    rigid motion of all offsets is a change of the pose, which the offsets must not take
+    over), and ``sum_i (x_i - x_c) . delta_i = 0``: the layout keeps the plan's size, which
+    a projection confuses with depth (the magnification; with each frame's pose free the
+    size is all but unidentifiable, and a size error moves the depth of every frame). For
+    ``n`` points in general position ``m = 3n - 7`` (the layout's shape); a collinear
+    layout has one rotation fewer to remove.
+    """
+    from .so3 import hat
+
+    x = np.asarray(reference_mm, dtype=np.float64)
+    n = x.shape[0]
+    arm = hat(x - x.mean(axis=0))  # [r_i]x: r_i x delta_i = [r_i]x delta_i
+    scale = (x - x.mean(axis=0)).ravel()[None, :]  # sum_i (x_i - x_c) . delta_i: the layout's size
+    constraints = np.vstack([np.tile(np.eye(3), n), np.hstack(list(arm)), scale])
+    _, sv, vt = np.linalg.svd(constraints)
+    rank = int(np.sum(sv > 1e-9 * sv[0]))
+    return np.ascontiguousarray(vt[rank:].T)
+
+
+def estimate_layout_offsets(
+    problem: Problem,
+    result: Result,
+    noise_mm: float,
+    sd_mm: float,
+    offsets_mm: FloatArray | None = None,
+    pose_precision: FloatArray | None = None,
+) -> FloatArray:
+    """MAP offsets ``delta_i`` (n, 3) of the true marker layout from the plan's ``x_i``, each frame's pose marginalised.
+
+    The rigid points ``y_ki = R_k (x_i + delta_i) + T_k``; the data term (robust weights
+    honoured), a Gaussian prior ``sigma_d^2 |delta_i|^2 / sd^2`` per point and, per frame,
+    a Gaussian prior on the pose about the centroid (``pose_precision``, 6 x 6 in
+    objective units on (body rotation, centroid translation), centred on ``pose_mean`` =
+    (``R_bar``, ``m_T``); none by default). One Gauss-Newton step of this objective
+    jointly in ``delta`` and every frame's pose, from ``result``'s poses and
+    ``offsets_mm`` (the layout they were fitted with), each frame's pose eliminated
+    (Schur complement), the step kept in the gauge of :func:`layout_gauge_basis` (no net
+    translation or rotation: the pose keeps its meaning for the plan's layout). So an
+    offset is what no pose of a frame explains: exact rays of an exact layout give zero
+    offsets even where the poses are a little off (a motion prior's pull), and with three
+    points a frame (a pose fits any layout) only the pose prior tells the layout.
+    """
+    from .so3 import exp
+
+    x = problem.reference_mm
+    old = np.zeros_like(x) if offsets_mm is None else np.asarray(offsets_mm, dtype=np.float64)
+    basis = layout_gauge_basis(x)
+    if sd_mm <= 0 or basis.shape[1] == 0:
+        return np.zeros_like(x)
+    rot = np.array(result.rotations, dtype=np.float64)
+    centroid = np.einsum("kab,b->ka", rot, x.mean(axis=0)) + result.translations_mm
+    precision = np.zeros((6, 6)) if pose_precision is None else np.asarray(pose_precision, dtype=np.float64)
+    moved = np.zeros((rot.shape[0], 6))  # each frame's pose change from the result's (its prior's mean)
+    for _ in range(LAYOUT_ITERATIONS):
+        step, pose_step = _layout_step(problem, rot, centroid, old, moved, precision, (noise_mm / sd_mm) ** 2, basis)
+        old = old + step
+        rot = np.einsum("kab,kbc->kac", rot, exp(pose_step[:, :3]))
+        centroid = centroid + pose_step[:, 3:]
+        moved = moved + pose_step
+        if float(np.abs(step).max()) < 1e-10:
+            break
+    return np.asarray(old, dtype=np.float64)
+
+
+#: Gauss-Newton iterations of :func:`estimate_layout_offsets` (at most; it stops when a step is below 1e-10 mm).
+LAYOUT_ITERATIONS = 10
+
+
+def _layout_step(
+    problem: Problem,
+    rot: FloatArray,
+    centroid: FloatArray,
+    offsets: FloatArray,
+    moved: FloatArray,
+    pose_precision: FloatArray,
+    layout_precision: float,
+    basis: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """One Gauss-Newton step (layout (n, 3), poses (N, 6) as body rotation and centroid shift), poses eliminated."""
+    from .so3 import hat
+
+    x = problem.reference_mm
+    n = x.shape[0]
+    arm = x + offsets - x.mean(axis=0)  # r_i, the layout about the centroid
+    proj = ray_projectors(problem)  # D_ki
+    resid = problem.sources_mm[:, None, :] - centroid[:, None, :] - np.einsum("kab,ib->kia", rot, arm)
+    eye = np.broadcast_to(np.eye(3), (rot.shape[0], n, 3, 3))
+    j_pose = np.concatenate([-np.einsum("kab,ibc->kiac", rot, hat(arm)), eye], axis=3)  # d y / d (w, t)
+    dj = np.einsum("kiab,kibc->kiac", proj, j_pose)  # D J, (N, n, 3, 6)
+    h_bb = np.einsum("kiab,kiac->kbc", j_pose, dj) + pose_precision
+    g_b = np.einsum("kiab,kia->kb", dj, resid) - moved @ pose_precision.T
+    cross = np.einsum("kab,kibc->kiac", rot.transpose(0, 2, 1), dj).reshape(-1, 3 * n, 6)  # R^T D J
+    h_aa = np.einsum("kba,kibc,kcd->kiad", rot, proj, rot).sum(axis=0)  # (n, 3, 3)
+    g_a = np.einsum("kba,kibc,kic->ia", rot, proj, resid) - layout_precision * offsets
+    regular = 1e-12 * np.eye(6) * np.trace(h_bb, axis1=1, axis2=2)[:, None, None]
+    solved = np.linalg.solve(h_bb + regular, np.concatenate([cross.transpose(0, 2, 1), g_b[:, :, None]], axis=2))
+    schur = -np.einsum("kab,kbc->ac", cross, solved[:, :, :-1])
+    for i in range(n):
+        schur[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += h_aa[i] + layout_precision * np.eye(3)
+    rhs = g_a.ravel() - np.einsum("kab,kb->a", cross, solved[:, :, -1])
+    step = basis @ np.linalg.solve(basis.T @ schur @ basis, basis.T @ rhs)
+    pose_step = solved[:, :, -1] - np.einsum("kab,b->ka", solved[:, :, :-1], step)
+    return step.reshape(n, 3), pose_step
+
+
+def _next_layout(
+    problem: Problem,
+    result: Result,
+    layout: FloatArray,
+    gaussian: PoseGaussian,
+    rotation: RotationGaussian | None,
+    settings: StatisticalSettings,
+) -> FloatArray:
+    """The layout offsets for the next round, each frame's pose marginalised under the pose and rotation Gaussians."""
+    noise2 = gaussian.noise_mm**2
+    precision = np.zeros((6, 6))
+    precision[3:, 3:] = noise2 * np.linalg.inv(gaussian.covariance_mm2)
+    if rotation is not None:
+        precision[:3, :3] = noise2 / rotation.variance_rad2 * np.eye(3)
+    return estimate_layout_offsets(problem, result, gaussian.noise_mm, settings.layout_sd_mm, layout, precision)
+
+
 def fit_statistical(
     problem: Problem,
     *,
@@ -904,8 +1056,10 @@ def fit_statistical(
     vague = RotationGaussian(np.eye(3), np.radians(VAGUE_ROTATION_SD_DEG) ** 2)
     rotation: RotationGaussian | None = vague if settings.rotation_prior else None
     kept_step: float | None = None
+    layout = np.zeros_like(problem.reference_mm)
     for round_ in range(int(settings.rounds)):
-        current = base.with_options(data_weights=weights)
+        planned = replace(problem, reference_mm=problem.reference_mm + layout) if np.any(layout) else problem
+        current = planned.with_options(data_weights=weights)
         # sigma_d is estimated in rounds 1 and 2 (from rotations without a random walk), then kept:
         # re-estimated from a smoothed solution it would grow with the smoothing it causes.
         gaussian = estimate_pose_gaussian(
@@ -926,13 +1080,18 @@ def fit_statistical(
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
         # walk there, so that the first rotations come from each frame's own rays.
         round_settings = settings if round_ > 0 else replace(settings, random_walk_scale=0.0)
-        final = statistical_problem(problem, gaussian, round_settings, weights, rotation_step, rotation)
+        final = statistical_problem(planned, gaussian, round_settings, weights, rotation_step, rotation)
         result = solve(final, initial=_initial(problem, gaussian, result), **solver_options)
         rotations = result.rotations
         real = result.points_mm[:, : problem.n_points]
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
+        if round_ < settings.rounds - 1:  # the next round's layout, from these poses
+            seen = problem.with_options(data_weights=weights)
+            noise = frame_noise if frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm else gaussian.noise_mm
+            layout = _next_layout(seen, result, layout, replace(gaussian, noise_mm=noise), rotation, settings)
     assert result is not None and gaussian is not None
     extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
+    extra["layout_offsets_mm"] = (final.reference_mm[: problem.n_points] - problem.reference_mm).tolist()
     if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
         share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
         extra["rotation_prior"].update(coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share)
