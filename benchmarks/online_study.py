@@ -75,12 +75,12 @@ class Arc:
     truth_mm: np.ndarray
 
 
-def kim_like_arc(seed: int, n_frames: int = 1000) -> Arc:
+def kim_like_arc(seed: int, n_frames: int = 1000, mismatch_mm: float = 0.2) -> Arc:
     """A simulated arc of the kind of the KIM phantom logs (see the module notes)."""
     rng = np.random.default_rng(1000 + seed)
     geometry = Geometry.from_toml(KIM_GEOMETRY_PATH)
     plan = rng.uniform(-12.0, 12.0, size=(3, 3))
-    layout = plan + rng.normal(0.0, 0.2, size=plan.shape)
+    layout = plan + mismatch_mm * rng.normal(0.0, 1.0, size=plan.shape)
     time_s = np.arange(n_frames) * 0.18
     gantry = (rng.uniform(0.0, 360.0) + 2.0 * time_s) % 360.0
     kind = ("static", "breathing", "pauses")[seed % 3]

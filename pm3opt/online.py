@@ -93,6 +93,17 @@ IntArray = NDArray[np.int64]
 
 
 # ---------------------------------------------------------------------------- settings
+def _check_number(settings: object, name: str, valid: Any, what: str) -> None:
+    """Raise InputError unless the field ``name`` is a finite number for which ``valid`` holds."""
+    value = getattr(settings, name)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not (np.isfinite(number) and valid(number)):
+        raise InputError(f"{name} must be {what}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class OnlineSettings:
     """Settings of the causal estimator (see the module notes for the model).
@@ -131,6 +142,20 @@ class OnlineSettings:
         Fraction (0 to 1) of each frame's own information on its depth (from the perspective
         of the marker layout, biased by a layout mismatch) kept in the window solve and in
         the model's learning; the rest is marginalised out.
+    layout_std_mm : float
+        Learn the marker layout's mismatch to the plan as the arc goes: a per-point offset
+        ``delta_i`` (mean zero over the points, prior ``N(0, layout_std_mm^2)`` per
+        coordinate) with ``y_ki = R_k (x_i + delta_i) + T_k``, estimated from the rays of
+        the model window given the poses (running sums). 0: off (the plan's layout).
+    borrow_spread : bool
+        Directions of the translation that the arc has not told yet (those where the
+        learnt mean is still as uncertain as its prior, typically the depth of the first
+        seconds) take the spread of the directions it has told, instead of keeping the
+        initial one: a static target's depth is then tied from frame to frame by a tight
+        random walk and triangulated as soon as the gantry turns.
+    initial_motion_std_mm : float or None
+        Initial spread of the motion (the starting ``Sigma``), if not ``initial_std_mm``
+        (which then stays the prior of the learnt mean, the placement offset).
     mean_uncertainty : bool
         The stationary term is ``N(mu, Sigma + Cov(mu))`` with the uncertainty of the learnt
         mean (from its Fisher information), and ``mu`` maximises the marginal likelihood
@@ -156,25 +181,25 @@ class OnlineSettings:
     perspective_depth: float = 1.0
     mean_uncertainty: bool = True
     model_perspective_depth: float = 1.0
+    borrow_spread: bool = False
+    layout_std_mm: float = 0.0
+    initial_motion_std_mm: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("lag_frames", "model_window_frames", "em_refresh_frames", "gauss_newton_iterations"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.warmup_frames < 0:
-            raise InputError(f"warmup_frames must be >= 0, got {self.warmup_frames!r}")
-        for name in ("motion_time_s", "initial_std_mm", "initial_rotation_std_deg", "initial_noise_mm",
-                     "min_scale_mm", "min_std_mm", "min_rotation_std_deg"):  # fmt: skip
-            value = float(getattr(self, name))
-            if not (np.isfinite(value) and value > 0):
-                raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
+        positive = ("motion_time_s", "initial_std_mm", "initial_rotation_std_deg", "initial_noise_mm",
+                    "min_scale_mm", "min_std_mm", "min_rotation_std_deg")  # fmt: skip
+        for name in positive:
+            _check_number(self, name, lambda v: v > 0, "positive")
+        for name in ("robust_threshold", "initial_motion_std_mm"):
+            if getattr(self, name) is not None:
+                _check_number(self, name, lambda v: v > 0, "positive or None")
+        for name in ("warmup_frames", "warmup_deg", "layout_std_mm"):
+            _check_number(self, name, lambda v: v >= 0, ">= 0")
         for name in ("perspective_depth", "model_perspective_depth"):
-            if not 0.0 <= float(getattr(self, name)) <= 1.0:
-                raise InputError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
-        if not (np.isfinite(self.warmup_deg) and self.warmup_deg >= 0):
-            raise InputError(f"warmup_deg must be >= 0, got {self.warmup_deg!r}")
-        if self.robust_threshold is not None and not (np.isfinite(self.robust_threshold) and self.robust_threshold > 0):
-            raise InputError(f"robust_threshold must be positive or None, got {self.robust_threshold!r}")
+            _check_number(self, name, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 
     @property
     def dof(self) -> int:
@@ -190,6 +215,13 @@ class OnlineSettings:
         """Standard deviation of the warm-up model per state component, shape (d,)."""
         rot = np.radians(self.initial_rotation_std_deg)
         return np.array([self.initial_std_mm] * 3 + [rot] * (self.dof - 3))
+
+    def initial_motion_std(self) -> FloatArray:
+        """Standard deviation of the starting motion model ``Sigma`` per state component, shape (d,)."""
+        std = self.initial_std()
+        if self.initial_motion_std_mm is not None:
+            std[:3] = self.initial_motion_std_mm
+        return std
 
 
 # ---------------------------------------------------------------------------- the pose model
@@ -263,7 +295,7 @@ class RunningGaussianModel:
         d = settings.dof
         self.dof = d
         self.mean = np.zeros(d)
-        self.covariance = np.diag(settings.initial_std() ** 2)
+        self.covariance = np.diag(settings.initial_motion_std() ** 2)
         self._noise2 = settings.initial_noise_mm**2
         self._stats: dict[str, FloatArray] = {
             "s1": np.zeros((0, d)), "s2": np.zeros((0, d, d)), "cost": np.zeros(0), "directions": np.zeros(0),
@@ -287,10 +319,14 @@ class RunningGaussianModel:
         s = self.settings
         return self._frames >= s.warmup_frames and self._span_deg >= s.warmup_deg
 
+    def _mean_covariance(self) -> FloatArray:
+        """``Cov(mu)``: the uncertainty of the learnt mean (prior and Fisher information), shape (d, d)."""
+        return np.asarray(np.linalg.inv(np.diag(self.settings.initial_std() ** -2.0) + self._total["fisher"]))
+
     def stationary(self) -> tuple[FloatArray, FloatArray]:
         initial = self.settings.initial_std() ** 2
         if self.settings.mean_uncertainty:  # N(mu, Sigma + Cov(mu)), Cov(mu) from the Fisher information
-            cov_mean = np.linalg.inv(np.diag(1.0 / initial) + self._total["fisher"])
+            cov_mean = self._mean_covariance()
             return self.mean, np.asarray(self._noise2 * np.linalg.inv(self.covariance + cov_mean), dtype=np.float64)
         if not self.warm:
             return np.zeros(self.dof), np.diag(self._noise2 / initial)
@@ -378,10 +414,38 @@ class RunningGaussianModel:
         cov = self._total["s2"] / n - np.outer(mean, m_mean) - np.outer(m_mean, mean) + np.outer(mean, mean)
         floor = self.settings.model_floor()  # in units where every component's floor is 1 (mm and rad differ)
         w, v = np.linalg.eigh(0.5 * (cov + cov.T) / np.outer(floor, floor))
-        self.covariance = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
+        cov = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
+        if self.settings.borrow_spread:
+            cov = _borrow_spread(cov, self._mean_covariance(), self.settings.initial_std_mm**2)
+        self.covariance = cov
         self.mean = np.asarray(mean, dtype=np.float64)
         if self._total["directions"] > 0:
             self._noise2 = max(float(self._total["cost"] / self._total["directions"]), 1e-12)
+
+
+def _borrow_spread(covariance: FloatArray, mean_covariance: FloatArray, prior_var: float) -> FloatArray:
+    """The translation block of ``Sigma`` with its untold directions given the spread of the told ones.
+
+    ``Q = Cov(mu)_T / s0^2`` (eigenvalues in [0, 1]: 1 where the arc has told nothing about
+    the mean, 0 where it has pinned it) splits the translation block ``S`` into
+    ``(I - Q)^(1/2) S (I - Q)^(1/2) + v Q``, with ``v = tr((I - Q) S) / tr(I - Q)`` the mean
+    spread of the told directions. Positive definite; ``S`` itself once every direction
+    has been told. ``prior_var`` is ``s0^2``, the prior variance of the mean per axis.
+    """
+    w, v = np.linalg.eigh(mean_covariance[:3, :3])
+    q = np.clip(w / max(prior_var, 1e-300), 0.0, 1.0)
+    root_q = (v * np.sqrt(q)) @ v.T
+    root_told = (v * np.sqrt(1.0 - q)) @ v.T
+    told = float(np.sum(1.0 - q))
+    if told < 1e-9:
+        return covariance
+    block = covariance[:3, :3]
+    spread = float(np.trace(root_told @ block @ root_told)) / told
+    out = covariance.copy()
+    out[:3, :3] = root_told @ block @ root_told + spread * (root_q @ root_q)
+    out[:3, 3:] = root_told @ covariance[:3, 3:]
+    out[3:, :3] = out[:3, 3:].T
+    return out
 
 
 # ---------------------------------------------------------------------------- rotations
@@ -483,6 +547,20 @@ def _frame_quadratics(
     return hessian, information, constant
 
 
+def _layout_terms(
+    theta: FloatArray, sources: FloatArray, directions: FloatArray, weights: FloatArray, reference: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Per frame and point, ``A_ki`` (L, n, 3, 3) and ``b_ki`` (L, n, 3) of the layout offsets (``_learn_layout``)."""
+    projector = weights[..., None, None] * (np.eye(3) - directions[..., :, None] * directions[..., None, :])
+    if theta.shape[1] == 3:
+        residual = reference[None] + theta[:, None, :] - sources[:, None, :]
+        return projector, -np.einsum("kiab,kib->kia", projector, residual)
+    rot = so3_exp(theta[:, 3:])
+    residual = np.einsum("kab,ib->kia", rot, reference) + theta[:, None, :3] - sources[:, None, :]
+    a = np.einsum("kba,kibc,kcd->kiad", rot, projector, rot)
+    return a, -np.einsum("kba,kibc,kic->kia", rot, projector, residual)
+
+
 def _solve_window(
     hessian: FloatArray,
     information: FloatArray,
@@ -564,6 +642,7 @@ class _Arc:
             "weights": (n_points,), "detected": (n_points,), "theta": (dof,), "causal": (dof,),
             "causal_var": (dof,), "lagged_var": (dof,), "hessian": (dof, dof), "information": (dof,),
             "constant": (), "detections": (), "latency_ms": (), "warm": (), "frame": (),
+            "causal_points": (n_points, 3), "layout_a": (n_points, 3, 3), "layout_b": (n_points, 3),
         }  # fmt: skip
         self.shapes = shapes
         self.data = {key: np.zeros((16, *shape)) for key, shape in shapes.items()}
@@ -625,6 +704,15 @@ class OnlineEstimator:
         self._boundary: tuple[FloatArray, FloatArray] | None = None  # (theta, covariance) of the last frame out
         self._quadratics: tuple[FloatArray, FloatArray, FloatArray] = (np.zeros(0), np.zeros(0), np.zeros(0))
         self._last_phi = np.nan
+        n = self.reference_mm.shape[0]
+        self.layout_offset_mm = np.zeros((n, 3))  # learnt mismatch of the layout to the plan (layout_std_mm)
+        self._layout_total = (np.zeros((n, 3, 3)), np.zeros((n, 3)))
+        self._layout_start = 0
+
+    @property
+    def layout_mm(self) -> FloatArray:
+        """The marker layout in use: the plan plus the learnt offsets, shape (n, 3)."""
+        return np.asarray(self.reference_mm + self.layout_offset_mm, dtype=np.float64)
 
     @property
     def n_points(self) -> int:
@@ -770,7 +858,7 @@ class OnlineEstimator:
                 arc["sources"][lo:hi],
                 arc["directions"][lo:hi],
                 arc["weights"][lo:hi],
-                self.reference_mm,
+                self.layout_mm,
                 self.settings.perspective_depth,
             )
             theta, first, last = _solve_window(*self._quadratics[:2], prior, step, boundary)
@@ -797,6 +885,7 @@ class OnlineEstimator:
             arc.data["theta"][lo : k + 1] = theta
         noise2 = self.model.noise_mm**2
         arc.data["causal"][k] = theta[-1]
+        arc.data["causal_points"][k] = self._points(theta[-1:])[0]
         arc.data["causal_var"][k] = noise2 * np.diagonal(last)
         arc.data["lagged_var"][lo] = noise2 * np.diagonal(first)
         arc.data["lagged_var"][k] = noise2 * np.diagonal(last)
@@ -813,7 +902,7 @@ class OnlineEstimator:
         else:
             h_mat, info, const = _frame_quadratics(
                 arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],
-                self.reference_mm, s.model_perspective_depth,
+                self.layout_mm, s.model_perspective_depth,
             )  # fmt: skip
         arc.data["hessian"][lo:hi] = h_mat
         arc.data["information"][lo:hi] = info
@@ -821,13 +910,47 @@ class OnlineEstimator:
         arc.data["detections"][lo:hi] = np.sum(arc["weights"][lo:hi] > 0, axis=1)
         stats = FrameStats(arc["hessian"], arc["information"], arc["constant"], arc["detections"], arc["phi_deg"])
         self.model.learn(stats, np.arange(lo, hi))
+        if s.layout_std_mm > 0:
+            self._learn_layout(lo, hi)
+
+    def _learn_layout(self, lo: int, hi: int) -> None:
+        """Update the running sums of the layout offsets with frames lo..hi-1 and solve for them.
+
+        Frame k's rays give ``sum_i |P_ki (R_k (x_i + delta_i) + T_k - s_k)|^2``: per point
+        ``A_ki = R_k^T W_ki R_k`` and ``b_ki = -R_k^T W_ki r_ki`` (``W = w P``, ``r`` the
+        residual at ``delta = 0``), summed over the model window. The offsets minimise
+        ``sum_i delta_i^T (A_i + lambda I) delta_i - 2 b_i^T delta_i`` with
+        ``lambda = sigma^2 / layout_std_mm^2`` subject to ``sum_i delta_i = 0`` (a common
+        offset is the translation's).
+        """
+        arc = self._arc
+        total_a, total_b = self._layout_total
+        start = max(0, hi - self.settings.model_window_frames)
+        if start > self._layout_start:  # frames that left the model window
+            total_a -= arc["layout_a"][self._layout_start : start].sum(axis=0)
+            total_b -= arc["layout_b"][self._layout_start : start].sum(axis=0)
+            self._layout_start = start
+        lo = max(lo, start)
+        total_a -= arc["layout_a"][lo:hi].sum(axis=0)
+        total_b -= arc["layout_b"][lo:hi].sum(axis=0)
+        rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
+        a_new, b_new = _layout_terms(arc["theta"][lo:hi], *rays, self.reference_mm)
+        arc.data["layout_a"][lo:hi] = a_new
+        arc.data["layout_b"][lo:hi] = b_new
+        total_a += a_new.sum(axis=0)
+        total_b += b_new.sum(axis=0)
+        ridge = self.model.noise_mm**2 / self.settings.layout_std_mm**2
+        inv = np.linalg.inv(total_a + ridge * np.eye(3)[None])
+        lagrange = np.linalg.solve(inv.sum(axis=0), np.einsum("iab,ib->a", inv, total_b))
+        self.layout_offset_mm = np.einsum("iab,ib->ia", inv, total_b - lagrange[None])
 
     # ------------------------------------------------------------------ output
     def _points(self, theta: FloatArray) -> FloatArray:
+        layout = self.layout_mm
         if theta.shape[-1] == 3:
-            return np.asarray(self.reference_mm[None] + theta[:, None, :], dtype=np.float64)
+            return np.asarray(layout[None] + theta[:, None, :], dtype=np.float64)
         rot = so3_exp(theta[:, 3:])
-        return np.asarray(np.einsum("kab,ib->kia", rot, self.reference_mm) + theta[:, None, :3], dtype=np.float64)
+        return np.asarray(np.einsum("kab,ib->kia", rot, layout) + theta[:, None, :3], dtype=np.float64)
 
     def _pose(self, k: int, latency_ms: float) -> OnlinePose:
         arc = self._arc
@@ -839,13 +962,13 @@ class OnlineEstimator:
         return OnlinePose(
             frame=int(arc["frame"][k]), time_s=float(arc["time_s"][k]), gantry_deg=float(arc["gantry_deg"][k]),
             translation_mm=theta[:3].copy(), rotation=rotation, translation_sd_mm=sd[:3].copy(), rotation_sd_deg=rot_sd,
-            points_mm=self._points(theta[None])[0], latency_ms=latency_ms, warm=bool(arc["warm"][k]),
+            points_mm=arc["causal_points"][k].copy(), latency_ms=latency_ms, warm=bool(arc["warm"][k]),
         )  # fmt: skip
 
     def causal(self) -> OnlineTrajectory:
-        """Each frame's pose as it was known at its own time."""
+        """Each frame's pose (and points, with the layout learnt so far) as it was known at its own time."""
         arc = self._arc
-        return self._trajectory(arc["causal"], arc["causal_var"], "causal")
+        return self._trajectory(arc["causal"], arc["causal_var"], "causal", arc["causal_points"].copy())
 
     def lagged(self) -> OnlineTrajectory:
         """Each frame's latest estimate: refined while it was in the fixed-lag window."""
@@ -859,12 +982,15 @@ class OnlineEstimator:
         var = np.broadcast_to(np.full(self.settings.dof, np.nan), theta.shape)
         return self._trajectory(theta, var, "smoothed")
 
-    def _trajectory(self, theta: FloatArray, var: FloatArray, kind: str) -> OnlineTrajectory:
+    def _trajectory(
+        self, theta: FloatArray, var: FloatArray, kind: str, points: FloatArray | None = None
+    ) -> OnlineTrajectory:
         arc = self._arc
         return OnlineTrajectory(
             kind=kind, frame=arc["frame"].astype(np.int64), time_s=arc["time_s"].copy(),
             gantry_deg=arc["gantry_deg"].copy(), theta=np.array(theta), std=np.sqrt(np.asarray(var)),
-            points_mm=self._points(np.asarray(theta)), latency_ms=arc["latency_ms"].copy(),
+            points_mm=self._points(np.asarray(theta)) if points is None else points,
+            latency_ms=arc["latency_ms"].copy(),
         )  # fmt: skip
 
 
