@@ -38,8 +38,9 @@ from pm3opt.online import OnlineSettings, replay_problem
 from pm3opt.problem import Problem
 from pm3opt.simulate.motion import lujan_breathing_mm
 
-#: Arcs per setting (seeds 0..ARCS-1; the motion kind cycles static, breathing, breathing with pauses).
-ARCS = 6
+#: Arcs per setting (seeds 0..ARCS-1; the motion kind cycles static, breathing, breathing with pauses;
+#: seeds 6-8 are short fast arcs, as the logs' static cases are).
+ARCS = 9
 #: Settings compared on the simulations.
 GRID: list[dict[str, float]] = [
     {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
@@ -61,9 +62,17 @@ GRID_3: list[dict[str, float]] = [
 ]  # fmt: skip
 #: The setting chosen by the three stages of ``--grid`` (lowest mean causal error on the simulated arcs);
 #: the defaults of :class:`pm3opt.online.OnlineSettings` are set to it.
-CHOSEN: dict[str, float] = {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3,
+CHOSEN_3: dict[str, float] = {"perspective_depth": 1.0, "model_perspective_depth": 1.0, "min_std_mm": 0.3,
                             "motion_time_s": 0.5, "robust_threshold": 5.0, "warmup_deg": 0.0,
                             "warmup_frames": 0, "initial_std_mm": 3.0}  # fmt: skip
+#: Fourth stage (``--grid --stage 4``, second round), about the best of the third: the learnt layout
+#: mismatch (off: ``layout_std_mm = 0``; its gate on the told depth) and the borrowed spread.
+GRID_4: list[dict[str, float | bool]] = [
+    {**CHOSEN_3, "layout_std_mm": s, "layout_gate_power": g, "borrow_spread": b}
+    for s, g, b in [(0.0, 1.0, False), (0.0, 1.0, True)]
+    + list(itertools.product((0.2, 0.5), (1.0, 4.0), (False, True)))
+]  # fmt: skip
+CHOSEN = CHOSEN_3
 
 
 @dataclass(frozen=True)
@@ -75,14 +84,21 @@ class Arc:
     truth_mm: np.ndarray
 
 
-def kim_like_arc(seed: int, n_frames: int = 1000, mismatch_mm: float = 0.2) -> Arc:
-    """A simulated arc of the kind of the KIM phantom logs (see the module notes)."""
+def kim_like_arc(seed: int, n_frames: int | None = None, mismatch_mm: float = 0.2) -> Arc:
+    """A simulated arc of the kind of the KIM phantom logs (see the module notes).
+
+    Seeds 0-5 (and every seed from 9 on): full turns, 1,000 frames 0.18 s apart at
+    2 deg/s; seeds 6-8: short arcs as the logs' static cases are, 270 frames 0.125 s
+    apart at 4.7 deg/s (34 s, 160 deg). ``n_frames`` overrides the length.
+    """
     rng = np.random.default_rng(1000 + seed)
     geometry = Geometry.from_toml(KIM_GEOMETRY_PATH)
     plan = rng.uniform(-12.0, 12.0, size=(3, 3))
     layout = plan + mismatch_mm * rng.normal(0.0, 1.0, size=plan.shape)
-    time_s = np.arange(n_frames) * 0.18
-    gantry = (rng.uniform(0.0, 360.0) + 2.0 * time_s) % 360.0
+    short = 6 <= seed < 9
+    n_frames = n_frames or (270 if short else 1000)
+    time_s = np.arange(n_frames) * (0.125 if short else 0.18)
+    gantry = (rng.uniform(0.0, 360.0) + (4.7 if short else 2.0) * time_s) % 360.0
     kind = ("static", "breathing", "pauses")[seed % 3]
     offset = rng.normal(0.0, 1.0, 3)
     offset *= rng.uniform(0.0, 10.0) / np.linalg.norm(offset)
@@ -186,14 +202,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
     parser.add_argument(
-        "--stage", type=int, choices=(1, 2, 3), default=1, help="--grid: GRID (1), GRID_2 (2) or GRID_3 (3)"
+        "--stage", type=int, choices=(1, 2, 3, 4), default=1, help="--grid: GRID (1), GRID_2 (2), GRID_3 (3), GRID_4 (4)"
     )
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3}[args.stage])
+        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4}[args.stage])
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}
     values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])

@@ -183,6 +183,7 @@ class OnlineSettings:
     model_perspective_depth: float = 1.0
     borrow_spread: bool = False
     layout_std_mm: float = 0.0
+    layout_gate_power: float = 1.0
     initial_motion_std_mm: float | None = None
 
     def __post_init__(self) -> None:
@@ -319,14 +320,14 @@ class RunningGaussianModel:
         s = self.settings
         return self._frames >= s.warmup_frames and self._span_deg >= s.warmup_deg
 
-    def _mean_covariance(self) -> FloatArray:
+    def mean_covariance(self) -> FloatArray:
         """``Cov(mu)``: the uncertainty of the learnt mean (prior and Fisher information), shape (d, d)."""
         return np.asarray(np.linalg.inv(np.diag(self.settings.initial_std() ** -2.0) + self._total["fisher"]))
 
     def stationary(self) -> tuple[FloatArray, FloatArray]:
         initial = self.settings.initial_std() ** 2
         if self.settings.mean_uncertainty:  # N(mu, Sigma + Cov(mu)), Cov(mu) from the Fisher information
-            cov_mean = self._mean_covariance()
+            cov_mean = self.mean_covariance()
             return self.mean, np.asarray(self._noise2 * np.linalg.inv(self.covariance + cov_mean), dtype=np.float64)
         if not self.warm:
             return np.zeros(self.dof), np.diag(self._noise2 / initial)
@@ -416,7 +417,7 @@ class RunningGaussianModel:
         w, v = np.linalg.eigh(0.5 * (cov + cov.T) / np.outer(floor, floor))
         cov = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
         if self.settings.borrow_spread:
-            cov = _borrow_spread(cov, self._mean_covariance(), self.settings.initial_std_mm**2)
+            cov = _borrow_spread(cov, self.mean_covariance(), self.settings.initial_std_mm**2)
         self.covariance = cov
         self.mean = np.asarray(mean, dtype=np.float64)
         if self._total["directions"] > 0:
@@ -913,6 +914,14 @@ class OnlineEstimator:
         if s.layout_std_mm > 0:
             self._learn_layout(lo, hi)
 
+    def _told_fraction(self) -> float:
+        """How far the arc has told the translation's mean: 1 - the largest eigenvalue of ``Cov(mu) / s0^2``."""
+        mean_covariance = getattr(self.model, "mean_covariance", None)
+        if mean_covariance is None:
+            return 1.0
+        worst = float(np.linalg.eigvalsh(mean_covariance()[:3, :3])[-1]) / self.settings.initial_std_mm**2
+        return float(np.clip(1.0 - worst, 0.0, 1.0)) ** self.settings.layout_gate_power
+
     def _learn_layout(self, lo: int, hi: int) -> None:
         """Update the running sums of the layout offsets with frames lo..hi-1 and solve for them.
 
@@ -935,6 +944,8 @@ class OnlineEstimator:
         total_b -= arc["layout_b"][lo:hi].sum(axis=0)
         rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
         a_new, b_new = _layout_terms(arc["theta"][lo:hi], *rays, self.reference_mm)
+        told = self._told_fraction()  # frames whose depth the arc has not told yet would bias the layout
+        a_new, b_new = told * a_new, told * b_new
         arc.data["layout_a"][lo:hi] = a_new
         arc.data["layout_b"][lo:hi] = b_new
         total_a += a_new.sum(axis=0)
