@@ -69,10 +69,17 @@ CHOSEN_3: dict[str, float] = {"perspective_depth": 1.0, "model_perspective_depth
 #: mismatch (off: ``layout_std_mm = 0``; its gate on the told depth) and the borrowed spread.
 GRID_4: list[dict[str, float | bool]] = [
     {**CHOSEN_3, "layout_std_mm": s, "layout_gate_power": g, "borrow_spread": b}
-    for s, g, b in [(0.0, 1.0, False), (0.0, 1.0, True)]
-    + list(itertools.product((0.2, 0.5), (1.0, 4.0), (False, True)))
+    for s, g, b in [(0.0, 1.0, False), (0.0, 1.0, True), *itertools.product((0.2, 0.5), (1.0, 4.0), (False, True))]
 ]  # fmt: skip
-CHOSEN = CHOSEN_3
+#: The best of stage 4.
+CHOSEN_4: dict[str, float | bool] = {**CHOSEN_3, "layout_std_mm": 0.2, "layout_gate_power": 4.0, "borrow_spread": False}
+#: Fifth stage (``--grid --stage 5``), about the best of the fourth: the prior about the planned position
+#: and the random walk's time, again (the learnt layout changes what the depth of the first frames rests on).
+GRID_5: list[dict[str, float | bool]] = [
+    {**CHOSEN_4, "initial_std_mm": i, "motion_time_s": t}
+    for i, t in itertools.product((2.0, 3.0, 5.0), (0.25, 0.5, 1.0))
+]
+CHOSEN = CHOSEN_4
 
 
 @dataclass(frozen=True)
@@ -201,15 +208,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
-    parser.add_argument(
-        "--stage", type=int, choices=(1, 2, 3, 4), default=1, help="--grid: GRID (1), GRID_2 (2), GRID_3 (3), GRID_4 (4)"
-    )
+    parser.add_argument("--stage", type=int, choices=(1, 2, 3, 4, 5), default=1, help="--grid: GRID or GRID_<stage>")
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4}[args.stage])
+        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5}[args.stage])
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}
     values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])

@@ -135,7 +135,10 @@ class OnlineSettings:
     min_scale_mm : float
         Floor of the robust scale.
     gauss_newton_iterations : int
-        Linearisations per update with ``six_dof``.
+        Most linearisations per window solve with ``six_dof``.
+    gauss_newton_tol : float
+        A window solve stops linearising once the linearisation error of the last step
+        (``|d omega|^2 |x| / 2``) is at most this, mm.
     min_std_mm, min_rotation_std_deg : float
         Floors on the model's standard deviations.
     perspective_depth, model_perspective_depth : float
@@ -176,22 +179,23 @@ class OnlineSettings:
     robust_threshold: float | None = 5.0
     min_scale_mm: float = 0.1
     gauss_newton_iterations: int = 2
+    gauss_newton_tol: float = 1e-3
     min_std_mm: float = 0.3
     min_rotation_std_deg: float = 0.01
     perspective_depth: float = 1.0
     mean_uncertainty: bool = True
     model_perspective_depth: float = 1.0
     borrow_spread: bool = False
-    layout_std_mm: float = 0.0
-    layout_gate_power: float = 1.0
+    layout_std_mm: float = 0.2
+    layout_gate_power: float = 4.0
     initial_motion_std_mm: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("lag_frames", "model_window_frames", "em_refresh_frames", "gauss_newton_iterations"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        positive = ("motion_time_s", "initial_std_mm", "initial_rotation_std_deg", "initial_noise_mm",
-                    "min_scale_mm", "min_std_mm", "min_rotation_std_deg")  # fmt: skip
+        positive = ("motion_time_s", "gauss_newton_tol", "initial_std_mm", "initial_rotation_std_deg",
+                    "initial_noise_mm", "min_scale_mm", "min_std_mm", "min_rotation_std_deg")  # fmt: skip
         for name in positive:
             _check_number(self, name, lambda v: v > 0, "positive")
         for name in ("robust_threshold", "initial_motion_std_mm"):
@@ -310,6 +314,7 @@ class RunningGaussianModel:
         self._span_deg = 0.0
         self._phi_range = (np.inf, -np.inf)  # running min and max of the kV source angle
         self._count = 0  # frames in the running sums
+        self._stationary: tuple[FloatArray, FloatArray] | None = None
 
     @property
     def noise_mm(self) -> float:
@@ -325,6 +330,11 @@ class RunningGaussianModel:
         return np.asarray(np.linalg.inv(np.diag(self.settings.initial_std() ** -2.0) + self._total["fisher"]))
 
     def stationary(self) -> tuple[FloatArray, FloatArray]:
+        if self._stationary is None:  # computed once per learn (the window is solved twice per update)
+            self._stationary = self._stationary_term()
+        return self._stationary
+
+    def _stationary_term(self) -> tuple[FloatArray, FloatArray]:
         initial = self.settings.initial_std() ** 2
         if self.settings.mean_uncertainty:  # N(mu, Sigma + Cov(mu)), Cov(mu) from the Fisher information
             cov_mean = self.mean_covariance()
@@ -381,6 +391,7 @@ class RunningGaussianModel:
         self._in_window[index] = values is not None
 
     def learn(self, stats: FrameStats, changed: IntArray) -> None:
+        self._stationary = None
         count = stats.constant.shape[0]
         self._grow(count)
         new = stats.phi_deg[self._frames : count]  # the frames not seen before (one per update)
@@ -706,6 +717,7 @@ class OnlineEstimator:
         self._quadratics: tuple[FloatArray, FloatArray, FloatArray] = (np.zeros(0), np.zeros(0), np.zeros(0))
         self._last_phi = np.nan
         n = self.reference_mm.shape[0]
+        self._lever_mm = float(np.max(np.linalg.norm(self.reference_mm, axis=1)))
         self.layout_offset_mm = np.zeros((n, 3))  # learnt mismatch of the layout to the plan (layout_std_mm)
         self._layout_total = (np.zeros((n, 3, 3)), np.zeros((n, 3)))
         self._layout_start = 0
@@ -845,24 +857,30 @@ class OnlineEstimator:
         c = self.settings.robust_threshold * max(self.model.noise_mm, self.settings.min_scale_mm)
         return np.where(detected, 1.0 / (1.0 + (r / c) ** 2), 0.0)
 
-    def _solve_range(self, lo: int, hi: int, boundary: tuple[FloatArray, FloatArray] | None) -> tuple[FloatArray, ...]:
-        """Solve frames lo..hi-1 with the current weights (Gauss-Newton with rotation)."""
+    def _solve_range(
+        self, lo: int, hi: int, boundary: tuple[FloatArray, FloatArray] | None, rounds: int | None = None
+    ) -> tuple[FloatArray, ...]:
+        """Solve frames lo..hi-1 with the current weights (Gauss-Newton with rotation).
+
+        With rotation, at most ``rounds`` (default ``gauss_newton_iterations``) linearisations,
+        fewer once a step turns no frame by more than would move a point by ``gauss_newton_tol``
+        through the linearisation (``|d omega|^2 |x| / 2``; the translation is linear): the
+        window starts from its previous estimates, so one linearisation usually suffices.
+        """
         arc = self._arc
-        rounds = self.settings.gauss_newton_iterations if self.settings.six_dof else 1
+        rounds = (self.settings.gauss_newton_iterations if rounds is None else rounds) if self.settings.six_dof else 1
         prior = self.model.stationary()
         step = self.model.step_precision(np.diff(arc["time_s"][lo:hi]))
         theta = arc["theta"][lo:hi]
         first = last = np.zeros((self.settings.dof, self.settings.dof))
+        rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
         for _ in range(rounds):
-            self._quadratics = _frame_quadratics(
-                theta,
-                arc["sources"][lo:hi],
-                arc["directions"][lo:hi],
-                arc["weights"][lo:hi],
-                self.layout_mm,
-                self.settings.perspective_depth,
-            )
+            self._quadratics = _frame_quadratics(theta, *rays, self.layout_mm, self.settings.perspective_depth)
+            previous = theta
             theta, first, last = _solve_window(*self._quadratics[:2], prior, step, boundary)
+            turn = float(np.max(np.sum((theta[:, 3:] - previous[:, 3:]) ** 2, axis=1), initial=0.0))
+            if 0.5 * turn * self._lever_mm <= self.settings.gauss_newton_tol:  # linearisation error of the points
+                break
         return theta, first, last
 
     def _boundary_term(self, lo: int) -> tuple[FloatArray, FloatArray] | None:
@@ -878,9 +896,10 @@ class OnlineEstimator:
         arc = self._arc
         lo = max(0, k + 1 - self.settings.lag_frames)
         boundary = self._boundary_term(lo)
-        theta, first, last = self._solve_range(lo, k + 1, boundary)
+        robust = self.settings.robust_threshold is not None
+        theta, first, last = self._solve_range(lo, k + 1, boundary, rounds=1 if robust else None)
         arc.data["theta"][lo : k + 1] = theta
-        if self.settings.robust_threshold is not None:
+        if robust:  # reweight at the new estimates and solve again
             arc.data["weights"][lo : k + 1] = self._window_weights(lo, k + 1)
             theta, first, last = self._solve_range(lo, k + 1, boundary)
             arc.data["theta"][lo : k + 1] = theta
@@ -898,8 +917,10 @@ class OnlineEstimator:
     def _learn(self, lo: int, hi: int) -> None:
         arc = self._arc
         s = self.settings
-        if not s.six_dof and s.model_perspective_depth == s.perspective_depth:
-            h_mat, info, const = self._quadratics  # exact in T and at the final weights: those of the last solve
+        if s.model_perspective_depth == s.perspective_depth:
+            # those of the last solve, at the final weights: exact in T; with rotation, linearised about the
+            # estimate before the last step (which moved no pose by more than gauss_newton_tol when converged)
+            h_mat, info, const = self._quadratics
         else:
             h_mat, info, const = _frame_quadratics(
                 arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],

@@ -222,7 +222,7 @@ def _new_frames(
     their headers, read with ``anchor`` (the arc's first file, kept in ``anchor[0]`` once
     known) so that times stay relative to the arc's first frame.
     """
-    from ..detect.readers import _read_dicom_folder, read_image_folder
+    from ..detect.readers import read_dicom_files, read_image_folder
 
     names = {f.name for f in files}
     if (folder / "frames.csv").exists():
@@ -232,7 +232,7 @@ def _new_frames(
             return [], []  # frames.csv not complete or no image yet: try again at the next poll
         return [f for f in frames if f.file.name in names], []
     try:
-        frames, failures = _read_dicom_folder(folder, anchor[:1] + files, geometry)
+        frames, failures = read_dicom_files(anchor[:1] + files, geometry, folder)
     except InputError as exc:
         return [], [(str(f), str(exc)) for f in files]
     if not anchor:

@@ -39,7 +39,7 @@ from ..errors import InputError
 from ..geometry import Geometry, kv_source_angle_deg
 from ..io import Table, parse_integer, parse_number, read_table
 
-__all__ = ["ImageFrame", "read_image_folder"]
+__all__ = ["ImageFrame", "read_dicom_files", "read_image_folder"]
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png")
 _RTOL = 1e-4
@@ -113,6 +113,22 @@ def read_image_folder(folder: str | Path, geometry: Geometry) -> tuple[list[Imag
     if not files:
         raise InputError(f"{folder}: empty folder, expected DICOM RT Image files or images with frames.csv")
     return _read_dicom_folder(folder, files, geometry)
+
+
+def read_dicom_files(
+    files: list[Path], geometry: Geometry, folder: str | Path | None = None
+) -> tuple[list[ImageFrame], list[tuple[str, str]]]:
+    """List the given DICOM RT Image files as projections of one arc (a folder that is still filling).
+
+    As :func:`read_image_folder` does for a DICOM folder, but only for ``files``: frames in
+    InstanceNumber order, times relative to the first of them (give the arc's first file
+    among them to keep the times of a growing folder), and the files that cannot be used
+    as ``(file, one-line message)``. ``folder`` names the folder in messages (default: that
+    of the first file). Raises InputError if none of the files is usable.
+    """
+    paths = [Path(f) for f in files]
+    where = Path(folder) if folder is not None else (paths[0].parent if paths else Path("."))
+    return _read_dicom_folder(where, paths, geometry)
 
 
 # ---------------------------------------------------------------------------- DICOM
