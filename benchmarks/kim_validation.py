@@ -215,6 +215,76 @@ def _print_wins(label: str, ours: np.ndarray, kim: np.ndarray, names: list[str])
     )
 
 
+#: Settings compared per frame by ``--early``: the first round's default and the present one.
+EARLY_SETTINGS: dict[str, dict[str, float]] = {"causal, round 1 (plan layout)": {"layout_std_mm": 0.0}, "causal": {}}
+#: Time spans (s from the first logged frame) of the ``--early`` table.
+EARLY_SPANS: tuple[tuple[float, float], ...] = ((0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, np.inf))
+
+
+def per_frame_rms_mm(estimate_mm: np.ndarray, truth_mm: np.ndarray, remove_bias: bool) -> np.ndarray:
+    """3D RMS over the points of each frame, shape (N,) (bias removed over the whole case as :func:`rms_3d_mm`)."""
+    err = estimate_mm - truth_mm
+    if remove_bias:
+        err = err - err.reshape(-1, 3).mean(axis=0)
+    return np.asarray(np.sqrt(np.mean(np.sum(err**2, axis=-1), axis=-1)))
+
+
+def early_frames_study(data: Path, figure: Path | None) -> int:
+    """Where the causal error comes from: per case, the RMS over time spans from the first frame, and a figure."""
+    from pm3opt.online import OnlineSettings, replay_problem
+
+    folder = data / "varian"
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not found; give --data, the kim-qa folder")
+    names = sorted(p.name for p in folder.iterdir() if p.is_dir() and p.name not in DUPLICATE_CASES)
+    curves = {}
+    spans = "  ".join(f"[{lo:g}, {hi:g}) s" for lo, hi in EARLY_SPANS)
+    print(f"3D RMS (mm) over spans from the first logged frame: {spans}; then the whole case")
+    for name in names:
+        case = load_case(folder / name)
+        t = case.problem.time_s - case.problem.time_s[0]
+        series = {"KIM": per_frame_rms_mm(case.kim_mm, case.truth_mm, case.offset)}
+        for label, setting in EARLY_SETTINGS.items():
+            traj = replay_problem(case.problem, OnlineSettings(**setting)).causal()
+            series[label] = per_frame_rms_mm(traj.points_mm, case.truth_mm, case.offset)
+        curves[name] = (t, series)
+        for label, err in series.items():
+            cells = [np.sqrt(np.mean(err[(t >= lo) & (t < hi)] ** 2)) for lo, hi in EARLY_SPANS]
+            print(
+                f"  {name:<28}{label:<32}" + "".join(f"{c:8.3f}" for c in cells) + f"  | {np.sqrt(np.mean(err**2)):.3f}"
+            )
+    if figure is not None:
+        _early_figure(curves, figure)
+        print(f"figure: {figure}")
+    return 0
+
+
+def _early_figure(curves: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 3, figsize=(12, 9), sharex=True)
+    for ax, (name, (t, series)) in zip(axes.ravel(), curves.items()):
+        for (label, err), colour in zip(series.items(), ("black", "tab:orange", "tab:blue")):
+            ax.plot(t, err, color=colour, lw=1.0, label=label)
+        ax.set_xlim(0.0, 30.0)
+        ax.set_ylim(0.0, max(3.0, float(np.percentile(np.concatenate(list(series.values())), 99))))
+        ax.set_title(name + (" (bias removed)" if name in OFFSET_CASES else ""), fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("time from the first logged frame, s")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("3D error per frame, mm")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Causal error in the first 30 s of each Varian case, against KIM's own estimate")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def online_result(problem: Problem, settings: object, kind: str) -> Result:
     """The causal or smoothed trajectory of :mod:`pm3opt.online` as a Result (points and rotations)."""
     from pm3opt.online import replay_problem
@@ -276,8 +346,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-real", action="store_true", help="skip the real-data study")
     parser.add_argument("--causal-only", action="store_true", help="real data: only KIM and the online estimator")
     parser.add_argument("--loo", action="store_true", help="real data: also the causal setting chosen by leave-one-out")
+    parser.add_argument("--early", action="store_true", help="real data: only the causal error over time spans")
+    parser.add_argument("--figure", type=Path, default=None, help="--early: write the per-frame figure (PNG) here")
     args = parser.parse_args(argv)
     try:
+        if args.early:
+            return early_frames_study(args.data, args.figure)
         if not args.no_real:
             real_data_study(args.data, args.causal_only, args.loo)
         if args.simulated:

@@ -29,6 +29,7 @@ import itertools
 import json
 import sys
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +80,15 @@ GRID_5: list[dict[str, float | bool]] = [
     {**CHOSEN_4, "initial_std_mm": i, "motion_time_s": t}
     for i, t in itertools.product((2.0, 3.0, 5.0), (0.25, 0.5, 1.0))
 ]
-CHOSEN = CHOSEN_4
+#: The best of stage 5.
+CHOSEN_5: dict[str, float | bool | None] = {**CHOSEN_4, "motion_time_s": 0.25}
+#: Sixth stage (``--grid --stage 6``), about the best of the fifth: the starting motion spread apart from the
+#: prior about the planned position (``initial_motion_std_mm``; None: ``initial_std_mm``).
+GRID_6: list[dict[str, float | bool | None]] = [
+    {**CHOSEN_5, "initial_std_mm": i, "initial_motion_std_mm": m}
+    for i, m in itertools.product((3.0, 5.0, 10.0), (None, 1.0, 0.5))
+]
+CHOSEN = CHOSEN_5
 
 
 @dataclass(frozen=True)
@@ -139,7 +148,7 @@ def causal_rms_mm(arc: Arc, settings: OnlineSettings) -> tuple[float, float]:
     )  # type: ignore[return-value]
 
 
-def grid_study(arcs: int, grid: list[dict[str, float]]) -> int:
+def grid_study(arcs: int, grid: list[dict[str, Any]]) -> int:
     cases = [kim_like_arc(seed) for seed in range(arcs)]
     print(f"{arcs} simulated KIM-like arcs ({', '.join(sorted({c.kind for c in cases}))}); 3D RMS, mm")
     means = []
@@ -208,13 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
-    parser.add_argument("--stage", type=int, choices=(1, 2, 3, 4, 5), default=1, help="--grid: GRID or GRID_<stage>")
+    parser.add_argument("--stage", type=int, choices=(1, 2, 3, 4, 5, 6), default=1, help="--grid: GRID or GRID_<stage>")
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5}[args.stage])
+        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5, 6: GRID_6}[args.stage])
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}
     values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])

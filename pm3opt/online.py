@@ -150,6 +150,10 @@ class OnlineSettings:
         ``delta_i`` (mean zero over the points, prior ``N(0, layout_std_mm^2)`` per
         coordinate) with ``y_ki = R_k (x_i + delta_i) + T_k``, estimated from the rays of
         the model window given the poses (running sums). 0: off (the plan's layout).
+    layout_gate_power : float
+        A frame adds to the layout's sums with the weight ``(1 - q)^power``, ``q`` the
+        largest eigenvalue of ``Cov(mu) / initial_std_mm^2`` (1 while the arc has told
+        nothing about the depth, towards 0 once it has).
     borrow_spread : bool
         Directions of the translation that the arc has not told yet (those where the
         learnt mean is still as uncertain as its prior, typically the depth of the first
@@ -170,7 +174,7 @@ class OnlineSettings:
     lag_frames: int = 20
     model_window_frames: int = 2000
     em_refresh_frames: int = 100
-    motion_time_s: float = 0.5
+    motion_time_s: float = 0.25
     warmup_frames: int = 0
     warmup_deg: float = 0.0
     initial_std_mm: float = 3.0
@@ -315,6 +319,7 @@ class RunningGaussianModel:
         self._phi_range = (np.inf, -np.inf)  # running min and max of the kV source angle
         self._count = 0  # frames in the running sums
         self._stationary: tuple[FloatArray, FloatArray] | None = None
+        self._mean_cov: FloatArray | None = None
 
     @property
     def noise_mm(self) -> float:
@@ -327,7 +332,10 @@ class RunningGaussianModel:
 
     def mean_covariance(self) -> FloatArray:
         """``Cov(mu)``: the uncertainty of the learnt mean (prior and Fisher information), shape (d, d)."""
-        return np.asarray(np.linalg.inv(np.diag(self.settings.initial_std() ** -2.0) + self._total["fisher"]))
+        if self._mean_cov is None:  # computed once per learn
+            information = np.diag(self.settings.initial_std() ** -2.0) + self._total["fisher"]
+            self._mean_cov = np.asarray(np.linalg.inv(information))
+        return self._mean_cov
 
     def stationary(self) -> tuple[FloatArray, FloatArray]:
         if self._stationary is None:  # computed once per learn (the window is solved twice per update)
@@ -391,7 +399,7 @@ class RunningGaussianModel:
         self._in_window[index] = values is not None
 
     def learn(self, stats: FrameStats, changed: IntArray) -> None:
-        self._stationary = None
+        self._stationary = self._mean_cov = None
         count = stats.constant.shape[0]
         self._grow(count)
         new = stats.phi_deg[self._frames : count]  # the frames not seen before (one per update)
@@ -526,8 +534,11 @@ def _frame_quadratics(
     weights: FloatArray,
     reference: FloatArray,
     perspective_depth: float = 1.0,
+    rot: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``(H, h, c)`` of each frame's data cost about ``theta`` (L, d): shapes (L, d, d), (L, d), (L,).
+
+    ``rot``: ``exp(omega)`` of ``theta`` if known (L, 3, 3).
 
     Without ``perspective_depth``, each frame's own information on its depth (from the
     perspective of the marker layout) is taken out (:func:`_without_depth`).
@@ -542,7 +553,7 @@ def _frame_quadratics(
         gradient = p_residual.sum(axis=1)
         cost = np.sum(residual * p_residual, axis=(1, 2))
     else:
-        rot = so3_exp(theta[:, 3:])
+        rot = so3_exp(theta[:, 3:]) if rot is None else rot
         rx = np.einsum("kab,ib->kia", rot, reference)  # R_k x_i
         rot_jac = -hat(rx) @ _left_jacobian(theta[:, 3:])[:, None]  # d(R x)/d omega
         jac = np.concatenate([np.broadcast_to(np.eye(3), rot_jac.shape), rot_jac], axis=-1)
@@ -560,17 +571,26 @@ def _frame_quadratics(
 
 
 def _layout_terms(
-    theta: FloatArray, sources: FloatArray, directions: FloatArray, weights: FloatArray, reference: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """Per frame and point, ``A_ki`` (L, n, 3, 3) and ``b_ki`` (L, n, 3) of the layout offsets (``_learn_layout``)."""
-    projector = weights[..., None, None] * (np.eye(3) - directions[..., :, None] * directions[..., None, :])
+    theta: FloatArray, sources: FloatArray, directions: FloatArray, weights: FloatArray, reference: FloatArray,
+    rot: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+    """Per frame and point, ``A_ki`` (L, n, 3, 3) and ``b_ki`` (L, n, 3) of the layout offsets (``_learn_layout``).
+
+    With ``W = w (I - e e^T)`` and ``f = R^T e``: ``A = R^T W R = w (I - f f^T)`` and
+    ``b = -R^T W r = -w (R^T r - f (e . r))``.
+    """
     if theta.shape[1] == 3:
         residual = reference[None] + theta[:, None, :] - sources[:, None, :]
-        return projector, -np.einsum("kiab,kib->kia", projector, residual)
-    rot = so3_exp(theta[:, 3:])
-    residual = np.einsum("kab,ib->kia", rot, reference) + theta[:, None, :3] - sources[:, None, :]
-    a = np.einsum("kba,kibc,kcd->kiad", rot, projector, rot)
-    return a, -np.einsum("kba,kibc,kic->kia", rot, projector, residual)
+        local, along = residual, directions
+    else:
+        rot = so3_exp(theta[:, 3:]) if rot is None else rot
+        residual = np.einsum("kab,ib->kia", rot, reference) + theta[:, None, :3] - sources[:, None, :]
+        local = np.einsum("kba,kib->kia", rot, residual)  # R^T r
+        along = np.einsum("kba,kib->kia", rot, directions)  # f = R^T e
+    w = weights[..., None]
+    a = w[..., None] * (np.eye(3) - along[..., :, None] * along[..., None, :])
+    b = -w * (local - along * np.einsum("kia,kia->ki", directions, residual)[..., None])
+    return a, b
 
 
 def _solve_window(
@@ -717,6 +737,7 @@ class OnlineEstimator:
         self._quadratics: tuple[FloatArray, FloatArray, FloatArray] = (np.zeros(0), np.zeros(0), np.zeros(0))
         self._last_phi = np.nan
         n = self.reference_mm.shape[0]
+        self._rotation_memo: tuple[FloatArray, FloatArray] | None = None
         self._lever_mm = float(np.max(np.linalg.norm(self.reference_mm, axis=1)))
         self.layout_offset_mm = np.zeros((n, 3))  # learnt mismatch of the layout to the plan (layout_std_mm)
         self._layout_total = (np.zeros((n, 3, 3)), np.zeros((n, 3)))
@@ -875,7 +896,8 @@ class OnlineEstimator:
         first = last = np.zeros((self.settings.dof, self.settings.dof))
         rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
         for _ in range(rounds):
-            self._quadratics = _frame_quadratics(theta, *rays, self.layout_mm, self.settings.perspective_depth)
+            rot = self._rotations(theta)
+            self._quadratics = _frame_quadratics(theta, *rays, self.layout_mm, self.settings.perspective_depth, rot)
             previous = theta
             theta, first, last = _solve_window(*self._quadratics[:2], prior, step, boundary)
             turn = float(np.max(np.sum((theta[:, 3:] - previous[:, 3:]) ** 2, axis=1), initial=0.0))
@@ -905,7 +927,7 @@ class OnlineEstimator:
             arc.data["theta"][lo : k + 1] = theta
         noise2 = self.model.noise_mm**2
         arc.data["causal"][k] = theta[-1]
-        arc.data["causal_points"][k] = self._points(theta[-1:])[0]
+        arc.data["causal_points"][k] = self._points(theta)[-1]
         arc.data["causal_var"][k] = noise2 * np.diagonal(last)
         arc.data["lagged_var"][lo] = noise2 * np.diagonal(first)
         arc.data["lagged_var"][k] = noise2 * np.diagonal(last)
@@ -964,7 +986,8 @@ class OnlineEstimator:
         total_a -= arc["layout_a"][lo:hi].sum(axis=0)
         total_b -= arc["layout_b"][lo:hi].sum(axis=0)
         rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
-        a_new, b_new = _layout_terms(arc["theta"][lo:hi], *rays, self.reference_mm)
+        theta = arc["theta"][lo:hi]
+        a_new, b_new = _layout_terms(theta, *rays, self.reference_mm, self._rotations(theta))
         told = self._told_fraction()  # frames whose depth the arc has not told yet would bias the layout
         a_new, b_new = told * a_new, told * b_new
         arc.data["layout_a"][lo:hi] = a_new
@@ -977,11 +1000,23 @@ class OnlineEstimator:
         self.layout_offset_mm = np.einsum("iab,ib->ia", inv, total_b - lagrange[None])
 
     # ------------------------------------------------------------------ output
+    def _rotations(self, theta: FloatArray) -> FloatArray | None:
+        """``exp(omega_k)`` of poses ``theta`` (L, d), (L, 3, 3); None without rotation. The last one is kept:
+        a window solve, its reweighting and the next linearisation ask for the same poses."""
+        if theta.shape[-1] == 3:
+            return None
+        memo = self._rotation_memo
+        if memo is not None and memo[0].shape == theta.shape and np.array_equal(memo[0], theta):
+            return memo[1]
+        rot = np.asarray(so3_exp(theta[:, 3:]), dtype=np.float64)
+        self._rotation_memo = (theta.copy(), rot)
+        return rot
+
     def _points(self, theta: FloatArray) -> FloatArray:
         layout = self.layout_mm
-        if theta.shape[-1] == 3:
+        rot = self._rotations(theta)
+        if rot is None:
             return np.asarray(layout[None] + theta[:, None, :], dtype=np.float64)
-        rot = so3_exp(theta[:, 3:])
         return np.asarray(np.einsum("kab,ib->kia", rot, layout) + theta[:, None, :3], dtype=np.float64)
 
     def _pose(self, k: int, latency_ms: float) -> OnlinePose:
@@ -1133,6 +1168,7 @@ def write_online(out_dir: Any, estimator: OnlineEstimator, summary: dict[str, An
         "latency_ms_median": float(np.median(latency)) if latency.size else None,
         "latency_ms_p99": float(np.percentile(latency, 99)) if latency.size else None,
         "model_noise_mm": estimator.model.noise_mm, "model_warm": bool(estimator.model.warm),
+        "layout_offset_mm": estimator.layout_offset_mm.round(4).tolist(),
         "tol": None,
     }  # fmt: skip
     info.update(summary or {})

@@ -125,6 +125,43 @@ def test_bad_inputs_raise_input_errors() -> None:
         estimator.update_pixels(2.0, 0.0, np.zeros((4, 2)))
     with pytest.raises(InputError, match="lag_frames"):
         OnlineSettings(lag_frames=0)
+    with pytest.raises(InputError, match="layout_std_mm"):
+        OnlineSettings(layout_std_mm=-0.1)
+    with pytest.raises(InputError, match="robust_threshold"):
+        OnlineSettings(robust_threshold=float("nan"))
+
+
+def test_layout_mismatch_is_learnt_as_the_arc_turns() -> None:
+    """A plan whose layout is off the true one by 0.3 mm per coordinate: once the gantry has turned,
+    the learnt offsets recover most of the mismatch (up to a common shift, the translation's), and
+    the causal points are nearer the truth than with the plan's layout."""
+    sim = simulate("TM-0.3s", noise_mm=0.1, seed=3, n_frames=300)
+    p = sim.problem
+    rng = np.random.default_rng(7)
+    plan = p.reference_mm + rng.normal(0.0, 0.3, p.reference_mm.shape)
+    problem = Problem.from_arrays(
+        plan, p.sources_mm, p.directions, p.time_s, p.mask,
+        frame=p.frame, gantry_deg=p.gantry_deg, kv_source_deg=p.kv_source_deg, geometry=p.geometry,
+    )  # fmt: skip
+    mismatch = p.reference_mm - plan
+    mismatch -= mismatch.mean(axis=0)
+    learnt = replay_problem(problem)
+    offsets = learnt.layout_offset_mm
+    assert np.allclose(offsets.mean(axis=0), 0.0, atol=1e-9)
+    assert _rms_mm(offsets, mismatch) < 0.5 * _rms_mm(np.zeros_like(mismatch), mismatch)
+    plain = replay_problem(problem, OnlineSettings(layout_std_mm=0.0))
+    late = slice(100, None)
+    truth = sim.truth_points_mm[late]
+    assert _rms_mm(learnt.causal().points_mm[late], truth) < _rms_mm(plain.causal().points_mm[late], truth)
+
+
+def test_six_dof_stops_linearising_once_converged() -> None:
+    """The converged 6-DoF window (one linearisation when the last step was small) gives the poses of
+    a solve that linearises up to 5 times with a tolerance 1000 times tighter, within 0.01 mm."""
+    problem = simulate("RM-all", noise_mm=0.2, n_frames=80, interval_s=0.3).problem
+    fast = replay_problem(problem, OnlineSettings(six_dof=True)).causal()
+    tight = replay_problem(problem, OnlineSettings(six_dof=True, gauss_newton_iterations=5, gauss_newton_tol=1e-6))
+    assert np.max(np.abs(fast.points_mm - tight.causal().points_mm)) < 0.01
 
 
 def test_track_command_errors(breathing_arc: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
