@@ -216,7 +216,10 @@ def _print_wins(label: str, ours: np.ndarray, kim: np.ndarray, names: list[str])
 
 
 #: Settings compared per frame by ``--early``: the first round's default and the present one.
-EARLY_SETTINGS: dict[str, dict[str, float]] = {"causal, round 1 (plan layout)": {"layout_std_mm": 0.0}, "causal": {}}
+EARLY_SETTINGS: dict[str, dict[str, float]] = {
+    "causal, first round": {"layout_std_mm": 0.0, "motion_time_s": 0.5},
+    "causal": {},
+}
 #: Time spans (s from the first logged frame) of the ``--early`` table.
 EARLY_SPANS: tuple[tuple[float, float], ...] = ((0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, np.inf))
 

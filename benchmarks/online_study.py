@@ -93,7 +93,7 @@ CHOSEN = CHOSEN_5
 
 @dataclass(frozen=True)
 class Arc:
-    """One simulated arc: the problem (with the planned layout) and the true points."""
+    """One simulated arc: the problem (with the planned layout) and the true points (the pose applied to the plan)."""
 
     kind: str
     problem: Problem
@@ -129,8 +129,9 @@ def kim_like_arc(seed: int, n_frames: int | None = None, mismatch_mm: float = 0.
                 hold = (time_s >= start) & (time_s < start + rng.uniform(5.0, 15.0))
                 if hold.any():
                     motion[hold] = motion[np.argmax(hold)]
-    truth = layout[None] + offset + motion[:, None, :]
-    pixels = geometry.project(truth, gantry[:, None])
+    markers = layout[None] + offset + motion[:, None, :]  # where the markers are
+    truth = plan[None] + offset + motion[:, None, :]  # the pose applied to the plan, as the KIM truth files are
+    pixels = geometry.project(markers, gantry[:, None])
     pixels = np.round(pixels + rng.normal(0.0, 0.25, pixels.shape))
     spikes = rng.random(pixels.shape[:2]) < 0.005
     throw = rng.uniform(5.0, 40.0, pixels.shape[:2]) * np.sign(rng.normal(size=pixels.shape[:2]))

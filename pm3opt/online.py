@@ -49,6 +49,16 @@ Depth from one frame: one projection tells the depth only through the perspectiv
 marker layout, which a layout mismatch of a few tenths of a millimetre biases by
 millimetres; ``perspective_depth`` can keep only a fraction of that information.
 
+Layout mismatch (``layout_std_mm``): the rays are fitted with the plan's layout plus
+per-point offsets ``delta_i`` (mean zero, prior ``N(0, layout_std_mm^2)`` per coordinate),
+learnt from the rays of the model window given the poses (running sums, O(lag_frames) per
+update). A frame adds to them with the weight ``(1 - q)^layout_gate_power``, ``q`` the
+share of the prior left in the uncertainty of the learnt mean (1 while the arc has told
+nothing about the depth): a frame whose depth is not told yet would teach the layout the
+error of its depth. The output points are the poses applied to the plan's layout (the
+target is defined in the plan); the learnt offsets are in ``layout_offset_mm`` and the
+summary.
+
 The defaults of :class:`OnlineSettings` were chosen on simulated KIM-like arcs
 (``benchmarks/online_study.py --grid``), not on the KIM cases.
 
@@ -745,7 +755,11 @@ class OnlineEstimator:
 
     @property
     def layout_mm(self) -> FloatArray:
-        """The marker layout in use: the plan plus the learnt offsets, shape (n, 3)."""
+        """The marker layout the rays are fitted with: the plan plus the learnt offsets, shape (n, 3).
+
+        The output points are the poses applied to the plan's layout (the target is defined
+        in the plan); the learnt layout only keeps the mismatch from biasing the poses.
+        """
         return np.asarray(self.reference_mm + self.layout_offset_mm, dtype=np.float64)
 
     @property
@@ -870,7 +884,7 @@ class OnlineEstimator:
         if self.settings.robust_threshold is None:
             return detected.astype(float)
         theta = arc["theta"][lo:hi]
-        fitted = self._points(theta)
+        fitted = self._points(theta, self.layout_mm)  # where the markers are: the learnt layout
         rel = fitted - arc["sources"][lo:hi, None, :]
         e = arc["directions"][lo:hi]
         perp = rel - np.einsum("kia,kia->ki", rel, e)[..., None] * e
@@ -1012,8 +1026,9 @@ class OnlineEstimator:
         self._rotation_memo = (theta.copy(), rot)
         return rot
 
-    def _points(self, theta: FloatArray) -> FloatArray:
-        layout = self.layout_mm
+    def _points(self, theta: FloatArray, layout: FloatArray | None = None) -> FloatArray:
+        """``R_k x_i + T_k`` of the poses ``theta`` (L, d), by default with the plan's ``x_i`` (the output)."""
+        layout = self.reference_mm if layout is None else layout
         rot = self._rotations(theta)
         if rot is None:
             return np.asarray(layout[None] + theta[:, None, :], dtype=np.float64)
@@ -1033,7 +1048,7 @@ class OnlineEstimator:
         )  # fmt: skip
 
     def causal(self) -> OnlineTrajectory:
-        """Each frame's pose (and points, with the layout learnt so far) as it was known at its own time."""
+        """Each frame's pose as it was known at its own time (points: the pose applied to the plan's layout)."""
         arc = self._arc
         return self._trajectory(arc["causal"], arc["causal_var"], "causal", arc["causal_points"].copy())
 

@@ -133,8 +133,9 @@ def test_bad_inputs_raise_input_errors() -> None:
 
 def test_layout_mismatch_is_learnt_as_the_arc_turns() -> None:
     """A plan whose layout is off the true one by 0.3 mm per coordinate: once the gantry has turned,
-    the learnt offsets recover most of the mismatch (up to a common shift, the translation's), and
-    the causal points are nearer the truth than with the plan's layout."""
+    the learnt offsets recover most of the mismatch (up to a common shift, the translation's), the
+    causal poses are nearer the truth than with the plan's layout, and the points written are the
+    poses applied to the plan."""
     sim = simulate("TM-0.3s", noise_mm=0.1, seed=3, n_frames=300)
     p = sim.problem
     rng = np.random.default_rng(7)
@@ -151,8 +152,10 @@ def test_layout_mismatch_is_learnt_as_the_arc_turns() -> None:
     assert _rms_mm(offsets, mismatch) < 0.5 * _rms_mm(np.zeros_like(mismatch), mismatch)
     plain = replay_problem(problem, OnlineSettings(layout_std_mm=0.0))
     late = slice(100, None)
-    truth = sim.truth_points_mm[late]
-    assert _rms_mm(learnt.causal().points_mm[late], truth) < _rms_mm(plain.causal().points_mm[late], truth)
+    truth = plan[None] + sim.truth_translations_mm[late, None, :]  # the pose applied to the plan (TM: R = I)
+    causal = learnt.causal()
+    assert np.allclose(causal.points_mm, plan[None] + causal.translations_mm[:, None, :])
+    assert _rms_mm(causal.points_mm[late], truth) < _rms_mm(plain.causal().points_mm[late], truth)
 
 
 def test_six_dof_stops_linearising_once_converged() -> None:
