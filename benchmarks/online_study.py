@@ -40,8 +40,8 @@ from pm3opt.problem import Problem
 from pm3opt.simulate.motion import lujan_breathing_mm
 
 #: Arcs per setting (seeds 0..ARCS-1; the motion kind cycles static, breathing, breathing with pauses;
-#: seeds 6-8 are short fast arcs, as the logs' static cases are).
-ARCS = 9
+#: seeds 6-8 are short fast arcs, as the logs' static cases are; seeds 9-11 transient excursions).
+ARCS = 12
 #: Settings compared on the simulations.
 GRID: list[dict[str, float]] = [
     {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
@@ -88,6 +88,9 @@ GRID_6: list[dict[str, float | bool | None]] = [
     {**CHOSEN_5, "initial_std_mm": i, "initial_motion_std_mm": m}
     for i, m in itertools.product((3.0, 5.0, 10.0), (None, 1.0, 0.5))
 ]
+#: Seventh stage (``--grid --stage 7``), after the transient arcs joined the simulations: the learnt layout
+#: on and off again (robust weights relative to a frame's common shift were also tried: no difference).
+GRID_7: list[dict[str, float | bool | None]] = [{**CHOSEN_5, "layout_std_mm": s} for s in (0.0, 0.2)]
 CHOSEN = CHOSEN_5
 
 
@@ -100,12 +103,28 @@ class Arc:
     truth_mm: np.ndarray
 
 
+def transient_excursions_mm(time_s: np.ndarray, rng: np.random.Generator, count: int = 3) -> np.ndarray:
+    """Sudden excursions: ``count`` shifts of 3-8 mm in random directions, each reached in 0.5-2 s,
+    held 5-20 s and undone as fast, at random times; shape (N, 3)."""
+    out = np.zeros((time_s.shape[0], 3))
+    for start in rng.uniform(0.0, time_s[-1], count):
+        direction = rng.normal(size=3)
+        shift = rng.uniform(3.0, 8.0) * direction / np.linalg.norm(direction)
+        ramp, hold = rng.uniform(0.5, 2.0), rng.uniform(5.0, 20.0)
+        up = np.clip((time_s - start) / ramp, 0.0, 1.0)
+        down = np.clip((time_s - start - ramp - hold) / ramp, 0.0, 1.0)
+        out += (up - down)[:, None] * shift[None]
+    return out
+
+
 def kim_like_arc(seed: int, n_frames: int | None = None, mismatch_mm: float = 0.2) -> Arc:
     """A simulated arc of the kind of the KIM phantom logs (see the module notes).
 
     Seeds 0-5 (and every seed from 9 on): full turns, 1,000 frames 0.18 s apart at
     2 deg/s; seeds 6-8: short arcs as the logs' static cases are, 270 frames 0.125 s
-    apart at 4.7 deg/s (34 s, 160 deg). ``n_frames`` overrides the length.
+    apart at 4.7 deg/s (34 s, 160 deg). Seeds 0-8 cycle static, breathing and breathing
+    with pauses; seeds from 9 on are transient excursions on top of breathing (a motion
+    kind of the KIM QA protocol). ``n_frames`` overrides the length.
     """
     rng = np.random.default_rng(1000 + seed)
     geometry = Geometry.from_toml(KIM_GEOMETRY_PATH)
@@ -115,7 +134,7 @@ def kim_like_arc(seed: int, n_frames: int | None = None, mismatch_mm: float = 0.
     n_frames = n_frames or (270 if short else 1000)
     time_s = np.arange(n_frames) * (0.125 if short else 0.18)
     gantry = (rng.uniform(0.0, 360.0) + (4.7 if short else 2.0) * time_s) % 360.0
-    kind = ("static", "breathing", "pauses")[seed % 3]
+    kind = ("static", "breathing", "pauses")[seed % 3] if seed < 9 else "transient"
     offset = rng.normal(0.0, 1.0, 3)
     offset *= rng.uniform(0.0, 10.0) / np.linalg.norm(offset)
     motion = np.zeros((n_frames, 3))
@@ -129,6 +148,8 @@ def kim_like_arc(seed: int, n_frames: int | None = None, mismatch_mm: float = 0.
                 hold = (time_s >= start) & (time_s < start + rng.uniform(5.0, 15.0))
                 if hold.any():
                     motion[hold] = motion[np.argmax(hold)]
+        if kind == "transient":
+            motion += transient_excursions_mm(time_s, rng)
     markers = layout[None] + offset + motion[:, None, :]  # where the markers are
     truth = plan[None] + offset + motion[:, None, :]  # the pose applied to the plan, as the KIM truth files are
     pixels = geometry.project(markers, gantry[:, None])
@@ -218,13 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
-    parser.add_argument("--stage", type=int, choices=(1, 2, 3, 4, 5, 6), default=1, help="--grid: GRID or GRID_<stage>")
+    parser.add_argument("--stage", type=int, choices=range(1, 8), default=1, help="--grid: GRID or GRID_<stage>")
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        return grid_study(args.arcs, {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5, 6: GRID_6}[args.stage])
+        stages = {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5, 6: GRID_6, 7: GRID_7}
+        return grid_study(args.arcs, stages[args.stage])
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}
     values = np.array([causal_rms_mm(c, OnlineSettings(**chosen)) for c in cases])

@@ -126,7 +126,8 @@ class ImageTracker:
         pose = estimator.update_pixels(
             item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
         )
-        self._predicted = pose.points_mm if bool(np.all(det.found)) else None
+        found = bool(np.all(det.found))  # where the markers will be: the pose applied to the learnt layout
+        self._predicted = pose.points_mm + estimator.layout_offset_mm @ pose.rotation.T if found else None
         return pose
 
 
