@@ -1008,7 +1008,8 @@ class OnlineEstimator:
         arc.data["layout_b"][lo:hi] = b_new
         total_a += a_new.sum(axis=0)
         total_b += b_new.sum(axis=0)
-        ridge = self.model.noise_mm**2 / self.settings.layout_std_mm**2
+        noise = max(self.model.noise_mm, self.settings.min_scale_mm)  # a noiseless arc must not free the layout
+        ridge = noise**2 / self.settings.layout_std_mm**2
         inv = np.linalg.inv(total_a + ridge * np.eye(3)[None])
         lagrange = np.linalg.solve(inv.sum(axis=0), np.einsum("iab,ib->a", inv, total_b))
         self.layout_offset_mm = np.einsum("iab,ib->ia", inv, total_b - lagrange[None])
