@@ -9,7 +9,7 @@ the figures are printed, measured on the machine at hand (2 shared cores when wr
 
 Usage (from the repository root)::
 
-    python benchmarks/bench_online.py [--seeds 3] [--images 200]
+    python benchmarks/bench_online.py [--seeds 3] [--images 200] [--six-dof [--every-linearisation]]
 """
 
 from __future__ import annotations
@@ -27,15 +27,16 @@ from pm3opt.simulate import simulate
 ARC_LENGTHS = (10, 100, 1000, 5000)
 
 
-def update_latencies(seeds: int, settings: OnlineSettings) -> dict[int, np.ndarray]:
-    """Latency (ms) of the updates at each arc length, over ``seeds`` arcs."""
-    samples: dict[int, list[float]] = {n: [] for n in ARC_LENGTHS}
+def update_latencies(seeds: int, forms: dict[str, OnlineSettings]) -> dict[str, dict[int, np.ndarray]]:
+    """Latency (ms) of the updates at each arc length, over ``seeds`` arcs, per form (the forms in turn per arc)."""
+    samples: dict[str, dict[int, list[float]]] = {label: {n: [] for n in ARC_LENGTHS} for label in forms}
     for seed in range(seeds):
         problem = simulate("TM-0.3s", noise_mm=0.388, seed=seed, n_frames=max(ARC_LENGTHS) + 100).problem
-        latency = replay_problem(problem, settings).causal().latency_ms
-        for n in ARC_LENGTHS:
-            samples[n].extend(latency[n : n + min(n, 100)].tolist())
-    return {n: np.array(v) for n, v in samples.items()}
+        for label, settings in forms.items():
+            latency = replay_problem(problem, settings).causal().latency_ms
+            for n in ARC_LENGTHS:
+                samples[label][n].extend(latency[n : n + min(n, 100)].tolist())
+    return {label: {n: np.array(v) for n, v in per.items()} for label, per in samples.items()}
 
 
 def image_latencies(count: int, guided_roi_mm: float | None) -> np.ndarray:
@@ -65,14 +66,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=3, help="arcs per arc-length figure (default 3)")
     parser.add_argument("--images", type=int, default=200, help="projections of the image arc (default 200)")
     parser.add_argument("--six-dof", action="store_true", help="time the 6-DoF form")
+    parser.add_argument(
+        "--every-linearisation", action="store_true",
+        help="also time, arc by arc side by side, the form without the convergence stop (gauss_newton_tol ~ 0: the "
+        "solve after the reweighting linearises gauss_newton_iterations times, as every solve of the first round did)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    settings = OnlineSettings(six_dof=args.six_dof)
-    print(f"update latency ({'6-DoF' if args.six_dof else 'translation'}), ms:")
-    per_length = update_latencies(args.seeds, settings)
-    for n, v in per_length.items():
-        print(f"  arc length {n:5d}: median {np.median(v):6.3f}  p99 {np.percentile(v, 99):6.3f}  ({v.size} updates)")
-    ratio = np.median(per_length[5000]) / np.median(per_length[100])
-    print(f"  median at 5000 / median at 100: {ratio:.3f}")
+    forms = {"default": OnlineSettings(six_dof=args.six_dof)}
+    if args.every_linearisation:
+        forms["every linearisation"] = OnlineSettings(six_dof=args.six_dof, gauss_newton_tol=1e-300)
+    medians = {}
+    for label, per_length in update_latencies(args.seeds, forms).items():
+        print(f"update latency ({'6-DoF' if args.six_dof else 'translation'}, {label}), ms:")
+        for n, v in per_length.items():
+            cells = f"median {np.median(v):6.3f}  p99 {np.percentile(v, 99):6.3f}"
+            print(f"  arc length {n:5d}: {cells}  ({v.size} updates)")
+        ratio = np.median(per_length[5000]) / np.median(per_length[100])
+        print(f"  median at 5000 / median at 100: {ratio:.3f}")
+        medians[label] = np.median(np.concatenate(list(per_length.values())))
+    if len(medians) == 2:
+        print(f"median over all lengths, default / every linearisation: "
+              f"{medians['default'] / medians['every linearisation']:.3f}")  # fmt: skip
     if args.images > 0:
         both = image_latencies(args.images, 10.0)
         for label, v in zip(("full ROI every frame", "guided ROI (10 mm)"), both):
