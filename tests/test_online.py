@@ -158,6 +158,26 @@ def test_layout_mismatch_is_learnt_as_the_arc_turns() -> None:
     assert _rms_mm(causal.points_mm[late], truth) < _rms_mm(plain.causal().points_mm[late], truth)
 
 
+def test_public_dicom_reader_of_a_growing_folder(tmp_path: Path) -> None:
+    """`read_dicom_files` (what `track --follow` reads new files with) lists the given DICOM files in
+    InstanceNumber order with times from the first of them, and names the folder when none is usable."""
+    from pm3opt.detect.readers import read_dicom_files, read_image_folder
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+
+    sim = simulate("TM-0.3s", n_frames=4, reference_mm=TWO_MARKER_REFERENCE_MM)
+    p = sim.problem
+    write_image_arc(tmp_path, sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
+                    rotations=sim.truth_rotations, image_format="dicom")  # fmt: skip
+    whole, _ = read_image_folder(tmp_path, sim.geometry)
+    files = sorted(f.file for f in whole)
+    part, failures = read_dicom_files([files[0], *files[2:]], sim.geometry, tmp_path)
+    assert not failures and [f.frame for f in part] == [whole[0].frame, *[f.frame for f in whole[2:]]]
+    assert [f.time_s for f in part] == [whole[0].time_s, *[f.time_s for f in whole[2:]]]
+    (tmp_path / "note.txt").write_text("not an image")
+    with pytest.raises(InputError, match="no usable DICOM image"):
+        read_dicom_files([tmp_path / "note.txt"], sim.geometry, tmp_path)
+
+
 def test_six_dof_stops_linearising_once_converged() -> None:
     """The converged 6-DoF window (one linearisation when the last step was small) gives the poses of
     a solve that linearises up to 5 times with a tolerance 1000 times tighter, within 0.01 mm."""
