@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,9 @@ from pm3opt.solvers import get_solver, solver_names
 OFFSET_CASES = ("Erratic", "Large_SI_AP", "Transient")
 #: Same acquisition as Large_SI.
 DUPLICATE_CASES = ("Dyn_Large_SI",)
+#: The second round's default of the causal estimator (before the robust random walk, stationary term and
+#: frame-relative detection weights, with the model's floor at 0.3 mm).
+ROUND_2: dict[str, Any] = {"min_std_mm": 0.3, "robust_frame": False, "robust_step": None, "robust_model": None}
 #: Settings of the causal estimator among which leave-one-out chooses (those of online_study.py --grid).
 CAUSAL_GRID: list[dict[str, float]] = [
     {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}
@@ -170,7 +174,7 @@ def real_data_study(data: Path, causal_only: bool = False, loo: bool = False) ->
     for name in names:
         case = load_case(folder / name)
         table = {} if causal_only else methods(case.correlation)
-        labels = ["KIM", *table, "causal", "fixed-lag", "online smoothed"]
+        labels = ["KIM", *table, "causal", "fixed-lag", "online smoothed", "causal, round 2"]
         values = [rms_3d_mm(case.kim_mm, case.truth_mm, case.offset)]
         for label, solve in table.items():
             start = time.perf_counter()
@@ -179,6 +183,7 @@ def real_data_study(data: Path, causal_only: bool = False, loo: bool = False) ->
             values.append(rms_3d_mm(result.points_mm, case.truth_mm, case.offset))
         start = time.perf_counter()
         values.extend(causal_errors(case, [{}])[0].tolist())
+        values.append(float(causal_errors(case, [ROUND_2])[0, 0]))
         seconds["online"] = seconds.get("online", 0.0) + time.perf_counter() - start
         if loo:
             online.append(causal_errors(case, CAUSAL_GRID))
@@ -198,7 +203,8 @@ def real_data_study(data: Path, causal_only: bool = False, loo: bool = False) ->
         labels, rows,
         "time, s (all cases): " + ", ".join(f"{k} {v:.1f}" for k, v in seconds.items()),
     )  # fmt: skip
-    for label in [lbl for lbl in labels[1:] if lbl in ("best (PM3)", "causal", "causal (LOO)", "online smoothed")]:
+    compared = ("best (PM3)", "causal", "causal (LOO)", "online smoothed", "causal, round 2")
+    for label in [lbl for lbl in labels[1:] if lbl in compared]:
         _print_wins(label, array[:, labels.index(label)], array[:, 0], [n for n, _ in rows[: len(names)]])
     if loo:
         print("leave-one-out choices: " + "; ".join(f"{n} {CAUSAL_GRID[g]}" for n, g in zip(names, chosen)))
@@ -215,9 +221,10 @@ def _print_wins(label: str, ours: np.ndarray, kim: np.ndarray, names: list[str])
     )
 
 
-#: Settings compared per frame by ``--early``: the first round's default and the present one.
-EARLY_SETTINGS: dict[str, dict[str, float]] = {
-    "causal, first round": {"layout_std_mm": 0.0, "motion_time_s": 0.5},
+#: Settings compared per frame by ``--early``: the first and second rounds' defaults and the present one.
+EARLY_SETTINGS: dict[str, dict[str, Any]] = {
+    "causal, first round": {**ROUND_2, "layout_std_mm": 0.0, "motion_time_s": 0.5},
+    "causal, round 2": ROUND_2,
     "causal": {},
 }
 #: Time spans (s from the first logged frame) of the ``--early`` table.

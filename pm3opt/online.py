@@ -31,8 +31,11 @@ are block tridiagonal with d x d blocks (d = 3 or 6) and coupling ``-K_j`` exact
 off the diagonal: one banded Cholesky per solve. The rotation enters through
 Gauss-Newton steps (linearised ``R x`` about the current estimate); the translation-only
 form is linear and exact in one step. Detections are weighted by a Cauchy loss of their
-ray distance (``w = 1 / (1 + (r / c)^2)``, ``c = robust_threshold * max(sigma,
-min_scale_mm)``), re-evaluated for the whole window at each update.
+robust distance (``w = 1 / (1 + (r / c)^2)``, ``c = robust_threshold * max(sigma,
+min_scale_mm)``), re-evaluated for the whole window at each update. With ``robust_frame``
+(the default) ``r`` is the smaller of the distance to the ray at the window's estimate and
+the disagreement with the other markers of the frame: a spike disagrees with both, a
+motion of the whole target with neither, so a fast excursion is never taken for spikes.
 
 Cost of an update: the window solve is O(lag_frames); the model refreshes the E-step of
 the window frames and of ``em_refresh_frames`` frames of its sliding model window (of
@@ -142,8 +145,29 @@ class OnlineSettings:
         Detection noise assumed before it is learnt.
     robust_threshold : float or None
         Cauchy loss constant in units of the noise; None: plain least squares.
+    robust_frame : bool
+        A detection's robust distance is the smaller of its distance to the ray at the
+        window's estimate and its disagreement with the best-agreeing other marker of its
+        frame (:func:`_pair_distances`): a spike is a point that disagrees with the track
+        *and* with the other markers, while a motion of the whole target moves all of
+        them, so it is never weighted down, however fast or far it goes. False: the
+        distance to the ray only.
     min_scale_mm : float
         Floor of the robust scale.
+    robust_step : float or None
+        Cauchy loss constant of the random walk, in units of its learnt spread: the link
+        between frames j and j+1 is weighted by ``1 / (1 + m_j^2 / robust_step^2)``, ``m_j``
+        the step's Mahalanobis length at the window's estimate. A sudden move larger than the
+        arc's motion so far (a cough, a push) then loosens the link in every direction, so the
+        frame's own depth information is not overruled by the depth of the frames before the
+        move. None: the plain Gaussian random walk.
+    robust_model : float or None
+        Cauchy loss constant of the stationary term, in Mahalanobis units of the learnt model
+        ``N(mu, Sigma + Cov(mu))``: frame k's stationary term is weighted by
+        ``1 / (1 + m_k^2 / robust_model^2)``, ``m_k`` its pose's Mahalanobis distance at the
+        window's estimate. A pose far outside what the arc has shown so far (an excursion in
+        a direction the target had not moved in) is then not pulled back along its untold
+        depth by the model of the past. None: the plain Gaussian term.
     gauss_newton_iterations : int
         Most linearisations per window solve with ``six_dof``.
     gauss_newton_tol : float
@@ -191,10 +215,13 @@ class OnlineSettings:
     initial_rotation_std_deg: float = 5.0
     initial_noise_mm: float = 1.0
     robust_threshold: float | None = 5.0
+    robust_frame: bool = True
     min_scale_mm: float = 0.1
+    robust_model: float | None = 1.0
+    robust_step: float | None = 1.0
     gauss_newton_iterations: int = 2
     gauss_newton_tol: float = 1e-3
-    min_std_mm: float = 0.3
+    min_std_mm: float = 1.0
     min_rotation_std_deg: float = 0.01
     perspective_depth: float = 1.0
     mean_uncertainty: bool = True
@@ -212,7 +239,7 @@ class OnlineSettings:
                     "initial_noise_mm", "min_scale_mm", "min_std_mm", "min_rotation_std_deg")  # fmt: skip
         for name in positive:
             _check_number(self, name, lambda v: v > 0, "positive")
-        for name in ("robust_threshold", "initial_motion_std_mm"):
+        for name in ("robust_threshold", "initial_motion_std_mm", "robust_model", "robust_step"):
             if getattr(self, name) is not None:
                 _check_number(self, name, lambda v: v > 0, "positive or None")
         for name in ("warmup_frames", "warmup_deg", "layout_std_mm"):
@@ -603,22 +630,61 @@ def _layout_terms(
     return a, b
 
 
+def _pair_distances(perp: FloatArray, directions: FloatArray, sources: FloatArray, detected: FloatArray) -> FloatArray:
+    """Per detection, its disagreement (mm) with the best-agreeing other detection of its frame, shape (L, n).
+
+    ``perp`` (L, n, 3) are the residuals of the fitted points to their rays (``P_i r_i``).
+    For each pair ``(i, j)`` of a frame's detections, the shift ``delta = B z`` across the
+    central ray (``B`` (3, 2) spans the plane perpendicular to ``s``; the depth is kept,
+    a pair cannot tell it) that best moves both fitted points onto their rays leaves
+    ``min_z sum_{m in (i, j)} |perp_m + P_m B z|^2``; its root is the pair's disagreement,
+    which a shift common to both points does not change. A detection's distance is the
+    smallest over its pairs; infinite without another detection in its frame.
+    """
+    n_frames, n = perp.shape[:2]
+    out = np.full((n_frames, n), np.inf)
+    if n < 2:
+        return out
+    u = sources / np.linalg.norm(sources, axis=1, keepdims=True)
+    helper = np.where(np.abs(u[:, 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    a = np.cross(u, helper)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    basis = np.stack([a, np.cross(u, a)], axis=-1)  # (L, 3, 2)
+    pb = basis[:, None] - directions[..., :, None] * np.einsum("kia,kab->kib", directions, basis)[..., None, :]
+    gram = np.einsum("kiab,kiac->kibc", pb, pb)  # M_i^T M_i, (L, n, 2, 2)
+    lin = np.einsum("kiab,kia->kib", pb, perp)  # M_i^T perp_i
+    sq = np.einsum("kia,kia->ki", perp, perp)
+    first, second = np.triu_indices(n, 1)
+    g = gram[:, first] + gram[:, second] + 1e-12 * np.eye(2)
+    v = lin[:, first] + lin[:, second]
+    cost = sq[:, first] + sq[:, second] - np.einsum("kpa,kpa->kp", v, np.linalg.solve(g, v[..., None])[..., 0])
+    both = (detected[:, first] > 0) & (detected[:, second] > 0)
+    cost = np.where(both, np.sqrt(np.maximum(cost, 0.0)), np.inf)
+    for p, (i, j) in enumerate(zip(first, second)):
+        out[:, i] = np.minimum(out[:, i], cost[:, p])
+        out[:, j] = np.minimum(out[:, j], cost[:, p])
+    return out
+
+
 def _solve_window(
     hessian: FloatArray,
     information: FloatArray,
     prior: tuple[FloatArray, FloatArray],
     step: FloatArray,
     boundary: tuple[FloatArray, FloatArray] | None,
+    prior_weight: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Minimiser of the window objective and the covariances of its first and last frames.
 
-    Returns ``theta (L, d)`` and the covariance blocks (data units) of the first and last
-    frames, each (d, d).
+    ``prior_weight`` (L,): per-frame weights of the stationary term (default 1); ``step`` (L - 1, d)
+    the random walk's precisions, link weights included. Returns ``theta (L, d)`` and the
+    covariance blocks (data units) of the first and last frames, each (d, d).
     """
     n_frames, d = information.shape
     mean, precision = prior
-    blocks = hessian + precision[None]
-    rhs = information + (precision @ mean)[None]
+    scale = np.ones(n_frames) if prior_weight is None else prior_weight
+    blocks = hessian + scale[:, None, None] * precision[None]
+    rhs = information + scale[:, None] * (precision @ mean)[None]
     degree = np.zeros((n_frames, d))
     degree[:-1] += step
     degree[1:] += step
@@ -685,6 +751,7 @@ class _Arc:
             "causal_var": (dof,), "lagged_var": (dof,), "hessian": (dof, dof), "information": (dof,),
             "constant": (), "detections": (), "latency_ms": (), "warm": (), "frame": (),
             "causal_points": (n_points, 3), "layout_a": (n_points, 3, 3), "layout_b": (n_points, 3),
+            "model_weights": (), "step_weights": (),
         }  # fmt: skip
         self.shapes = shapes
         self.data = {key: np.zeros((16, *shape)) for key, shape in shapes.items()}
@@ -873,7 +940,7 @@ class OnlineEstimator:
         theta0 = arc["theta"][-1] if arc.count else np.zeros(self.settings.dof)
         return arc.append(
             time_s=time_s, gantry_deg=gantry_deg, phi_deg=phi, sources=s, directions=e, weights=m.astype(float),
-            detected=m, theta=theta0, frame=frame,
+            detected=m, theta=theta0, frame=frame, model_weights=1.0, step_weights=1.0,
         )  # fmt: skip
 
     # ------------------------------------------------------------------ solve
@@ -889,8 +956,23 @@ class OnlineEstimator:
         e = arc["directions"][lo:hi]
         perp = rel - np.einsum("kia,kia->ki", rel, e)[..., None] * e
         r = np.linalg.norm(perp, axis=-1)
+        if self.settings.robust_frame:  # a spike disagrees with the track and with its frame's other markers
+            r = np.minimum(r, _pair_distances(perp, e, arc["sources"][lo:hi], arc["detected"][lo:hi]))
         c = self.settings.robust_threshold * max(self.model.noise_mm, self.settings.min_scale_mm)
         return np.where(detected, 1.0 / (1.0 + (r / c) ** 2), 0.0)
+
+    def _model_weights(self, theta: FloatArray, constant: float) -> FloatArray:
+        """Cauchy weights of the stationary term of poses ``theta`` (L, d): their Mahalanobis distance to the model."""
+        mean, precision = self.model.stationary()  # precision in data units: sigma^2 (Sigma + Cov(mu))^-1
+        diff = theta - mean[None]
+        m2 = np.einsum("ka,ab,kb->k", diff, precision, diff) / self.model.noise_mm**2
+        return np.asarray(1.0 / (1.0 + m2 / constant**2), dtype=np.float64)
+
+    def _step_weights(self, lo: int, theta: FloatArray, constant: float) -> FloatArray:
+        """Cauchy weights of the random-walk links of window poses ``theta`` (L, d) starting at frame lo, (L - 1,)."""
+        step = self.model.step_precision(np.diff(self._arc["time_s"][lo : lo + theta.shape[0]]))  # data units
+        m2 = np.sum(step * np.diff(theta, axis=0) ** 2, axis=1) / self.model.noise_mm**2
+        return np.asarray(1.0 / (1.0 + m2 / constant**2), dtype=np.float64)
 
     def _solve_range(
         self, lo: int, hi: int, boundary: tuple[FloatArray, FloatArray] | None, rounds: int | None = None
@@ -905,7 +987,7 @@ class OnlineEstimator:
         arc = self._arc
         rounds = (self.settings.gauss_newton_iterations if rounds is None else rounds) if self.settings.six_dof else 1
         prior = self.model.stationary()
-        step = self.model.step_precision(np.diff(arc["time_s"][lo:hi]))
+        step = self.model.step_precision(np.diff(arc["time_s"][lo:hi])) * arc["step_weights"][lo + 1 : hi, None]
         theta = arc["theta"][lo:hi]
         first = last = np.zeros((self.settings.dof, self.settings.dof))
         rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
@@ -913,7 +995,9 @@ class OnlineEstimator:
             rot = self._rotations(theta)
             self._quadratics = _frame_quadratics(theta, *rays, self.layout_mm, self.settings.perspective_depth, rot)
             previous = theta
-            theta, first, last = _solve_window(*self._quadratics[:2], prior, step, boundary)
+            theta, first, last = _solve_window(
+                *self._quadratics[:2], prior, step, boundary, arc["model_weights"][lo:hi]
+            )  # fmt: skip
             turn = float(np.max(np.sum((theta[:, 3:] - previous[:, 3:]) ** 2, axis=1), initial=0.0))
             if 0.5 * turn * self._lever_mm <= self.settings.gauss_newton_tol:  # linearisation error of the points
                 break
@@ -932,11 +1016,16 @@ class OnlineEstimator:
         arc = self._arc
         lo = max(0, k + 1 - self.settings.lag_frames)
         boundary = self._boundary_term(lo)
-        robust = self.settings.robust_threshold is not None
+        s = self.settings
+        robust = any(value is not None for value in (s.robust_threshold, s.robust_model, s.robust_step))
         theta, first, last = self._solve_range(lo, k + 1, boundary, rounds=1 if robust else None)
         arc.data["theta"][lo : k + 1] = theta
         if robust:  # reweight at the new estimates and solve again
             arc.data["weights"][lo : k + 1] = self._window_weights(lo, k + 1)
+            if s.robust_model is not None:
+                arc.data["model_weights"][lo : k + 1] = self._model_weights(theta, s.robust_model)
+            if s.robust_step is not None and k > lo:  # the weight of frame j's link to frame j - 1
+                arc.data["step_weights"][lo + 1 : k + 1] = self._step_weights(lo, theta, s.robust_step)
             theta, first, last = self._solve_range(lo, k + 1, boundary)
             arc.data["theta"][lo : k + 1] = theta
         noise2 = self.model.noise_mm**2
