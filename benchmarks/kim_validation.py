@@ -55,9 +55,8 @@ from pm3opt.solvers import get_solver, solver_names
 OFFSET_CASES = ("Erratic", "Large_SI_AP", "Transient")
 #: Same acquisition as Large_SI.
 DUPLICATE_CASES = ("Dyn_Large_SI",)
-#: The second round's default of the causal estimator (before the robust random walk, stationary term and
-#: frame-relative detection weights, with the model's floor at 0.3 mm).
-ROUND_2: dict[str, Any] = {"min_std_mm": 0.3, "robust_frame": False, "robust_step": None, "robust_model": None}
+#: The second round's default of the causal estimator (the stationary term without its robust loss).
+ROUND_2: dict[str, Any] = {"robust_model": None}
 #: Settings of the causal estimator among which leave-one-out chooses (those of online_study.py --grid).
 CAUSAL_GRID: list[dict[str, float]] = [
     {"perspective_depth": f, "model_perspective_depth": f, "min_std_mm": s, "motion_time_s": t}

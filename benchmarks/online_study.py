@@ -113,9 +113,18 @@ GRID_8: list[dict[str, float | bool | None]] = [
     *({**CHOSEN_5, "min_std_mm": m, **r} for m, r in itertools.product((0.3, 1.0), ROBUST_8)),
     {**CHOSEN_5, "min_std_mm": 2.0, **ROBUST_8[0]},
 ]
-#: The best of stage 8 (third round): the default of :class:`pm3opt.online.OnlineSettings`.
+#: The best of stage 8 (third round). Arc by arc it was worse than the second round's setting on the arcs without
+#: excursions (the floor of 1 mm; the robust random walk too), hence stage 9.
 CHOSEN_8: dict[str, float | bool | None] = {**CHOSEN_5, "min_std_mm": 1.0, **ROBUST_8[2]}
-CHOSEN = CHOSEN_8
+#: Ninth stage (``--grid --stage 9``): the floor back at 0.3 mm and the random walk Gaussian; the robust stationary
+#: term's constant, and the frame-relative detection weights off and on.
+GRID_9: list[dict[str, float | bool | None]] = [
+    *({**CHOSEN_5, "robust_frame": True, "robust_step": None, "robust_model": m} for m in (0.25, 0.5, 1.0, 3.0)),
+    *({**CHOSEN_5, "robust_frame": False, "robust_step": None, "robust_model": m} for m in (0.5, 1.0)),
+]
+#: The best of stage 9: the default of :class:`pm3opt.online.OnlineSettings`.
+CHOSEN_9: dict[str, float | bool | None] = {**CHOSEN_5, "robust_frame": False, "robust_step": None, "robust_model": 0.5}
+CHOSEN = CHOSEN_9
 
 
 @dataclass(frozen=True)
@@ -312,13 +321,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", action="store_true", help="compare the settings of GRID")
     parser.add_argument("--arcs", type=int, default=ARCS, help=f"simulated arcs (default {ARCS})")
     parser.add_argument("--setting", default="{}", help="JSON of OnlineSettings fields over the chosen setting")
-    parser.add_argument("--stage", type=int, choices=range(1, 9), default=1, help="--grid: GRID or GRID_<stage>")
+    parser.add_argument("--stage", type=int, choices=range(1, 10), default=1, help="--grid: GRID or GRID_<stage>")
     parser.add_argument("--images", type=int, default=0, metavar="N", help="image arcs of N projections")
     args = parser.parse_args(argv)
     if args.images:
         return image_arc_study(args.images)
     if args.grid:
-        stages = {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5, 6: GRID_6, 7: GRID_7, 8: GRID_8}
+        stages = {1: GRID, 2: GRID_2, 3: GRID_3, 4: GRID_4, 5: GRID_5, 6: GRID_6, 7: GRID_7, 8: GRID_8, 9: GRID_9}
         return grid_study(args.arcs, stages[args.stage])
     cases = [kim_like_arc(seed) for seed in range(args.arcs)]
     chosen = {**CHOSEN, **json.loads(args.setting)}

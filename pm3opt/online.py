@@ -215,13 +215,13 @@ class OnlineSettings:
     initial_rotation_std_deg: float = 5.0
     initial_noise_mm: float = 1.0
     robust_threshold: float | None = 5.0
-    robust_frame: bool = True
+    robust_frame: bool = False
     min_scale_mm: float = 0.1
-    robust_model: float | None = 1.0
-    robust_step: float | None = 1.0
+    robust_model: float | None = 0.5
+    robust_step: float | None = None
     gauss_newton_iterations: int = 2
     gauss_newton_tol: float = 1e-3
-    min_std_mm: float = 1.0
+    min_std_mm: float = 0.3
     min_rotation_std_deg: float = 0.01
     perspective_depth: float = 1.0
     mean_uncertainty: bool = True

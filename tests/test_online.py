@@ -158,6 +158,47 @@ def test_layout_mismatch_is_learnt_as_the_arc_turns() -> None:
     assert _rms_mm(causal.points_mm[late], truth) < _rms_mm(plain.causal().points_mm[late], truth)
 
 
+def _held_excursions_arc(seed: int) -> tuple[Problem, np.ndarray]:
+    """A KIM-like arc (its geometry, markers spread over 80 mm, 0.133 s frames, 4.5 deg/s) of a target that
+    breathes along si only and four times moves 20 mm in a random direction in 1 s, stays 9 s and comes back:
+    each move leaves the line the model has learnt, with a depth that one projection does not tell."""
+    from pm3opt.geometry import Geometry
+    from pm3opt.kim import KIM_GEOMETRY_PATH
+
+    rng = np.random.default_rng(seed)
+    geometry = Geometry.from_toml(KIM_GEOMETRY_PATH)
+    plan = rng.uniform(-40.0, 40.0, size=(3, 3))
+    time_s = np.arange(900) * 0.133
+    gantry = (rng.uniform(0.0, 360.0) + 4.5 * time_s) % 360.0
+    motion = np.zeros((time_s.size, 3))
+    motion[:, 2] = 8.0 * np.cos(np.pi * time_s / 4.0) ** 2 - 4.0
+    for start in (20.0, 45.0, 70.0, 95.0):
+        shift = rng.normal(size=3)
+        shift *= 20.0 / np.linalg.norm(shift)
+        held = np.clip(time_s - start, 0.0, 1.0) - np.clip(time_s - start - 9.0, 0.0, 1.0)
+        motion += held[:, None] * shift[None]
+    truth = plan[None] + motion[:, None, :]
+    pixels = np.round(geometry.project(truth, gantry[:, None]) + rng.normal(0.0, 0.25, (time_s.size, 3, 2)))
+    pixels[300, 1, 1] += 25.0  # one detection spike
+    return Problem.from_detections(geometry, plan, pixels, time_s, gantry), truth
+
+
+def test_fast_excursions_off_the_learnt_motion_are_followed_not_rejected() -> None:
+    """Sudden 20 mm moves off the learnt breathing line are followed: no true detection is weighted below 0.5
+    and the causal error stays within the depth's own limit (the second round's setting, without the robust
+    stationary term, weighted 4.6% of them so and lost the depth: 7.8 mm causal RMS), and the spike is still
+    weighted down."""
+    problem, truth = _held_excursions_arc(0)
+    estimator = replay_problem(problem)
+    weights = estimator._arc["weights"].copy()
+    assert weights[300, 1] < 0.1
+    weights[300, 1] = 1.0
+    assert weights.min() > 0.5
+    assert _rms_mm(estimator.causal().points_mm, truth) < 2.5
+    second_round = OnlineSettings(robust_model=None)
+    assert _rms_mm(replay_problem(problem, second_round).causal().points_mm, truth) > 5.0
+
+
 def test_public_dicom_reader_of_a_growing_folder(tmp_path: Path) -> None:
     """`read_dicom_files` (what `track --follow` reads new files with) lists the given DICOM files in
     InstanceNumber order with times from the first of them, and names the folder when none is usable."""
