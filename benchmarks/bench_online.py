@@ -9,7 +9,7 @@ the figures are printed, measured on the machine at hand (2 shared cores when wr
 
 Usage (from the repository root)::
 
-    python benchmarks/bench_online.py [--seeds 3] [--images 200] [--six-dof [--every-linearisation]]
+    python benchmarks/bench_online.py [--seeds 3] [--images 200] [--six-dof [--every-linearisation]] [--round-2]
 """
 
 from __future__ import annotations
@@ -71,8 +71,15 @@ def main(argv: list[str] | None = None) -> int:
         help="also time, arc by arc side by side, the form without the convergence stop (gauss_newton_tol ~ 0: the "
         "solve after the reweighting linearises gauss_newton_iterations times, as every solve of the first round did)",
     )  # fmt: skip
+    parser.add_argument(
+        "--round-2",
+        action="store_true",
+        help="also time, arc by arc side by side, the second round's default (robust_model None)",
+    )
     args = parser.parse_args(argv)
     forms = {"default": OnlineSettings(six_dof=args.six_dof)}
+    if args.round_2:
+        forms["round 2"] = OnlineSettings(six_dof=args.six_dof, robust_model=None)
     if args.every_linearisation:
         forms["every linearisation"] = OnlineSettings(six_dof=args.six_dof, gauss_newton_tol=1e-300)
     medians = {}
@@ -84,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         ratio = np.median(per_length[5000]) / np.median(per_length[100])
         print(f"  median at 5000 / median at 100: {ratio:.3f}")
         medians[label] = np.median(np.concatenate(list(per_length.values())))
-    if len(medians) == 2:
+    if "every linearisation" in medians:
         print(f"median over all lengths, default / every linearisation: "
               f"{medians['default'] / medians['every linearisation']:.3f}")  # fmt: skip
     if args.images > 0:

@@ -14,11 +14,14 @@ window of the last ``lag_frames`` frames the estimator minimises, in the data te
 (mm^2, as the paper's F),
 
     sum_j sum_i w_ji |P_ji (R_j x_i + T_j - s_j)|^2                  data (rays of frame j)
-  + sum_j (theta_j - mu)^T Lambda (theta_j - mu)                     stationary pose model
+  + sum_j v_j (theta_j - mu)^T Lambda (theta_j - mu)                 stationary pose model
   + sum_j (theta_{j+1} - theta_j)^T K_j (theta_{j+1} - theta_j)      random walk
   + (theta_first - theta_prev)^T B (theta_first - theta_prev)        frames before the window
 
-with the pose model of :class:`RunningGaussianModel`: ``theta ~ N(mu, Sigma)`` learnt from
+with ``v_j = 1 / (1 + m_j^2 / robust_model^2)`` (``m_j`` the pose's Mahalanobis distance
+to the model at the window's estimate; 1 with ``robust_model = None``: a sudden excursion
+off the learnt motion is then not pulled back along its untold depth) and
+the pose model of :class:`RunningGaussianModel`: ``theta ~ N(mu, Sigma)`` learnt from
 the arc by incremental expectation-maximisation (as KIM learns a 3D Gaussian of the
 target position; a model on the pose, not per point, so it does not invent rotation),
 ``Lambda = sigma^2 (Sigma + Cov(mu))^-1`` with ``sigma`` the detection noise learnt with it
