@@ -136,18 +136,27 @@ class Arc:
     truth_mm: np.ndarray
 
 
-def transient_excursions_mm(time_s: np.ndarray, rng: np.random.Generator, count: int = 3) -> np.ndarray:
-    """Sudden excursions: ``count`` shifts of 3-8 mm in random directions, each reached in 0.5-2 s,
-    held 5-20 s and undone as fast, at random times; shape (N, 3)."""
+def _held_shifts_mm(
+    time_s: np.ndarray, rng: np.random.Generator, count: int, size_mm: tuple[float, float],
+    ramp_s: tuple[float, float], hold_s: tuple[float, float], axis_weights: tuple[float, ...] = (1.0, 1.0, 1.0),
+) -> np.ndarray:  # fmt: skip
+    """``count`` shifts of ``size_mm`` in random directions (components scaled by ``axis_weights`` before
+    normalising), each reached in ``ramp_s``, held ``hold_s`` and undone as fast, at random times; (N, 3)."""
     out = np.zeros((time_s.shape[0], 3))
     for start in rng.uniform(0.0, time_s[-1], count):
-        direction = rng.normal(size=3)
-        shift = rng.uniform(3.0, 8.0) * direction / np.linalg.norm(direction)
-        ramp, hold = rng.uniform(0.5, 2.0), rng.uniform(5.0, 20.0)
+        direction = rng.normal(size=3) * np.asarray(axis_weights)
+        shift = rng.uniform(*size_mm) * direction / np.linalg.norm(direction)
+        ramp, hold = rng.uniform(*ramp_s), rng.uniform(*hold_s)
         up = np.clip((time_s - start) / ramp, 0.0, 1.0)
         down = np.clip((time_s - start - ramp - hold) / ramp, 0.0, 1.0)
         out += (up - down)[:, None] * shift[None]
     return out
+
+
+def transient_excursions_mm(time_s: np.ndarray, rng: np.random.Generator, count: int = 3) -> np.ndarray:
+    """Sudden excursions: ``count`` shifts of 3-8 mm in random directions, each reached in 0.5-2 s,
+    held 5-20 s and undone as fast, at random times; shape (N, 3)."""
+    return _held_shifts_mm(time_s, rng, count, (3.0, 8.0), (0.5, 2.0), (5.0, 20.0))
 
 
 def surges_mm(time_s: np.ndarray, rng: np.random.Generator, count: int = 8) -> np.ndarray:
@@ -155,15 +164,7 @@ def surges_mm(time_s: np.ndarray, rng: np.random.Generator, count: int = 8) -> n
     (the si component doubled), each reached in 0.3-1.5 s, held 0-3 s and undone as fast,
     at random times; shape (N, 3). Speeds reach 7-80 mm/s, against at most 16 mm/s in
     :func:`transient_excursions_mm`."""
-    out = np.zeros((time_s.shape[0], 3))
-    for start in rng.uniform(0.0, time_s[-1], count):
-        direction = rng.normal(size=3) * np.array([1.0, 1.0, 2.0])
-        shift = rng.uniform(10.0, 25.0) * direction / np.linalg.norm(direction)
-        ramp, hold = rng.uniform(0.3, 1.5), rng.uniform(0.0, 3.0)
-        up = np.clip((time_s - start) / ramp, 0.0, 1.0)
-        down = np.clip((time_s - start - ramp - hold) / ramp, 0.0, 1.0)
-        out += (up - down)[:, None] * shift[None]
-    return out
+    return _held_shifts_mm(time_s, rng, count, (10.0, 25.0), (0.3, 1.5), (0.0, 3.0), (1.0, 1.0, 2.0))
 
 
 def held_excursions_mm(time_s: np.ndarray, rng: np.random.Generator, count: int = 6) -> np.ndarray:
@@ -179,14 +180,7 @@ def held_excursions_mm(time_s: np.ndarray, rng: np.random.Generator, count: int 
     breathing = lujan_breathing_mm(time_s, np.full(3, rng.uniform(6.0, 12.0)), period_s=rng.uniform(3.0, 5.0),
                                    phase_s=np.zeros(3))[:, 2]  # fmt: skip
     out = (breathing - breathing.mean())[:, None] * line[None]
-    for start in rng.uniform(0.0, time_s[-1], count):
-        direction = rng.normal(size=3)
-        shift = rng.uniform(15.0, 25.0) * direction / np.linalg.norm(direction)
-        ramp, hold = rng.uniform(0.5, 1.5), rng.uniform(2.0, 10.0)
-        up = np.clip((time_s - start) / ramp, 0.0, 1.0)
-        down = np.clip((time_s - start - ramp - hold) / ramp, 0.0, 1.0)
-        out += (up - down)[:, None] * shift[None]
-    return out
+    return out + _held_shifts_mm(time_s, rng, count, (15.0, 25.0), (0.5, 1.5), (2.0, 10.0))
 
 
 def kim_like_arc(seed: int, n_frames: int | None = None, mismatch_mm: float = 0.2, noise_px: float = 0.25) -> Arc:
