@@ -641,7 +641,9 @@ def _pair_distances(perp: FloatArray, directions: FloatArray, sources: FloatArra
     central ray (``B`` (3, 2) spans the plane perpendicular to ``s``; the depth is kept,
     a pair cannot tell it) that best moves both fitted points onto their rays leaves
     ``min_z sum_{m in (i, j)} |perp_m + P_m B z|^2``; its root is the pair's disagreement,
-    which a shift common to both points does not change. A detection's distance is the
+    which a shift common to both points across the beam does not change (one along the beam
+    does, through the perspective: about the shift times the points' separation over the
+    source distance). A detection's distance is the
     smallest over its pairs; infinite without another detection in its frame.
     """
     n_frames, n = perp.shape[:2]

@@ -199,6 +199,35 @@ def test_fast_excursions_off_the_learnt_motion_are_followed_not_rejected() -> No
     assert _rms_mm(replay_problem(problem, second_round).causal().points_mm, truth) > 5.0
 
 
+def test_frame_relative_distance_ignores_a_common_shift_and_finds_a_spike() -> None:
+    """``robust_frame``'s distance: a 28 mm shift of all a frame's points across the beam leaves it below 0.1 mm
+    (a depth shift does not quite: the perspective of points 80 mm apart), a 3 mm spike of one point gives that
+    point about 3 / sqrt(2) mm; a point alone in its frame cannot be judged so."""
+    from pm3opt.online import _pair_distances
+
+    rng = np.random.default_rng(0)
+    source = np.tile([0.0, 1000.0, 0.0], (4, 1))
+    points = rng.uniform(-40.0, 40.0, (4, 3, 3))
+    rays = points - source[:, None]
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+
+    def distances(fitted: np.ndarray, detected: np.ndarray) -> np.ndarray:
+        rel = fitted - source[:, None]
+        return _pair_distances(rel - np.einsum("kia,kia->ki", rel, rays)[..., None] * rays, rays, source, detected)
+
+    both = np.ones((4, 3))
+    assert np.all(distances(points + np.array([20.0, 0.0, -20.0]), both) < 0.1)
+    spiked = points.copy()
+    spiked[:, 0, 2] += 3.0
+    found = distances(spiked, both)
+    assert np.all(np.abs(found[:, 0] - 3.0 / np.sqrt(2.0)) < 0.2) and np.all(found[:, 1:] < 1e-6)
+    alone = both.copy()
+    alone[:, 1:] = 0.0
+    assert np.all(np.isinf(distances(spiked, alone)[:, 0]))
+    with pytest.raises(InputError, match="robust_model"):
+        OnlineSettings(robust_model=0.0)
+
+
 def test_public_dicom_reader_of_a_growing_folder(tmp_path: Path) -> None:
     """`read_dicom_files` (what `track --follow` reads new files with) lists the given DICOM files in
     InstanceNumber order with times from the first of them, and names the folder when none is usable."""
