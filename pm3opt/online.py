@@ -14,11 +14,14 @@ window of the last ``lag_frames`` frames the estimator minimises, in the data te
 (mm^2, as the paper's F),
 
     sum_j sum_i w_ji |P_ji (R_j x_i + T_j - s_j)|^2                  data (rays of frame j)
-  + sum_j (theta_j - mu)^T Lambda (theta_j - mu)                     stationary pose model
+  + sum_j v_j (theta_j - mu)^T Lambda (theta_j - mu)                 stationary pose model
   + sum_j (theta_{j+1} - theta_j)^T K_j (theta_{j+1} - theta_j)      random walk
   + (theta_first - theta_prev)^T B (theta_first - theta_prev)        frames before the window
 
-with the pose model of :class:`RunningGaussianModel`: ``theta ~ N(mu, Sigma)`` learnt from
+with ``v_j = 1 / (1 + m_j^2 / robust_model^2)`` (``m_j`` the pose's Mahalanobis distance
+to the model at the window's estimate; 1 with ``robust_model = None``: a sudden excursion
+off the learnt motion is then not pulled back along its untold depth) and
+the pose model of :class:`RunningGaussianModel`: ``theta ~ N(mu, Sigma)`` learnt from
 the arc by incremental expectation-maximisation (as KIM learns a 3D Gaussian of the
 target position; a model on the pose, not per point, so it does not invent rotation),
 ``Lambda = sigma^2 (Sigma + Cov(mu))^-1`` with ``sigma`` the detection noise learnt with it
@@ -31,8 +34,11 @@ are block tridiagonal with d x d blocks (d = 3 or 6) and coupling ``-K_j`` exact
 off the diagonal: one banded Cholesky per solve. The rotation enters through
 Gauss-Newton steps (linearised ``R x`` about the current estimate); the translation-only
 form is linear and exact in one step. Detections are weighted by a Cauchy loss of their
-ray distance (``w = 1 / (1 + (r / c)^2)``, ``c = robust_threshold * max(sigma,
-min_scale_mm)``), re-evaluated for the whole window at each update.
+robust distance (``w = 1 / (1 + (r / c)^2)``, ``c = robust_threshold * max(sigma,
+min_scale_mm)``), re-evaluated for the whole window at each update. With ``robust_frame``
+(the default) ``r`` is the smaller of the distance to the ray at the window's estimate and
+the disagreement with the other markers of the frame: a spike disagrees with both, a
+motion of the whole target with neither, so a fast excursion is never taken for spikes.
 
 Cost of an update: the window solve is O(lag_frames); the model refreshes the E-step of
 the window frames and of ``em_refresh_frames`` frames of its sliding model window (of
@@ -48,6 +54,16 @@ random walk of the translation takes the si spread for all three axes.
 Depth from one frame: one projection tells the depth only through the perspective of the
 marker layout, which a layout mismatch of a few tenths of a millimetre biases by
 millimetres; ``perspective_depth`` can keep only a fraction of that information.
+
+Layout mismatch (``layout_std_mm``): the rays are fitted with the plan's layout plus
+per-point offsets ``delta_i`` (mean zero, prior ``N(0, layout_std_mm^2)`` per coordinate),
+learnt from the rays of the model window given the poses (running sums, O(lag_frames) per
+update). A frame adds to them with the weight ``(1 - q)^layout_gate_power``, ``q`` the
+share of the prior left in the uncertainty of the learnt mean (1 while the arc has told
+nothing about the depth): a frame whose depth is not told yet would teach the layout the
+error of its depth. The output points are the poses applied to the plan's layout (the
+target is defined in the plan); the learnt offsets are in ``layout_offset_mm`` and the
+summary.
 
 The defaults of :class:`OnlineSettings` were chosen on simulated KIM-like arcs
 (``benchmarks/online_study.py --grid``), not on the KIM cases.
@@ -93,6 +109,17 @@ IntArray = NDArray[np.int64]
 
 
 # ---------------------------------------------------------------------------- settings
+def _check_number(settings: object, name: str, valid: Any, what: str) -> None:
+    """Raise InputError unless the field ``name`` is a finite number for which ``valid`` holds."""
+    value = getattr(settings, name)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not (np.isfinite(number) and valid(number)):
+        raise InputError(f"{name} must be {what}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class OnlineSettings:
     """Settings of the causal estimator (see the module notes for the model).
@@ -121,16 +148,58 @@ class OnlineSettings:
         Detection noise assumed before it is learnt.
     robust_threshold : float or None
         Cauchy loss constant in units of the noise; None: plain least squares.
+    robust_frame : bool
+        A detection's robust distance is the smaller of its distance to the ray at the
+        window's estimate and its disagreement with the best-agreeing other marker of its
+        frame (:func:`_pair_distances`): a spike is a point that disagrees with the track
+        *and* with the other markers, while a motion of the whole target moves all of
+        them, so it is never weighted down, however fast or far it goes. False: the
+        distance to the ray only.
     min_scale_mm : float
         Floor of the robust scale.
+    robust_step : float or None
+        Cauchy loss constant of the random walk, in units of its learnt spread: the link
+        between frames j and j+1 is weighted by ``1 / (1 + m_j^2 / robust_step^2)``, ``m_j``
+        the step's Mahalanobis length at the window's estimate. A sudden move larger than the
+        arc's motion so far (a cough, a push) then loosens the link in every direction, so the
+        frame's own depth information is not overruled by the depth of the frames before the
+        move. None: the plain Gaussian random walk.
+    robust_model : float or None
+        Cauchy loss constant of the stationary term, in Mahalanobis units of the learnt model
+        ``N(mu, Sigma + Cov(mu))``: frame k's stationary term is weighted by
+        ``1 / (1 + m_k^2 / robust_model^2)``, ``m_k`` its pose's Mahalanobis distance at the
+        window's estimate. A pose far outside what the arc has shown so far (an excursion in
+        a direction the target had not moved in) is then not pulled back along its untold
+        depth by the model of the past. None: the plain Gaussian term.
     gauss_newton_iterations : int
-        Linearisations per update with ``six_dof``.
+        Most linearisations per window solve with ``six_dof``.
+    gauss_newton_tol : float
+        A window solve stops linearising once the linearisation error of the last step
+        (``|d omega|^2 |x| / 2``) is at most this, mm.
     min_std_mm, min_rotation_std_deg : float
         Floors on the model's standard deviations.
     perspective_depth, model_perspective_depth : float
         Fraction (0 to 1) of each frame's own information on its depth (from the perspective
         of the marker layout, biased by a layout mismatch) kept in the window solve and in
         the model's learning; the rest is marginalised out.
+    layout_std_mm : float
+        Learn the marker layout's mismatch to the plan as the arc goes: a per-point offset
+        ``delta_i`` (mean zero over the points, prior ``N(0, layout_std_mm^2)`` per
+        coordinate) with ``y_ki = R_k (x_i + delta_i) + T_k``, estimated from the rays of
+        the model window given the poses (running sums). 0: off (the plan's layout).
+    layout_gate_power : float
+        A frame adds to the layout's sums with the weight ``(1 - q)^power``, ``q`` the
+        largest eigenvalue of ``Cov(mu) / initial_std_mm^2`` (1 while the arc has told
+        nothing about the depth, towards 0 once it has).
+    borrow_spread : bool
+        Directions of the translation that the arc has not told yet (those where the
+        learnt mean is still as uncertain as its prior, typically the depth of the first
+        seconds) take the spread of the directions it has told, instead of keeping the
+        initial one: a static target's depth is then tied from frame to frame by a tight
+        random walk and triangulated as soon as the gantry turns.
+    initial_motion_std_mm : float or None
+        Initial spread of the motion (the starting ``Sigma``), if not ``initial_std_mm``
+        (which then stays the prior of the learnt mean, the placement offset).
     mean_uncertainty : bool
         The stationary term is ``N(mu, Sigma + Cov(mu))`` with the uncertainty of the learnt
         mean (from its Fisher information), and ``mu`` maximises the marginal likelihood
@@ -142,39 +211,44 @@ class OnlineSettings:
     lag_frames: int = 20
     model_window_frames: int = 2000
     em_refresh_frames: int = 100
-    motion_time_s: float = 0.5
+    motion_time_s: float = 0.25
     warmup_frames: int = 0
     warmup_deg: float = 0.0
     initial_std_mm: float = 3.0
     initial_rotation_std_deg: float = 5.0
     initial_noise_mm: float = 1.0
     robust_threshold: float | None = 5.0
+    robust_frame: bool = False
     min_scale_mm: float = 0.1
+    robust_model: float | None = 0.5
+    robust_step: float | None = None
     gauss_newton_iterations: int = 2
+    gauss_newton_tol: float = 1e-3
     min_std_mm: float = 0.3
     min_rotation_std_deg: float = 0.01
     perspective_depth: float = 1.0
     mean_uncertainty: bool = True
     model_perspective_depth: float = 1.0
+    borrow_spread: bool = False
+    layout_std_mm: float = 0.2
+    layout_gate_power: float = 4.0
+    initial_motion_std_mm: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("lag_frames", "model_window_frames", "em_refresh_frames", "gauss_newton_iterations"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.warmup_frames < 0:
-            raise InputError(f"warmup_frames must be >= 0, got {self.warmup_frames!r}")
-        for name in ("motion_time_s", "initial_std_mm", "initial_rotation_std_deg", "initial_noise_mm",
-                     "min_scale_mm", "min_std_mm", "min_rotation_std_deg"):  # fmt: skip
-            value = float(getattr(self, name))
-            if not (np.isfinite(value) and value > 0):
-                raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
+        positive = ("motion_time_s", "gauss_newton_tol", "initial_std_mm", "initial_rotation_std_deg",
+                    "initial_noise_mm", "min_scale_mm", "min_std_mm", "min_rotation_std_deg")  # fmt: skip
+        for name in positive:
+            _check_number(self, name, lambda v: v > 0, "positive")
+        for name in ("robust_threshold", "initial_motion_std_mm", "robust_model", "robust_step"):
+            if getattr(self, name) is not None:
+                _check_number(self, name, lambda v: v > 0, "positive or None")
+        for name in ("warmup_frames", "warmup_deg", "layout_std_mm"):
+            _check_number(self, name, lambda v: v >= 0, ">= 0")
         for name in ("perspective_depth", "model_perspective_depth"):
-            if not 0.0 <= float(getattr(self, name)) <= 1.0:
-                raise InputError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
-        if not (np.isfinite(self.warmup_deg) and self.warmup_deg >= 0):
-            raise InputError(f"warmup_deg must be >= 0, got {self.warmup_deg!r}")
-        if self.robust_threshold is not None and not (np.isfinite(self.robust_threshold) and self.robust_threshold > 0):
-            raise InputError(f"robust_threshold must be positive or None, got {self.robust_threshold!r}")
+            _check_number(self, name, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 
     @property
     def dof(self) -> int:
@@ -190,6 +264,13 @@ class OnlineSettings:
         """Standard deviation of the warm-up model per state component, shape (d,)."""
         rot = np.radians(self.initial_rotation_std_deg)
         return np.array([self.initial_std_mm] * 3 + [rot] * (self.dof - 3))
+
+    def initial_motion_std(self) -> FloatArray:
+        """Standard deviation of the starting motion model ``Sigma`` per state component, shape (d,)."""
+        std = self.initial_std()
+        if self.initial_motion_std_mm is not None:
+            std[:3] = self.initial_motion_std_mm
+        return std
 
 
 # ---------------------------------------------------------------------------- the pose model
@@ -263,7 +344,7 @@ class RunningGaussianModel:
         d = settings.dof
         self.dof = d
         self.mean = np.zeros(d)
-        self.covariance = np.diag(settings.initial_std() ** 2)
+        self.covariance = np.diag(settings.initial_motion_std() ** 2)
         self._noise2 = settings.initial_noise_mm**2
         self._stats: dict[str, FloatArray] = {
             "s1": np.zeros((0, d)), "s2": np.zeros((0, d, d)), "cost": np.zeros(0), "directions": np.zeros(0),
@@ -277,6 +358,8 @@ class RunningGaussianModel:
         self._span_deg = 0.0
         self._phi_range = (np.inf, -np.inf)  # running min and max of the kV source angle
         self._count = 0  # frames in the running sums
+        self._stationary: tuple[FloatArray, FloatArray] | None = None
+        self._mean_cov: FloatArray | None = None
 
     @property
     def noise_mm(self) -> float:
@@ -287,10 +370,22 @@ class RunningGaussianModel:
         s = self.settings
         return self._frames >= s.warmup_frames and self._span_deg >= s.warmup_deg
 
+    def mean_covariance(self) -> FloatArray:
+        """``Cov(mu)``: the uncertainty of the learnt mean (prior and Fisher information), shape (d, d)."""
+        if self._mean_cov is None:  # computed once per learn
+            information = np.diag(self.settings.initial_std() ** -2.0) + self._total["fisher"]
+            self._mean_cov = np.asarray(np.linalg.inv(information))
+        return self._mean_cov
+
     def stationary(self) -> tuple[FloatArray, FloatArray]:
+        if self._stationary is None:  # computed once per learn (the window is solved twice per update)
+            self._stationary = self._stationary_term()
+        return self._stationary
+
+    def _stationary_term(self) -> tuple[FloatArray, FloatArray]:
         initial = self.settings.initial_std() ** 2
         if self.settings.mean_uncertainty:  # N(mu, Sigma + Cov(mu)), Cov(mu) from the Fisher information
-            cov_mean = np.linalg.inv(np.diag(1.0 / initial) + self._total["fisher"])
+            cov_mean = self.mean_covariance()
             return self.mean, np.asarray(self._noise2 * np.linalg.inv(self.covariance + cov_mean), dtype=np.float64)
         if not self.warm:
             return np.zeros(self.dof), np.diag(self._noise2 / initial)
@@ -344,6 +439,7 @@ class RunningGaussianModel:
         self._in_window[index] = values is not None
 
     def learn(self, stats: FrameStats, changed: IntArray) -> None:
+        self._stationary = self._mean_cov = None
         count = stats.constant.shape[0]
         self._grow(count)
         new = stats.phi_deg[self._frames : count]  # the frames not seen before (one per update)
@@ -378,10 +474,38 @@ class RunningGaussianModel:
         cov = self._total["s2"] / n - np.outer(mean, m_mean) - np.outer(m_mean, mean) + np.outer(mean, mean)
         floor = self.settings.model_floor()  # in units where every component's floor is 1 (mm and rad differ)
         w, v = np.linalg.eigh(0.5 * (cov + cov.T) / np.outer(floor, floor))
-        self.covariance = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
+        cov = np.outer(floor, floor) * ((v * np.maximum(w, 1.0)) @ v.T)
+        if self.settings.borrow_spread:
+            cov = _borrow_spread(cov, self.mean_covariance(), self.settings.initial_std_mm**2)
+        self.covariance = cov
         self.mean = np.asarray(mean, dtype=np.float64)
         if self._total["directions"] > 0:
             self._noise2 = max(float(self._total["cost"] / self._total["directions"]), 1e-12)
+
+
+def _borrow_spread(covariance: FloatArray, mean_covariance: FloatArray, prior_var: float) -> FloatArray:
+    """The translation block of ``Sigma`` with its untold directions given the spread of the told ones.
+
+    ``Q = Cov(mu)_T / s0^2`` (eigenvalues in [0, 1]: 1 where the arc has told nothing about
+    the mean, 0 where it has pinned it) splits the translation block ``S`` into
+    ``(I - Q)^(1/2) S (I - Q)^(1/2) + v Q``, with ``v = tr((I - Q) S) / tr(I - Q)`` the mean
+    spread of the told directions. Positive definite; ``S`` itself once every direction
+    has been told. ``prior_var`` is ``s0^2``, the prior variance of the mean per axis.
+    """
+    w, v = np.linalg.eigh(mean_covariance[:3, :3])
+    q = np.clip(w / max(prior_var, 1e-300), 0.0, 1.0)
+    root_q = (v * np.sqrt(q)) @ v.T
+    root_told = (v * np.sqrt(1.0 - q)) @ v.T
+    told = float(np.sum(1.0 - q))
+    if told < 1e-9:
+        return covariance
+    block = covariance[:3, :3]
+    spread = float(np.trace(root_told @ block @ root_told)) / told
+    out = covariance.copy()
+    out[:3, :3] = root_told @ block @ root_told + spread * (root_q @ root_q)
+    out[:3, 3:] = root_told @ covariance[:3, 3:]
+    out[3:, :3] = out[:3, 3:].T
+    return out
 
 
 # ---------------------------------------------------------------------------- rotations
@@ -450,8 +574,11 @@ def _frame_quadratics(
     weights: FloatArray,
     reference: FloatArray,
     perspective_depth: float = 1.0,
+    rot: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``(H, h, c)`` of each frame's data cost about ``theta`` (L, d): shapes (L, d, d), (L, d), (L,).
+
+    ``rot``: ``exp(omega)`` of ``theta`` if known (L, 3, 3).
 
     Without ``perspective_depth``, each frame's own information on its depth (from the
     perspective of the marker layout) is taken out (:func:`_without_depth`).
@@ -466,7 +593,7 @@ def _frame_quadratics(
         gradient = p_residual.sum(axis=1)
         cost = np.sum(residual * p_residual, axis=(1, 2))
     else:
-        rot = so3_exp(theta[:, 3:])
+        rot = so3_exp(theta[:, 3:]) if rot is None else rot
         rx = np.einsum("kab,ib->kia", rot, reference)  # R_k x_i
         rot_jac = -hat(rx) @ _left_jacobian(theta[:, 3:])[:, None]  # d(R x)/d omega
         jac = np.concatenate([np.broadcast_to(np.eye(3), rot_jac.shape), rot_jac], axis=-1)
@@ -483,22 +610,86 @@ def _frame_quadratics(
     return hessian, information, constant
 
 
+def _layout_terms(
+    theta: FloatArray, sources: FloatArray, directions: FloatArray, weights: FloatArray, reference: FloatArray,
+    rot: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+    """Per frame and point, ``A_ki`` (L, n, 3, 3) and ``b_ki`` (L, n, 3) of the layout offsets (``_learn_layout``).
+
+    With ``W = w (I - e e^T)`` and ``f = R^T e``: ``A = R^T W R = w (I - f f^T)`` and
+    ``b = -R^T W r = -w (R^T r - f (e . r))``.
+    """
+    if theta.shape[1] == 3:
+        residual = reference[None] + theta[:, None, :] - sources[:, None, :]
+        local, along = residual, directions
+    else:
+        rot = so3_exp(theta[:, 3:]) if rot is None else rot
+        residual = np.einsum("kab,ib->kia", rot, reference) + theta[:, None, :3] - sources[:, None, :]
+        local = np.einsum("kba,kib->kia", rot, residual)  # R^T r
+        along = np.einsum("kba,kib->kia", rot, directions)  # f = R^T e
+    w = weights[..., None]
+    a = w[..., None] * (np.eye(3) - along[..., :, None] * along[..., None, :])
+    b = -w * (local - along * np.einsum("kia,kia->ki", directions, residual)[..., None])
+    return a, b
+
+
+def _pair_distances(perp: FloatArray, directions: FloatArray, sources: FloatArray, detected: FloatArray) -> FloatArray:
+    """Per detection, its disagreement (mm) with the best-agreeing other detection of its frame, shape (L, n).
+
+    ``perp`` (L, n, 3) are the residuals of the fitted points to their rays (``P_i r_i``).
+    For each pair ``(i, j)`` of a frame's detections, the shift ``delta = B z`` across the
+    central ray (``B`` (3, 2) spans the plane perpendicular to ``s``; the depth is kept,
+    a pair cannot tell it) that best moves both fitted points onto their rays leaves
+    ``min_z sum_{m in (i, j)} |perp_m + P_m B z|^2``; its root is the pair's disagreement,
+    which a shift common to both points across the beam does not change (one along the beam
+    does, through the perspective: about the shift times the points' separation over the
+    source distance). A detection's distance is the
+    smallest over its pairs; infinite without another detection in its frame.
+    """
+    n_frames, n = perp.shape[:2]
+    out = np.full((n_frames, n), np.inf)
+    if n < 2:
+        return out
+    u = sources / np.linalg.norm(sources, axis=1, keepdims=True)
+    helper = np.where(np.abs(u[:, 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    a = np.cross(u, helper)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    basis = np.stack([a, np.cross(u, a)], axis=-1)  # (L, 3, 2)
+    pb = basis[:, None] - directions[..., :, None] * np.einsum("kia,kab->kib", directions, basis)[..., None, :]
+    gram = np.einsum("kiab,kiac->kibc", pb, pb)  # M_i^T M_i, (L, n, 2, 2)
+    lin = np.einsum("kiab,kia->kib", pb, perp)  # M_i^T perp_i
+    sq = np.einsum("kia,kia->ki", perp, perp)
+    first, second = np.triu_indices(n, 1)
+    g = gram[:, first] + gram[:, second] + 1e-12 * np.eye(2)
+    v = lin[:, first] + lin[:, second]
+    cost = sq[:, first] + sq[:, second] - np.einsum("kpa,kpa->kp", v, np.linalg.solve(g, v[..., None])[..., 0])
+    both = (detected[:, first] > 0) & (detected[:, second] > 0)
+    cost = np.where(both, np.sqrt(np.maximum(cost, 0.0)), np.inf)
+    for p, (i, j) in enumerate(zip(first, second)):
+        out[:, i] = np.minimum(out[:, i], cost[:, p])
+        out[:, j] = np.minimum(out[:, j], cost[:, p])
+    return out
+
+
 def _solve_window(
     hessian: FloatArray,
     information: FloatArray,
     prior: tuple[FloatArray, FloatArray],
     step: FloatArray,
     boundary: tuple[FloatArray, FloatArray] | None,
+    prior_weight: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Minimiser of the window objective and the covariances of its first and last frames.
 
-    Returns ``theta (L, d)`` and the covariance blocks (data units) of the first and last
-    frames, each (d, d).
+    ``prior_weight`` (L,): per-frame weights of the stationary term (default 1); ``step`` (L - 1, d)
+    the random walk's precisions, link weights included. Returns ``theta (L, d)`` and the
+    covariance blocks (data units) of the first and last frames, each (d, d).
     """
     n_frames, d = information.shape
     mean, precision = prior
-    blocks = hessian + precision[None]
-    rhs = information + (precision @ mean)[None]
+    scale = np.ones(n_frames) if prior_weight is None else prior_weight
+    blocks = hessian + scale[:, None, None] * precision[None]
+    rhs = information + scale[:, None] * (precision @ mean)[None]
     degree = np.zeros((n_frames, d))
     degree[:-1] += step
     degree[1:] += step
@@ -564,6 +755,8 @@ class _Arc:
             "weights": (n_points,), "detected": (n_points,), "theta": (dof,), "causal": (dof,),
             "causal_var": (dof,), "lagged_var": (dof,), "hessian": (dof, dof), "information": (dof,),
             "constant": (), "detections": (), "latency_ms": (), "warm": (), "frame": (),
+            "causal_points": (n_points, 3), "layout_a": (n_points, 3, 3), "layout_b": (n_points, 3),
+            "model_weights": (), "step_weights": (),
         }  # fmt: skip
         self.shapes = shapes
         self.data = {key: np.zeros((16, *shape)) for key, shape in shapes.items()}
@@ -625,6 +818,21 @@ class OnlineEstimator:
         self._boundary: tuple[FloatArray, FloatArray] | None = None  # (theta, covariance) of the last frame out
         self._quadratics: tuple[FloatArray, FloatArray, FloatArray] = (np.zeros(0), np.zeros(0), np.zeros(0))
         self._last_phi = np.nan
+        n = self.reference_mm.shape[0]
+        self._rotation_memo: tuple[FloatArray, FloatArray] | None = None
+        self._lever_mm = float(np.max(np.linalg.norm(self.reference_mm, axis=1)))
+        self.layout_offset_mm = np.zeros((n, 3))  # learnt mismatch of the layout to the plan (layout_std_mm)
+        self._layout_total = (np.zeros((n, 3, 3)), np.zeros((n, 3)))
+        self._layout_start = 0
+
+    @property
+    def layout_mm(self) -> FloatArray:
+        """The marker layout the rays are fitted with: the plan plus the learnt offsets, shape (n, 3).
+
+        The output points are the poses applied to the plan's layout (the target is defined
+        in the plan); the learnt layout only keeps the mismatch from biasing the poses.
+        """
+        return np.asarray(self.reference_mm + self.layout_offset_mm, dtype=np.float64)
 
     @property
     def n_points(self) -> int:
@@ -737,7 +945,7 @@ class OnlineEstimator:
         theta0 = arc["theta"][-1] if arc.count else np.zeros(self.settings.dof)
         return arc.append(
             time_s=time_s, gantry_deg=gantry_deg, phi_deg=phi, sources=s, directions=e, weights=m.astype(float),
-            detected=m, theta=theta0, frame=frame,
+            detected=m, theta=theta0, frame=frame, model_weights=1.0, step_weights=1.0,
         )  # fmt: skip
 
     # ------------------------------------------------------------------ solve
@@ -748,32 +956,56 @@ class OnlineEstimator:
         if self.settings.robust_threshold is None:
             return detected.astype(float)
         theta = arc["theta"][lo:hi]
-        fitted = self._points(theta)
+        fitted = self._points(theta, self.layout_mm)  # where the markers are: the learnt layout
         rel = fitted - arc["sources"][lo:hi, None, :]
         e = arc["directions"][lo:hi]
         perp = rel - np.einsum("kia,kia->ki", rel, e)[..., None] * e
         r = np.linalg.norm(perp, axis=-1)
+        if self.settings.robust_frame:  # a spike disagrees with the track and with its frame's other markers
+            r = np.minimum(r, _pair_distances(perp, e, arc["sources"][lo:hi], arc["detected"][lo:hi]))
         c = self.settings.robust_threshold * max(self.model.noise_mm, self.settings.min_scale_mm)
         return np.where(detected, 1.0 / (1.0 + (r / c) ** 2), 0.0)
 
-    def _solve_range(self, lo: int, hi: int, boundary: tuple[FloatArray, FloatArray] | None) -> tuple[FloatArray, ...]:
-        """Solve frames lo..hi-1 with the current weights (Gauss-Newton with rotation)."""
+    def _model_weights(self, theta: FloatArray, constant: float) -> FloatArray:
+        """Cauchy weights of the stationary term of poses ``theta`` (L, d): their Mahalanobis distance to the model."""
+        mean, precision = self.model.stationary()  # precision in data units: sigma^2 (Sigma + Cov(mu))^-1
+        diff = theta - mean[None]
+        m2 = np.einsum("ka,ab,kb->k", diff, precision, diff) / self.model.noise_mm**2
+        return np.asarray(1.0 / (1.0 + m2 / constant**2), dtype=np.float64)
+
+    def _step_weights(self, lo: int, theta: FloatArray, constant: float) -> FloatArray:
+        """Cauchy weights of the random-walk links of window poses ``theta`` (L, d) starting at frame lo, (L - 1,)."""
+        step = self.model.step_precision(np.diff(self._arc["time_s"][lo : lo + theta.shape[0]]))  # data units
+        m2 = np.sum(step * np.diff(theta, axis=0) ** 2, axis=1) / self.model.noise_mm**2
+        return np.asarray(1.0 / (1.0 + m2 / constant**2), dtype=np.float64)
+
+    def _solve_range(
+        self, lo: int, hi: int, boundary: tuple[FloatArray, FloatArray] | None, rounds: int | None = None
+    ) -> tuple[FloatArray, ...]:
+        """Solve frames lo..hi-1 with the current weights (Gauss-Newton with rotation).
+
+        With rotation, at most ``rounds`` (default ``gauss_newton_iterations``) linearisations,
+        fewer once a step turns no frame by more than would move a point by ``gauss_newton_tol``
+        through the linearisation (``|d omega|^2 |x| / 2``; the translation is linear): the
+        window starts from its previous estimates, so one linearisation usually suffices.
+        """
         arc = self._arc
-        rounds = self.settings.gauss_newton_iterations if self.settings.six_dof else 1
+        rounds = (self.settings.gauss_newton_iterations if rounds is None else rounds) if self.settings.six_dof else 1
         prior = self.model.stationary()
-        step = self.model.step_precision(np.diff(arc["time_s"][lo:hi]))
+        step = self.model.step_precision(np.diff(arc["time_s"][lo:hi])) * arc["step_weights"][lo + 1 : hi, None]
         theta = arc["theta"][lo:hi]
         first = last = np.zeros((self.settings.dof, self.settings.dof))
+        rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
         for _ in range(rounds):
-            self._quadratics = _frame_quadratics(
-                theta,
-                arc["sources"][lo:hi],
-                arc["directions"][lo:hi],
-                arc["weights"][lo:hi],
-                self.reference_mm,
-                self.settings.perspective_depth,
-            )
-            theta, first, last = _solve_window(*self._quadratics[:2], prior, step, boundary)
+            rot = self._rotations(theta)
+            self._quadratics = _frame_quadratics(theta, *rays, self.layout_mm, self.settings.perspective_depth, rot)
+            previous = theta
+            theta, first, last = _solve_window(
+                *self._quadratics[:2], prior, step, boundary, arc["model_weights"][lo:hi]
+            )  # fmt: skip
+            turn = float(np.max(np.sum((theta[:, 3:] - previous[:, 3:]) ** 2, axis=1), initial=0.0))
+            if 0.5 * turn * self._lever_mm <= self.settings.gauss_newton_tol:  # linearisation error of the points
+                break
         return theta, first, last
 
     def _boundary_term(self, lo: int) -> tuple[FloatArray, FloatArray] | None:
@@ -789,14 +1021,21 @@ class OnlineEstimator:
         arc = self._arc
         lo = max(0, k + 1 - self.settings.lag_frames)
         boundary = self._boundary_term(lo)
-        theta, first, last = self._solve_range(lo, k + 1, boundary)
+        s = self.settings
+        robust = any(value is not None for value in (s.robust_threshold, s.robust_model, s.robust_step))
+        theta, first, last = self._solve_range(lo, k + 1, boundary, rounds=1 if robust else None)
         arc.data["theta"][lo : k + 1] = theta
-        if self.settings.robust_threshold is not None:
+        if robust:  # reweight at the new estimates and solve again
             arc.data["weights"][lo : k + 1] = self._window_weights(lo, k + 1)
+            if s.robust_model is not None:
+                arc.data["model_weights"][lo : k + 1] = self._model_weights(theta, s.robust_model)
+            if s.robust_step is not None and k > lo:  # the weight of frame j's link to frame j - 1
+                arc.data["step_weights"][lo + 1 : k + 1] = self._step_weights(lo, theta, s.robust_step)
             theta, first, last = self._solve_range(lo, k + 1, boundary)
             arc.data["theta"][lo : k + 1] = theta
         noise2 = self.model.noise_mm**2
         arc.data["causal"][k] = theta[-1]
+        arc.data["causal_points"][k] = self._points(theta)[-1]
         arc.data["causal_var"][k] = noise2 * np.diagonal(last)
         arc.data["lagged_var"][lo] = noise2 * np.diagonal(first)
         arc.data["lagged_var"][k] = noise2 * np.diagonal(last)
@@ -808,12 +1047,14 @@ class OnlineEstimator:
     def _learn(self, lo: int, hi: int) -> None:
         arc = self._arc
         s = self.settings
-        if not s.six_dof and s.model_perspective_depth == s.perspective_depth:
-            h_mat, info, const = self._quadratics  # exact in T and at the final weights: those of the last solve
+        if s.model_perspective_depth == s.perspective_depth:
+            # those of the last solve, at the final weights: exact in T; with rotation, linearised about the
+            # estimate before the last step (which moved no pose by more than gauss_newton_tol when converged)
+            h_mat, info, const = self._quadratics
         else:
             h_mat, info, const = _frame_quadratics(
                 arc["theta"][lo:hi], arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi],
-                self.reference_mm, s.model_perspective_depth,
+                self.layout_mm, s.model_perspective_depth,
             )  # fmt: skip
         arc.data["hessian"][lo:hi] = h_mat
         arc.data["information"][lo:hi] = info
@@ -821,13 +1062,72 @@ class OnlineEstimator:
         arc.data["detections"][lo:hi] = np.sum(arc["weights"][lo:hi] > 0, axis=1)
         stats = FrameStats(arc["hessian"], arc["information"], arc["constant"], arc["detections"], arc["phi_deg"])
         self.model.learn(stats, np.arange(lo, hi))
+        if s.layout_std_mm > 0:
+            self._learn_layout(lo, hi)
+
+    def _told_fraction(self) -> float:
+        """How far the arc has told the translation's mean: 1 - the largest eigenvalue of ``Cov(mu) / s0^2``."""
+        mean_covariance = getattr(self.model, "mean_covariance", None)
+        if mean_covariance is None:
+            return 1.0
+        worst = float(np.linalg.eigvalsh(mean_covariance()[:3, :3])[-1]) / self.settings.initial_std_mm**2
+        return float(np.clip(1.0 - worst, 0.0, 1.0)) ** self.settings.layout_gate_power
+
+    def _learn_layout(self, lo: int, hi: int) -> None:
+        """Update the running sums of the layout offsets with frames lo..hi-1 and solve for them.
+
+        Frame k's rays give ``sum_i |P_ki (R_k (x_i + delta_i) + T_k - s_k)|^2``: per point
+        ``A_ki = R_k^T W_ki R_k`` and ``b_ki = -R_k^T W_ki r_ki`` (``W = w P``, ``r`` the
+        residual at ``delta = 0``), summed over the model window. The offsets minimise
+        ``sum_i delta_i^T (A_i + lambda I) delta_i - 2 b_i^T delta_i`` with
+        ``lambda = sigma^2 / layout_std_mm^2`` subject to ``sum_i delta_i = 0`` (a common
+        offset is the translation's).
+        """
+        arc = self._arc
+        total_a, total_b = self._layout_total
+        start = max(0, hi - self.settings.model_window_frames)
+        if start > self._layout_start:  # frames that left the model window
+            total_a -= arc["layout_a"][self._layout_start : start].sum(axis=0)
+            total_b -= arc["layout_b"][self._layout_start : start].sum(axis=0)
+            self._layout_start = start
+        lo = max(lo, start)
+        total_a -= arc["layout_a"][lo:hi].sum(axis=0)
+        total_b -= arc["layout_b"][lo:hi].sum(axis=0)
+        rays = (arc["sources"][lo:hi], arc["directions"][lo:hi], arc["weights"][lo:hi])
+        theta = arc["theta"][lo:hi]
+        a_new, b_new = _layout_terms(theta, *rays, self.reference_mm, self._rotations(theta))
+        told = self._told_fraction()  # frames whose depth the arc has not told yet would bias the layout
+        a_new, b_new = told * a_new, told * b_new
+        arc.data["layout_a"][lo:hi] = a_new
+        arc.data["layout_b"][lo:hi] = b_new
+        total_a += a_new.sum(axis=0)
+        total_b += b_new.sum(axis=0)
+        noise = max(self.model.noise_mm, self.settings.min_scale_mm)  # a noiseless arc must not free the layout
+        ridge = noise**2 / self.settings.layout_std_mm**2
+        inv = np.linalg.inv(total_a + ridge * np.eye(3)[None])
+        lagrange = np.linalg.solve(inv.sum(axis=0), np.einsum("iab,ib->a", inv, total_b))
+        self.layout_offset_mm = np.einsum("iab,ib->ia", inv, total_b - lagrange[None])
 
     # ------------------------------------------------------------------ output
-    def _points(self, theta: FloatArray) -> FloatArray:
+    def _rotations(self, theta: FloatArray) -> FloatArray | None:
+        """``exp(omega_k)`` of poses ``theta`` (L, d), (L, 3, 3); None without rotation. The last one is kept:
+        a window solve, its reweighting and the next linearisation ask for the same poses."""
         if theta.shape[-1] == 3:
-            return np.asarray(self.reference_mm[None] + theta[:, None, :], dtype=np.float64)
-        rot = so3_exp(theta[:, 3:])
-        return np.asarray(np.einsum("kab,ib->kia", rot, self.reference_mm) + theta[:, None, :3], dtype=np.float64)
+            return None
+        memo = self._rotation_memo
+        if memo is not None and memo[0].shape == theta.shape and np.array_equal(memo[0], theta):
+            return memo[1]
+        rot = np.asarray(so3_exp(theta[:, 3:]), dtype=np.float64)
+        self._rotation_memo = (theta.copy(), rot)
+        return rot
+
+    def _points(self, theta: FloatArray, layout: FloatArray | None = None) -> FloatArray:
+        """``R_k x_i + T_k`` of the poses ``theta`` (L, d), by default with the plan's ``x_i`` (the output)."""
+        layout = self.reference_mm if layout is None else layout
+        rot = self._rotations(theta)
+        if rot is None:
+            return np.asarray(layout[None] + theta[:, None, :], dtype=np.float64)
+        return np.asarray(np.einsum("kab,ib->kia", rot, layout) + theta[:, None, :3], dtype=np.float64)
 
     def _pose(self, k: int, latency_ms: float) -> OnlinePose:
         arc = self._arc
@@ -839,13 +1139,13 @@ class OnlineEstimator:
         return OnlinePose(
             frame=int(arc["frame"][k]), time_s=float(arc["time_s"][k]), gantry_deg=float(arc["gantry_deg"][k]),
             translation_mm=theta[:3].copy(), rotation=rotation, translation_sd_mm=sd[:3].copy(), rotation_sd_deg=rot_sd,
-            points_mm=self._points(theta[None])[0], latency_ms=latency_ms, warm=bool(arc["warm"][k]),
+            points_mm=arc["causal_points"][k].copy(), latency_ms=latency_ms, warm=bool(arc["warm"][k]),
         )  # fmt: skip
 
     def causal(self) -> OnlineTrajectory:
-        """Each frame's pose as it was known at its own time."""
+        """Each frame's pose as it was known at its own time (points: the pose applied to the plan's layout)."""
         arc = self._arc
-        return self._trajectory(arc["causal"], arc["causal_var"], "causal")
+        return self._trajectory(arc["causal"], arc["causal_var"], "causal", arc["causal_points"].copy())
 
     def lagged(self) -> OnlineTrajectory:
         """Each frame's latest estimate: refined while it was in the fixed-lag window."""
@@ -859,12 +1159,15 @@ class OnlineEstimator:
         var = np.broadcast_to(np.full(self.settings.dof, np.nan), theta.shape)
         return self._trajectory(theta, var, "smoothed")
 
-    def _trajectory(self, theta: FloatArray, var: FloatArray, kind: str) -> OnlineTrajectory:
+    def _trajectory(
+        self, theta: FloatArray, var: FloatArray, kind: str, points: FloatArray | None = None
+    ) -> OnlineTrajectory:
         arc = self._arc
         return OnlineTrajectory(
             kind=kind, frame=arc["frame"].astype(np.int64), time_s=arc["time_s"].copy(),
             gantry_deg=arc["gantry_deg"].copy(), theta=np.array(theta), std=np.sqrt(np.asarray(var)),
-            points_mm=self._points(np.asarray(theta)), latency_ms=arc["latency_ms"].copy(),
+            points_mm=self._points(np.asarray(theta)) if points is None else points,
+            latency_ms=arc["latency_ms"].copy(),
         )  # fmt: skip
 
 
@@ -975,6 +1278,7 @@ def write_online(out_dir: Any, estimator: OnlineEstimator, summary: dict[str, An
         "latency_ms_median": float(np.median(latency)) if latency.size else None,
         "latency_ms_p99": float(np.percentile(latency, 99)) if latency.size else None,
         "model_noise_mm": estimator.model.noise_mm, "model_warm": bool(estimator.model.warm),
+        "layout_offset_mm": estimator.layout_offset_mm.round(4).tolist(),
         "tol": None,
     }  # fmt: skip
     info.update(summary or {})

@@ -125,6 +125,136 @@ def test_bad_inputs_raise_input_errors() -> None:
         estimator.update_pixels(2.0, 0.0, np.zeros((4, 2)))
     with pytest.raises(InputError, match="lag_frames"):
         OnlineSettings(lag_frames=0)
+    with pytest.raises(InputError, match="layout_std_mm"):
+        OnlineSettings(layout_std_mm=-0.1)
+    with pytest.raises(InputError, match="robust_threshold"):
+        OnlineSettings(robust_threshold=float("nan"))
+
+
+def test_layout_mismatch_is_learnt_as_the_arc_turns() -> None:
+    """A plan whose layout is off the true one by 0.3 mm per coordinate: once the gantry has turned,
+    the learnt offsets recover most of the mismatch (up to a common shift, the translation's), the
+    causal poses are nearer the truth than with the plan's layout, and the points written are the
+    poses applied to the plan."""
+    sim = simulate("TM-0.3s", noise_mm=0.1, seed=3, n_frames=300)
+    p = sim.problem
+    rng = np.random.default_rng(7)
+    plan = p.reference_mm + rng.normal(0.0, 0.3, p.reference_mm.shape)
+    problem = Problem.from_arrays(
+        plan, p.sources_mm, p.directions, p.time_s, p.mask,
+        frame=p.frame, gantry_deg=p.gantry_deg, kv_source_deg=p.kv_source_deg, geometry=p.geometry,
+    )  # fmt: skip
+    mismatch = p.reference_mm - plan
+    mismatch -= mismatch.mean(axis=0)
+    learnt = replay_problem(problem)
+    offsets = learnt.layout_offset_mm
+    assert np.allclose(offsets.mean(axis=0), 0.0, atol=1e-9)
+    assert _rms_mm(offsets, mismatch) < 0.5 * _rms_mm(np.zeros_like(mismatch), mismatch)
+    plain = replay_problem(problem, OnlineSettings(layout_std_mm=0.0))
+    late = slice(100, None)
+    truth = plan[None] + sim.truth_translations_mm[late, None, :]  # the pose applied to the plan (TM: R = I)
+    causal = learnt.causal()
+    assert np.allclose(causal.points_mm, plan[None] + causal.translations_mm[:, None, :])
+    assert _rms_mm(causal.points_mm[late], truth) < _rms_mm(plain.causal().points_mm[late], truth)
+
+
+def _held_excursions_arc(seed: int) -> tuple[Problem, np.ndarray]:
+    """A KIM-like arc (its geometry, markers spread over 80 mm, 0.133 s frames, 4.5 deg/s) of a target that
+    breathes along si only and four times moves 20 mm in a random direction in 1 s, stays 9 s and comes back:
+    each move leaves the line the model has learnt, with a depth that one projection does not tell."""
+    from pm3opt.geometry import Geometry
+    from pm3opt.kim import KIM_GEOMETRY_PATH
+
+    rng = np.random.default_rng(seed)
+    geometry = Geometry.from_toml(KIM_GEOMETRY_PATH)
+    plan = rng.uniform(-40.0, 40.0, size=(3, 3))
+    time_s = np.arange(900) * 0.133
+    gantry = (rng.uniform(0.0, 360.0) + 4.5 * time_s) % 360.0
+    motion = np.zeros((time_s.size, 3))
+    motion[:, 2] = 8.0 * np.cos(np.pi * time_s / 4.0) ** 2 - 4.0
+    for start in (20.0, 45.0, 70.0, 95.0):
+        shift = rng.normal(size=3)
+        shift *= 20.0 / np.linalg.norm(shift)
+        held = np.clip(time_s - start, 0.0, 1.0) - np.clip(time_s - start - 9.0, 0.0, 1.0)
+        motion += held[:, None] * shift[None]
+    truth = plan[None] + motion[:, None, :]
+    pixels = np.round(geometry.project(truth, gantry[:, None]) + rng.normal(0.0, 0.25, (time_s.size, 3, 2)))
+    pixels[300, 1, 1] += 25.0  # one detection spike
+    return Problem.from_detections(geometry, plan, pixels, time_s, gantry), truth
+
+
+def test_fast_excursions_off_the_learnt_motion_are_followed_not_rejected() -> None:
+    """Sudden 20 mm moves off the learnt breathing line are followed: no true detection is weighted below 0.5
+    and the causal error stays within the depth's own limit (the second round's setting, without the robust
+    stationary term, weighted 4.6% of them so and lost the depth: 7.8 mm causal RMS), and the spike is still
+    weighted down."""
+    problem, truth = _held_excursions_arc(0)
+    estimator = replay_problem(problem)
+    weights = estimator._arc["weights"].copy()
+    assert weights[300, 1] < 0.1
+    weights[300, 1] = 1.0
+    assert weights.min() > 0.5
+    assert _rms_mm(estimator.causal().points_mm, truth) < 2.5
+    second_round = OnlineSettings(robust_model=None)
+    assert _rms_mm(replay_problem(problem, second_round).causal().points_mm, truth) > 5.0
+
+
+def test_frame_relative_distance_ignores_a_common_shift_and_finds_a_spike() -> None:
+    """``robust_frame``'s distance: a 28 mm shift of all a frame's points across the beam leaves it below 0.1 mm
+    (a depth shift does not quite: the perspective of points 80 mm apart), a 3 mm spike of one point gives that
+    point about 3 / sqrt(2) mm; a point alone in its frame cannot be judged so."""
+    from pm3opt.online import _pair_distances
+
+    rng = np.random.default_rng(0)
+    source = np.tile([0.0, 1000.0, 0.0], (4, 1))
+    points = rng.uniform(-40.0, 40.0, (4, 3, 3))
+    rays = points - source[:, None]
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+
+    def distances(fitted: np.ndarray, detected: np.ndarray) -> np.ndarray:
+        rel = fitted - source[:, None]
+        return _pair_distances(rel - np.einsum("kia,kia->ki", rel, rays)[..., None] * rays, rays, source, detected)
+
+    both = np.ones((4, 3))
+    assert np.all(distances(points + np.array([20.0, 0.0, -20.0]), both) < 0.1)
+    spiked = points.copy()
+    spiked[:, 0, 2] += 3.0
+    found = distances(spiked, both)
+    assert np.all(np.abs(found[:, 0] - 3.0 / np.sqrt(2.0)) < 0.2) and np.all(found[:, 1:] < 1e-6)
+    alone = both.copy()
+    alone[:, 1:] = 0.0
+    assert np.all(np.isinf(distances(spiked, alone)[:, 0]))
+    with pytest.raises(InputError, match="robust_model"):
+        OnlineSettings(robust_model=0.0)
+
+
+def test_public_dicom_reader_of_a_growing_folder(tmp_path: Path) -> None:
+    """`read_dicom_files` (what `track --follow` reads new files with) lists the given DICOM files in
+    InstanceNumber order with times from the first of them, and names the folder when none is usable."""
+    from pm3opt.detect.readers import read_dicom_files, read_image_folder
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+
+    sim = simulate("TM-0.3s", n_frames=4, reference_mm=TWO_MARKER_REFERENCE_MM)
+    p = sim.problem
+    write_image_arc(tmp_path, sim.geometry, sim.truth_points_mm, p.time_s, p.gantry_deg, frame=p.frame,
+                    rotations=sim.truth_rotations, image_format="dicom")  # fmt: skip
+    whole, _ = read_image_folder(tmp_path, sim.geometry)
+    files = sorted(f.file for f in whole)
+    part, failures = read_dicom_files([files[0], *files[2:]], sim.geometry, tmp_path)
+    assert not failures and [f.frame for f in part] == [whole[0].frame, *[f.frame for f in whole[2:]]]
+    assert [f.time_s for f in part] == [whole[0].time_s, *[f.time_s for f in whole[2:]]]
+    (tmp_path / "note.txt").write_text("not an image")
+    with pytest.raises(InputError, match="no usable DICOM image"):
+        read_dicom_files([tmp_path / "note.txt"], sim.geometry, tmp_path)
+
+
+def test_six_dof_stops_linearising_once_converged() -> None:
+    """The converged 6-DoF window (one linearisation when the last step was small) gives the poses of
+    a solve that linearises up to 5 times with a tolerance 1000 times tighter, within 0.01 mm."""
+    problem = simulate("RM-all", noise_mm=0.2, n_frames=80, interval_s=0.3).problem
+    fast = replay_problem(problem, OnlineSettings(six_dof=True)).causal()
+    tight = replay_problem(problem, OnlineSettings(six_dof=True, gauss_newton_iterations=5, gauss_newton_tol=1e-6))
+    assert np.max(np.abs(fast.points_mm - tight.causal().points_mm)) < 0.01
 
 
 def test_track_command_errors(breathing_arc: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -126,7 +126,8 @@ class ImageTracker:
         pose = estimator.update_pixels(
             item.time_s, item.gantry_deg, pixels, kv_source_deg=item.kv_source_deg, frame=item.frame, started=start
         )
-        self._predicted = pose.points_mm if bool(np.all(det.found)) else None
+        found = bool(np.all(det.found))  # where the markers will be: the pose applied to the learnt layout
+        self._predicted = pose.points_mm + estimator.layout_offset_mm @ pose.rotation.T if found else None
         return pose
 
 
@@ -222,7 +223,7 @@ def _new_frames(
     their headers, read with ``anchor`` (the arc's first file, kept in ``anchor[0]`` once
     known) so that times stay relative to the arc's first frame.
     """
-    from ..detect.readers import _read_dicom_folder, read_image_folder
+    from ..detect.readers import read_dicom_files, read_image_folder
 
     names = {f.name for f in files}
     if (folder / "frames.csv").exists():
@@ -232,7 +233,7 @@ def _new_frames(
             return [], []  # frames.csv not complete or no image yet: try again at the next poll
         return [f for f in frames if f.file.name in names], []
     try:
-        frames, failures = _read_dicom_folder(folder, anchor[:1] + files, geometry)
+        frames, failures = read_dicom_files(anchor[:1] + files, geometry, folder)
     except InputError as exc:
         return [], [(str(f), str(exc)) for f in files]
     if not anchor:
