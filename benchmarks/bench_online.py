@@ -2,7 +2,9 @@
 
 Per update: one simulated arc of 5,100 frames (TM-0.3s, 0.388 mm of 2D noise) per seed, fed
 frame by frame; the latency of the updates at arc lengths 10, 100, 1000 and 5000 is the
-time of updates ``[L, L + min(L, 100))`` over the seeds. Per image: a rendered arc (DICOM,
+time of updates ``[L, L + min(L, 100))`` over the seeds, taken interleaved (one update of
+each length in turn, after each estimator was fed the frames before ``L``), so that the
+lengths are compared side by side under the same load. Per image: a rendered arc (DICOM,
 the simulator's two-marker phantom) through ``pm3opt track``'s own path (read the file,
 identify the endpoints, update). Median and 99th percentile, ms. Nothing here is a test:
 the figures are printed, measured on the machine at hand (2 shared cores when written).
@@ -18,24 +20,50 @@ import argparse
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from pm3opt.online import OnlineEstimator, OnlineSettings, replay_problem
+from pm3opt.online import OnlineEstimator, OnlineSettings
 from pm3opt.simulate import simulate
 
 ARC_LENGTHS = (10, 100, 1000, 5000)
 
 
+def _feed(estimator: OnlineEstimator, problem: Any, k: int) -> None:
+    """One update of ``estimator`` with frame ``k`` of ``problem`` (as :func:`replay_problem` does)."""
+    phi = problem.kv_source_deg[k]
+    estimator.update(
+        float(problem.time_s[k]), problem.sources_mm[k], problem.directions[k], problem.mask[k],
+        frame=int(problem.frame[k]), gantry_deg=float(problem.gantry_deg[k]),
+        phi_deg=float(phi) if np.isfinite(phi) else None,
+    )  # fmt: skip
+
+
 def update_latencies(seeds: int, forms: dict[str, OnlineSettings]) -> dict[str, dict[int, np.ndarray]]:
-    """Latency (ms) of the updates at each arc length, over ``seeds`` arcs, per form (the forms in turn per arc)."""
+    """Latency (ms) of the updates at each arc length, over ``seeds`` arcs, per form.
+
+    One estimator per arc length is first fed the arc's frames up to that length (not
+    timed); then the timed updates ``[L, L + min(L, 100))`` of all lengths and forms are
+    interleaved, one update of each in turn, so that the machine's load at the time falls
+    on every length alike (the ratio of two lengths is measured side by side).
+    """
     samples: dict[str, dict[int, list[float]]] = {label: {n: [] for n in ARC_LENGTHS} for label in forms}
     for seed in range(seeds):
         problem = simulate("TM-0.3s", noise_mm=0.388, seed=seed, n_frames=max(ARC_LENGTHS) + 100).problem
+        warm: dict[tuple[str, int], OnlineEstimator] = {}
         for label, settings in forms.items():
-            latency = replay_problem(problem, settings).causal().latency_ms
             for n in ARC_LENGTHS:
-                samples[label][n].extend(latency[n : n + min(n, 100)].tolist())
+                estimator = OnlineEstimator(problem.reference_mm, settings, geometry=problem.geometry)
+                for k in range(n):
+                    _feed(estimator, problem, k)
+                warm[label, n] = estimator
+        for j in range(max(min(n, 100) for n in ARC_LENGTHS)):
+            for (_label, n), estimator in warm.items():
+                if j < min(n, 100):
+                    _feed(estimator, problem, n + j)
+        for (label, n), estimator in warm.items():
+            samples[label][n].extend(estimator.causal().latency_ms[n : n + min(n, 100)].tolist())
     return {label: {n: np.array(v) for n, v in per.items()} for label, per in samples.items()}
 
 
