@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pm3opt.detect import identify_endpoints
+from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.confidence import FLAG_THRESHOLD
-from pm3opt.detect.tracking import reidentify_arc
+from pm3opt.detect.tracking import ReidentifySettings, reidentify_arc
 from pm3opt.fast import solve_fast
 from pm3opt.geometry import Geometry
 from pm3opt.metrics import rotation_errors, trajectory_errors
@@ -68,6 +68,32 @@ def arc_images(generator: str, geometry: Geometry, sim, arc: int, rng: np.random
     for k in range(len(phi)):
         bend_directions = bends @ sim.truth_rotations[k].T
         yield render_independent(geometry, sim.truth_points_mm[k], phi[k], scene, bend_directions=bend_directions)
+
+
+def parse_value(text: str) -> object:
+    """A ``--set`` value: bool, int, float or else the text itself."""
+    if text in ("True", "False"):
+        return text == "True"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def settings_from(items: list[str], kind: type, parser: argparse.ArgumentParser) -> dict[str, object]:
+    """``NAME=VALUE`` items checked against the fields of the dataclass ``kind``."""
+    from dataclasses import fields
+
+    names = {f.name for f in fields(kind)}
+    out = {}
+    for item in items:
+        name, _, text = item.partition("=")
+        if name not in names:
+            parser.error(f"no {kind.__name__} field {name!r}")
+        out[name] = parse_value(text)
+    return out
 
 
 def within(err: np.ndarray, limit: float) -> np.ndarray:
@@ -124,7 +150,10 @@ def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]
     plt.close(fig)
 
 
-def run_arc(generator: str, geometry: Geometry, arc: int, seed: int, frames: int) -> dict[str, np.ndarray]:
+def run_arc(
+    generator: str, geometry: Geometry, arc: int, seed: int, frames: int,
+    settings: DetectorSettings | None = None, second_settings: ReidentifySettings | None = None,
+) -> dict[str, np.ndarray]:  # fmt: skip
     """One arc: images, both passes and the end-to-end reconstructions; arrays to save."""
     rng = np.random.default_rng([seed, 0 if generator == "project" else 1, arc])
     ref = random_marker_pair(rng)
@@ -134,10 +163,10 @@ def run_arc(generator: str, geometry: Geometry, arc: int, seed: int, frames: int
     )  # fmt: skip
     phi, truth = sim.problem.kv_source_deg, sim.pixels_exact
     images = list(arc_images(generator, geometry, sim, arc, rng))
-    first = [identify_endpoints(image, geometry, ref, phi[k]) for k, image in enumerate(images)]
+    first = [identify_endpoints(image, geometry, ref, phi[k], settings) for k, image in enumerate(images)]
     first_px, conf1 = np.stack([d.pixels for d in first]), np.stack([d.confidence for d in first])
     second = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, conf1,
-                            sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
+                            sim.problem.time_s, sim.problem.gantry_deg, phi, settings=second_settings)  # fmt: skip
     out = {"first": first_px, "conf1": conf1, "second": second.pixels, "conf2": second.confidence, "truth": truth,
            "sd2": second.sd_px, "t_first": np.array([d.seconds for d in first]), "t_second": second.seconds,
            "truth_mm": sim.truth_points_mm, "truth_rot": sim.truth_rotations}  # fmt: skip
@@ -198,12 +227,18 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threshold", type=float, default=FLAG_THRESHOLD, help="confidence below this is flagged")
     parser.add_argument("--summary-only", action="store_true", help="only summarise the arcs saved in --out")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a DetectorSettings field of the first pass (e.g. raw_fit=False)")  # fmt: skip
+    parser.add_argument("--second-set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a ReidentifySettings field of the second pass (e.g. raw_fit=False)")  # fmt: skip
     args = parser.parse_args()
+    settings = DetectorSettings(**settings_from(args.set, DetectorSettings, parser))  # type: ignore[arg-type]
+    second = ReidentifySettings(**settings_from(args.second_set, ReidentifySettings, parser))  # type: ignore[arg-type]
     geometry = Geometry()
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.summary_only:
         for arc in range(args.first_arc, args.first_arc + args.arcs):
-            data = run_arc(args.generator, geometry, arc, args.seed, args.frames)
+            data = run_arc(args.generator, geometry, arc, args.seed, args.frames, settings, second)
             np.savez_compressed(args.out / f"arc_{arc:03d}.npz", **data)
             ok = within(np.nan_to_num(data["second"] - data["truth"], nan=99), 1.0).mean()
             ok1 = within(np.nan_to_num(data["first"] - data["truth"], nan=99), 1.0).mean()

@@ -14,18 +14,21 @@ Run::
     nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache
     nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --set refine_smoothing_px=0.5
     nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --constant BACKGROUND_SMOOTHING_PX=0
+    nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --noise-free 4 --set raw_fit=True
+
+With ``--noise-free STEP`` the same arcs are rendered without noise (every STEP-th frame)
+and scored instead: the part of the error that is not photon noise.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 from error_decomposition import decompose
-from hard_detection_study import arc_images, within
+from hard_detection_study import arc_images, parse_value, settings_from, within
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.geometry import Geometry
@@ -55,15 +58,6 @@ def tuning_arcs(cache: Path, arcs: int, seed: int = 7) -> list[dict[str, np.ndar
     return out
 
 
-def _value(text: str) -> object:
-    if text in ("True", "False"):
-        return text == "True"
-    try:
-        return int(text)
-    except ValueError:
-        return float(text)
-
-
 def score(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings) -> dict:
     geometry = Geometry()
     found, truths, low, times = [], [], [], []
@@ -85,6 +79,39 @@ def score(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings) -> dict
     arrays = [{"first": p, "truth": t} for p, t in zip(found, truths)]
     numbers = [a["number"] for a in arcs]
     out["demo_apart_along"] = decompose(arrays, numbers, "demo", "first")
+    if any(n % 2 == 1 for n in numbers):
+        out["quarter_apart_along"] = decompose(arrays, numbers, "quarter", "first")
+    return out
+
+
+def noise_free_arcs(cache: Path, arcs: list[dict[str, np.ndarray]], step: int) -> list[dict[str, np.ndarray]]:
+    """The same tuning arcs rendered without noise (every ``step``-th frame; same anatomy,
+    bend and bend directions as :func:`~hard_detection_study.arc_images`), cached in ``cache``."""
+    from pm3opt.simulate.images import Anatomy, ImageSettings, _bend_directions, render_projection
+
+    geometry = Geometry()
+    rng = np.random.default_rng(7)
+    out = []
+    for a in arcs:
+        ref = random_marker_pair(rng)
+        trace = "lujan" if (a["number"] - 50) % 2 == 0 else "liver"
+        start = float(rng.uniform(0, 360))
+        sim = simulate("TRM", reference_mm=ref, n_frames=100, interval_s=0.6, gantry_start_deg=start, trace=trace)
+        bend = float(rng.uniform(0, 0.4))
+        assert np.allclose(ref, a["ref"]), "the noise-free arcs must replay the tuning arcs' draws"
+        path = cache / f"tuning_noise_free_{a['number']:03d}_step{step}.npz"
+        keep = np.arange(0, len(a["phi"]), step)
+        if not path.exists():
+            settings = ImageSettings(i0_quanta=10000.0 if a["number"] % 2 == 1 else 40000.0, bend_mm=bend)
+            anatomy, local = Anatomy.near_markers(2000 + a["number"]), np.random.default_rng(500 + a["number"])
+            bends = _bend_directions(local, 2)
+            images = np.stack([
+                render_projection(geometry, sim.truth_points_mm[k], sim.problem.kv_source_deg[k], anatomy=anatomy,
+                                  settings=settings, noise=False, bend_directions=bends @ sim.truth_rotations[k].T)
+                for k in keep
+            ])  # fmt: skip
+            np.savez_compressed(path, images=images)
+        out.append(dict(a, images=np.load(path)["images"], phi=a["phi"][keep], truth=a["truth"][keep]))
     return out
 
 
@@ -129,6 +156,8 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a DetectorSettings field")
     parser.add_argument("--constant", action="append", default=[], metavar="NAME=VALUE",
                         help="a module constant of pm3opt.detect.endpoints (e.g. BACKGROUND_SMOOTHING_PX)")  # fmt: skip
+    parser.add_argument("--noise-free", type=int, default=0, metavar="STEP",
+                        help="score every STEP-th frame of the same arcs rendered without noise instead")  # fmt: skip
     parser.add_argument("--misses", action="store_true", help="also: why markers apart go missing at a quarter dose")
     args = parser.parse_args()
     import pm3opt.detect.endpoints as endpoints
@@ -137,15 +166,11 @@ def main() -> None:
         name, _, text = item.partition("=")
         if not hasattr(endpoints, name):
             parser.error(f"--constant: no constant {name!r} in pm3opt.detect.endpoints")
-        setattr(endpoints, name, _value(text))
-    names = {f.name for f in fields(DetectorSettings)}
-    changes = {}
-    for item in args.set:
-        name, _, text = item.partition("=")
-        if name not in names:
-            parser.error(f"--set: no DetectorSettings field {name!r}")
-        changes[name] = _value(text)
+        setattr(endpoints, name, parse_value(text))
+    changes = settings_from(args.set, DetectorSettings, parser)
     arcs = tuning_arcs(args.cache, args.arcs)
+    if args.noise_free:
+        arcs = noise_free_arcs(args.cache, arcs, args.noise_free)
     settings = DetectorSettings(**changes)  # type: ignore[arg-type]
     out = {"settings": changes, "constants": args.constant, **score(arcs, settings)}
     if args.misses:

@@ -335,7 +335,7 @@ def test_crossing_markers_are_refined_each_with_the_other_subtracted(phi_deg):
                               settings=ImageSettings(i0_quanta=160000.0))  # fmt: skip
     truth = GEOMETRY.project(X, phi_deg)
     joint = identify_endpoints(image, GEOMETRY, X, phi_deg)
-    alone = identify_endpoints(image, GEOMETRY, X, phi_deg, DetectorSettings(joint_refinement_px=0.0))
+    alone = identify_endpoints(image, GEOMETRY, X, phi_deg, DetectorSettings(joint_refinement_px=0.0, raw_fit=False))
     assert joint.found.all()
     assert np.abs(joint.pixels - truth).max() < 1.0
     assert np.nanmax(np.abs(alone.pixels - truth)) > 0.7  # alone, an end runs on into the other marker

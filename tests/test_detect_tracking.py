@@ -104,7 +104,7 @@ def test_a_consistent_first_pass_survives_a_prediction_beyond_the_gate(offset):
     pixels, _, kept, _ = reidentify_frame(image, predicted, first_px=first)
     assert kept.any()  # a marker keeps its first-pass ends unless the image fits the new ones better
     assert np.abs(pixels - truth).max() <= np.abs(first - truth).max() + 1e-9
-    unchecked = ReidentifySettings(keep_consistent=False)
+    unchecked = ReidentifySettings(keep_consistent=False, raw_fit=False)  # the raw fit would mend it
     old, _, _, _ = reidentify_frame(image, predicted, first_px=first, settings=unchecked)
     assert np.abs(old - truth).max() > 2.0  # without the check the poor prediction wins (the defect)
 

@@ -99,6 +99,15 @@ class DetectorSettings:
     max_rotation_deg : float
         Largest rotation of a marker from its planned orientation that the length checks
         allow for (:func:`length_range`; 0: the fractions of the planned length only).
+    raw_fit : bool
+        Final ends from the model fitted to the raw attenuation image (:mod:`.rawfit`;
+        both markers at once where they come within ``joint_refinement_px``).
+    raw_fit_reach_px, raw_fit_degree, raw_fit_weighted : float, int, bool
+        That fit's window (pixels within this distance of the segments), the degree of its
+        polynomial background, and whether pixels carry Poisson weights.
+    raw_fit_iterations, raw_fit_solver : int, str
+        Its largest number of model evaluations and its solver (``"normal"`` or
+        ``"scipy"``, :func:`~.rawfit.refine_raw`).
     """
 
     motion_range_mm: float = 30.0
@@ -128,6 +137,12 @@ class DetectorSettings:
     confident_group_px: int = 15
     tophat_laplacian: bool = True
     max_rotation_deg: float = 30.0
+    raw_fit: bool = True
+    raw_fit_reach_px: float = 6.0
+    raw_fit_degree: int = 2
+    raw_fit_weighted: bool = True
+    raw_fit_iterations: int = 20
+    raw_fit_solver: str = "normal"
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -301,6 +316,8 @@ def identify_endpoints(
         fits.append(candidate)
     if len(fits) == 2 and settings.joint_refinement_px > 0 and all(f.group_id in profile_args for f in fits):
         fits = _refine_touching(fits, fine, lap, origin, profile_args, settings.joint_refinement_px)
+    if settings.raw_fit and settings.refine and fits:
+        fits = _refine_raw(fits, raw, box, origin, settings)
     # Step 6: correspondence.
     mismatch_px = settings.max_pair_mismatch_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
     assigned = assign_markers(fits, roi.centres_px, mismatch_px)
@@ -377,6 +394,33 @@ def _refine_touching(
                 ends[j] = new_ends
                 refined[j] = replace(refined[j], endpoints_px=new_ends + origin, cnr=float(cnr))
     return refined
+
+
+def _refine_raw(
+    fits: list[MarkerFit],
+    raw: NDArray[np.float32],
+    box: NDArray[Any],
+    origin: FloatArray,
+    settings: DetectorSettings,
+) -> list[MarkerFit]:
+    """The found markers' ends from the raw-image model (:func:`~.rawfit.refine_markers`):
+    the two together where they come within ``joint_refinement_px``, else each alone. Where
+    the fit is not accepted the ends are kept and the marker is marked ``refined=False``."""
+    from .rawfit import refine_markers
+
+    ends = np.stack([f.endpoints_px - origin for f in fits])
+    intensity = box if settings.raw_fit_weighted else None
+    new, _, ok = refine_markers(raw, intensity, ends, together_px=settings.joint_refinement_px,
+                                **raw_fit_options(settings))  # fmt: skip
+    return [
+        replace(f, endpoints_px=new[j] + origin) if ok[j] else replace(f, refined=False) for j, f in enumerate(fits)
+    ]
+
+
+def raw_fit_options(settings: DetectorSettings) -> dict[str, Any]:
+    """The keyword options of :func:`~.rawfit.refine_raw` given by ``settings``."""
+    return {"reach_px": settings.raw_fit_reach_px, "background_degree": settings.raw_fit_degree,
+            "max_nfev": settings.raw_fit_iterations, "solver": settings.raw_fit_solver}  # fmt: skip
 
 
 def _same_marker(a_px: FloatArray, b_px: FloatArray, tolerance_px: float = 3.0) -> bool:

@@ -89,6 +89,11 @@ class ReidentifySettings:
         are self-consistent (length within ``max(length_tol_px, 15 %)`` of the predicted
         length, direction within ``angle_tol_deg``, centre within ``window_px``) and the
         two-marker image model fits them at least as well as the re-identified ends.
+    raw_fit : bool
+        The final ends and their sd from the model fitted to the raw attenuation image
+        (:func:`~.rawfit.refine_raw`, the first pass's settings; both markers at once where
+        they come within ``joint_refinement_px``); where it is not accepted the ends stay
+        and the sd is the two-marker ridge model's.
     """
 
     window_px: float = 12.0
@@ -104,6 +109,7 @@ class ReidentifySettings:
     keep_consistent: bool = True
     length_tol_px: float = 2.5
     angle_tol_deg: float = 15.0
+    raw_fit: bool = True
 
 
 def predict_endpoints(
@@ -336,13 +342,16 @@ class FrameReidentification:
     Attributes
     ----------
     pixels, sd_px : ndarray, shape (4, 2)
-        Ends and their standard deviations (col, row) from the two-marker model.
+        Ends and their standard deviations (col, row): from the raw-image fit where it
+        was accepted, else from the two-marker ridge model.
     kept : ndarray of bool, shape (2,)
         Whether each marker kept its first-pass ends.
     moved_px : ndarray, shape (4,)
         Distance of each end from its prediction.
     snr : ndarray, shape (2,)
         Each marker's amplitude over the residual level of the two-marker model.
+    ridge_sd_px : ndarray, shape (4, 2), or None
+        The two-marker ridge model's sd of the ends, the calibrated confidence's input.
     """
 
     pixels: FloatArray
@@ -350,6 +359,7 @@ class FrameReidentification:
     kept: NDArray[np.bool_]
     moved_px: FloatArray
     snr: FloatArray
+    ridge_sd_px: FloatArray | None = None
 
 
 def reidentify_image(
@@ -386,8 +396,29 @@ def reidentify_image(
     first = None if first_px is None else np.asarray(first_px, dtype=float).reshape(4, 2) - origin
     ends, kept = reidentify(fine, lap, ridge, pred - origin, settings, first)
     sd, snr = end_uncertainty(ridge_image(fine, tophat_px), ends.reshape(2, 2, 2))
-    pixels = ends + origin
-    return FrameReidentification(pixels, sd.reshape(4, 2), kept, np.linalg.norm(pixels - pred, axis=1), snr)
+    ridge_sd = sd.reshape(4, 2)
+    final, final_sd = ends, ridge_sd
+    if settings.raw_fit:
+        final, final_sd = _raw_fit(raw, box, ends, ridge_sd, settings.joint_refinement_px)
+    pixels = final + origin
+    moved = np.linalg.norm(pixels - pred, axis=1)
+    return FrameReidentification(pixels, final_sd, kept, moved, snr, ridge_sd)
+
+
+def _raw_fit(
+    raw: NDArray[np.float32], box: NDArray[Any], ends: FloatArray, sd: FloatArray, reach_px: float
+) -> tuple[FloatArray, FloatArray]:
+    """The found markers' ends (4, 2) and sd from the raw-image fit (:func:`~.rawfit.refine_markers`,
+    the first pass's default options), both together where they come within ``reach_px``;
+    the given sd where a fit is not accepted."""
+    from .pipeline import DetectorSettings, raw_fit_options
+    from .rawfit import refine_markers
+
+    d = DetectorSettings()
+    new, new_sd, ok = refine_markers(raw, box if d.raw_fit_weighted else None, ends.reshape(2, 2, 2),
+                                     together_px=reach_px, **raw_fit_options(d))  # fmt: skip
+    out_sd = np.where(ok[:, None, None], new_sd, sd.reshape(2, 2, 2))
+    return new.reshape(4, 2), out_sd.reshape(4, 2)
 
 
 def reidentify_frame(
@@ -455,15 +486,16 @@ def reidentify_arc(
     share = (time.perf_counter() - start) / max(len(images), 1)
     n = len(images)
     pixels, sd, seconds = np.full((n, 4, 2), np.nan), np.full((n, 4, 2), np.nan), np.zeros(n)
-    snr = np.zeros((n, 2))
+    snr, ridge_sd = np.zeros((n, 2)), np.full((n, 4, 2), np.nan)
     for k, load in enumerate(images):
         image = load()
         t0 = time.perf_counter()
         shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
         r = reidentify_image(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
         pixels[k], sd[k], snr[k] = r.pixels - shift, r.sd_px, r.snr
+        ridge_sd[k] = r.sd_px if r.ridge_sd_px is None else r.ridge_sd_px
         seconds[k] = time.perf_counter() - t0 + share
-    confidence = calibrated_confidence(end_features(pixels, sd, pred, first, conf, snr))
+    confidence = calibrated_confidence(end_features(pixels, ridge_sd, pred, first, conf, snr))
     confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
     return ArcReidentification(pixels, sd, pred, confidence, seconds, snr)
 

@@ -1,0 +1,306 @@
+"""End refinement by a model fitted to the raw attenuation image (fourth round).
+
+Around one found marker (or the two, where they touch or cross), the unsmoothed
+attenuation image ``a = -log I`` (:func:`~.filters.attenuation_image` with no smoothing) is
+modelled over the pixels within ``reach_px`` of the segments as a smooth local background
+plus the blurred bars:
+
+    a(x) = sum_k c_k B_k(x) + sum_j A_j exp(-e_j^2 / (2 s_j^2)) [Phi(t_j / s_j) - Phi((t_j - L_j) / s_j)]
+
+with ``B_k`` the monomials of degree ``<= background_degree`` in the window (bone and gas
+gradients are absorbed by them instead of pulling the ends), ``t_j`` the position along
+marker ``j`` from its first end ``p0`` towards ``p1``, ``L_j = |p1 - p0|``, ``o_j`` the
+offset across and ``e_j = o_j - 4 b_j u (1 - u)``, ``u = t_j / L_j``, the offset from a
+parabolic centre line of sagitta ``b_j`` (bent markers: a straight bar fitted to a bent
+marker puts its ends off the marker), ``A_j`` its amplitude and ``s_j`` its blur (one for
+across and along: with a blur of its own, the step along collapsed to a sharp edge on
+noisy images).
+The parameters (both ends' ``(col, row)``, ``log A``, ``log s``, ``b`` per marker, then
+the background coefficients) are fitted by least squares
+(Levenberg-Marquardt, analytic Jacobian; by default a small Levenberg-Marquardt on the
+normal equations, :func:`levenberg_marquardt`, with ``least_squares`` as the cross-check),
+started from the present ends. Each pixel may be
+weighted by ``sqrt(I / median I)``: the variance of ``-log I`` under Poisson noise is
+``1 / I`` in quanta, so this is the Gaussian approximation of the Poisson likelihood up to a
+constant.
+
+The end covariance is Gauss-Newton's ``sigma^2 (J^T J)^-1`` at the solution, ``sigma^2`` the
+weighted residual sum of squares over its degrees of freedom. A fit is accepted only when
+the solver converged, every end moved at most ``max_move_px``, the amplitude is positive and
+the blur and bend are sane (:func:`refine_raw`); otherwise the present ends are kept.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .joint import _pixels_near
+
+__all__ = ["RawFit", "Solution", "bar_and_jacobian", "levenberg_marquardt", "refine_markers", "refine_raw"]
+
+FloatArray = NDArray[np.float64]
+_N_BAR = 7  # x0, y0, x1, y1, log A, log s, bend (the layout of joint.marker_model)
+_SQRT_2PI = float(np.sqrt(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class RawFit:
+    """The raw-image fit of one or two markers (box pixel coordinates).
+
+    Attributes
+    ----------
+    ends_px : ndarray, shape (m, 2, 2)
+        ``[marker, end, (col, row)]``: the fitted ends where ``ok``, else the starting ends.
+    sd_px : ndarray, shape (m, 2, 2)
+        Gauss-Newton standard deviations of the ends (NaN where not ``ok``).
+    amplitude, blur_px : ndarray, shape (m,)
+    ok : bool
+        Whether the fit was accepted (converged, ends within ``max_move_px``, sane shape).
+    """
+
+    ends_px: FloatArray
+    sd_px: FloatArray
+    amplitude: FloatArray
+    blur_px: FloatArray
+    ok: bool
+
+
+def bar_and_jacobian(
+    params: FloatArray, x: FloatArray, y: FloatArray, out: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """One bar's model at pixels ``(x, y)`` and its Jacobian, shape (n, 7), for params
+    ``x0, y0, x1, y1, log A, log s, b`` (module notes; ``b`` the sagitta of a parabolic
+    centre line, the params of :func:`~.joint.marker_model`). ``out``, shape (7, n): where
+    the Jacobian's transpose is written (the returned Jacobian is a view of it)."""
+    from scipy.special import ndtr
+
+    x0, y0, x1, y1, log_a, log_s, bend = (float(v) for v in params[:7])
+    amp, s = math.exp(min(max(log_a, -30.0), 5.0)), math.exp(min(max(log_s, -3.0), 3.0))
+    dx, dy = x1 - x0, y1 - y0
+    length = max(math.hypot(dx, dy), 1e-6)
+    ux, uy = dx / length, dy / length
+    rx, ry = x - x0, y - y0
+    t = rx * ux + ry * uy
+    o = ry * ux - rx * uy  # offset along n = (-uy, ux)
+    q = (4.0 / length**2) * t * (length - t)
+    off = o - bend * q
+    zo = off / s
+    z0 = t / s
+    z1 = z0 - length / s
+    ag = amp * np.exp(-0.5 * np.minimum(zo * zo, 1e4))
+    f0, f1 = np.exp(-0.5 * z0 * z0), np.exp(-0.5 * z1 * z1)
+    m = ag * (ndtr(z0) - ndtr(z1))
+    jt = np.empty((_N_BAR, x.size)) if out is None else out
+    dm_do = m * zo * (-1.0 / s)
+    agf1 = ag * f1 * (1.0 / (s * _SQRT_2PI))
+    dm_dt = ag * (f0 - f1) * (1.0 / (s * _SQRT_2PI)) - dm_do * (bend * 4.0 / length**2) * (length - 2.0 * t)
+    dm_dl = agf1 - dm_do * (bend * 4.0 / length**3) * t * (2.0 * t - length)
+    # d t / d p1 = o n / L, d o / d p1 = -t n / L, d L / d p1 = u; d / d p0 = -u resp. -n plus minus those.
+    dp1 = (dm_dt * o - dm_do * t) * (1.0 / length)
+    jt[2] = dm_dl * ux - dp1 * uy
+    jt[3] = dp1 * ux + dm_dl * uy
+    jt[0] = -(dm_dt * ux + jt[2]) + dm_do * uy
+    jt[1] = -(dm_dt * uy + jt[3]) - dm_do * ux
+    jt[4] = m
+    jt[5] = m * zo * zo + ag * (1.0 / _SQRT_2PI) * (f1 * z1 - f0 * z0)
+    jt[6] = -dm_do * q
+    return m, jt.T
+
+
+def _background_basis(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
+    """Monomials of degree <= ``degree`` in the window's centred, scaled coordinates."""
+    cx, cy = x.mean(), y.mean()
+    scale = max(float(np.ptp(x)), float(np.ptp(y)), 1.0) / 2.0
+    X, Y = (x - cx) / scale, (y - cy) / scale
+    cols = [X**i * Y**k for n in range(degree + 1) for i in range(n, -1, -1) for k in [n - i]]
+    return np.stack(cols, axis=1)
+
+
+def _start(ends: FloatArray, data: FloatArray, x: FloatArray, y: FloatArray, basis: FloatArray,
+           weight: FloatArray, blur_px: float) -> FloatArray:  # fmt: skip
+    """Starting params: the given ends and shape, amplitudes and background by weighted
+    linear least squares (the model is linear in them)."""
+    bars = []
+    shape = np.log([1.0, blur_px])
+    for seg in ends:
+        m, _ = bar_and_jacobian(np.r_[seg.ravel(), shape, 0.0], x, y)
+        bars.append(m)
+    design = np.column_stack([*bars, basis]) * weight[:, None]
+    coef, *_ = np.linalg.lstsq(design, data * weight, rcond=None)
+    amps = np.maximum(coef[: len(ends)], 1e-3 * max(float(np.std(data)), 1e-6))
+    params = [np.r_[seg.ravel(), np.log(a), shape[1:], 0.0] for seg, a in zip(ends, amps)]
+    return np.concatenate([*params, coef[len(ends) :]])
+
+
+def refine_raw(
+    attenuation: NDArray[np.floating],
+    ends_px: FloatArray,
+    *,
+    intensity: NDArray[np.generic] | None = None,
+    reach_px: float = 6.0,
+    background_degree: int = 2,
+    blur_px: float = 0.8,
+    max_move_px: float = 2.5,
+    max_nfev: int = 20,
+    xtol: float = 1e-4,
+    ftol: float = 1e-5,
+    solver: str = "normal",
+) -> RawFit:
+    """Fit the raw-image model (module notes) to one or two markers, ``ends_px`` shape
+    (m, 2, 2) in box pixels ``(col, row)``; ``intensity`` (the same box of the raw image)
+    gives the Poisson weights, None: unweighted. ``solver``: ``"normal"`` Levenberg-Marquardt
+    on the normal equations (:func:`levenberg_marquardt`, the default: about 3 times
+    faster), ``"scipy"`` :func:`scipy.optimize.least_squares` (MINPACK), the cross-check."""
+    from scipy.optimize import least_squares
+
+    ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
+    m = ends.shape[0]
+    nan = np.full((m, 2, 2), np.nan)
+    keep = RawFit(ends, nan, np.full(m, np.nan), np.full(m, np.nan), False)
+    x, y = _pixels_near(ends, attenuation.shape, reach_px)
+    basis = _background_basis(x, y, background_degree) if x.size else np.zeros((0, 1))
+    n_par = m * _N_BAR + basis.shape[1]
+    if x.size < 2 * n_par or np.any(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=-1) < 2.0):
+        return keep
+    ix, iy = x.astype(int), y.astype(int)
+    data = np.asarray(attenuation[iy, ix], dtype=float)
+    if intensity is None:
+        weight = np.ones(x.size)
+    else:
+        counts = np.maximum(np.asarray(intensity[iy, ix], dtype=float), 1.0)
+        weight = np.sqrt(counts / np.median(counts))
+    p0 = _start(ends, data, x, y, basis, weight, blur_px)
+
+    cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
+    basis_t = np.ascontiguousarray(basis.T)
+    weighted_basis_t = basis_t * weight
+
+    def model(p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = p.tobytes()
+        if key in cache:
+            return cache[key]
+        jt = np.empty((n_par, x.size))
+        value = p[m * _N_BAR :] @ basis_t - data
+        jt[m * _N_BAR :] = weighted_basis_t
+        for j in range(m):
+            rows = slice(j * _N_BAR, (j + 1) * _N_BAR)
+            value += bar_and_jacobian(p[rows], x, y, out=jt[rows])[0]
+            jt[rows] *= weight
+        cache.clear()
+        cache[key] = (weight * value, jt.T)
+        return cache[key]
+
+    if solver == "scipy":
+        res = least_squares(lambda p: model(p)[0], p0, jac=lambda p: model(p)[1], method="lm",
+                            max_nfev=max_nfev, xtol=xtol, ftol=ftol)  # fmt: skip
+        solution = Solution(res.x, res.fun, res.jac, int(res.status) > 0)
+    else:
+        solution = levenberg_marquardt(model, p0, max_nfev=max_nfev, xtol=xtol, ftol=ftol)
+    return _accept(solution, ends, m, x.size - n_par, max_move_px, keep)
+
+
+def refine_markers(
+    attenuation: NDArray[np.floating],
+    intensity: NDArray[np.generic] | None,
+    ends_px: FloatArray,
+    *,
+    together_px: float,
+    **options: Any,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """:func:`refine_raw` of the markers ``ends_px`` (m, 2, 2; NaN where not found): two
+    markers together where their segments come within ``together_px``, else each alone.
+    Returns the ends (the given ones where the fit was not accepted), their sd (NaN there)
+    and which markers' fits were accepted."""
+    from ..geometry import segment_distance_px
+
+    ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
+    found = [j for j in range(ends.shape[0]) if np.all(np.isfinite(ends[j]))]
+    together = len(found) == 2 and float(segment_distance_px(ends[found[0]], ends[found[1]])) <= together_px
+    out, sd, ok = ends.copy(), np.full(ends.shape, np.nan), np.zeros(ends.shape[0], dtype=bool)
+    for group in [found] if together else [[j] for j in found]:
+        fit = refine_raw(attenuation, ends[group], intensity=intensity, **options)
+        if fit.ok:
+            out[group], sd[group], ok[group] = fit.ends_px, fit.sd_px, True
+    return out, sd, ok
+
+
+@dataclass(frozen=True)
+class Solution:
+    """A least-squares solution: params, weighted residuals and Jacobian there, converged."""
+
+    x: FloatArray
+    fun: FloatArray
+    jac: FloatArray
+    converged: bool
+
+
+def levenberg_marquardt(
+    model: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
+    p0: FloatArray,
+    *,
+    max_nfev: int = 20,
+    xtol: float = 1e-4,
+    ftol: float = 1e-6,
+) -> Solution:
+    """Levenberg-Marquardt with Marquardt's diagonal scaling on the normal equations
+    (``model(p) -> (residuals, Jacobian)``; the problems here have 10-30 parameters and a
+    few hundred residuals, so forming ``J^T J`` is cheaper than MINPACK's QR). Converged when
+    an accepted step changes no parameter by more than ``xtol (|p| + xtol)`` or the cost by
+    less than ``ftol`` relative, or when even a short step no longer lowers the cost."""
+    p = np.asarray(p0, dtype=float)
+    r, jac = model(p)
+    cost, lam, converged = float(r @ r), 1e-3, False
+    for _ in range(max_nfev - 1):
+        jt = jac.T
+        a, g = jt @ jac, jt @ r
+        try:
+            step = np.linalg.solve(a + lam * np.diag(np.maximum(np.diag(a), 1e-12)), -g)
+        except np.linalg.LinAlgError:
+            break
+        r_new, jac_new = model(p + step)
+        cost_new = float(r_new @ r_new)
+        if not np.isfinite(cost_new) or cost_new >= cost:
+            lam *= 4.0
+            if lam > 1e4 and np.isfinite(cost_new) and cost_new - cost <= ftol * cost:
+                converged = True  # no step lowers the cost: at the minimum
+                break
+            continue
+        p, r, jac, lam = p + step, r_new, jac_new, lam / 3.0
+        small = bool(np.all(np.abs(step) <= xtol * (np.abs(p) + xtol)))
+        if small or cost - cost_new <= ftol * cost:
+            converged = True
+            break
+        cost = cost_new
+    return Solution(p, r, jac, converged)
+
+
+def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: float, keep: RawFit) -> RawFit:
+    """The fit's ends and covariance when it passes the checks of :func:`refine_raw`, else ``keep``."""
+    p = np.asarray(res.x, dtype=float)
+    bars = p[: m * _N_BAR].reshape(m, _N_BAR)
+    new = bars[:, :4].reshape(m, 2, 2)
+    length = np.linalg.norm(new[:, 1] - new[:, 0], axis=-1)
+    amp, s = np.exp(np.clip(bars[:, 4:6], -30.0, 5.0)).T
+    sane = (
+        res.converged
+        and np.all(np.isfinite(p))
+        and float(np.max(np.linalg.norm(new - ends, axis=-1))) <= max_move_px
+        and np.all((s > 0.2) & (s < 3.0) & (np.abs(bars[:, 6]) < 0.25 * length))
+    )
+    if not sane:
+        return keep
+    jac = np.asarray(res.jac, dtype=float)
+    sigma2 = float(np.sum(np.asarray(res.fun) ** 2)) / max(dof, 1)
+    try:
+        cov = np.linalg.inv(jac.T @ jac) * sigma2
+    except np.linalg.LinAlgError:
+        return keep
+    idx = (np.arange(m)[:, None] * _N_BAR + np.arange(4)[None, :]).ravel()
+    sd = np.sqrt(np.maximum(np.diag(cov)[idx], 0.0)).reshape(m, 2, 2)
+    return RawFit(new, sd, amp, s, True)
