@@ -7,8 +7,9 @@ time spent in each step over one more pass (the step functions of
 beside eight calls of OpenCV's ``matchTemplate`` on the same box, and reading one 16-bit
 TIFF and one DICOM file; then the tracking-aided second pass over the same arc
 (:func:`pm3opt.detect.tracking.reidentify_arc`: the reconstruction's share and the
-re-identification per projection, reported separately). The paper reports about 310 ms per
-projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
+re-identification per projection, reported separately). The first pass is also timed with
+the raw-image end fit switched off (``raw_fit=False``), on the same frames right after.
+The paper reports about 310 ms per projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
 the load average is printed beside the figures.
 
 Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3]``
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import pm3opt.detect.pipeline as pipeline
-from pm3opt.detect import identify_endpoints
+from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.filters import attenuation_image, bar_templates, match_orientations
 from pm3opt.detect.readers import read_image_folder
 from pm3opt.detect.tracking import reidentify_arc
@@ -50,7 +51,14 @@ STAGES = {
     "step 4: groups and threshold search": ("find_groups",),
     "step 5: ends and sub-pixel refinement": ("coarse_endpoints", "refine_endpoints_profile", "refine_endpoints"),
     "  of which touching markers refined again": ("_refine_touching",),
+    "end refinement by the raw-image fit": ("_refine_raw",),
 }
+
+
+def first_pass_seconds(images, geometry, x, phi, repeat, settings=None) -> list[float]:  # type: ignore[no-untyped-def]
+    """Best of ``repeat`` seconds of the first pass on each image."""
+    return [best_of(lambda k=k: identify_endpoints(images[k], geometry, x, phi[k], settings), repeat)
+            for k in range(len(images))]  # fmt: skip
 
 
 def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi: np.ndarray) -> dict[str, float]:
@@ -81,7 +89,7 @@ def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi
     for label, names in STAGES.items():
         out[label] = 1000 * sum(spent.get(name, 0.0) for name in names) / n
     out["rest (checks, correspondence)"] = out["all steps (with the timers)"] - sum(
-        v for k, v in out.items() if k.startswith("step")
+        v for k, v in out.items() if k.startswith(("step", "end"))
     )
     return out
 
@@ -97,9 +105,9 @@ def main() -> None:
     images = list(iter_arc_images(geometry, sim.truth_points_mm, phi, rotations=sim.truth_rotations, seed=0))
     x = TWO_MARKER_REFERENCE_MM
     identify_endpoints(images[0], geometry, x, phi[0])  # warm up OpenCV and the template cache
-    total = [
-        best_of(lambda k=k: identify_endpoints(images[k], geometry, x, phi[k]), args.repeat) for k in range(len(images))
-    ]
+    total = first_pass_seconds(images, geometry, x, phi, args.repeat)
+    # the third round's first pass, same frames, right after
+    total_no_fit = first_pass_seconds(images, geometry, x, phi, args.repeat, DetectorSettings(raw_fit=False))
     templates = bar_templates()
     box = attenuation_image(images[0][230:430, 410:610], 1.5)
 
@@ -133,9 +141,13 @@ def main() -> None:
         f"{len(images)} projections, best of {args.repeat}"
     )
     print(f"{'stage':44s} {'ms':>8s}")
-    print(f"{'identification, median per projection':44s} {np.median(ms):8.2f}")
-    print(f"{'identification, mean per projection':44s} {ms.mean():8.2f}")
-    print(f"{'identification, max':44s} {ms.max():8.2f}")
+    figures = (("median per projection", np.median(ms)), ("mean per projection", ms.mean()), ("max", ms.max()))
+    for label, value in figures:
+        print(f"{'identification, ' + label:44s} {value:8.2f}")
+    no_fit_ms = 1000 * float(np.median(total_no_fit))
+    print(
+        f"{'  the same without the raw-image fit, median':44s} {no_fit_ms:8.2f}   ratio {np.median(ms) / no_fit_ms:.2f}"
+    )  # noqa: E501
     print("time per projection in each step (one more pass, mean):")
     for name, value in stages.items():
         print(f"  {name:42s} {value:8.2f}")
