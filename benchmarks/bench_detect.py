@@ -147,7 +147,7 @@ def main() -> None:
     no_fit_ms = 1000 * float(np.median(total_no_fit))
     print(
         f"{'  the same without the raw-image fit, median':44s} {no_fit_ms:8.2f}   ratio {np.median(ms) / no_fit_ms:.2f}"
-    )  # noqa: E501
+    )
     print("time per projection in each step (one more pass, mean):")
     for name, value in stages.items():
         print(f"  {name:42s} {value:8.2f}")
