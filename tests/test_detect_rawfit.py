@@ -77,3 +77,18 @@ def test_the_detector_with_the_raw_fit_finds_the_markers_of_a_projection():
     det = identify_endpoints(image, geometry, TWO_MARKER_REFERENCE_MM, 30.0, DetectorSettings(raw_fit=True))
     assert det.found.all()
     assert np.max(np.abs(det.pixels - truth)) < 1.0
+
+
+def test_the_second_pass_takes_its_final_ends_and_sd_from_the_raw_fit():
+    from pm3opt.detect.tracking import ReidentifySettings, reidentify_image
+
+    geometry = Geometry()
+    image = render_projection(geometry, TWO_MARKER_REFERENCE_MM, 30.0, anatomy=Anatomy.near_markers(4),
+                              settings=ImageSettings(), rng=np.random.default_rng(4))  # fmt: skip
+    truth = geometry.project(TWO_MARKER_REFERENCE_MM, 30.0)
+    with_fit = reidentify_image(image, truth + 0.8, first_px=truth + 0.8)
+    without = reidentify_image(image, truth + 0.8, first_px=truth + 0.8, settings=ReidentifySettings(raw_fit=False))
+    assert np.max(np.abs(with_fit.pixels - truth)) < 1.0
+    assert np.all(np.isfinite(with_fit.sd_px)) and np.all(with_fit.sd_px < 1.0)
+    np.testing.assert_array_equal(with_fit.ridge_sd_px, without.sd_px)  # the confidence's input is unchanged
+    assert not np.allclose(with_fit.sd_px, without.sd_px)
