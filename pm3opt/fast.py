@@ -96,6 +96,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -109,7 +110,7 @@ from .blocktridiag import inverse_cholesky_factor, single_threaded_blas, solve_b
 from .errors import InputError
 from .model import QuadraticModel, temporal_diagonal
 from .pm3 import PM3_TEMPORAL_WEIGHT
-from .problem import DEFAULT_TOLERANCE, Problem, objective
+from .problem import DEFAULT_TOLERANCE, Problem
 from .result import Result, build_result
 from .so3 import horn_absolute_orientation
 from .ystep import YStep
@@ -135,6 +136,31 @@ ZERO_OBJECTIVE = 1e-14
 TRUSTED_DAMPING = 1.0
 
 
+def _as_slice(index: NDArray[np.intp]) -> Any:
+    """``index`` as a slice when it is a contiguous range (a view instead of a copy), else itself."""
+    if index.size and np.array_equal(index, np.arange(index[0], index[-1] + 1)):
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
+
+
+@lru_cache(maxsize=16)
+def _band_indices(n_points: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """Indices ``(r, c)``, ``r <= c``, of a frame's Hessian block ``H[r, c]`` in the banded storage.
+
+    Those of the pose columns (they change with the point) and those of the constant
+    entries outside them (each point's 3x3 y-y block): ``(pose_r, pose_c, const_r, const_c)``.
+    They depend on the number of points only, so they are made once per size.
+    """
+    m, w0 = 3 * n_points + 6, 3 * n_points
+    rows, cols = np.triu_indices(m)  # the upper entries H[r, c], r <= c; stored as H[c, r]
+    keep = cols >= w0  # those of the pose columns (the pose rows of the lower part)
+    within = (~keep) & (rows // 3 == cols // 3)
+    out = (rows[keep], cols[keep], rows[within], cols[within])
+    for index in out:
+        index.setflags(write=False)
+    return out
+
+
 class JointHessian:
     """Gradient and banded Hessian of ``F / 2`` in ``(Y, w, T)``, frame by frame.
 
@@ -148,13 +174,13 @@ class JointHessian:
         Gauss-Newton.
     """
 
-    def __init__(self, problem: Problem, exact: bool = True) -> None:
+    def __init__(self, problem: Problem, exact: bool = True, model: QuadraticModel | None = None) -> None:
         self.problem = problem
         self.exact = exact
         n_frames, n = problem.n_frames, problem.n_points
         self.n_frames, self.n_points = n_frames, n
         self.block = m = 3 * n + 6
-        model = QuadraticModel.from_problem(problem)
+        model = QuadraticModel.from_problem(problem) if model is None else model
         self._projectors = model.projectors  # (N, n, 3, 3)
         # Y-terms of the model (the motion prior): Lambda_i (zero without) on the y-y diagonal blocks.
         prior = model.point_precision()
@@ -179,18 +205,28 @@ class JointHessian:
         self._cross_x = w_r * so3.hat(x)  # (n, 3, 3)
         self._cross_wide = np.ascontiguousarray(self._cross_x.transpose(1, 0, 2).reshape(3, 3 * n))  # [a, 3i + c]
         self._cross_sum = w_r * so3.hat(x.sum(axis=0))
-        self._upper = np.triu_indices(m)
         # Temporal coupling of y_{k,i,j} with y_{k+1,i,j}, m places off the diagonal.
         self._off = -np.tile(self._coupling, (1, n))  # (N-1, 3n)
         self._data_rhs = model.point_rhs().transpose(1, 0, 2)  # m_ki P_ki s_k (+ Lambda_i mu_i), (N, n, 3)
         # Points with data and points with a prior (the statistical model's virtual points have no data,
         # and only its centroid point a prior): the gradient's sums skip the zero blocks of the others.
-        self._data_points = np.flatnonzero(np.any(self._projectors != 0.0, axis=(0, 2, 3)))
+        self._data_points = _as_slice(np.flatnonzero(np.any(self._projectors != 0.0, axis=(0, 2, 3))))
         self._data_projectors = np.ascontiguousarray(self._projectors[:, self._data_points])
-        self._prior_points = np.flatnonzero(np.any(self._prior != 0.0, axis=(1, 2)))
+        self._prior_points = _as_slice(np.flatnonzero(np.any(self._prior != 0.0, axis=(1, 2))))
+        self._prior_of_points = np.ascontiguousarray(self._prior[self._prior_points])
+        self._reference_t = np.ascontiguousarray(x.T)  # (3, n): R_k x_i by one batched product
+        # The objective's constant arrays over the points with data (the others' data terms are zero).
+        self._sources = problem.sources_mm[:, None, :]
+        self._data_directions = np.ascontiguousarray(problem.directions[:, self._data_points])
+        self._data_weights = np.ascontiguousarray(problem.data_weights[:, self._data_points])
+        mean, precision = problem.motion_prior_mean_mm, problem.motion_prior_precision
+        self._objective_prior: tuple[Any, FloatArray, FloatArray] | None = None
+        if mean is not None and precision is not None:
+            where = _as_slice(np.flatnonzero(np.any(precision != 0.0, axis=(1, 2))))
+            self._objective_prior = (where, np.ascontiguousarray(mean[where]), np.ascontiguousarray(precision[where]))
         self._upper_points: FloatArray | None = None
         self._banded_template: FloatArray | None = None
-        self._pose_rows = self._pose_cols = np.zeros(0, dtype=int)
+        self._pose_rows = self._pose_cols = self._pose_offsets = self._pose_sources = np.zeros(0, dtype=int)
         self._work = np.zeros((0, 0))
 
     def gradient_and_blocks(
@@ -221,23 +257,45 @@ class JointHessian:
         """
         m, w0 = self.block, 3 * self.n_points
         if self._banded_template is None:
-            rows, cols = np.triu_indices(m)  # the upper entries H[r, c], r <= c; stored as H[c, r]
-            keep = cols >= w0  # those of the pose columns (the pose rows of the lower part)
-            self._pose_rows, self._pose_cols = rows[keep], cols[keep]
+            pose_rows, pose_cols, const_rows, const_cols = _band_indices(self.n_points)
+            self._pose_rows, self._pose_cols = pose_rows, pose_cols
+            self._pose_offsets, self._pose_sources = pose_cols - pose_rows, pose_cols - w0
             # The constant entries outside them: each point's 3x3 y-y block, and the coupling of
             # y_{k, j} with y_{k+1, j} (m places below the diagonal, the band's last row).
-            within = (~keep) & (rows // 3 == cols // 3)
             template = np.zeros((self.n_frames, m, m + 1))  # template[k, c, r - c] = H[km + r, km + c]
-            template[:, rows[within], cols[within] - rows[within]] = self._const[:, cols[within], rows[within]]
+            template[:, const_rows, const_cols - const_rows] = self._const[:, const_cols, const_rows]
             template[:-1, :w0, m] = self._off
             self._banded_template = template.reshape(self.n_frames * m, m + 1)  # one unknown's band a row
             self._work = np.empty_like(self._banded_template)
-        rows, cols = self._pose_rows, self._pose_cols
         np.copyto(self._work, self._banded_template)
         band = self._work.reshape(self.n_frames, m, m + 1)  # band[k, c, r - c] = H[km + r, km + c]
-        band[:, rows, cols - rows] = columns[:, rows, cols - w0]  # H[col, row] = H[row, col] (symmetric)
+        # H[col, row] = H[row, col] (symmetric)
+        band[:, self._pose_rows, self._pose_offsets] = columns[:, self._pose_rows, self._pose_sources]
         band[:, :, 0] += damping
         return self._work.T
+
+    def objective(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> float:
+        """F at a point, the terms of :func:`~pm3opt.problem.objective_terms` without the zero ones.
+
+        The data term is summed over the points with data only and the prior term over the
+        points with a prior; the value equals :func:`~pm3opt.problem.objective`'s to rounding.
+        """
+        p, y = self.problem, points_mm
+        rel = y[:, self._data_points] - self._sources
+        e = self._data_directions
+        along = np.sum(rel * e, axis=-1)
+        perp = rel - along[..., None] * e  # P_ki (y_ki - s_k), without cancellation
+        data = float(np.sum(self._data_weights * np.sum(perp * perp, axis=-1)))
+        step = y[1:] - y[:-1]
+        diff2 = np.sum(step * step, axis=1)  # (N-1, 3): summed over points
+        temporal = float(p.interval_weights @ diff2 @ p.temporal_axis_weights) if diff2.size else 0.0
+        misfit = y - (np.matmul(rotations, self._reference_t).transpose(0, 2, 1) + translations_mm[:, None, :])
+        total = data + p.temporal_weight * temporal + p.rigid_weight * float(np.sum(misfit * misfit))
+        if self._objective_prior is not None:
+            where, mean, precision = self._objective_prior
+            dev = y[:, where] - mean[None]
+            total += float(np.einsum("kia,iab,kib->", dev, precision, dev))
+        return total
 
     def gradient(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
         """Gradient of ``F / 2`` at ``w = 0``, shape (N, m)."""
@@ -248,15 +306,15 @@ class JointHessian:
     ) -> tuple[FloatArray, FloatArray]:
         """Gradient (N, m) and ``u_ki = R_k^T r_ki`` (N, n, 3)."""
         p = self.problem
-        w_r, x = p.rigid_weight, p.reference_mm
+        w_r = p.rigid_weight
         y, rot, t = points_mm, rotations, translations_mm
-        residual = y - np.matmul(rot, x.T).transpose(0, 2, 1) - t[:, None, :]  # r_ki
+        residual = y - np.matmul(rot, self._reference_t).transpose(0, 2, 1) - t[:, None, :]  # r_ki
         data, prior = self._data_points, self._prior_points
         g_y = -self._data_rhs  # P y - data_rhs, with P y = 0 for the points without data
         g_y[:, data] += (self._data_projectors @ y[:, data, :, None])[..., 0]
         g_y += w_r * residual
         if self._has_prior:
-            g_y[:, prior] += np.einsum("iab,kib->kia", self._prior[prior], y[:, prior])
+            g_y[:, prior] += (self._prior_of_points @ y[:, prior, :, None])[..., 0]
         if self.n_frames > 1:
             flow = self._coupling[:, None, :] * np.diff(y, axis=0)  # (N-1, n, 3)
             g_y[:-1] -= flow
@@ -311,7 +369,7 @@ class JointHessian:
         ab : ndarray, shape (m + 1, N m)
         """
         m = self.block
-        rows, cols = self._upper
+        rows, cols = np.triu_indices(m)
         ab = np.zeros((m + 1, self.n_frames, m))
         ab[m + rows - cols, :, cols] = blocks[:, rows, cols].T
         ab[m] += damping
@@ -418,19 +476,18 @@ def _check_fast_options(ftol: float, hessian: str, linear_solver: str, damping: 
 
 
 def _start(
-    problem: Problem, initial: Initial, pm3_temporal_weight: float, ystep: YStep, eliminate_points: bool
+    model: JointHessian, initial: Initial, pm3_temporal_weight: float, ystep: YStep, eliminate_points: bool
 ) -> tuple[FloatArray, FloatArray, FloatArray, list[float], str]:
     """The start pose, then one Y-step and one Horn step: ``(Y, R, T, [F_start, F], name)``."""
+    problem = model.problem
     rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
     x = problem.reference_mm
-    first = objective(
-        problem, np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :], rotations, translations
-    )
+    first = model.objective(np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :], rotations, translations)
     points = ystep.solve(rotations, translations)
     rotations, translations = horn_absolute_orientation(x, points)
     if eliminate_points:
         points = ystep.solve(rotations, translations)
-    return points, rotations, translations, [first, objective(problem, points, rotations, translations)], start_name
+    return points, rotations, translations, [first, model.objective(points, rotations, translations)], start_name
 
 
 def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterate, options: dict[str, Any]) -> None:
@@ -453,7 +510,7 @@ def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterat
         new_rotations = state.rotations @ so3.exp(w)
         new_translations = state.translations + d_t
         new_points = ystep.solve(new_rotations, new_translations) if eliminate_points else state.points + d_y
-        new_value = objective(problem, new_points, new_rotations, new_translations)
+        new_value = model.objective(new_points, new_rotations, new_translations)
         state.change = relative_change(new_points, state.points)
         value = state.value
         negligible = state.lam <= TRUSTED_DAMPING and predicted <= ftol * value and state.change <= tol
@@ -547,11 +604,12 @@ def solve_fast(
     start = time.perf_counter()
     options: dict[str, Any] = {"tol": tol, "ftol": ftol, "max_iterations": cap}
     with single_threaded_blas():
-        ystep = YStep(problem)
+        quadratic = QuadraticModel.from_problem(problem)
+        ystep = YStep(problem, quadratic)
+        model = JointHessian(problem, exact=hessian == "exact", model=quadratic)
         points, rotations, translations, history, start_name = _start(
-            problem, initial, pm3_temporal_weight, ystep, eliminate_points
+            model, initial, pm3_temporal_weight, ystep, eliminate_points
         )
-        model = JointHessian(problem, exact=hessian == "exact")
         state = _Iterate(points, rotations, translations, history[-1], history, float(damping))
         _iterate(problem, model, ystep, state, {**options, "eliminate_points": eliminate_points,
                                                  "linear_solver": linear_solver})  # fmt: skip

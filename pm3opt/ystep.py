@@ -86,6 +86,7 @@ class YStep:
         # Constant part of b: m_ki P_ki s_k (+ Lambda_i mu_i), ordered (i, k, axis).
         self.data_rhs = model.point_rhs()
         self._shape = (problem.n_points, problem.n_frames, 3)
+        self._reference_t = np.ascontiguousarray(problem.reference_mm.T)  # (3, n), for one batched product
 
     def solve(self, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
         """Y minimising F for the given poses.
@@ -99,8 +100,8 @@ class YStep:
         -------
         points_mm : ndarray, shape (N, n, 3)
         """
-        x = self.problem.reference_mm
-        fitted = np.matmul(rotations, x.T).transpose(2, 0, 1) + translations_mm[None, :, :]  # R_k x_i + T_k, (i, k, a)
+        # R_k x_i + T_k, ordered (i, k, a)
+        fitted = np.matmul(rotations, self._reference_t).transpose(2, 0, 1) + translations_mm[None, :, :]
         rhs = self.data_rhs + self.problem.rigid_weight * fitted
         y, info = dpbtrs(self.factor, rhs.reshape(-1), lower=0)  # cho_solve_banded without its wrapper
         if info != 0:

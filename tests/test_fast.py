@@ -273,3 +273,24 @@ def test_registered_and_usable_from_the_command_line(tmp_path):
 def test_bad_options_raise_one_input_error_naming_the_option(options, word, trm_sim):
     with pytest.raises(InputError, match=word):
         solve_fast(trm_sim.problem, **options)
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_solver_objective_equals_the_problems_objective(with_prior, rng):
+    # The solver's own F (data terms only where there is data, prior terms only where there is a
+    # prior) is the problem's F to rounding, at arbitrary points, with undetected points and a prior
+    # on some of the points only.
+    sim = simulate("TRM", noise_mm=0.388, seed=4, missing_fraction=0.2, temporal_weight=0.1, rigid_weight=1.0)
+    problem = generalised(sim.problem, rng)
+    n = problem.n_points
+    if with_prior:
+        precision = np.zeros((n, 3, 3))
+        precision[1:3] = np.eye(3) * rng.uniform(0.1, 2.0, (2, 1, 1))
+        problem = problem.with_options(motion_prior_mean_mm=rng.normal(size=(n, 3)), motion_prior_precision=precision)
+    model = JointHessian(problem)
+    for _ in range(3):
+        points = problem.reference_mm + rng.normal(0.0, 5.0, (problem.n_frames, n, 3))
+        rotations = rotation_exp(rng.normal(0.0, 0.1, (problem.n_frames, 3)))
+        translations = rng.normal(0.0, 5.0, (problem.n_frames, 3))
+        expected = objective(problem, points, rotations, translations)
+        assert model.objective(points, rotations, translations) == pytest.approx(expected, rel=1e-13)
