@@ -22,7 +22,9 @@ assertion anywhere: this prints figures.
 deviations) to an ``.npz`` file and ``--against FILE`` prints how far this run's outputs
 are from such a file, so that two commits can be compared side by side (run this script
 on the older commit's tree with ``PYTHONPATH`` and ``--dump``, then here with
-``--against``).
+``--against``). ``--dump`` also pickles each seed's final problem and the fast solver's
+poses on it to ``FILE.final.pkl``, and ``--against`` solves those same problems again and
+prints how far its poses are from them (the fast solver alone, on identical input).
 
 Usage (from the repository root)::
 
@@ -32,6 +34,7 @@ Usage (from the repository root)::
 from __future__ import annotations
 
 import argparse
+import pickle
 import statistics
 import sys
 import time
@@ -112,6 +115,25 @@ def _compare(mine: dict[str, np.ndarray], other: dict[str, np.ndarray]) -> None:
         )
 
 
+def _final_record(problem: Problem, fast: Any) -> tuple[Problem, np.ndarray, np.ndarray, float]:
+    """A final problem with the fast solver's poses and objective on it."""
+    return problem, fast.rotations, fast.translations_mm, fast.objective
+
+
+def _compare_final(path: str) -> None:
+    """The fast solver on another commit's final problems, against that commit's poses."""
+    with open(path, "rb") as handle:
+        records = pickle.load(handle)  # written by --dump of this script: trusted input
+    print("  the fast solver on the other commit's final problems (largest differences):")
+    for seed, (problem, rotations, translations, value) in enumerate(records):
+        fast = solve_fast(problem)
+        print(
+            f"    seed {seed}: F {abs(fast.objective - value) / abs(value):.1e} relative, "
+            f"T {np.max(np.abs(fast.translations_mm - translations)):.1e} mm, "
+            f"R {np.max(np.abs(fast.rotations - rotations)):.1e} (matrix entries)"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=60)
@@ -126,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     fit_ms, fast_ms, ipopt_ms, rel, fast_obj = [], [], [], [], []
     fit_cpu, fast_cpu, ipopt_cpu = [], [], []
     outputs: dict[str, np.ndarray] = {}
+    finals = []
     options = {} if args.linear_solver is None else {"linear_solver": args.linear_solver}
     warm = simulate("TRM", noise_mm=args.noise_mm, seed=99, n_frames=args.frames).problem
     fit_model(warm, "statistical", **options)
@@ -138,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         rel.append(abs(fast.objective - ipopt.objective) / abs(ipopt.objective))
         fast_obj.append((fast.objective, ipopt.objective, fit.solution.objective, ipopt.status, fast.status))
         outputs.update(_outputs(seed, fit))
+        finals.append(_final_record(final, fast))
     med = statistics.median
     print(f"statistical model, TRM, N = {args.frames}, 2D noise {args.noise_mm} mm, {args.repeats} seeds (medians)")
     print("                                                  wall ms    CPU ms")
@@ -156,8 +180,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"    seed {seed}: fast {f:.12g} ({status_f}), ipopt {i:.12g} ({status_i}), model's own {m:.12g}")
     if args.dump:
         np.savez(args.dump, **outputs)
+        with open(f"{args.dump}.final.pkl", "wb") as handle:
+            pickle.dump(finals, handle)
     if args.against:
         _compare(outputs, dict(np.load(args.against)))
+        _compare_final(f"{args.against}.final.pkl")
     return 0
 
 

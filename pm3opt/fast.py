@@ -323,7 +323,7 @@ class JointHessian:
         grad = np.empty((self.n_frames, self.block))
         grad[:, : 3 * self.n_points] = g_y.reshape(self.n_frames, -1)
         grad[:, 3 * self.n_points : -3] = -(u.reshape(self.n_frames, -1) @ self._cross_wide.T)  # w_r sum u_ki x x_i
-        grad[:, -3:] = -w_r * residual.sum(axis=1)
+        grad[:, -3:] = -w_r * np.einsum("kia->ka", residual)  # the sum over points (einsum: fewer passes)
         return grad, u
 
     def _gradient_and_pose_columns(
@@ -342,7 +342,7 @@ class JointHessian:
         h_ww = np.broadcast_to(self._gram, (self.n_frames, 3, 3))
         if self.exact:
             ux = u.transpose(0, 2, 1) @ x  # sum_i u_ki x_i^T
-            trace = np.einsum("kaa->k", ux)
+            trace = np.trace(ux, axis1=1, axis2=2)
             h_ww = h_ww - w_r * (0.5 * (ux + ux.transpose(0, 2, 1)) - trace[:, None, None] * np.eye(3))
         columns[:, w0:t0, :3] = h_ww
         return grad, columns
