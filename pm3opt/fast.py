@@ -62,7 +62,8 @@ Damping and acceptance
 ----------------------
 The step solves ``(H + lambda D) delta = -g`` with ``D`` the diagonal of the
 Gauss-Newton Hessian (Marquardt's scaling, so ``lambda`` has no units). A step is
-accepted only if it lowers F (monotone); ``lambda`` then shrinks by
+accepted only if it lowers F (monotone; F by :meth:`JointHessian.objective`, the problem's
+objective without the zero terms, equal to it to rounding); ``lambda`` then shrinks by
 ``max(1/3, 1 - (2 rho - 1)^3)`` with ``rho`` the ratio of actual to predicted decrease
 (``lambda`` starts at ``damping``, 1e-8), and grows by a doubling factor after every
 rejection or failed factorisation (Nielsen's rule [1]_). Near the optimum the exact
