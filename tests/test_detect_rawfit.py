@@ -92,3 +92,36 @@ def test_the_second_pass_takes_its_final_ends_and_sd_from_the_raw_fit():
     assert np.all(np.isfinite(with_fit.sd_px)) and np.all(with_fit.sd_px < 1.0)
     np.testing.assert_array_equal(with_fit.ridge_sd_px, without.sd_px)  # the confidence's input is unchanged
     assert not np.allclose(with_fit.sd_px, without.sd_px)
+
+
+def test_the_fit_gives_the_ends_of_the_reference_implementation_on_saved_windows():
+    """16 windows (one of two touching markers, two refused fits) of the benchmark's arc
+    (``benchmarks/bench_detect.py``'s frames, the project's own simulator), with the ends,
+    sd and acceptance the fit gave before its speed-up (``tests/data/rawfit_reference.npz``):
+    the faster evaluation must agree to rounding."""
+    from pathlib import Path
+
+    saved = np.load(Path(__file__).parent / "data" / "rawfit_reference.npz")
+    n_cases = sum(1 for name in saved.files if name.startswith("att"))
+    assert n_cases == 16
+    for k in range(n_cases):
+        fit = refine_raw(saved[f"att{k}"], saved[f"start{k}"], intensity=saved[f"int{k}"])
+        assert fit.ok == bool(saved[f"ok{k}"])
+        np.testing.assert_allclose(fit.ends_px, saved[f"ends{k}"], atol=1e-3, rtol=0)
+        np.testing.assert_allclose(fit.sd_px, saved[f"sd{k}"], rtol=1e-3, atol=1e-6)
+
+
+def test_the_fast_bar_agrees_with_a_direct_evaluation_of_the_model():
+    """The model against a plain evaluation of the formula of the module notes."""
+    from scipy.special import ndtr
+
+    rng = np.random.default_rng(5)
+    x, y = rng.uniform(0, 50, 400), rng.uniform(0, 40, 400)
+    x0, y0, x1, y1, log_a, log_s, b = TRUE_BAR
+    length = np.hypot(x1 - x0, y1 - y0)
+    u = np.array([x1 - x0, y1 - y0]) / length
+    t = (x - x0) * u[0] + (y - y0) * u[1]
+    e = (y - y0) * u[0] - (x - x0) * u[1] - 4 * b * (t / length) * (1 - t / length)
+    s = np.exp(log_s)
+    direct = np.exp(log_a) * np.exp(-(e**2) / (2 * s**2)) * (ndtr(t / s) - ndtr((t - length) / s))
+    np.testing.assert_allclose(bar_and_jacobian(TRUE_BAR, x, y)[0], direct, rtol=1e-12, atol=1e-15)

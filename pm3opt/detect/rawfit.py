@@ -78,6 +78,17 @@ def bar_and_jacobian(
     ``x0, y0, x1, y1, log A, log s, b`` (module notes; ``b`` the sagitta of a parabolic
     centre line, the params of :func:`~.joint.marker_model`). ``out``, shape (7, n): where
     the Jacobian's transpose is written (the returned Jacobian is a view of it)."""
+    jt = np.empty((_N_BAR, np.size(x))) if out is None else out
+    m = _bar(params, np.stack([np.ravel(x), np.ravel(y)]), jt)
+    return m, jt.T
+
+
+def _bar(params: FloatArray, xy: FloatArray, jt: FloatArray | None) -> FloatArray:
+    """:func:`bar_and_jacobian` on the pixel grid ``xy`` (2, n): the model, and where ``jt``
+    is given its Jacobian's transpose (7, n) written there. Few array operations per call
+    (the windows hold a few hundred pixels, so each operation's overhead counts): the
+    along/across coordinates by one 2 x 2 product, the three Gaussians by one ``exp`` and
+    the two edge integrals by one ``ndtr``, the end columns by one 4 x 4 product."""
     from scipy.special import ndtr
 
     x0, y0, x1, y1, log_a, log_s, bend = (float(v) for v in params[:7])
@@ -85,32 +96,35 @@ def bar_and_jacobian(
     dx, dy = x1 - x0, y1 - y0
     length = max(math.hypot(dx, dy), 1e-6)
     ux, uy = dx / length, dy / length
-    rx, ry = x - x0, y - y0
-    t = rx * ux + ry * uy
-    o = ry * ux - rx * uy  # offset along n = (-uy, ux)
-    q = (4.0 / length**2) * t * (length - t)
-    off = o - bend * q
-    zo = off / s
-    z0 = t / s
-    z1 = z0 - length / s
-    ag = amp * np.exp(-0.5 * np.minimum(zo * zo, 1e4))
-    f0, f1 = np.exp(-0.5 * z0 * z0), np.exp(-0.5 * z1 * z1)
-    m = ag * (ndtr(z0) - ndtr(z1))
-    jt = np.empty((_N_BAR, x.size)) if out is None else out
-    dm_do = m * zo * (-1.0 / s)
-    agf1 = ag * f1 * (1.0 / (s * _SQRT_2PI))
-    dm_dt = ag * (f0 - f1) * (1.0 / (s * _SQRT_2PI)) - dm_do * (bend * 4.0 / length**2) * (length - 2.0 * t)
-    dm_dl = agf1 - dm_do * (bend * 4.0 / length**3) * t * (2.0 * t - length)
+    t, o = np.array([[ux, uy], [-uy, ux]]) @ (xy - np.array([[x0], [y0]]))  # along, across (n = (-uy, ux))
+    q = (t * (4.0 / length**2)) * (length - t)
+    z = np.empty((3, t.size))
+    np.multiply(o - bend * q, 1.0 / s, out=z[0])
+    np.multiply(t, 1.0 / s, out=z[1])
+    np.subtract(z[1], length / s, out=z[2])
+    g = np.exp(-0.5 * np.minimum(z * z, 1400.0))  # across Gaussian, f0, f1 (clamped: exp's underflow is slow)
+    ag = amp * g[0]
+    edges = ndtr(z[1:])
+    m = ag * (edges[0] - edges[1])
+    if jt is None:
+        return m
+    zo = z[0]
+    dm_do = (m * zo) * (-1.0 / s)
+    agf = ag * (g[1:] * (1.0 / (s * _SQRT_2PI)))  # ag f0, ag f1 over s sqrt(2 pi)
+    w = length - 2.0 * t
+    base = np.empty((4, t.size))  # d m / d t, d m / d o, d m / d L, and the p1 part (module notes)
+    np.subtract(agf[0] - agf[1], dm_do * (bend * 4.0 / length**2) * w, out=base[0])
+    base[1] = dm_do
+    np.add(agf[1], (dm_do * (bend * 4.0 / length**3)) * (t * w), out=base[2])
+    np.multiply(base[0] * o - dm_do * t, 1.0 / length, out=base[3])
     # d t / d p1 = o n / L, d o / d p1 = -t n / L, d L / d p1 = u; d / d p0 = -u resp. -n plus minus those.
-    dp1 = (dm_dt * o - dm_do * t) * (1.0 / length)
-    jt[2] = dm_dl * ux - dp1 * uy
-    jt[3] = dp1 * ux + dm_dl * uy
-    jt[0] = -(dm_dt * ux + jt[2]) + dm_do * uy
-    jt[1] = -(dm_dt * uy + jt[3]) - dm_do * ux
+    mix = np.array([[-ux, uy, -ux, uy], [-uy, -ux, -uy, -ux], [0.0, 0.0, ux, -uy], [0.0, 0.0, uy, ux]])
+    np.matmul(mix, base, out=jt[:4])
     jt[4] = m
-    jt[5] = m * zo * zo + ag * (1.0 / _SQRT_2PI) * (f1 * z1 - f0 * z0)
-    jt[6] = -dm_do * q
-    return m, jt.T
+    fz = g[1:] * z[1:]
+    np.add(m * (zo * zo), ag * ((fz[1] - fz[0]) * (1.0 / _SQRT_2PI)), out=jt[5])
+    np.multiply(dm_do, -q, out=jt[6])
+    return m
 
 
 def _background_basis(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
@@ -122,17 +136,17 @@ def _background_basis(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
     return np.stack(cols, axis=1)
 
 
-def _start(ends: FloatArray, data: FloatArray, x: FloatArray, y: FloatArray, basis: FloatArray,
+def _start(ends: FloatArray, data: FloatArray, xy: FloatArray, basis: FloatArray,
            weight: FloatArray, blur_px: float) -> FloatArray:  # fmt: skip
     """Starting params: the given ends and shape, amplitudes and background by weighted
-    linear least squares (the model is linear in them)."""
-    bars = []
+    linear least squares (the model is linear in them; normal equations, a few columns)."""
     shape = np.log([1.0, blur_px])
-    for seg in ends:
-        m, _ = bar_and_jacobian(np.r_[seg.ravel(), shape, 0.0], x, y)
-        bars.append(m)
-    design = np.column_stack([*bars, basis]) * weight[:, None]
-    coef, *_ = np.linalg.lstsq(design, data * weight, rcond=None)
+    bars = [_bar(np.r_[seg.ravel(), shape, 0.0], xy, None) for seg in ends]
+    design = np.vstack([*bars, basis.T]) * weight
+    try:
+        coef = np.linalg.solve(design @ design.T, design @ (data * weight))
+    except np.linalg.LinAlgError:
+        coef = np.linalg.lstsq(design.T, data * weight, rcond=None)[0]
     amps = np.maximum(coef[: len(ends)], 1e-3 * max(float(np.std(data)), 1e-6))
     params = [np.r_[seg.ravel(), np.log(a), shape[1:], 0.0] for seg, a in zip(ends, amps)]
     return np.concatenate([*params, coef[len(ends) :]])
@@ -175,7 +189,8 @@ def refine_raw(
     else:
         counts = np.maximum(np.asarray(intensity[iy, ix], dtype=float), 1.0)
         weight = np.sqrt(counts / np.median(counts))
-    p0 = _start(ends, data, x, y, basis, weight, blur_px)
+    xy = np.stack([x, y])
+    p0 = _start(ends, data, xy, basis, weight, blur_px)
 
     cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
     basis_t = np.ascontiguousarray(basis.T)
@@ -190,8 +205,8 @@ def refine_raw(
         jt[m * _N_BAR :] = weighted_basis_t
         for j in range(m):
             rows = slice(j * _N_BAR, (j + 1) * _N_BAR)
-            value += bar_and_jacobian(p[rows], x, y, out=jt[rows])[0]
-            jt[rows] *= weight
+            value += _bar(p[rows], xy, jt[rows])
+        jt[: m * _N_BAR] *= weight
         cache.clear()
         cache[key] = (weight * value, jt.T)
         return cache[key]
@@ -259,8 +274,9 @@ def levenberg_marquardt(
     for _ in range(max_nfev - 1):
         jt = jac.T
         a, g = jt @ jac, jt @ r
+        a.flat[:: a.shape[0] + 1] += lam * np.maximum(a.diagonal(), 1e-12)  # a + lam diag(a), in place
         try:
-            step = np.linalg.solve(a + lam * np.diag(np.maximum(np.diag(a), 1e-12)), -g)
+            step = np.linalg.solve(a, -g)
         except np.linalg.LinAlgError:
             break
         r_new, jac_new = model(p + step)
