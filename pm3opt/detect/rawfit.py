@@ -143,9 +143,8 @@ def _start(ends: FloatArray, data: FloatArray, xy: FloatArray, basis: FloatArray
     shape = np.log([1.0, blur_px])
     bars = [_bar(np.r_[seg.ravel(), shape, 0.0], xy, None) for seg in ends]
     design = np.vstack([*bars, basis.T]) * weight
-    try:
-        coef = np.linalg.solve(design @ design.T, design @ (data * weight))
-    except np.linalg.LinAlgError:
+    coef = _solve_positive(design @ design.T, design @ (data * weight))
+    if coef is None:
         coef = np.linalg.lstsq(design.T, data * weight, rcond=None)[0]
     amps = np.maximum(coef[: len(ends)], 1e-3 * max(float(np.std(data)), 1e-6))
     params = [np.r_[seg.ravel(), np.log(a), shape[1:], 0.0] for seg, a in zip(ends, amps)]
@@ -275,9 +274,8 @@ def levenberg_marquardt(
         jt = jac.T
         a, g = jt @ jac, jt @ r
         a.flat[:: a.shape[0] + 1] += lam * np.maximum(a.diagonal(), 1e-12)  # a + lam diag(a), in place
-        try:
-            step = np.linalg.solve(a, -g)
-        except np.linalg.LinAlgError:
+        step = _solve_positive(a, -g)
+        if step is None:
             break
         r_new, jac_new = model(p + step)
         cost_new = float(r_new @ r_new)
@@ -294,6 +292,21 @@ def levenberg_marquardt(
             break
         cost = cost_new
     return Solution(p, r, jac, converged)
+
+
+def _solve_positive(a: FloatArray, b: FloatArray) -> FloatArray | None:
+    """``a^-1 b`` for a symmetric positive definite ``a`` by LAPACK's Cholesky (``dposv``,
+    a fraction of ``np.linalg.solve``'s overhead at this size); LU where ``a`` is not
+    positive definite, None where it is singular."""
+    from scipy.linalg.lapack import dposv
+
+    _, x, info = dposv(a, b)
+    if info == 0:
+        return np.asarray(x)
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        return None
 
 
 def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: float, keep: RawFit) -> RawFit:
