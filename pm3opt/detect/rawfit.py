@@ -143,9 +143,8 @@ def _start(ends: FloatArray, data: FloatArray, xy: FloatArray, basis: FloatArray
     shape = np.log([1.0, blur_px])
     bars = [_bar(np.r_[seg.ravel(), shape, 0.0], xy, None) for seg in ends]
     design = np.vstack([*bars, basis.T]) * weight
-    coef = _solve_positive(design @ design.T, design @ (data * weight))
-    if coef is None:
-        coef = np.linalg.lstsq(design.T, data * weight, rcond=None)[0]
+    solved = _solve_positive(design @ design.T, design @ (data * weight))
+    coef = np.linalg.lstsq(design.T, data * weight, rcond=None)[0] if solved is None else solved
     amps = np.maximum(coef[: len(ends)], 1e-3 * max(float(np.std(data)), 1e-6))
     params = [np.r_[seg.ravel(), np.log(a), shape[1:], 0.0] for seg, a in zip(ends, amps)]
     return np.concatenate([*params, coef[len(ends) :]])
@@ -302,9 +301,9 @@ def _solve_positive(a: FloatArray, b: FloatArray) -> FloatArray | None:
 
     _, x, info = dposv(a, b)
     if info == 0:
-        return np.asarray(x)
+        return np.asarray(x, dtype=float)
     try:
-        return np.linalg.solve(a, b)
+        return np.asarray(np.linalg.solve(a, b), dtype=float)
     except np.linalg.LinAlgError:
         return None
 
