@@ -9,16 +9,23 @@ TIFF and one DICOM file; then the tracking-aided second pass over the same arc
 (:func:`pm3opt.detect.tracking.reidentify_arc`: the reconstruction's share and the
 re-identification per projection, reported separately). The first pass is also timed with
 the raw-image end fit switched off (``raw_fit=False``), on the same frames right after.
+With ``--against REV`` the first pass is also timed with the raw-image fit of git revision
+``REV`` (its ``pm3opt/detect/rawfit.py`` loaded beside the present one), right after, on the
+same frames, and the largest difference of the ends printed: a speed change of the fit
+measured before and after in one run.
 The paper reports about 310 ms per projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
 the load average is printed beside the figures.
 
-Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3]``
+Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3] [--against main]``
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -61,6 +68,40 @@ def first_pass_seconds(images, geometry, x, phi, repeat, settings=None) -> list[
             for k in range(len(images))]  # fmt: skip
 
 
+def rawfit_of_revision(revision: str):  # type: ignore[no-untyped-def]
+    """The module ``pm3opt/detect/rawfit.py`` as it was at git ``revision`` (loaded from
+    ``git show`` into a temporary file, as ``pm3opt.detect._rawfit_at_revision``)."""
+    root = Path(__file__).resolve().parents[1]
+    text = subprocess.run(["git", "show", f"{revision}:pm3opt/detect/rawfit.py"], cwd=root, check=True,
+                          capture_output=True, text=True).stdout  # fmt: skip
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(text)
+    name = "pm3opt.detect._rawfit_at_revision"
+    spec = importlib.util.spec_from_file_location(name, f.name)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    os.unlink(f.name)
+    return module
+
+
+def first_pass_with_rawfit_of(revision, images, geometry, x, phi, repeat):  # type: ignore[no-untyped-def]
+    """Seconds of the first pass on each image with the raw-image fit of ``revision``
+    (best of ``repeat``), and the largest difference of its ends from the present fit's."""
+    import pm3opt.detect.rawfit as rawfit
+
+    present = rawfit.refine_markers
+    ends = [identify_endpoints(images[k], geometry, x, phi[k]).pixels for k in range(len(images))]
+    rawfit.refine_markers = rawfit_of_revision(revision).refine_markers
+    try:
+        seconds = first_pass_seconds(images, geometry, x, phi, repeat)
+        other = [identify_endpoints(images[k], geometry, x, phi[k]).pixels for k in range(len(images))]
+    finally:
+        rawfit.refine_markers = present
+    return seconds, float(np.nanmax(np.abs(np.stack(ends) - np.stack(other))))
+
+
 def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi: np.ndarray) -> dict[str, float]:
     """Mean milliseconds per projection spent in each step (module functions wrapped)."""
     spent: dict[str, float] = {}
@@ -94,10 +135,30 @@ def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi
     return out
 
 
+def print_first_pass(ms, total_no_fit, against) -> None:  # type: ignore[no-untyped-def]
+    """The first pass's figures: with the fit, without it, with that of ``against``
+    (``(revision, seconds, largest end difference)`` or None)."""
+    figures = (("median per projection", np.median(ms)), ("mean per projection", ms.mean()), ("max", ms.max()))
+    for label, value in figures:
+        print(f"{'identification, ' + label:44s} {value:8.2f}")
+    no_fit_ms = 1000 * float(np.median(total_no_fit))
+    print(
+        f"{'  the same without the raw-image fit, median':44s} {no_fit_ms:8.2f}   ratio {np.median(ms) / no_fit_ms:.2f}"
+    )
+    if against is not None:
+        revision, seconds, ends_diff = against
+        rev_ms = 1000 * float(np.median(seconds))
+        print(f"{'  the same with the fit of ' + revision + ', median':44s} {rev_ms:8.2f}   "
+              f"ratio {np.median(ms) / rev_ms:.2f}; ends differ by at most {ends_diff:.1e} px")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument(
+        "--against", metavar="REV", help="also time the first pass with the raw-image fit of git revision REV"
+    )
     args = parser.parse_args()
     geometry = Geometry()
     sim = simulate("TRM", reference_mm=TWO_MARKER_REFERENCE_MM, n_frames=args.frames, interval_s=60.0 / args.frames)
@@ -108,6 +169,9 @@ def main() -> None:
     total = first_pass_seconds(images, geometry, x, phi, args.repeat)
     # the third round's first pass, same frames, right after
     total_no_fit = first_pass_seconds(images, geometry, x, phi, args.repeat, DetectorSettings(raw_fit=False))
+    total_rev, ends_diff = [], 0.0
+    if args.against:
+        total_rev, ends_diff = first_pass_with_rawfit_of(args.against, images, geometry, x, phi, args.repeat)
     templates = bar_templates()
     box = attenuation_image(images[0][230:430, 410:610], 1.5)
 
@@ -141,13 +205,7 @@ def main() -> None:
         f"{len(images)} projections, best of {args.repeat}"
     )
     print(f"{'stage':44s} {'ms':>8s}")
-    figures = (("median per projection", np.median(ms)), ("mean per projection", ms.mean()), ("max", ms.max()))
-    for label, value in figures:
-        print(f"{'identification, ' + label:44s} {value:8.2f}")
-    no_fit_ms = 1000 * float(np.median(total_no_fit))
-    print(
-        f"{'  the same without the raw-image fit, median':44s} {no_fit_ms:8.2f}   ratio {np.median(ms) / no_fit_ms:.2f}"
-    )
+    print_first_pass(ms, total_no_fit, (args.against, total_rev, ends_diff) if args.against else None)
     print("time per projection in each step (one more pass, mean):")
     for name, value in stages.items():
         print(f"  {name:42s} {value:8.2f}")
