@@ -20,24 +20,13 @@ import argparse
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from pm3opt.online import OnlineEstimator, OnlineSettings
+from pm3opt.online import OnlineEstimator, OnlineSettings, feed_problem_frame
 from pm3opt.simulate import simulate
 
 ARC_LENGTHS = (10, 100, 1000, 5000)
-
-
-def _feed(estimator: OnlineEstimator, problem: Any, k: int) -> None:
-    """One update of ``estimator`` with frame ``k`` of ``problem`` (as :func:`replay_problem` does)."""
-    phi = problem.kv_source_deg[k]
-    estimator.update(
-        float(problem.time_s[k]), problem.sources_mm[k], problem.directions[k], problem.mask[k],
-        frame=int(problem.frame[k]), gantry_deg=float(problem.gantry_deg[k]),
-        phi_deg=float(phi) if np.isfinite(phi) else None,
-    )  # fmt: skip
 
 
 def update_latencies(seeds: int, forms: dict[str, OnlineSettings]) -> dict[str, dict[int, np.ndarray]]:
@@ -56,12 +45,12 @@ def update_latencies(seeds: int, forms: dict[str, OnlineSettings]) -> dict[str, 
             for n in ARC_LENGTHS:
                 estimator = OnlineEstimator(problem.reference_mm, settings, geometry=problem.geometry)
                 for k in range(n):
-                    _feed(estimator, problem, k)
+                    feed_problem_frame(estimator, problem, k)
                 warm[label, n] = estimator
         for j in range(max(min(n, 100) for n in ARC_LENGTHS)):
             for (_label, n), estimator in warm.items():
                 if j < min(n, 100):
-                    _feed(estimator, problem, n + j)
+                    feed_problem_frame(estimator, problem, n + j)
         for (label, n), estimator in warm.items():
             samples[label][n].extend(estimator.causal().latency_ms[n : n + min(n, 100)].tolist())
     return {label: {n: np.array(v) for n, v in per.items()} for label, per in samples.items()}

@@ -101,6 +101,7 @@ __all__ = [
     "OnlinePose",
     "OnlineSettings",
     "RunningGaussianModel",
+    "feed_problem_frame",
     "replay_problem",
 ]
 
@@ -1220,13 +1221,18 @@ def replay_problem(
     """Feed every frame of a :class:`~pm3opt.problem.Problem` to a new estimator, in time order."""
     estimator = OnlineEstimator(problem.reference_mm, settings, geometry=problem.geometry, model=model)
     for k in range(problem.n_frames):
-        phi = problem.kv_source_deg[k]
-        estimator.update(
-            float(problem.time_s[k]), problem.sources_mm[k], problem.directions[k], problem.mask[k],
-            frame=int(problem.frame[k]), gantry_deg=float(problem.gantry_deg[k]),
-            phi_deg=float(phi) if np.isfinite(phi) else None,
-        )  # fmt: skip
+        feed_problem_frame(estimator, problem, k)
     return estimator
+
+
+def feed_problem_frame(estimator: OnlineEstimator, problem: Any, k: int) -> OnlinePose:
+    """One update of ``estimator`` with the rays of frame ``k`` of a :class:`~pm3opt.problem.Problem`."""
+    phi = problem.kv_source_deg[k]
+    return estimator.update(
+        float(problem.time_s[k]), problem.sources_mm[k], problem.directions[k], problem.mask[k],
+        frame=int(problem.frame[k]), gantry_deg=float(problem.gantry_deg[k]),
+        phi_deg=float(phi) if np.isfinite(phi) else None,
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- files
