@@ -8,11 +8,14 @@ beside eight calls of OpenCV's ``matchTemplate`` on the same box, and reading on
 TIFF and one DICOM file; then the tracking-aided second pass over the same arc
 (:func:`pm3opt.detect.tracking.reidentify_arc`: the reconstruction's share and the
 re-identification per projection, reported separately). The first pass is also timed with
-the raw-image end fit switched off (``raw_fit=False``), on the same frames right after.
-With ``--against REV`` the first pass is also timed with the raw-image fit of git revision
-``REV`` (its ``pm3opt/detect/rawfit.py`` loaded beside the present one), right after, on the
-same frames, and the largest difference of the ends printed: a speed change of the fit
-measured before and after in one run.
+the raw-image end fit switched off (``raw_fit=False``), frame by frame in turn with the
+default (each frame: the default, then without the fit, each best of ``--repeat``), so that
+a change of the machine's load falls on both alike. With ``--against REV`` the first pass of
+git revision ``REV`` (its whole ``pm3opt`` package, from ``git archive``, imported beside the
+present one as ``pm3opt_at_rev``) is timed in the same turn, on the same frames, and the
+largest difference of its ends from the present ones printed: a speed change measured
+before and after in one run. Wall-clock and CPU time (``time.process_time``, this process)
+are printed side by side.
 The paper reports about 310 ms per projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
 the load average is printed beside the figures.
 
@@ -22,7 +25,7 @@ Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3] [--against m
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import os
 import subprocess
 import sys
@@ -43,12 +46,18 @@ from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, iter_arc_images, wri
 
 
 def best_of(fn, repeat: int) -> float:
-    times = []
+    return best_of_wall_cpu(fn, repeat)[0]
+
+
+def best_of_wall_cpu(fn, repeat: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Shortest wall-clock and shortest CPU seconds of ``repeat`` calls of ``fn``."""
+    walls, cpus = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus)
 
 
 STAGES = {
@@ -62,44 +71,59 @@ STAGES = {
 }
 
 
-def first_pass_seconds(images, geometry, x, phi, repeat, settings=None) -> list[float]:  # type: ignore[no-untyped-def]
-    """Best of ``repeat`` seconds of the first pass on each image."""
-    return [best_of(lambda k=k: identify_endpoints(images[k], geometry, x, phi[k], settings), repeat)
-            for k in range(len(images))]  # fmt: skip
+def first_pass_in_turn(images, geometry, x, phi, repeat, runners):  # type: ignore[no-untyped-def]
+    """Wall-clock and CPU seconds (each best of ``repeat``), shape (len(runners), frames, 2),
+    of each first pass ``runners[i](image, phi)`` on each image, the runners in turn frame by
+    frame (a change of load falls on all alike)."""
+    out = np.zeros((len(runners), len(images), 2))
+    for k in range(len(images)):
+        for i, run in enumerate(runners):
+            out[i, k] = best_of_wall_cpu(lambda run=run, k=k: run(images[k], phi[k]), repeat)
+    return out
 
 
-def rawfit_of_revision(revision: str):  # type: ignore[no-untyped-def]
-    """The module ``pm3opt/detect/rawfit.py`` as it was at git ``revision`` (loaded from
-    ``git show`` into a temporary file, as ``pm3opt.detect._rawfit_at_revision``)."""
+def package_of_revision(revision: str, folder: Path):  # type: ignore[no-untyped-def]
+    """The ``pm3opt`` package as it was at git ``revision``, extracted by ``git archive`` into
+    ``folder`` and imported as ``pm3opt_at_rev`` (its imports are relative, so it runs
+    beside the present package)."""
+    import tarfile
+
     root = Path(__file__).resolve().parents[1]
-    text = subprocess.run(["git", "show", f"{revision}:pm3opt/detect/rawfit.py"], cwd=root, check=True,
-                          capture_output=True, text=True).stdout  # fmt: skip
-    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
-        f.write(text)
-    name = "pm3opt.detect._rawfit_at_revision"
-    spec = importlib.util.spec_from_file_location(name, f.name)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    os.unlink(f.name)
-    return module
-
-
-def first_pass_with_rawfit_of(revision, images, geometry, x, phi, repeat):  # type: ignore[no-untyped-def]
-    """Seconds of the first pass on each image with the raw-image fit of ``revision``
-    (best of ``repeat``), and the largest difference of its ends from the present fit's."""
-    import pm3opt.detect.rawfit as rawfit
-
-    present = rawfit.refine_markers
-    ends = [identify_endpoints(images[k], geometry, x, phi[k]).pixels for k in range(len(images))]
-    rawfit.refine_markers = rawfit_of_revision(revision).refine_markers
+    archive = subprocess.run(["git", "archive", "--format=tar", revision, "pm3opt"], cwd=root, check=True,
+                             capture_output=True).stdout  # fmt: skip
+    target = folder / "rev"
+    with tarfile.open(fileobj=__import__("io").BytesIO(archive)) as tar:
+        tar.extractall(target, filter="data")
+    (target / "pm3opt").rename(target / "pm3opt_at_rev")
+    sys.path.insert(0, str(target))
     try:
-        seconds = first_pass_seconds(images, geometry, x, phi, repeat)
-        other = [identify_endpoints(images[k], geometry, x, phi[k]).pixels for k in range(len(images))]
+        return importlib.import_module("pm3opt_at_rev.detect"), importlib.import_module("pm3opt_at_rev.geometry")
     finally:
-        rawfit.refine_markers = present
-    return seconds, float(np.nanmax(np.abs(np.stack(ends) - np.stack(other))))
+        sys.path.remove(str(target))
+
+
+def add_revision(revision, folder, runners, labels, images, geometry, x, phi):  # type: ignore[no-untyped-def]
+    """Add the first pass of git ``revision`` (:func:`package_of_revision`) to ``runners`` and
+    ``labels``; returns ``(revision, largest difference of its ends from the present ones)``."""
+    rev_detect, rev_geometry = package_of_revision(revision, folder)
+    rev_geo = rev_geometry.Geometry()
+    runners.append(lambda im, p: rev_detect.identify_endpoints(im, rev_geo, x, p))
+    labels.append(f"the first pass of {revision}")
+    rev_ends = np.stack([rev_detect.identify_endpoints(im, rev_geo, x, p).pixels for im, p in zip(images, phi)])
+    ends = np.stack([identify_endpoints(im, geometry, x, p).pixels for im, p in zip(images, phi)])
+    return revision, float(np.nanmax(np.abs(ends - rev_ends)))
+
+
+def reading_seconds(image, geometry, repeat):  # type: ignore[no-untyped-def]
+    """Seconds to read one 16-bit TIFF and one DICOM file (listing and pixels), best of ``repeat``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        write_image(folder / "tif" / "a.tif", image)
+        (folder / "tif" / "frames.csv").write_text("frame,time_s,gantry_deg,file\n0,0,0,a.tif\n")
+        write_dicom(folder / "dcm" / "a.dcm", image, geometry, instance_number=1, time_s=0.0, gantry_deg=0.0)
+        read_tif = best_of(lambda: read_image_folder(folder / "tif", geometry)[0][0].load(), repeat)
+        read_dcm = best_of(lambda: read_image_folder(folder / "dcm", geometry)[0][0].load(), repeat)
+    return read_tif, read_dcm
 
 
 def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi: np.ndarray) -> dict[str, float]:
@@ -135,21 +159,21 @@ def time_stages(images: list[np.ndarray], geometry: Geometry, x: np.ndarray, phi
     return out
 
 
-def print_first_pass(ms, total_no_fit, against) -> None:  # type: ignore[no-untyped-def]
-    """The first pass's figures: with the fit, without it, with that of ``against``
-    (``(revision, seconds, largest end difference)`` or None)."""
-    figures = (("median per projection", np.median(ms)), ("mean per projection", ms.mean()), ("max", ms.max()))
+def print_first_pass(ms, labels, against) -> None:  # type: ignore[no-untyped-def]
+    """The first pass's figures, ``ms`` (runners, frames, wall/CPU) milliseconds: the default
+    first, then the others (``labels``) with their ratio to it, medians; ``against``:
+    ``(revision, largest end difference)`` or None."""
+    wall = ms[0, :, 0]
+    figures = (("median per projection", np.median(wall)), ("mean per projection", wall.mean()), ("max", wall.max()))
     for label, value in figures:
         print(f"{'identification, ' + label:44s} {value:8.2f}")
-    no_fit_ms = 1000 * float(np.median(total_no_fit))
-    print(
-        f"{'  the same without the raw-image fit, median':44s} {no_fit_ms:8.2f}   ratio {np.median(ms) / no_fit_ms:.2f}"
-    )
+    print(f"{'  CPU time, median per projection':44s} {np.median(ms[0, :, 1]):8.2f}")
+    for i, label in enumerate(labels, start=1):
+        w, c = np.median(ms[i], axis=0)
+        print(f"{'  ' + label + ', median':44s} {w:8.2f}   ratio {np.median(wall) / w:.2f}; "
+              f"CPU {c:.2f}, ratio {np.median(ms[0, :, 1]) / c:.2f}")  # fmt: skip
     if against is not None:
-        revision, seconds, ends_diff = against
-        rev_ms = 1000 * float(np.median(seconds))
-        print(f"{'  the same with the fit of ' + revision + ', median':44s} {rev_ms:8.2f}   "
-              f"ratio {np.median(ms) / rev_ms:.2f}; ends differ by at most {ends_diff:.1e} px")  # fmt: skip
+        print(f"  ends of {against[0]} and the present differ by at most {against[1]:.1e} px")
 
 
 def main() -> None:
@@ -157,7 +181,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument(
-        "--against", metavar="REV", help="also time the first pass with the raw-image fit of git revision REV"
+        "--against", metavar="REV", help="also time the first pass of git revision REV, in turn with the present one"
     )
     args = parser.parse_args()
     geometry = Geometry()
@@ -166,12 +190,15 @@ def main() -> None:
     images = list(iter_arc_images(geometry, sim.truth_points_mm, phi, rotations=sim.truth_rotations, seed=0))
     x = TWO_MARKER_REFERENCE_MM
     identify_endpoints(images[0], geometry, x, phi[0])  # warm up OpenCV and the template cache
-    total = first_pass_seconds(images, geometry, x, phi, args.repeat)
-    # the third round's first pass, same frames, right after
-    total_no_fit = first_pass_seconds(images, geometry, x, phi, args.repeat, DetectorSettings(raw_fit=False))
-    total_rev, ends_diff = [], 0.0
-    if args.against:
-        total_rev, ends_diff = first_pass_with_rawfit_of(args.against, images, geometry, x, phi, args.repeat)
+    no_fit = DetectorSettings(raw_fit=False)
+    runners = [lambda im, p: identify_endpoints(im, geometry, x, p),
+               lambda im, p: identify_endpoints(im, geometry, x, p, no_fit)]  # fmt: skip
+    labels = ["the same without the raw-image fit"]
+    against = None
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.against:
+            against = add_revision(args.against, Path(tmp), runners, labels, images, geometry, x, phi)
+        seconds = first_pass_in_turn(images, geometry, x, phi, args.repeat, runners)
     templates = bar_templates()
     box = attenuation_image(images[0][230:430, 410:610], 1.5)
 
@@ -184,14 +211,8 @@ def main() -> None:
     fft_ms = 1000 * best_of(lambda: match_orientations(box, templates), args.repeat * 5)
     opencv_ms = 1000 * best_of(opencv_matching, args.repeat * 5)
     stages = time_stages(images, geometry, x, phi)
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp)
-        write_image(folder / "tif" / "a.tif", images[0])
-        (folder / "tif" / "frames.csv").write_text("frame,time_s,gantry_deg,file\n0,0,0,a.tif\n")
-        write_dicom(folder / "dcm" / "a.dcm", images[0], geometry, instance_number=1, time_s=0.0, gantry_deg=0.0)
-        read_tif = best_of(lambda: read_image_folder(folder / "tif", geometry)[0][0].load(), args.repeat * 5)
-        read_dcm = best_of(lambda: read_image_folder(folder / "dcm", geometry)[0][0].load(), args.repeat * 5)
-    ms = 1000 * np.array(total)
+    read_tif, read_dcm = reading_seconds(images[0], geometry, args.repeat * 5)
+    ms = 1000 * seconds
     first = [identify_endpoints(images[k], geometry, x, phi[k]) for k in range(len(images))]
     t0 = time.perf_counter()
     arc = reidentify_arc(
@@ -205,7 +226,7 @@ def main() -> None:
         f"{len(images)} projections, best of {args.repeat}"
     )
     print(f"{'stage':44s} {'ms':>8s}")
-    print_first_pass(ms, total_no_fit, (args.against, total_rev, ends_diff) if args.against else None)
+    print_first_pass(ms, labels, against)
     print("time per projection in each step (one more pass, mean):")
     for name, value in stages.items():
         print(f"  {name:42s} {value:8.2f}")
@@ -217,7 +238,7 @@ def main() -> None:
     print(f"{'second pass, all included / projection':44s} {second_total_ms:8.2f}")
     print(
         "paper (Matlab): 310 ms per projection; goal <= 10 ms; "
-        f"median speed-up over the paper {310 / np.median(ms):.0f}x"
+        f"median speed-up over the paper {310 / np.median(ms[0, :, 0]):.0f}x"
     )
 
 

@@ -271,22 +271,23 @@ def _fit_edge(
         return t_start
     tt, pp = t[near], profile[near]
     t_e = t_start + np.arange(-search_px, search_px + 1e-4, 0.1)
-    best_t, best_cost = t_start, np.inf
-    for s in EDGE_WIDTHS_PX:
-        phi = ndtr(direction * (t_e[:, None] - tt[None, :]) / s)  # (E, S)
-        # Closed-form A, b per candidate: regression of pp on [phi, 1].
-        n = tt.size
-        sx, sy = phi.sum(axis=1), pp.sum()
-        sxx, sxy = np.sum(phi * phi, axis=1), phi @ pp
-        det = n * sxx - sx * sx
-        amp = np.where(det > 1e-12, (n * sxy - sx * sy) / np.maximum(det, 1e-12), 0.0)
-        off = (sy - amp * sx) / n
-        cost = np.sum((pp[None, :] - off[:, None] - amp[:, None] * phi) ** 2, axis=1)
-        cost = np.where(amp > 0, cost, np.inf)
-        k = int(np.argmin(cost))
-        if cost[k] < best_cost:
-            best_cost, best_t = float(cost[k]), float(t_e[k])
-    return best_t
+    widths = np.array(EDGE_WIDTHS_PX)[:, None, None]
+    # All widths at once: phi (W, E, S); closed-form A, b per candidate: regression of pp on [phi, 1].
+    phi = ndtr(direction * (t_e[None, :, None] - tt[None, None, :]) / widths)
+    n = tt.size
+    sx, sy = phi.sum(axis=2), pp.sum()
+    sxx, sxy = np.sum(phi * phi, axis=2), phi @ pp
+    det = n * sxx - sx * sx
+    amp = np.where(det > 1e-12, (n * sxy - sx * sy) / np.maximum(det, 1e-12), 0.0)
+    off = (sy - amp * sx) / n
+    cost = np.sum((pp - off[:, :, None] - amp[:, :, None] * phi) ** 2, axis=2)
+    cost = np.where(amp > 0, cost, np.inf)
+    # The first width's best unless another's is strictly lower (the order of a loop over widths).
+    best = cost.min(axis=1)
+    w = int(np.argmin(best))
+    if not np.isfinite(best[w]):
+        return t_start
+    return float(t_e[int(np.argmin(cost[w]))])
 
 
 def assign_markers(
