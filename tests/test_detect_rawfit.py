@@ -125,3 +125,28 @@ def test_the_fast_bar_agrees_with_a_direct_evaluation_of_the_model():
     s = np.exp(log_s)
     direct = np.exp(log_a) * np.exp(-(e**2) / (2 * s**2)) * (ndtr(t / s) - ndtr((t - length) / s))
     np.testing.assert_allclose(bar_and_jacobian(TRUE_BAR, x, y)[0], direct, rtol=1e-12, atol=1e-15)
+
+
+def test_the_fit_window_helpers_equal_the_plain_formulas():
+    """The window's pixels, background basis and median weight (written for speed) against
+    :func:`~pm3opt.detect.joint._pixels_near`, the powers ``X^i Y^k`` and ``np.median``: equal."""
+    from pm3opt.detect.joint import _pixels_near
+    from pm3opt.detect.rawfit import _background_basis, _median, _window_pixels
+
+    rng = np.random.default_rng(6)
+    for _ in range(40):
+        ends = rng.uniform(-5, 60, (int(rng.integers(1, 3)), 2, 2))
+        reach = float(rng.uniform(2, 8))
+        x, y = _pixels_near(ends, (50, 56), reach)
+        fast = _window_pixels(ends, (50, 56), reach)
+        np.testing.assert_array_equal(fast[0], x)
+        np.testing.assert_array_equal(fast[1], y)
+        if x.size < 2:
+            continue
+        cx, cy, scale = x.mean(), y.mean(), max(float(np.ptp(x)), float(np.ptp(y)), 1.0) / 2.0
+        X, Y = (x - cx) / scale, (y - cy) / scale
+        for degree in (1, 2, 3):
+            powers = [X**i * Y**k for n in range(degree + 1) for i in range(n, -1, -1) for k in [n - i]]
+            np.testing.assert_array_equal(_background_basis(x, y, degree), np.stack(powers, axis=1))
+        counts = rng.poisson(200.0, x.size).astype(float)
+        assert _median(counts) == np.median(counts) and _median(counts[1:]) == np.median(counts[1:])

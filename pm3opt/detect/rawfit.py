@@ -39,8 +39,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-from .joint import _pixels_near
+from scipy.special import ndtr
 
 __all__ = ["RawFit", "Solution", "bar_and_jacobian", "levenberg_marquardt", "refine_markers", "refine_raw"]
 
@@ -89,8 +88,6 @@ def _bar(params: FloatArray, xy: FloatArray, jt: FloatArray | None) -> FloatArra
     (the windows hold a few hundred pixels, so each operation's overhead counts): the
     along/across coordinates by one 2 x 2 product, the three Gaussians by one ``exp`` and
     the two edge integrals by one ``ndtr``, the end columns by one 4 x 4 product."""
-    from scipy.special import ndtr
-
     x0, y0, x1, y1, log_a, log_s, bend = (float(v) for v in params[:7])
     amp, s = math.exp(min(max(log_a, -30.0), 5.0)), math.exp(min(max(log_s, -3.0), 3.0))
     dx, dy = x1 - x0, y1 - y0
@@ -128,26 +125,63 @@ def _bar(params: FloatArray, xy: FloatArray, jt: FloatArray | None) -> FloatArra
 
 
 def _background_basis(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
-    """Monomials of degree <= ``degree`` in the window's centred, scaled coordinates."""
+    """Monomials of degree <= ``degree`` in the window's centred, scaled coordinates, shape
+    (n, k): ``1, X, Y, X^2, XY, Y^2, ...`` (``X^i Y^k``, ``i`` falling within each degree)."""
     cx, cy = x.mean(), y.mean()
-    scale = max(float(np.ptp(x)), float(np.ptp(y)), 1.0) / 2.0
+    scale = max(float(x.max() - x.min()), float(y.max() - y.min()), 1.0) / 2.0
     X, Y = (x - cx) / scale, (y - cy) / scale
-    cols = [X**i * Y**k for n in range(degree + 1) for i in range(n, -1, -1) for k in [n - i]]
+    if degree <= 2:  # the default, by products (equal to the powers below: x**2 is x*x, x**0 * y is y)
+        cols = [np.ones_like(X), X, Y, X * X, X * Y, Y * Y][: (degree + 1) * (degree + 2) // 2]
+    else:
+        cols = [X**i * Y**k for n in range(degree + 1) for i in range(n, -1, -1) for k in [n - i]]
     return np.stack(cols, axis=1)
+
+
+def _window_pixels(ends: FloatArray, shape: tuple[int, int], reach_px: float) -> tuple[FloatArray, FloatArray]:
+    """Pixel centres ``(x, y)`` within ``reach_px`` of any of the segments ``ends`` (m, 2, 2)
+    in an image of ``shape``, in row-major order (the distance of
+    :func:`~.joint._point_segment_px`, computed on the bounding box by broadcasting)."""
+    h, w = shape
+    lo = np.floor(ends.reshape(-1, 2).min(axis=0) - reach_px).astype(int)
+    hi = np.ceil(ends.reshape(-1, 2).max(axis=0) + reach_px).astype(int)
+    c0, r0 = max(lo[0], 0), max(lo[1], 0)
+    c1, r1 = min(hi[0], w - 1), min(hi[1], h - 1)
+    if c1 < c0 or r1 < r0:
+        return np.zeros(0), np.zeros(0)
+    cols, rows = np.arange(c0, c1 + 1, dtype=float), np.arange(r0, r1 + 1, dtype=float)
+    near = np.zeros((rows.size, cols.size), dtype=bool)
+    for seg in ends:
+        d0, d1 = float(seg[1, 0] - seg[0, 0]), float(seg[1, 1] - seg[0, 1])
+        rx, ry = (cols - seg[0, 0])[None, :], (rows - seg[0, 1])[:, None]
+        t = np.clip((rx * d0 + ry * d1) / max(d0 * d0 + d1 * d1, 1e-12), 0.0, 1.0)
+        near |= np.hypot(rx - t * d0, ry - t * d1) <= reach_px
+    iy, ix = np.nonzero(near)
+    return cols[ix], rows[iy]
+
+
+def _median(values: FloatArray) -> float:
+    """``np.median`` of a 1-D array (the same value: the middle one, or the mean of the two)."""
+    n = values.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, [k - 1, k])
+    return float((part[k - 1] + part[k]) / 2.0)
 
 
 def _start(ends: FloatArray, data: FloatArray, xy: FloatArray, basis: FloatArray,
            weight: FloatArray, blur_px: float) -> FloatArray:  # fmt: skip
     """Starting params: the given ends and shape, amplitudes and background by weighted
     linear least squares (the model is linear in them; normal equations, a few columns)."""
-    shape = np.log([1.0, blur_px])
-    bars = [_bar(np.r_[seg.ravel(), shape, 0.0], xy, None) for seg in ends]
+    log_blur = math.log(blur_px)
+    bars = [_bar(np.array([*seg.ravel().tolist(), 0.0, log_blur, 0.0]), xy, None) for seg in ends]
     design = np.vstack([*bars, basis.T]) * weight
-    solved = _solve_positive(design @ design.T, design @ (data * weight))
-    coef = np.linalg.lstsq(design.T, data * weight, rcond=None)[0] if solved is None else solved
-    amps = np.maximum(coef[: len(ends)], 1e-3 * max(float(np.std(data)), 1e-6))
-    params = [np.r_[seg.ravel(), np.log(a), shape[1:], 0.0] for seg, a in zip(ends, amps)]
-    return np.concatenate([*params, coef[len(ends) :]])
+    target = data * weight
+    solved = _solve_positive(design @ design.T, design @ target)
+    coef = np.linalg.lstsq(design.T, target, rcond=None)[0] if solved is None else solved
+    floor = 1e-3 * max(float(np.std(data)), 1e-6)
+    params = [[*seg.ravel().tolist(), math.log(max(float(a), floor)), log_blur, 0.0] for seg, a in zip(ends, coef)]
+    return np.concatenate([np.array(params).ravel(), coef[len(ends) :]])
 
 
 def refine_raw(
@@ -175,7 +209,7 @@ def refine_raw(
     m = ends.shape[0]
     nan = np.full((m, 2, 2), np.nan)
     keep = RawFit(ends, nan, np.full(m, np.nan), np.full(m, np.nan), False)
-    x, y = _pixels_near(ends, attenuation.shape, reach_px)
+    x, y = _window_pixels(ends, attenuation.shape, reach_px)
     basis = _background_basis(x, y, background_degree) if x.size else np.zeros((0, 1))
     n_par = m * _N_BAR + basis.shape[1]
     if x.size < 2 * n_par or np.any(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=-1) < 2.0):
@@ -186,7 +220,7 @@ def refine_raw(
         weight = np.ones(x.size)
     else:
         counts = np.maximum(np.asarray(intensity[iy, ix], dtype=float), 1.0)
-        weight = np.sqrt(counts / np.median(counts))
+        weight = np.sqrt(counts / _median(counts))
     xy = np.stack([x, y])
     p0 = _start(ends, data, xy, basis, weight, blur_px)
 
@@ -313,22 +347,31 @@ def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: floa
     p = np.asarray(res.x, dtype=float)
     bars = p[: m * _N_BAR].reshape(m, _N_BAR)
     new = bars[:, :4].reshape(m, 2, 2)
-    length = np.linalg.norm(new[:, 1] - new[:, 0], axis=-1)
     amp, s = np.exp(np.clip(bars[:, 4:6], -30.0, 5.0)).T
-    sane = (
-        res.converged
-        and np.all(np.isfinite(p))
-        and float(np.max(np.linalg.norm(new - ends, axis=-1))) <= max_move_px
-        and np.all((s > 0.2) & (s < 3.0) & (np.abs(bars[:, 6]) < 0.25 * length))
-    )
-    if not sane:
+    if not (res.converged and np.all(np.isfinite(p))):
+        return keep
+    moves = [
+        math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(new.reshape(-1, 2).tolist(), ends.reshape(-1, 2).tolist())
+    ]
+    for (x0, y0, x1, y1, _, _, bend), blur in zip(bars.tolist(), s.tolist()):
+        if not (0.2 < blur < 3.0 and abs(bend) < 0.25 * math.hypot(x1 - x0, y1 - y0)):
+            return keep
+    if max(moves) > max_move_px:
         return keep
     jac = np.asarray(res.jac, dtype=float)
-    sigma2 = float(np.sum(np.asarray(res.fun) ** 2)) / max(dof, 1)
-    try:
-        cov = np.linalg.inv(jac.T @ jac) * sigma2
-    except np.linalg.LinAlgError:
+    fun = np.asarray(res.fun, dtype=float)
+    sigma2 = float(fun @ fun) / max(dof, 1)
+    diagonal = _inverse_diagonal(jac.T @ jac)
+    if diagonal is None:
         return keep
     idx = (np.arange(m)[:, None] * _N_BAR + np.arange(4)[None, :]).ravel()
-    sd = np.sqrt(np.maximum(np.diag(cov)[idx], 0.0)).reshape(m, 2, 2)
+    sd = np.sqrt(np.maximum(diagonal[idx] * sigma2, 0.0)).reshape(m, 2, 2)
     return RawFit(new, sd, amp, s, True)
+
+
+def _inverse_diagonal(a: FloatArray) -> FloatArray | None:
+    """The diagonal of ``a^-1`` for a symmetric ``a`` (:func:`_solve_positive` of the
+    identity: LAPACK's Cholesky where ``a`` is positive definite); None where ``a`` is
+    singular."""
+    inverse = _solve_positive(a, np.eye(a.shape[0]))
+    return None if inverse is None else np.asarray(inverse.diagonal(), dtype=float)
