@@ -130,8 +130,9 @@ def test_the_fast_bar_agrees_with_a_direct_evaluation_of_the_model():
 def test_the_fit_window_helpers_equal_the_plain_formulas():
     """The window's pixels, background basis and median weight (written for speed) against
     :func:`~pm3opt.detect.joint._pixels_near`, the powers ``X^i Y^k`` and ``np.median``: equal."""
+    from pm3opt.detect.endpoints import median
     from pm3opt.detect.joint import _pixels_near
-    from pm3opt.detect.rawfit import _background_basis, _median, _window_pixels
+    from pm3opt.detect.rawfit import _background_basis, _window_pixels
 
     rng = np.random.default_rng(6)
     for _ in range(40):
@@ -149,4 +150,6 @@ def test_the_fit_window_helpers_equal_the_plain_formulas():
             powers = [X**i * Y**k for n in range(degree + 1) for i in range(n, -1, -1) for k in [n - i]]
             np.testing.assert_array_equal(_background_basis(x, y, degree), np.stack(powers, axis=1))
         counts = rng.poisson(200.0, x.size).astype(float)
-        assert _median(counts) == np.median(counts) and _median(counts[1:]) == np.median(counts[1:])
+        assert median(counts) == np.median(counts) and median(counts[1:]) == np.median(counts[1:])
+        counts[3] = np.nan
+        assert np.isnan(median(counts)) and np.isnan(median(counts[1:]))

@@ -53,6 +53,7 @@ standard deviation (1.4826 MAD) of ``p`` outside the marker.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -157,7 +158,7 @@ def _group_axis(
     weights = np.maximum(lap[rows, cols].astype(float), 1e-6)
     x, y = cols.astype(float), rows.astype(float)
     centre = np.array([np.sum(weights * x), np.sum(weights * y)]) / weights.sum()
-    cov = np.cov(np.stack([x, y]), aweights=weights) if len(x) > 2 else np.eye(2)
+    cov = _weighted_cov(np.stack([x, y]), weights) if len(x) > 2 else np.eye(2)
     _, vecs = np.linalg.eigh(cov)
     axis = vecs[:, 1]
     if np.dot(coarse_px[1] - coarse_px[0], axis) < 0:
@@ -167,6 +168,14 @@ def _group_axis(
     t1 = float(np.dot(coarse_px[1] - centre, axis))
     t = np.arange(t0 - extension_px, t1 + extension_px + step_px / 2, step_px)
     return centre, axis, normal, t0, t1, t
+
+
+def _weighted_cov(xy: FloatArray, weights: FloatArray) -> FloatArray:
+    """``np.cov(xy, aweights=weights)`` (rows: variables), the same operations without its
+    argument handling."""
+    total = weights.sum()
+    centred = xy - ((xy * weights).sum(axis=1) / total)[:, None]
+    return (centred @ (centred * weights).T) * (1.0 / (total - (weights * weights).sum() / total))
 
 
 def refine_endpoints(
@@ -443,15 +452,37 @@ _ACROSS = np.arange(-3.0, 3.01, 0.5)
 _SIDES = np.array([-6.0, -5.0, -4.0, 4.0, 5.0, 6.0])
 _GAUSS_ACROSS = np.exp(-0.5 * (np.arange(-2.0, 2.01, 0.5) / 1.0) ** 2)
 _GAUSS_ACROSS /= _GAUSS_ACROSS.sum()
+_OFFSETS = np.r_[_ACROSS, _SIDES]  # the samples of :func:`_strip`: across, then the sides
 
 
 def _smooth_along(p: FloatArray, step_px: float, sigma_px: float = 1.0) -> FloatArray:
     """A profile smoothed along the axis by a Gaussian of ``sigma_px`` (samples ``step_px`` apart)."""
+    kernel = _along_kernel(step_px, sigma_px)
+    return np.convolve(np.pad(p, kernel.size // 2, mode="edge"), kernel, mode="valid")
+
+
+@lru_cache(maxsize=16)
+def _along_kernel(step_px: float, sigma_px: float) -> FloatArray:
+    """The normalised Gaussian taps of :func:`_smooth_along` (read-only, cached)."""
     sigma = sigma_px / step_px
     taps = np.arange(-3 * int(sigma), 3 * int(sigma) + 1)
     kernel = np.exp(-0.5 * (taps / sigma) ** 2)
     kernel /= kernel.sum()
-    return np.convolve(np.pad(p, len(taps) // 2, mode="edge"), kernel, mode="valid")
+    kernel.setflags(write=False)
+    return kernel
+
+
+def median(values: FloatArray) -> float:
+    """``np.median`` of a 1-D array, the same value (the middle one, or the mean of the two;
+    NaN where one is NaN) at a fraction of its overhead (a partition)."""
+    n = values.size
+    if n == 0:
+        return float(np.median(values))
+    k = n // 2
+    part = np.partition(values, [k - 1, k, n - 1] if n % 2 == 0 else [k, n - 1])
+    if np.isnan(part[-1]):
+        return float("nan")
+    return float(part[k]) if n % 2 else float((part[k - 1] + part[k]) / 2.0)
 
 
 def _strip(
@@ -466,7 +497,7 @@ def _strip(
     minus the median of the six side samples at +-4-6 px, and the curve's offsets."""
     shift = coeffs[0] + coeffs[1] * t + coeffs[2] * t * t
     base = centre[None, :] + t[:, None] * axis[None, :] + shift[:, None] * normal[None, :]
-    offs = np.r_[_ACROSS, _SIDES]
+    offs = _OFFSETS
     pts = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
     values = _sample(image, pts[..., 0], pts[..., 1])
     background = np.sort(values[:, _ACROSS.size :], axis=1)[:, 2:4].mean(axis=1)  # median of the six
@@ -577,8 +608,8 @@ def refine_endpoints_profile(
     smoothed = smooth(profile)
     segment = _best_segment(t, smoothed, min_length_px, max_length_px, 0.5 * (t0 + t1))
     if segment is None:
-        noise = 1.4826 * float(np.median(np.abs(profile - np.median(profile)))) + 1e-9
-        return coarse_px.copy(), float(np.median(smoothed[inner]) / noise) if inner.any() else 0.0, False
+        noise = 1.4826 * median(np.abs(profile - median(profile))) + 1e-9
+        return coarse_px.copy(), median(smoothed[inner]) / noise if inner.any() else 0.0, False
     i, j = segment
 
     # Pass 3: the centre line over that plateau (the group may be a fragment whose axis is
@@ -604,10 +635,10 @@ def refine_endpoints_profile(
             final_curve = plateau_curve(ridge_new, shift_new, i, j)
     on = np.zeros(t.size, dtype=bool)
     on[i : j + 1] = True
-    plateau = float(np.median(smoothed[on]))
+    plateau = median(smoothed[on])
     off = ~on & ((t < t[i] - 2.0) | (t > t[j] + 2.0))
     resid = profile[off] if off.sum() >= 5 else profile
-    noise = 1.4826 * float(np.median(np.abs(resid - np.median(resid)))) + 1e-9
+    noise = 1.4826 * median(np.abs(resid - median(resid))) + 1e-9
     cnr = plateau / noise
     if plateau <= 0:
         return coarse_px.copy(), cnr, False

@@ -41,6 +41,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr
 
+from .endpoints import median
+
 __all__ = ["RawFit", "Solution", "bar_and_jacobian", "levenberg_marquardt", "refine_markers", "refine_raw"]
 
 FloatArray = NDArray[np.float64]
@@ -159,16 +161,6 @@ def _window_pixels(ends: FloatArray, shape: tuple[int, int], reach_px: float) ->
     return cols[ix], rows[iy]
 
 
-def _median(values: FloatArray) -> float:
-    """``np.median`` of a 1-D array (the same value: the middle one, or the mean of the two)."""
-    n = values.size
-    k = n // 2
-    if n % 2:
-        return float(np.partition(values, k)[k])
-    part = np.partition(values, [k - 1, k])
-    return float((part[k - 1] + part[k]) / 2.0)
-
-
 def _start(ends: FloatArray, data: FloatArray, xy: FloatArray, basis: FloatArray,
            weight: FloatArray, blur_px: float) -> FloatArray:  # fmt: skip
     """Starting params: the given ends and shape, amplitudes and background by weighted
@@ -220,7 +212,7 @@ def refine_raw(
         weight = np.ones(x.size)
     else:
         counts = np.maximum(np.asarray(intensity[iy, ix], dtype=float), 1.0)
-        weight = np.sqrt(counts / _median(counts))
+        weight = np.sqrt(counts / median(counts))
     xy = np.stack([x, y])
     p0 = _start(ends, data, xy, basis, weight, blur_px)
 
