@@ -458,7 +458,9 @@ _OFFSETS = np.r_[_ACROSS, _SIDES]  # the samples of :func:`_strip`: across, then
 def _smooth_along(p: FloatArray, step_px: float, sigma_px: float = 1.0) -> FloatArray:
     """A profile smoothed along the axis by a Gaussian of ``sigma_px`` (samples ``step_px`` apart)."""
     kernel = _along_kernel(step_px, sigma_px)
-    return np.convolve(np.pad(p, kernel.size // 2, mode="edge"), kernel, mode="valid")
+    edge = kernel.size // 2  # padded by repeating the end samples (np.pad's "edge")
+    padded = np.concatenate([np.full(edge, p[0]), p, np.full(edge, p[-1])])
+    return np.convolve(padded, kernel, mode="valid")
 
 
 @lru_cache(maxsize=16)
@@ -497,9 +499,10 @@ def _strip(
     minus the median of the six side samples at +-4-6 px, and the curve's offsets."""
     shift = coeffs[0] + coeffs[1] * t + coeffs[2] * t * t
     base = centre[None, :] + t[:, None] * axis[None, :] + shift[:, None] * normal[None, :]
-    offs = _OFFSETS
-    pts = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
-    values = _sample(image, pts[..., 0], pts[..., 1])
+    # The sample points base + offset * normal, per coordinate (T, offsets).
+    cols = base[:, 0, None] + _OFFSETS[None, :] * normal[0]
+    rows = base[:, 1, None] + _OFFSETS[None, :] * normal[1]
+    values = _sample(image, cols, rows)
     background = np.sort(values[:, _ACROSS.size :], axis=1)[:, 2:4].mean(axis=1)  # median of the six
     if BACKGROUND_SMOOTHING_PX > 0 and t.size > 1:
         background = _smooth_along(background, float(t[1] - t[0]), BACKGROUND_SMOOTHING_PX)
