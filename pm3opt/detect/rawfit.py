@@ -90,7 +90,7 @@ def _bar(params: FloatArray, xy: FloatArray, jt: FloatArray | None) -> FloatArra
     (the windows hold a few hundred pixels, so each operation's overhead counts): the
     along/across coordinates by one 2 x 2 product, the three Gaussians by one ``exp`` and
     the two edge integrals by one ``ndtr``, the end columns by one 4 x 4 product."""
-    x0, y0, x1, y1, log_a, log_s, bend = (float(v) for v in params[:7])
+    x0, y0, x1, y1, log_a, log_s, bend = params[:7].tolist()
     amp, s = math.exp(min(max(log_a, -30.0), 5.0)), math.exp(min(max(log_s, -3.0), 3.0))
     dx, dy = x1 - x0, y1 - y0
     length = max(math.hypot(dx, dy), 1e-6)
@@ -117,7 +117,7 @@ def _bar(params: FloatArray, xy: FloatArray, jt: FloatArray | None) -> FloatArra
     np.add(agf[1], (dm_do * (bend * 4.0 / length**3)) * (t * w), out=base[2])
     np.multiply(base[0] * o - dm_do * t, 1.0 / length, out=base[3])
     # d t / d p1 = o n / L, d o / d p1 = -t n / L, d L / d p1 = u; d / d p0 = -u resp. -n plus minus those.
-    mix = np.array([[-ux, uy, -ux, uy], [-uy, -ux, -uy, -ux], [0.0, 0.0, ux, -uy], [0.0, 0.0, uy, ux]])
+    mix = np.array([-ux, uy, -ux, uy, -uy, -ux, -uy, -ux, 0.0, 0.0, ux, -uy, 0.0, 0.0, uy, ux]).reshape(4, 4)
     np.matmul(mix, base, out=jt[:4])
     jt[4] = m
     fz = g[1:] * z[1:]
@@ -311,7 +311,7 @@ def levenberg_marquardt(
                 break
             continue
         p, r, jac, lam = p + step, r_new, jac_new, lam / 3.0
-        small = bool(np.all(np.abs(step) <= xtol * (np.abs(p) + xtol)))
+        small = all(abs(d) <= xtol * (abs(v) + xtol) for d, v in zip(step.tolist(), p.tolist()))
         if small or cost - cost_new <= ftol * cost:
             converged = True
             break
