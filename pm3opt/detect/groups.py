@@ -56,6 +56,11 @@ from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+try:  # the compiled kernel of connected_components(connection="strong"), see _strong_components
+    from scipy.sparse.csgraph._traversal import _connected_components_directed as _KERNEL
+except ImportError:  # pragma: no cover - another scipy layout: the public function
+    _KERNEL = None
+
 __all__ = ["Groups", "find_groups", "group_candidates", "line_r2"]
 
 FloatArray = NDArray[np.float64]
@@ -259,8 +264,7 @@ def _group(
     indptr[0] = 0
     indptr[1 : m + 2] = pixels.eights[: m + 1]
     indptr[m + 2 :] = pixels.ks[1 : m + 1] + 8 * m
-    graph = csr_matrix((np.ones(indices.size), indices, indptr), shape=(2 * m + 1,) * 2)
-    _, component = connected_components(graph, directed=True, connection="strong")
+    component = _strong_components(indices, indptr)
     # scipy numbers the components in the order of their first node (checked): node 0
     # has 0 and the groups come next, in the order of their first candidate.
     group = component[1 : m + 1].astype(np.int64) - 1
@@ -287,6 +291,24 @@ def _group(
     merges, merged_sizes = _merge(members.tolist(), region_of[members].tolist(), moments, merge_max_px, merge_min_r2)
     counted += sum(n >= min_group_px for n in merged_sizes) - int(np.count_nonzero(sizes[members] >= min_group_px))
     return _Grouping(float(threshold), active, group, g, np.array(merges, dtype=np.int64).reshape(-1, 2), counted)
+
+
+def _strong_components(indices: NDArray[np.int32], indptr: NDArray[np.int32]) -> NDArray[np.int32]:
+    """Component label per node of the graph given in CSR form (``indices``, ``indptr``,
+    int32): scipy's ``connected_components(directed=True, connection="strong")``. Its compiled
+    kernel is called directly where scipy has it under the expected name (the same labels,
+    without the public function's per-call conversions, about half its time at these sizes;
+    ``tests/test_detect_speed.py`` holds the two equal), else the public function."""
+    n = indptr.size - 1
+    if _KERNEL is not None:
+        labels = np.full(n, -9999, dtype=np.int32)  # scipy's NULL_IDX, as the public function fills it
+        try:
+            _KERNEL(indices, indptr, labels)
+            return labels
+        except (TypeError, ValueError):
+            pass
+    graph = csr_matrix((np.ones(indices.size), indices, indptr), shape=(n, n))
+    return np.asarray(connected_components(graph, directed=True, connection="strong")[1], dtype=np.int32)
 
 
 def _moments(pixels: _Pixels, active: IntArray, group: IntArray, g: int) -> FloatArray:
