@@ -57,6 +57,7 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import ndtr
 
 __all__ = [
     "MarkerFit",
@@ -273,8 +274,6 @@ def _fit_edge(
     ``t_e`` (+-``search_px``, 0.1 px steps) and the edge width ``s``
     (:data:`EDGE_WIDTHS_PX`), ``A`` and ``b`` in closed form; ``t_start`` is returned when
     the window is too short."""
-    from scipy.special import ndtr
-
     near = np.abs(t - t_start) <= window_px
     if near.sum() < 12:
         return t_start
@@ -424,9 +423,9 @@ def _best_segment(
             return None
         return found[0] * decimate, found[1] * decimate
     n = t.size
-    c1 = np.r_[0.0, np.cumsum(profile)]
+    c1 = np.concatenate([[0.0], np.cumsum(profile)])
     step = float(t[1] - t[0]) if n > 1 else 1.0
-    k_in = int(np.clip(np.searchsorted(t, t_inside), 1, n - 2)) if n > 2 else 0
+    k_in = min(max(int(np.searchsorted(t, t_inside)), 1), n - 2) if n > 2 else 0
     i = np.arange(0, k_in + 1)[:, None]  # plateau starts at i (left background 0..i-1)
     j = np.arange(k_in, n)[None, :]  # plateau ends at j (right background j+1..n-1)
     length = (j - i) * step
