@@ -81,3 +81,21 @@ def test_the_along_smoothing_equals_edge_padding_and_convolution():
     kernel /= kernel.sum()
     expected = np.convolve(np.pad(p, len(taps) // 2, mode="edge"), kernel, mode="valid")
     np.testing.assert_array_equal(_smooth_along(p, 0.25, 3.0), expected)
+
+
+def test_the_percentile_equals_numpys_linear_method():
+    from pm3opt.detect.groups import percentile
+
+    rng = np.random.default_rng(4)
+    for dtype in (np.float32, np.float64):
+        for _ in range(400):
+            n = int(rng.integers(1, 400))
+            q = float(rng.choice([80.0, 0.0, 100.0, rng.uniform(0, 100)]))
+            values = rng.normal(size=n).astype(dtype)
+            if rng.random() < 0.3:
+                values = np.round(values, 1)  # ties
+            if rng.random() < 0.05:
+                values[rng.integers(0, n)] = np.nan
+            expected = np.percentile(values, q)
+            got = percentile(values.copy(), q)
+            assert got == expected or (np.isnan(got) and np.isnan(expected)), (n, q)

@@ -49,6 +49,7 @@ lists the pixels above it once and selects each threshold's candidates among the
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -467,6 +468,26 @@ def group_candidates(
     return _result(pixels, _group(pixels, threshold, merge_max_px, merge_min_r2, min_group_px))
 
 
+def percentile(values: NDArray[np.floating], q: float) -> float:
+    """``np.percentile(values, q)`` of a 1-D array (its default "linear" method, the same
+    value: the same order statistics and the same interpolation in the array's dtype, NaN
+    where ``values`` holds one), by one partition instead of numpy's four (a fifth of the time
+    on the ROI's 25 000 pixels). ``values`` is partitioned in place."""
+    n = values.size
+    if n == 0:
+        return float(np.percentile(values, q))
+    virtual = (n - 1) * (q / 100.0)
+    below = min(max(math.floor(virtual), 0), n - 1)
+    gamma = virtual - below
+    values.partition(below)
+    a = values[below]
+    b = values[below + 1 :].min() if below < n - 1 else a  # NaN, if any, sorts after `below`
+    if np.isnan(a) or np.isnan(b):
+        return float("nan")
+    diff = b - a
+    return float(b - diff * (1 - gamma) if gamma >= 0.5 else a + diff * gamma)
+
+
 def find_groups(
     lap: NDArray[np.float32],
     orientation: NDArray[np.int8],
@@ -494,7 +515,7 @@ def find_groups(
     if inside.size == 0:
         return group_candidates(lap, orientation, mask, np.inf, n_orientations)
     hi = float(inside.max())
-    lo = float(np.percentile(inside, 80.0, overwrite_input=True))  # (inside: a copy)
+    lo = percentile(inside, 80.0)
     # Every threshold tried is at least lo: list the candidates at lo once.
     pixels = _pixels(lap, orientation, _candidates(lap, mask, lo, score, min_score), n_orientations, merge_gap_px)
     best: _Grouping | None = None
