@@ -268,12 +268,13 @@ def identify_endpoints(
     full_px = length_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
     fits: list[MarkerFit] = []
     profile_args: dict[int, tuple[Any, ...]] = {}
+    members = _group_members(groups.labels)
     for g in largest.tolist():
         if len(fits) == 2:
             break
         if groups.sizes[g] < settings.min_group_px or groups.r2[g] < settings.min_r2:
             continue
-        rows, cols = np.nonzero(groups.labels == g + 1)
+        rows, cols = members(g + 1)
         coarse = coarse_endpoints(cols, rows)
         refined_ok = False
         cnr = np.nan
@@ -341,6 +342,22 @@ def identify_endpoints(
         }  # fmt: skip
     result = FrameDetection(pixels, confidence, found, groups.threshold, groups.counted, 0.0, diagnostics)
     return _finish(result, start)
+
+
+def _group_members(labels: NDArray[np.integer]) -> Callable[[int], tuple[NDArray[np.intp], NDArray[np.intp]]]:
+    """``members(label) -> (rows, cols)``: the pixels of one group of the label image, as
+    ``np.nonzero(labels == label)`` gives them (row-major), from one pass over the image for
+    all the groups asked for."""
+    flat = np.flatnonzero(labels)
+    by_label = flat[np.argsort(labels.ravel()[flat], kind="stable")]
+    bounds = np.searchsorted(labels.ravel()[by_label], np.arange(int(labels.max(initial=0)) + 2))
+
+    def members(label: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        pixels = by_label[bounds[label] : bounds[label + 1]] if 0 < label < bounds.size - 1 else by_label[:0]
+        rows, cols = np.divmod(pixels, labels.shape[1])
+        return rows, cols
+
+    return members
 
 
 def length_range(
