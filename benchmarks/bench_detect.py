@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import io
 import os
 import subprocess
 import sys
@@ -92,7 +93,7 @@ def package_of_revision(revision: str, folder: Path):  # type: ignore[no-untyped
     archive = subprocess.run(["git", "archive", "--format=tar", revision, "pm3opt"], cwd=root, check=True,
                              capture_output=True).stdout  # fmt: skip
     target = folder / "rev"
-    with tarfile.open(fileobj=__import__("io").BytesIO(archive)) as tar:
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(target, filter="data")
     (target / "pm3opt").rename(target / "pm3opt_at_rev")
     sys.path.insert(0, str(target))
