@@ -90,8 +90,10 @@ def package_of_revision(revision: str, folder: Path):  # type: ignore[no-untyped
     import tarfile
 
     root = Path(__file__).resolve().parents[1]
-    archive = subprocess.run(["git", "archive", "--format=tar", revision, "pm3opt"], cwd=root, check=True,
-                             capture_output=True).stdout  # fmt: skip
+    done = subprocess.run(["git", "archive", "--format=tar", revision, "pm3opt"], cwd=root, capture_output=True)
+    if done.returncode != 0:
+        raise SystemExit(f"--against {revision}: git archive failed: {done.stderr.decode().strip()}")
+    archive = done.stdout
     target = folder / "rev"
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(target, filter="data")
@@ -179,8 +181,8 @@ def print_first_pass(ms, labels, against) -> None:  # type: ignore[no-untyped-de
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=20)
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=20, help="projections of the TRM arc rendered (default 20)")
+    parser.add_argument("--repeat", type=int, default=3, help="timings per frame, the shortest kept (default 3)")
     parser.add_argument(
         "--against", metavar="REV", help="also time the first pass of git revision REV, in turn with the present one"
     )
