@@ -128,20 +128,17 @@ def test_the_fast_bar_agrees_with_a_direct_evaluation_of_the_model():
 
 
 def test_the_fit_window_helpers_equal_the_plain_formulas():
-    """The window's pixels, background basis and median weight (written for speed) against
-    :func:`~pm3opt.detect.joint._pixels_near`, the powers ``X^i Y^k`` and ``np.median``: equal."""
+    """The window's background basis and median weight (written for speed) against the powers
+    ``X^i Y^k`` and ``np.median``: equal."""
     from pm3opt.detect.endpoints import median
     from pm3opt.detect.joint import _pixels_near
-    from pm3opt.detect.rawfit import _background_basis, _window_pixels
+    from pm3opt.detect.rawfit import _background_basis
 
     rng = np.random.default_rng(6)
     for _ in range(40):
         ends = rng.uniform(-5, 60, (int(rng.integers(1, 3)), 2, 2))
         reach = float(rng.uniform(2, 8))
         x, y = _pixels_near(ends, (50, 56), reach)
-        fast = _window_pixels(ends, (50, 56), reach)
-        np.testing.assert_array_equal(fast[0], x)
-        np.testing.assert_array_equal(fast[1], y)
         if x.size < 2:
             continue
         cx, cy, scale = x.mean(), y.mean(), max(float(np.ptp(x)), float(np.ptp(y)), 1.0) / 2.0

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from scipy.special import ndtr
 
 from .endpoints import median
+from .joint import _pixels_near
 
 __all__ = ["RawFit", "Solution", "bar_and_jacobian", "levenberg_marquardt", "refine_markers", "refine_raw"]
 
@@ -139,28 +140,6 @@ def _background_basis(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
     return np.stack(cols, axis=1)
 
 
-def _window_pixels(ends: FloatArray, shape: tuple[int, int], reach_px: float) -> tuple[FloatArray, FloatArray]:
-    """Pixel centres ``(x, y)`` within ``reach_px`` of any of the segments ``ends`` (m, 2, 2)
-    in an image of ``shape``, in row-major order (the distance of
-    :func:`~.joint._point_segment_px`, computed on the bounding box by broadcasting)."""
-    h, w = shape
-    lo = np.floor(ends.reshape(-1, 2).min(axis=0) - reach_px).astype(int)
-    hi = np.ceil(ends.reshape(-1, 2).max(axis=0) + reach_px).astype(int)
-    c0, r0 = max(lo[0], 0), max(lo[1], 0)
-    c1, r1 = min(hi[0], w - 1), min(hi[1], h - 1)
-    if c1 < c0 or r1 < r0:
-        return np.zeros(0), np.zeros(0)
-    cols, rows = np.arange(c0, c1 + 1, dtype=float), np.arange(r0, r1 + 1, dtype=float)
-    near = np.zeros((rows.size, cols.size), dtype=bool)
-    for seg in ends:
-        d0, d1 = float(seg[1, 0] - seg[0, 0]), float(seg[1, 1] - seg[0, 1])
-        rx, ry = (cols - seg[0, 0])[None, :], (rows - seg[0, 1])[:, None]
-        t = np.clip((rx * d0 + ry * d1) / max(d0 * d0 + d1 * d1, 1e-12), 0.0, 1.0)
-        near |= np.hypot(rx - t * d0, ry - t * d1) <= reach_px
-    iy, ix = np.nonzero(near)
-    return cols[ix], rows[iy]
-
-
 def _start(ends: FloatArray, data: FloatArray, xy: FloatArray, basis: FloatArray,
            weight: FloatArray, blur_px: float) -> FloatArray:  # fmt: skip
     """Starting params: the given ends and shape, amplitudes and background by weighted
@@ -201,7 +180,7 @@ def refine_raw(
     m = ends.shape[0]
     nan = np.full((m, 2, 2), np.nan)
     keep = RawFit(ends, nan, np.full(m, np.nan), np.full(m, np.nan), False)
-    x, y = _window_pixels(ends, attenuation.shape, reach_px)
+    x, y = _pixels_near(ends, attenuation.shape, reach_px)
     basis = _background_basis(x, y, background_degree) if x.size else np.zeros((0, 1))
     n_par = m * _N_BAR + basis.shape[1]
     if x.size < 2 * n_par or np.any(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=-1) < 2.0):
