@@ -104,14 +104,19 @@ def bound_rms_deg(case: Case) -> float | None:
     return float(np.sqrt(np.mean(b.rotation_3d_deg[ok] ** 2)))
 
 
+def pose_errors(result: Any, truth_rotations: np.ndarray, truth_translations_mm: np.ndarray) -> np.ndarray:
+    """Per-frame pose errors in the contract's sd order, shape (N, 6): translations (mm), then
+    the rotation vector of ``R_est R_true^T`` about the patient axes (deg)."""
+    t_err = result.translations_mm - truth_translations_mm
+    w_err = Rotation.from_matrix(result.rotations @ truth_rotations.transpose(0, 2, 1)).as_rotvec(degrees=True)
+    return np.concatenate([t_err, w_err], axis=1)
+
+
 def coverage(fit: ModelFit, case: Case) -> list[float] | None:
     """Share of frames whose true pose component lies within 2 reported sd, per component."""
     if fit.pose_sd is None or case.truth_rotations is None or case.truth_translations_mm is None:
         return None
-    r = fit.result
-    t_err = r.translations_mm - case.truth_translations_mm
-    w_err = Rotation.from_matrix(r.rotations @ case.truth_rotations.transpose(0, 2, 1)).as_rotvec(degrees=True)
-    err = np.concatenate([t_err, w_err], axis=1)
+    err = pose_errors(fit.result, case.truth_rotations, case.truth_translations_mm)
     return np.mean(np.abs(err) <= 2.0 * fit.pose_sd, axis=0).tolist()
 
 

@@ -877,6 +877,9 @@ class ModelFit:
     final_result : Result or None
         The solution of :attr:`problem` with every one of its points, when it has more
         than the data (the statistical model's virtual centroid point).
+    pose_sd_laplace : ndarray, shape (N, 6), or None
+        The statistical model's uncalibrated sd (the Laplace posterior ``sigma_d^2 H^-1``
+        alone); :attr:`pose_sd` is it calibrated (:func:`calibrated_standard_deviations`).
     """
 
     model: str
@@ -886,6 +889,7 @@ class ModelFit:
     pose_sd: FloatArray | None = None
     info: dict[str, Any] = field(default_factory=dict)
     final_result: Result | None = None
+    pose_sd_laplace: FloatArray | None = None
 
     @property
     def solution(self) -> Result:
@@ -1094,8 +1098,30 @@ def fit_statistical(
     extra["layout_offsets_mm"] = (final.reference_mm[: problem.n_points] - problem.reference_mm).tolist()
     if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
         share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
-        extra["rotation_prior"].update(coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share)
+        extra["rotation_prior"].update(
+            coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share,
+            axis_spread_ratio=axis_spread_ratio(gaussian, rotation, share).tolist(),
+        )  # fmt: skip
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
+
+
+def axis_spread_ratio(model: PoseGaussian, rotation: RotationGaussian, share: float) -> FloatArray:
+    """Per rotation axis, the spread the learnt coupling implies over the spread the model uses, shape (3,).
+
+    The part of ``B`` the virtual points do not carry (its diagonal, and ``1 - share`` of the
+    rest: :func:`virtual_point_terms`) moves the rotation by ``(B - B_used) (c - m)``, of
+    variance ``l_a = ((B - B_used) Sigma (B - B_used)^T)_aa`` along axis ``a``; the model
+    adds it to the spread isotropically, ``s^2 + sum_a l_a / 3``. The ratio is
+    ``(s^2 + l_a) / (s^2 + sum_a l_a / 3)``: above 1 where the prior holds that axis tighter
+    than the learnt motion says (all ones without a coupling).
+    """
+    if rotation.coupling is None:
+        return np.ones(3)
+    b = rotation.coupling
+    given_up = b - share * (b - np.diag(np.diag(b)))
+    lost = np.diag(given_up @ model.covariance_mm2 @ given_up.T)
+    s2 = rotation.variance_rad2
+    return np.asarray((s2 + lost) / (s2 + lost.sum() / 3.0))
 
 
 def _rotation_round(
@@ -1238,13 +1264,45 @@ def _finish_fit(
         "settings": {k: float(v) for k, v in vars(settings).items()},
         **(extra or {}),
     }
-    sd = pose_standard_deviations(final, result, gaussian.noise_mm)
+    laplace = pose_standard_deviations(final, result, gaussian.noise_mm)
+    ratio = (extra or {}).get("rotation_prior") or {}
+    sd = calibrated_standard_deviations(laplace, np.asarray(ratio.get("axis_spread_ratio", np.ones(3))))
     full = replace(
         result, seconds=seconds, info={**result.info, **info},
         log=(*result.log, f"statistical model: sigma_d {gaussian.noise_mm:.4f} mm, {rounds} rounds"),
     )  # fmt: skip
     real = replace(full, points_mm=np.ascontiguousarray(full.points_mm[:, : final.n_points - N_VIRTUAL]))
-    return ModelFit(name, final, real, gaussian.noise_mm, sd, info, final_result=full)
+    return ModelFit(name, final, real, gaussian.noise_mm, sd, info, final_result=full, pose_sd_laplace=laplace)
+
+
+#: Per component (``t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si``), the empirical factor on the
+#: statistical model's sd, chosen on tuning simulations only (seeds 100-149 of
+#: ``benchmarks/calibration_study.py``; checked on seeds 150-199): the one that puts the most
+#: tuning families' 2-sd coverage within 90-98 %. The Laplace posterior of a model whose
+#: weights were learnt is not the estimate's error distribution (docs/accuracy.md,
+#: "Per-frame uncertainty"); these are the honest remainder after the axis-spread term.
+SD_CALIBRATION = (1.05, 0.96, 1.05, 0.94, 0.82, 1.02)
+
+
+def calibrated_standard_deviations(laplace_sd: FloatArray, axis_spread_ratio: FloatArray) -> FloatArray:
+    """The reported sd (N, 6): the Laplace sd, the rotations widened where the prior is too tight, times
+    :data:`SD_CALIBRATION`.
+
+    Along rotation axis ``a`` the variance is multiplied by ``max(r_a, 1)``, ``r_a``
+    :func:`axis_spread_ratio`: for a scalar Gaussian shrinkage problem (data information
+    ``J``, prior precision ``1 / s^2``) whose truth varies ``r`` times more than ``s^2``, the
+    mean squared error is ``var + r (post - var)`` with ``post`` the Laplace variance and
+    ``var`` its noise part, at most ``r post``. Axes the model holds looser than the learnt
+    coupling says (``r_a < 1``) are not narrowed (on the tuning arcs that narrowed them too much).
+
+    Parameters
+    ----------
+    laplace_sd : ndarray, shape (N, 6)
+        :func:`pm3opt.uncertainty.pose_standard_deviations`.
+    axis_spread_ratio : ndarray, shape (3,)
+    """
+    widen = np.concatenate([np.ones(3), np.sqrt(np.maximum(np.asarray(axis_spread_ratio, dtype=float), 1.0))])
+    return np.asarray(laplace_sd * widen * np.asarray(SD_CALIBRATION))
 
 
 def residual_noise_mm(problem: Problem, result: Result) -> float:

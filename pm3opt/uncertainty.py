@@ -29,7 +29,7 @@ import numpy as np
 from numpy.linalg import LinAlgError
 from numpy.typing import NDArray
 
-from .blocktridiag import block_tridiagonal_inverse_diagonal, single_threaded_blas
+from .blocktridiag import block_tridiagonal_inverse_diagonal, single_threaded_blas, solve_block_tridiagonal
 from .errors import InputError
 from .problem import Problem
 from .result import Result
@@ -39,8 +39,34 @@ __all__ = ["block_tridiagonal_inverse_diagonal", "pose_covariances", "pose_stand
 FloatArray = NDArray[np.float64]
 
 
+def _hessian_blocks(problem: Problem, result: Result) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Gradient (N, m), diagonal (N, m, m) and upper (N - 1, m, m) blocks of ``H``, and a check that it is
+    positive definite: the exact Hessian, else the Gauss–Newton one. Raises InputError when neither is."""
+    from .fast import JointHessian
+
+    for exact in (True, False):
+        hessian = JointHessian(problem, exact=exact)
+        grad, diagonal = hessian.gradient_and_blocks(result.points_mm, result.rotations, result.translations_mm)
+        upper = hessian.upper_blocks() if problem.n_frames > 1 else np.zeros((0, hessian.block, hessian.block))
+        try:
+            with single_threaded_blas():  # N small matrices: threads only add overhead
+                inverse = block_tridiagonal_inverse_diagonal(diagonal, upper)
+        except LinAlgError:
+            continue
+        return grad, diagonal, upper, inverse
+    raise InputError("the Hessian is singular at this solution: no per-frame uncertainty")
+
+
+def _to_patient_axes(result: Result, blocks: FloatArray) -> FloatArray:
+    """Pose covariances (N, 6, 6) in ``(w, T)`` with ``w`` the body increment -> rotations about the patient axes."""
+    rot = np.zeros((blocks.shape[0], 6, 6))
+    rot[:, :3, :3] = result.rotations  # w (body) -> R w (patient axes)
+    rot[:, 3:, 3:] = np.eye(3)
+    return np.asarray(rot @ blocks @ rot.transpose(0, 2, 1))
+
+
 def pose_covariances(problem: Problem, result: Result, noise_mm: float) -> FloatArray:
-    """Marginal covariances of each frame's pose, shape (N, 6, 6).
+    """Marginal covariances of each frame's pose (the Laplace posterior ``sigma_d^2 H^-1``), shape (N, 6, 6).
 
     Order ``(rot_lr, rot_ap, rot_si)`` in rad (a small rotation about the patient axes)
     then ``(t_lr, t_ap, t_si)`` in mm.
@@ -53,36 +79,140 @@ def pose_covariances(problem: Problem, result: Result, noise_mm: float) -> Float
     noise_mm : float
         ``sigma_d``.
     """
-    from .fast import JointHessian
+    _check_noise(noise_mm)
+    a = 3 * problem.n_points
+    inverse = _hessian_blocks(problem, result)[3]
+    return float(noise_mm) ** 2 * _to_patient_axes(result, inverse[:, a:, a:])
 
+
+def _check_noise(noise_mm: float) -> None:
     if not (np.isfinite(noise_mm) and noise_mm > 0):
         raise InputError(f"noise_mm must be positive, got {noise_mm!r}")
-    a = 3 * problem.n_points
-    blocks = None
-    for exact in (True, False):
-        hessian = JointHessian(problem, exact=exact)
-        _, diagonal = hessian.gradient_and_blocks(result.points_mm, result.rotations, result.translations_mm)
-        upper = hessian.upper_blocks() if problem.n_frames > 1 else np.zeros((0, hessian.block, hessian.block))
-        try:
-            with single_threaded_blas():  # N small matrices: threads only add overhead
-                blocks = block_tridiagonal_inverse_diagonal(diagonal, upper)[:, a:, a:]
-            break
-        except LinAlgError:
-            continue
-    if blocks is None:
-        raise InputError("the Hessian is singular at this solution: no per-frame uncertainty")
-    rot = np.zeros((problem.n_frames, 6, 6))
-    rot[:, :3, :3] = result.rotations  # w (body) -> R w (patient axes)
-    rot[:, 3:, 3:] = np.eye(3)
-    return float(noise_mm) ** 2 * (rot @ blocks @ rot.transpose(0, 2, 1))
 
 
 def pose_standard_deviations(problem: Problem, result: Result, noise_mm: float) -> FloatArray:
-    """Per-frame standard deviations in the contract's column order, shape (N, 6).
+    """Per-frame standard deviations of the Laplace posterior in the contract's column order, shape (N, 6).
 
     ``t_lr_sd_mm, t_ap_sd_mm, t_si_sd_mm, rot_lr_sd_deg, rot_ap_sd_deg, rot_si_sd_deg``
     (the rotations as small angles about the patient axes).
     """
-    var = np.einsum("kaa->ka", pose_covariances(problem, result, noise_mm))
+    return covariance_standard_deviations(pose_covariances(problem, result, noise_mm))
+
+
+def covariance_standard_deviations(covariances: FloatArray) -> FloatArray:
+    """Pose covariances (N, 6, 6) in :func:`pose_covariances`' order -> sd in the contract's order (N, 6)."""
+    var = np.einsum("kaa->ka", covariances)
     sd = np.sqrt(np.maximum(var, 0.0))
     return np.concatenate([sd[:, 3:], np.degrees(sd[:, :3])], axis=1)
+
+
+def _data_projectors(problem: Problem, power: float) -> FloatArray:
+    """``d_ki^power (I - u_ki u_ki^T)`` on the detected rays, shape (N, n, 3, 3)."""
+    u = problem.directions
+    weights = np.where(problem.mask, problem.data_weights, 0.0) ** power
+    return weights[..., None, None] * (np.eye(3) - np.einsum("kia,kib->kiab", u, u))
+
+
+def _on_points(blocks: FloatArray, point_blocks: FloatArray) -> FloatArray:
+    """Frame blocks (N, m, m) plus per-point 3x3 blocks (N, n, 3, 3) on their y-y diagonal."""
+    out = blocks.copy()
+    for i in range(point_blocks.shape[1]):  # the few points, not the frames
+        out[:, 3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += point_blocks[:, i]
+    return out
+
+
+def covariance_parts(problem: Problem, result: Result, noise_mm: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The Laplace covariance, the sandwich variance and the prior's pull per frame, about the patient axes.
+
+    Returns ``(laplace, variance, pull)``: (N, 6, 6), (N, 6, 6), (N, 6), in
+    :func:`pose_covariances`' order and units. ``variance`` is the estimate's covariance over
+    the 2D noise alone, ``sigma_d^2 (H^-1 M H^-1)_kk`` with ``M = sum d_ki^2 P_ki`` (the data
+    gradient's covariance under the robust weights ``d_ki``; the other terms are fixed
+    penalties), from ``d/dt (H + t M)^-1 = -(H + t M)^-1 M (H + t M)^-1`` by a central
+    difference of two more selected inversions (O(N)). ``pull`` is ``H^-1 g``, ``g`` the
+    gradient of the prior terms (random walk and the virtual points' Gaussian; not the
+    rigid term, which rigid markers satisfy) at the solution: the Newton step that takes the
+    priors' pull out, the plug-in estimate of the estimate's bias from the priors.
+    """
+    _check_noise(noise_mm)
+    a = 3 * problem.n_points
+    grad, diagonal, upper, inverse = _hessian_blocks(problem, result)
+    noise = _data_projectors(problem, 2.0)
+    step = VARIANCE_STEP
+    with single_threaded_blas():
+        lower = block_tridiagonal_inverse_diagonal(_on_points(diagonal, -step * noise), upper)
+        higher = block_tridiagonal_inverse_diagonal(_on_points(diagonal, step * noise), upper)
+        prior = _prior_gradient(problem, result, grad)
+        pull = solve_block_tridiagonal(diagonal, upper, prior)[:, a:]
+    variance = (lower - higher)[:, a:, a:] / (2.0 * step)
+    noise2 = float(noise_mm) ** 2
+    pull = np.concatenate([np.einsum("kab,kb->ka", result.rotations, pull[:, :3]), pull[:, 3:]], axis=1)
+    return noise2 * _to_patient_axes(result, inverse[:, a:, a:]), noise2 * _to_patient_axes(result, variance), pull
+
+
+#: Relative step of the central difference in :func:`covariance_parts` (the data's share of ``H`` is
+#: changed by this fraction: truncation error about its square, well below the sd's own precision).
+VARIANCE_STEP = 1e-3
+
+
+def _prior_gradient(problem: Problem, result: Result, grad: FloatArray) -> FloatArray:
+    """The gradient of ``F / 2``'s prior terms (N, m): the total minus the data and rigid terms, on the points."""
+    y = result.points_mm
+    data = np.einsum("kiab,kib->kia", _data_projectors(problem, 1.0), y - problem.sources_mm[:, None, :])
+    rigid = y - np.einsum("kab,ib->kia", result.rotations, problem.reference_mm) - result.translations_mm[:, None]
+    out = np.zeros_like(grad)
+    a = 3 * problem.n_points
+    out[:, :a] = grad[:, :a] - (data + problem.rigid_weight * rigid).reshape(problem.n_frames, a)
+    return out
+
+
+def _mean_jacobians(problem: Problem) -> tuple[FloatArray, FloatArray] | None:
+    """``J_i`` (n, 3, 6) and ``G = d g / d theta`` (N, m, 6), ``theta`` a common shift and turn of the prior means.
+
+    Shifting the means ``mu_i`` of the motion prior by ``delta + phi x (mu_i - p)`` (``p`` their
+    average: any pivot spans the same six directions) changes the gradient of ``F / 2`` on
+    ``y_ki`` by ``-Lambda_i J_i`` with ``J_i = [I, -[mu_i - p]x]``, the same in every frame.
+    None without a motion prior.
+    """
+    from .so3 import hat
+
+    mean, precision = problem.motion_prior_mean_mm, problem.motion_prior_precision
+    if mean is None or precision is None:
+        return None
+    carried = np.any(precision != 0.0, axis=(1, 2))
+    pivot = mean[carried].mean(axis=0)
+    jac = np.concatenate([np.broadcast_to(np.eye(3), (mean.shape[0], 3, 3)), -hat(mean - pivot)], axis=2)
+    columns = -(precision @ jac).reshape(3 * problem.n_points, 6)  # (3n, 6)
+    out = np.zeros((problem.n_frames, 3 * problem.n_points + 6, 6))
+    out[:, : 3 * problem.n_points] = columns
+    return jac, out
+
+
+def learnt_mean_covariances(problem: Problem, result: Result, noise_mm: float) -> FloatArray | None:
+    """The pose covariance the learnt means of the priors add, shape (N, 6, 6), or None without a motion prior.
+
+    The priors' means (the pose Gaussian's ``m`` and the rotation's ``R_bar``, learnt from the
+    same arc) are read as six more unknowns ``theta`` with a flat prior: the Laplace
+    covariance of ``(x, theta)`` has the arrow Hessian ``[[H, G], [G^T, H_tt]]``, and the
+    marginal covariance of the frames' unknowns is
+    ``H^-1 + (H^-1 G) S^-1 (H^-1 G)^T``, ``S = H_tt - G^T H^-1 G`` (six banded solves, O(N)).
+    This returns ``sigma_d^2`` times the second term's pose blocks, about the patient axes.
+    """
+    _check_noise(noise_mm)
+    parts = _mean_jacobians(problem)
+    if parts is None:
+        return None
+    jac, cross = parts
+    _, diagonal, upper, _ = _hessian_blocks(problem, result)
+    precision = problem.motion_prior_precision
+    assert precision is not None
+    h_tt = problem.n_frames * np.einsum("iba,ibc,icd->ad", jac, precision, jac)  # N sum_i J_i^T Lambda_i J_i
+    with single_threaded_blas():
+        solved = np.stack([solve_block_tridiagonal(diagonal, upper, cross[..., c]) for c in range(6)], axis=2)
+    schur = h_tt - np.einsum("kac,kad->cd", cross, solved)
+    pose = solved[:, 3 * problem.n_points :]  # (N, 6, 6): (w, T) rows, theta columns
+    try:
+        extra = pose @ np.linalg.solve(0.5 * (schur + schur.T), pose.transpose(0, 2, 1))
+    except LinAlgError:
+        return None
+    return float(noise_mm) ** 2 * _to_patient_axes(result, 0.5 * (extra + extra.transpose(0, 2, 1)))

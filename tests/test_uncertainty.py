@@ -1,0 +1,169 @@
+"""Per-frame uncertainty: the calibrated sd of the statistical model, and the covariance parts behind them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pm3opt.errors import InputError
+from pm3opt.simulate import simulate
+from pm3opt.statistical import SD_CALIBRATION, calibrated_standard_deviations, fit_model
+from pm3opt.uncertainty import (
+    _data_projectors,
+    _hessian_blocks,
+    _mean_jacobians,
+    _on_points,
+    _prior_gradient,
+    _to_patient_axes,
+    covariance_parts,
+    learnt_mean_covariances,
+    pose_covariances,
+)
+
+
+def _pose_errors(fit, sim) -> np.ndarray:
+    """Errors in the contract's sd order: translations (mm), then the rotation vector of R_est R_true^T (deg)."""
+    t_err = fit.result.translations_mm - sim.truth_translations_mm
+    w_err = Rotation.from_matrix(fit.result.rotations @ sim.truth_rotations.transpose(0, 2, 1)).as_rotvec(degrees=True)
+    return np.concatenate([t_err, w_err], axis=1)
+
+
+def _dense(diagonal: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    n, m = diagonal.shape[:2]
+    dense = np.zeros((n * m, n * m))
+    for k in range(n):
+        dense[k * m : (k + 1) * m, k * m : (k + 1) * m] = diagonal[k]
+        if k + 1 < n:
+            dense[k * m : (k + 1) * m, (k + 1) * m : (k + 2) * m] = upper[k]
+            dense[(k + 1) * m : (k + 2) * m, k * m : (k + 1) * m] = upper[k].T
+    return dense
+
+
+def _pose_diagonal(dense: np.ndarray, n_frames: int, m: int, a: int) -> np.ndarray:
+    return np.array([dense[k * m + a : (k + 1) * m, k * m + a : (k + 1) * m] for k in range(n_frames)])
+
+
+@pytest.fixture(scope="module")
+def small_fit():
+    sim = simulate("TRM", noise_mm=0.388, seed=100, n_frames=10)
+    return fit_model(sim.problem, "statistical")
+
+
+def test_trm_arcs_with_known_noise_are_covered_within_2_sd():
+    """640 frames (TRM, 0.388 and 0.776 mm, seeds 20-27): each component 80-100 % within 2 sd, RMS of err/sd 0.7-1.4.
+
+    Measured: coverage 92.8-97.5 %, RMS of err/sd 0.84-1.14. The RMS band is what makes the
+    test fail for sd off by 2x either way (checked below on the same errors: halved sd give
+    1.68-2.29, doubled 0.42-0.57); coverage alone would pass doubled sd (99.7-100 %).
+    """
+    errors, sds = [], []
+    for noise in (0.388, 0.776):
+        for seed in range(20, 28):
+            sim = simulate("TRM", noise_mm=noise, seed=seed)
+            fit = fit_model(sim.problem, "statistical")
+            assert fit.pose_sd is not None
+            errors.append(_pose_errors(fit, sim))
+            sds.append(fit.pose_sd)
+    z = np.concatenate(errors) / np.concatenate(sds)
+
+    def calibrated(scaled: np.ndarray) -> bool:
+        cover = np.mean(np.abs(scaled) <= 2.0, axis=0)
+        rms = np.sqrt(np.mean(scaled**2, axis=0))
+        return bool(np.all((cover >= 0.80) & (cover <= 1.0) & (rms >= 0.7) & (rms <= 1.4)))
+
+    assert calibrated(z), (np.mean(np.abs(z) <= 2.0, axis=0), np.sqrt(np.mean(z**2, axis=0)))
+    assert not calibrated(2.0 * z) and not calibrated(0.5 * z)  # the test can fail
+
+
+def test_the_estimate_and_the_laplace_sd_are_unchanged_by_the_calibration():
+    """Poses, points and the Laplace sd as the model gave them before the sd were calibrated (to 1e-9)."""
+    saved = np.load(Path(__file__).parent / "data" / "statistical_poses_reference.npz")
+    for name, noise, seed, n_frames in (("TRM", 0.388, 5, 20), ("TM", 0.776, 6, 30)):
+        fit = fit_model(simulate(name, noise_mm=noise, seed=seed, n_frames=n_frames).problem, "statistical")
+        key = f"{name}_{seed}"
+        np.testing.assert_allclose(fit.result.rotations, saved[key + "_rotations"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fit.result.translations_mm, saved[key + "_translations_mm"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fit.result.points_mm, saved[key + "_points_mm"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fit.pose_sd_laplace, saved[key + "_laplace_sd"], rtol=1e-7)
+        ratio = np.asarray((fit.info["rotation_prior"] or {}).get("axis_spread_ratio", np.ones(3)))
+        np.testing.assert_allclose(fit.pose_sd, calibrated_standard_deviations(saved[key + "_laplace_sd"], ratio))
+
+
+def test_calibration_widens_only_the_axes_held_too_tight():
+    laplace = np.ones((4, 6))
+    plain = calibrated_standard_deviations(laplace, np.ones(3))
+    np.testing.assert_allclose(plain, np.broadcast_to(SD_CALIBRATION, (4, 6)))
+    wider = calibrated_standard_deviations(laplace, np.array([4.0, 0.25, 1.0]))
+    np.testing.assert_allclose(wider[:, 3] / plain[:, 3], 2.0)  # variance x 4: sd x 2
+    np.testing.assert_allclose(wider[:, [0, 1, 2, 4, 5]], plain[:, [0, 1, 2, 4, 5]])  # 0.25: not narrowed
+
+
+def test_sandwich_variance_and_pull_match_the_dense_formulas(small_fit):
+    """``H^-1 M H^-1`` by the central difference of two selected inversions, and ``H^-1 g_prior``, against dense."""
+    p, r = small_fit.problem, small_fit.final_result
+    grad, diagonal, upper, _ = _hessian_blocks(p, r)
+    n_frames, m = diagonal.shape[:2]
+    a = 3 * p.n_points
+    hessian = _dense(diagonal, upper)
+    inverse = np.linalg.inv(hessian)
+    noise = _dense(_on_points(np.zeros_like(diagonal), _data_projectors(p, 2.0)), np.zeros_like(upper))
+    laplace, variance, pull = covariance_parts(p, r, 1.0)
+    sandwich = _to_patient_axes(r, _pose_diagonal(inverse @ noise @ inverse, n_frames, m, a))
+    # Central difference at a 1e-3 relative step: truncation ~1e-6, rounding ~1e-16 cond(S_k) / 1e-3.
+    np.testing.assert_allclose(variance, sandwich, rtol=0, atol=1e-5 * np.abs(sandwich).max())
+    dense_laplace = _to_patient_axes(r, _pose_diagonal(inverse, n_frames, m, a))  # cond(H) ~ 1e12: dense to ~1e-7
+    np.testing.assert_allclose(laplace, dense_laplace, rtol=0, atol=1e-6 * np.abs(dense_laplace).max())
+    step = (inverse @ _prior_gradient(p, r, grad).reshape(-1)).reshape(n_frames, m)[:, a:]
+    expected = np.concatenate([np.einsum("kab,kb->ka", r.rotations, step[:, :3]), step[:, 3:]], axis=1)
+    np.testing.assert_allclose(pull, expected, rtol=0, atol=1e-8 * np.abs(expected).max())
+    assert np.all(np.einsum("kaa->ka", variance) < np.einsum("kaa->ka", laplace))  # the priors' share is positive
+
+
+def test_learnt_means_term_is_the_augmented_laplace(small_fit):
+    """``(H^-1 G) S^-1 (H^-1 G)^T`` is the marginal of the arrow Hessian with the prior means as unknowns."""
+    p, r = small_fit.problem, small_fit.final_result
+    _, diagonal, upper, _ = _hessian_blocks(p, r)
+    n_frames, m = diagonal.shape[:2]
+    a = 3 * p.n_points
+    parts = _mean_jacobians(p)
+    assert parts is not None and p.motion_prior_precision is not None
+    jac, cross = parts
+    h_tt = n_frames * np.einsum("iba,ibc,icd->ad", jac, p.motion_prior_precision, jac)
+    hessian = _dense(diagonal, upper)
+    arrow = np.block([[hessian, cross.reshape(-1, 6)], [cross.reshape(-1, 6).T, h_tt]])
+    joint, alone = np.linalg.inv(arrow), np.linalg.inv(hessian)
+    expected = _to_patient_axes(r, _pose_diagonal(joint, n_frames, m, a) - _pose_diagonal(alone, n_frames, m, a))
+    extra = learnt_mean_covariances(p, r, 1.0)
+    assert extra is not None
+    np.testing.assert_allclose(extra, expected, rtol=0, atol=1e-7 * np.abs(expected).max())
+
+
+def test_prior_mean_jacobian_is_the_gradient_s_derivative(small_fit):
+    """``d g / d theta`` against a finite difference of the gradient with the prior means moved."""
+    from dataclasses import replace
+
+    from pm3opt.fast import JointHessian
+
+    p, r = small_fit.problem, small_fit.final_result
+    parts = _mean_jacobians(p)
+    assert parts is not None and p.motion_prior_mean_mm is not None and p.motion_prior_precision is not None
+    mean = p.motion_prior_mean_mm
+    pivot = mean[np.any(p.motion_prior_precision != 0, axis=(1, 2))].mean(axis=0)
+    base = JointHessian(p).gradient_and_blocks(r.points_mm, r.rotations, r.translations_mm)[0]
+    for column in range(6):
+        theta = np.zeros(6)
+        theta[column] = 1e-5
+        moved = replace(p, motion_prior_mean_mm=mean + theta[:3] + np.cross(theta[3:], mean - pivot))
+        grad = JointHessian(moved).gradient_and_blocks(r.points_mm, r.rotations, r.translations_mm)[0]
+        np.testing.assert_allclose((grad - base) / 1e-5, parts[1][..., column], rtol=0, atol=1e-6)
+
+
+def test_covariances_refuse_a_noise_level_that_is_not_positive(small_fit):
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(InputError, match="noise_mm must be positive"):
+            pose_covariances(small_fit.problem, small_fit.final_result, bad)
+        with pytest.raises(InputError, match="noise_mm must be positive"):
+            covariance_parts(small_fit.problem, small_fit.final_result, bad)
