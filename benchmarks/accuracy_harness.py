@@ -112,12 +112,17 @@ def pose_errors(result: Any, truth_rotations: np.ndarray, truth_translations_mm:
     return np.concatenate([t_err, w_err], axis=1)
 
 
-def coverage(fit: ModelFit, case: Case) -> list[float] | None:
-    """Share of frames whose true pose component lies within 2 reported sd, per component."""
-    if fit.pose_sd is None or case.truth_rotations is None or case.truth_translations_mm is None:
+def coverage(fit: ModelFit, case: Case, laplace: bool = False) -> list[float] | None:
+    """Share of frames whose true pose component lies within 2 reported sd, per component.
+
+    ``laplace``: of the uncalibrated sd (the Laplace posterior alone, as reported before the
+    calibration), where the model has them.
+    """
+    sd = fit.pose_sd_laplace if laplace else fit.pose_sd
+    if sd is None or case.truth_rotations is None or case.truth_translations_mm is None:
         return None
     err = pose_errors(fit.result, case.truth_rotations, case.truth_translations_mm)
-    return np.mean(np.abs(err) <= 2.0 * fit.pose_sd, axis=0).tolist()
+    return np.mean(np.abs(err) <= 2.0 * sd, axis=0).tolist()
 
 
 def evaluate(fit: ModelFit, case: Case, bound: float | None) -> dict[str, Any]:
@@ -133,6 +138,7 @@ def evaluate(fit: ModelFit, case: Case, bound: float | None) -> dict[str, Any]:
             mean_abs_deg=np.mean(np.abs(angle_differences_deg(r.rotations, case.truth_rotations)), axis=0).tolist(),
             rot_over_bound=None if not bound else rot / bound,
             coverage=coverage(fit, case),
+            coverage_laplace=coverage(fit, case, laplace=True),
         )
     row["seconds"] = r.seconds
     return row
@@ -262,19 +268,29 @@ def aggregate_sim2(results: dict[str, dict[str, dict[str, Any]]]) -> dict[str, d
             cells = [r[label] for r in rows]
             agg[label] = {
                 key: (None if cells[0].get(key) is None else np.mean([c[key] for c in cells], axis=0).tolist())
-                for key in ("rms_3d_mm", "rot_rms_deg", "mean_abs_deg", "rot_over_bound", "coverage", "seconds")
+                for key in (
+                    "rms_3d_mm",
+                    "rot_rms_deg",
+                    "mean_abs_deg",
+                    "rot_over_bound",
+                    "coverage",
+                    "coverage_laplace",
+                    "seconds",
+                )
             }
         out[f"{level} (mean of {len(rows)})"] = agg
     return out
 
 
 def print_coverage(results: dict[str, dict[str, dict[str, Any]]]) -> None:
-    print("\n2-sd coverage per component (t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si), settings with per-frame sd")
+    print("\n2-sd coverage per component (t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si), settings with per-frame sd;")
+    print("  'Laplace' rows: the statistical models' uncalibrated sd (as reported before the calibration)")
     for name, row in results.items():
         for label in SETTINGS:
-            cov = row[label].get("coverage")
-            if cov is not None:
-                print(f"  {name:<44}{label:<20}" + " ".join(f"{100 * c:5.1f}" for c in cov))
+            for key, suffix in (("coverage", ""), ("coverage_laplace", " Laplace")):
+                cov = row[label].get(key)
+                if cov is not None:
+                    print(f"  {name:<44}{label + suffix:<28}" + " ".join(f"{100 * c:5.1f}" for c in cov))
 
 
 def print_table3(results: dict[str, dict[str, dict[str, Any]]]) -> None:

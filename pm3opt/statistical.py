@@ -1276,12 +1276,14 @@ def _finish_fit(
 
 
 #: Per component (``t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si``), the empirical factor on the
-#: statistical model's sd, chosen on tuning simulations only (seeds 100-149 of
-#: ``benchmarks/calibration_study.py``; checked on seeds 150-199): the one that puts the most
-#: tuning families' 2-sd coverage within 90-98 %. The Laplace posterior of a model whose
-#: weights were learnt is not the estimate's error distribution (docs/accuracy.md,
-#: "Per-frame uncertainty"); these are the honest remainder after the axis-spread term.
-SD_CALIBRATION = (1.05, 0.96, 1.05, 0.94, 0.82, 1.02)
+#: statistical model's sd, chosen on tuning simulations only (``benchmarks/calibration_study.py``:
+#: the ray-level families of seeds 100-149 and the harness generator's image arcs rendered
+#: with seeds 100-109; checked on the ray-level seeds 150-199): per component, the factor
+#: (step 0.01) that puts the most tuning families' 2-sd coverage within 90-98 %, ties broken
+#: by the squared distance from 94 %. The Laplace posterior of a model whose weights were
+#: learnt is not the estimate's error distribution (docs/accuracy.md, "Per-frame
+#: uncertainty"); these are the remainder after the axis-spread term, said to be empirical.
+SD_CALIBRATION = (1.07, 0.94, 1.11, 0.94, 0.84, 0.85)
 
 
 def calibrated_standard_deviations(laplace_sd: FloatArray, axis_spread_ratio: FloatArray) -> FloatArray:
