@@ -105,8 +105,9 @@ Python API (for online use)
 ``fit_model(problem, name, solver="fast") -> ModelFit``: ``fit.problem`` is the final
 fixed-weight problem, ``fit.result`` its solution (a :class:`~pm3opt.result.Result`),
 ``fit.pose_sd`` the per-frame standard deviations (N, 6) in the contract's order
-``t_lr, t_ap, t_si`` (mm), ``rot_lr, rot_ap, rot_si`` (deg), ``fit.noise_mm`` the
-``sigma_d`` they are scaled with, ``fit.info`` the estimated weights.
+``t_lr, t_ap, t_si`` (mm), ``rot_lr, rot_ap, rot_si`` (deg), calibrated
+(:func:`calibrated_standard_deviations`; ``fit.pose_sd_laplace`` the Laplace sd they come
+from), ``fit.noise_mm`` the ``sigma_d`` they are scaled with, ``fit.info`` the estimated weights.
 ``estimate_pose_gaussian(problem, rotations)`` and ``statistical_problem(problem, model, ...)``
 are the two halves of one round, for a caller that runs its own loop (for example on a
 sliding window). ``pose_covariances(problem, result, noise_mm)`` gives the per-frame 6 x 6

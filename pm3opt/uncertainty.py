@@ -21,6 +21,16 @@ The pose part of ``C_k`` (its last six rows and columns) is the marginal covaria
 ``(w_k, T_k)``; the rotation is reported about the patient axes, ``R_k w_k``. If the exact
 Hessian is not positive definite at the returned point (a solver stopped short of a
 minimum), the Gauss–Newton Hessian is used instead.
+
+The Laplace covariance is the posterior's; the error of one estimate of a fixed motion is
+the noise part plus the priors' bias. :func:`covariance_parts` splits it for study (the
+sandwich variance ``sigma_d^2 H^-1 M H^-1`` over the 2D noise, by a central difference
+of two more selected inversions, and the priors' pull ``H^-1 g_prior``), and
+:func:`learnt_mean_covariances` adds the uncertainty of the priors' learnt means (the
+arrow Hessian with the means as six more unknowns); all O(N). The statistical model's
+reported sd are calibrated from the Laplace sd by
+:func:`pm3opt.statistical.calibrated_standard_deviations` (docs/accuracy.md, "Per-frame
+uncertainty", says what was kept and why).
 """
 
 from __future__ import annotations
@@ -34,7 +44,14 @@ from .errors import InputError
 from .problem import Problem
 from .result import Result
 
-__all__ = ["block_tridiagonal_inverse_diagonal", "pose_covariances", "pose_standard_deviations"]
+__all__ = [
+    "block_tridiagonal_inverse_diagonal",
+    "covariance_parts",
+    "covariance_standard_deviations",
+    "learnt_mean_covariances",
+    "pose_covariances",
+    "pose_standard_deviations",
+]
 
 FloatArray = NDArray[np.float64]
 

@@ -55,9 +55,9 @@ def small_fit():
 def test_trm_arcs_with_known_noise_are_covered_within_2_sd():
     """640 frames (TRM, 0.388 and 0.776 mm, seeds 20-27): each component 80-100 % within 2 sd, RMS of err/sd 0.7-1.4.
 
-    Measured: coverage 92.8-97.5 %, RMS of err/sd 0.84-1.14. The RMS band is what makes the
+    Measured: coverage 92.2-98.1 %, RMS of err/sd 0.84-1.17. The RMS band is what makes the
     test fail for sd off by 2x either way (checked below on the same errors: halved sd give
-    1.68-2.29, doubled 0.42-0.57); coverage alone would pass doubled sd (99.7-100 %).
+    1.68-2.34, doubled 0.42-0.58); coverage alone would pass doubled sd (99.7-100 %).
     """
     errors, sds = [], []
     for noise in (0.388, 0.776):
