@@ -10,13 +10,14 @@ within 2 reported sd (acceptance 90-98 %) and the RMS of the standardised error
 ``err / sd`` (1 when calibrated; 0.86-1.22 is the 90-98 % band for a Gaussian).
 
 ``--diagnose`` also prints the same figures, from the same fits, for the candidates
-tried (docs/accuracy.md, "Per-frame uncertainty"): the Laplace sd alone, the sandwich
-variance over the 2D noise, it and the Laplace sd with the priors' pull added, and the
-Laplace sd with the learnt means' uncertainty.
+tried (docs/accuracy.md, "Per-frame uncertainty"): the Laplace sd alone and with the
+axis-spread term (widening only, and both ways), the sandwich variance over the 2D
+noise, it and the Laplace sd with the priors' pull added, and the Laplace sd with the
+learnt means' uncertainty.
 
 Usage (from the repository root)::
 
-    python benchmarks/calibration_study.py [--seeds 10] [--first-seed 100] [--images 0] [--diagnose]
+    python benchmarks/calibration_study.py [--seeds 10] [--first-seed 100] [--images 0] [--diagnose] [--figure F.png]
 """
 
 from __future__ import annotations
@@ -90,14 +91,47 @@ def candidate_sds(fit: ModelFit) -> dict[str, np.ndarray]:
     laplace, variance, pull = covariance_parts(fit.problem, fit.final_result, fit.noise_mm)
     means = learnt_mean_covariances(fit.problem, fit.final_result, fit.noise_mm)
     bias = np.einsum("ka,kb->kab", pull, pull)
+    ratio = np.asarray((fit.info.get("rotation_prior") or {}).get("axis_spread_ratio", np.ones(3)))
+    axis = np.concatenate([np.ones(3), ratio])
     return {
         "reported": fit.pose_sd,
         "laplace": fit.pose_sd_laplace,
+        "laplace, axis term": fit.pose_sd_laplace * np.sqrt(np.maximum(axis, 1.0)),
+        "laplace, axis term both ways": fit.pose_sd_laplace * np.sqrt(axis),
         "sandwich": covariance_standard_deviations(variance),
         "sandwich+pull^2": covariance_standard_deviations(variance + bias),
         "laplace+pull^2": covariance_standard_deviations(laplace + bias),
         "laplace+means": covariance_standard_deviations(laplace + (0.0 if means is None else means)),
     }
+
+
+def plot_coverage(path: Path, table: dict[str, dict[str, list[np.ndarray]]]) -> None:
+    """Coverage per family and component, the Laplace sd beside the reported, the 90-98 % band shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    families = list(table)
+    fig, axes = plt.subplots(1, 6, figsize=(15, 0.35 * len(families) + 1.6), sharey=True)
+    y = np.arange(len(families))
+    for c, ax in enumerate(axes):
+        ax.axvspan(90, 98, color="0.9", zorder=0)
+        for label, marker, shift in (("laplace", "o", 0.15), ("reported", "s", -0.15)):
+            if label not in table[families[0]]:
+                continue
+            cover = [summarise(table[f]["err"], table[f][label])[0][c] for f in families]
+            ax.scatter(np.clip(cover, 60, 100), y + shift, marker=marker, s=18, label=label, zorder=2)
+        ax.set_title(COMPONENTS[c])
+        ax.set_xlim(60, 100.5)
+        ax.set_xlabel("within 2 sd, %")
+    axes[0].set_yticks(y, families)
+    axes[0].invert_yaxis()
+    axes[-1].legend(loc="lower left", fontsize=8)
+    fig.suptitle("2-sd coverage on tuning cases (grey: 90-98 %; points below 60 % drawn at 60)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,9 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-calibration"), help="cache of images")
     parser.add_argument(
         "--diagnose", action="store_true",
-        help="also the candidates tried: the Laplace sd alone, the sandwich variance, with the priors' pull, "
-        "with the learnt means' uncertainty",
+        help="also the candidates tried: the Laplace sd alone and with the axis-spread term (widening only, and "
+        "both ways), the sandwich variance, with the priors' pull, with the learnt means' uncertainty",
     )  # fmt: skip
+    parser.add_argument("--figure", type=Path, help="also draw the coverage (reported and Laplace sd) to this PNG")
     args = parser.parse_args(argv)
     first, last = args.first_seed, args.first_seed + args.seeds - 1
     if args.seeds < 1 or first < 100 or last > 199:
@@ -122,17 +157,20 @@ def main(argv: list[str] | None = None) -> int:
         assert fit.pose_sd is not None
         row = table.setdefault(family, {"err": []})
         row["err"].append(pose_errors(fit.result, rotations, translations))
-        for label, sd in (candidate_sds(fit) if args.diagnose else {"reported": fit.pose_sd}).items():
+        plain = {"reported": fit.pose_sd, "laplace": fit.pose_sd_laplace}
+        for label, sd in (candidate_sds(fit) if args.diagnose else plain).items():
             row.setdefault(label, []).append(sd)
     print(f"tuning seeds {first}-{last}: 2-sd coverage % / RMS of err/sd, per component")
-    print(f"{'family':<34}" + "".join(f"{c:>14}" for c in COMPONENTS))
+    print(f"{'family':<48}" + "".join(f"{c:>14}" for c in COMPONENTS))
     for family, row in table.items():
         for label in row:
             if label == "err":
                 continue
             cover, zrms = summarise(row["err"], row[label])
             cells = "".join(f"{f'{c:.1f}/{z:.2f}':>14}" for c, z in zip(cover, zrms))
-            print(f"{family + ('' if label == 'reported' else ', ' + label):<34}{cells}")
+            print(f"{family + ('' if label == 'reported' else ', ' + label):<48}{cells}")
+    if args.figure:
+        plot_coverage(args.figure, table)
     return 0
 
 
