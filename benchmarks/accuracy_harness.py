@@ -183,23 +183,35 @@ def image_arc_truth(n_frames: int, interval_s: float) -> tuple[np.ndarray, np.nd
     return time_s, gantry, rotations_from_angles(angles), translations
 
 
-def image_cases(work: Path) -> list[Case]:
+def rendered_arc(folder: Path, n_frames: int, interval_s: float, seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """An image arc of :func:`image_arc_truth` rendered into ``folder`` (once, then cached) and identified.
+
+    Returns the identification's run, the true points (N, n, 3) and the true gantry angles.
+    """
     from pm3opt.detect import detect_images
     from pm3opt.geometry import Geometry
     from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+
+    geometry, x = Geometry(), TWO_MARKER_REFERENCE_MM
+    time_s, gantry, rotations, translations = image_arc_truth(n_frames, interval_s)
+    truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
+    if not (folder / "images" / "frames.csv").exists():
+        print(f"  rendering {n_frames} projections into {folder}", file=sys.stderr, flush=True)
+        write_image_arc(folder / "images", geometry, truth, time_s, gantry, rotations=rotations,
+                        image_format="tiff", seed=seed)  # fmt: skip
+    return detect_images(folder / "images", geometry, x), truth, gantry
+
+
+def image_cases(work: Path) -> list[Case]:
+    from pm3opt.geometry import Geometry
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
 
     geometry = Geometry()
     x = TWO_MARKER_REFERENCE_MM
     out = []
     for n_frames, interval in ((60, 0.5), (40, 3.0)):
-        time_s, gantry, rotations, translations = image_arc_truth(n_frames, interval)
-        truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
-        folder = work / f"arc-{interval:g}s"
-        if not (folder / "images" / "frames.csv").exists():
-            print(f"  rendering {n_frames} projections into {folder}", file=sys.stderr, flush=True)
-            write_image_arc(folder / "images", geometry, truth, time_s, gantry, rotations=rotations,
-                            image_format="tiff", seed=n_frames)  # fmt: skip
-        run = detect_images(folder / "images", geometry, x)
+        time_s, _, rotations, translations = image_arc_truth(n_frames, interval)
+        run, truth, gantry = rendered_arc(work / f"arc-{interval:g}s", n_frames, interval, seed=n_frames)
         exact = geometry.project(truth, (gantry + geometry.kv_offset_deg)[:, None])
         found = np.isfinite(run.pixels[..., 0])
         noise_px = float(np.sqrt(np.mean((run.pixels - exact)[found] ** 2)))

@@ -34,7 +34,7 @@ from pm3opt.simulate import PAPER_NOISE_MM, simulate
 from pm3opt.statistical import ModelFit, fit_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from accuracy_harness import image_arc_truth, pose_errors
+from accuracy_harness import image_arc_truth, pose_errors, rendered_arc
 from rotation_model_tuning import ray_arc
 
 COMPONENTS = ("t_lr", "t_ap", "t_si", "rot_lr", "rot_ap", "rot_si")
@@ -56,21 +56,14 @@ def ray_cases(seeds: range) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarr
 
 def image_cases(count: int, work: Path) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray]]:
     """Rendered and identified arcs of the harness's generator at render seeds 100, 101, ..."""
-    from pm3opt.detect import detect_images
     from pm3opt.geometry import Geometry
-    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
 
     geometry, x = Geometry(), TWO_MARKER_REFERENCE_MM
     for seed in range(100, 100 + count):
         for n_frames, interval in ((60, 0.5), (40, 3.0)):
-            time_s, gantry, rotations, translations = image_arc_truth(n_frames, interval)
-            truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
-            folder = work / f"arc-{interval:g}s-seed{seed}"
-            if not (folder / "images" / "frames.csv").exists():
-                print(f"  rendering {folder}", file=sys.stderr, flush=True)
-                write_image_arc(folder / "images", geometry, truth, time_s, gantry, rotations=rotations,
-                                image_format="tiff", seed=seed)  # fmt: skip
-            run = detect_images(folder / "images", geometry, x)
+            time_s, _, rotations, translations = image_arc_truth(n_frames, interval)
+            run, _, _ = rendered_arc(work / f"arc-{interval:g}s-seed{seed}", n_frames, interval, seed)
             problem = Problem.from_detections(geometry, x, run.pixels, run.time_s, run.gantry_deg, frame=run.frame)
             keep = np.searchsorted(time_s, run.time_s)
             yield f"images {interval:g} s", problem, rotations[keep], translations[keep]

@@ -1098,12 +1098,21 @@ def fit_statistical(
     extra = rotation_model_info(rotation if rounds > 1 else None, kept_step)
     extra["layout_offsets_mm"] = (final.reference_mm[: problem.n_points] - problem.reference_mm).tolist()
     if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
-        share = virtual_point_terms(problem, gaussian, final.temporal_weight, kept_step, rotation)[3]
-        extra["rotation_prior"].update(
-            coupling_rad_per_mm=rotation.coupling[:, 2].tolist(), coupling_share=share,
-            axis_spread_ratio=axis_spread_ratio(gaussian, rotation, share).tolist(),
-        )  # fmt: skip
+        extra["rotation_prior"].update(_coupling_info(problem, gaussian, final.temporal_weight, kept_step, rotation))
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
+
+
+def _coupling_info(
+    problem: Problem, gaussian: PoseGaussian, temporal_weight: float, step: float | None, rotation: RotationGaussian
+) -> dict[str, Any]:
+    """The coupling's si column, the share the virtual points carry and :func:`axis_spread_ratio`, JSON-ready."""
+    assert rotation.coupling is not None
+    share = virtual_point_terms(problem, gaussian, temporal_weight, step, rotation)[3]
+    return {
+        "coupling_rad_per_mm": rotation.coupling[:, 2].tolist(),
+        "coupling_share": share,
+        "axis_spread_ratio": axis_spread_ratio(gaussian, rotation, share).tolist(),
+    }
 
 
 def axis_spread_ratio(model: PoseGaussian, rotation: RotationGaussian, share: float) -> FloatArray:
