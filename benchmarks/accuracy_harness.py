@@ -104,15 +104,25 @@ def bound_rms_deg(case: Case) -> float | None:
     return float(np.sqrt(np.mean(b.rotation_3d_deg[ok] ** 2)))
 
 
-def coverage(fit: ModelFit, case: Case) -> list[float] | None:
-    """Share of frames whose true pose component lies within 2 reported sd, per component."""
-    if fit.pose_sd is None or case.truth_rotations is None or case.truth_translations_mm is None:
+def pose_errors(result: Any, truth_rotations: np.ndarray, truth_translations_mm: np.ndarray) -> np.ndarray:
+    """Per-frame pose errors in the contract's sd order, shape (N, 6): translations (mm), then
+    the rotation vector of ``R_est R_true^T`` about the patient axes (deg)."""
+    t_err = result.translations_mm - truth_translations_mm
+    w_err = Rotation.from_matrix(result.rotations @ truth_rotations.transpose(0, 2, 1)).as_rotvec(degrees=True)
+    return np.concatenate([t_err, w_err], axis=1)
+
+
+def coverage(fit: ModelFit, case: Case, laplace: bool = False) -> list[float] | None:
+    """Share of frames whose true pose component lies within 2 reported sd, per component.
+
+    ``laplace``: of the uncalibrated sd (the Laplace posterior alone, as reported before the
+    calibration), where the model has them.
+    """
+    sd = fit.pose_sd_laplace if laplace else fit.pose_sd
+    if sd is None or case.truth_rotations is None or case.truth_translations_mm is None:
         return None
-    r = fit.result
-    t_err = r.translations_mm - case.truth_translations_mm
-    w_err = Rotation.from_matrix(r.rotations @ case.truth_rotations.transpose(0, 2, 1)).as_rotvec(degrees=True)
-    err = np.concatenate([t_err, w_err], axis=1)
-    return np.mean(np.abs(err) <= 2.0 * fit.pose_sd, axis=0).tolist()
+    err = pose_errors(fit.result, case.truth_rotations, case.truth_translations_mm)
+    return np.mean(np.abs(err) <= 2.0 * sd, axis=0).tolist()
 
 
 def evaluate(fit: ModelFit, case: Case, bound: float | None) -> dict[str, Any]:
@@ -128,6 +138,7 @@ def evaluate(fit: ModelFit, case: Case, bound: float | None) -> dict[str, Any]:
             mean_abs_deg=np.mean(np.abs(angle_differences_deg(r.rotations, case.truth_rotations)), axis=0).tolist(),
             rot_over_bound=None if not bound else rot / bound,
             coverage=coverage(fit, case),
+            coverage_laplace=coverage(fit, case, laplace=True),
         )
     row["seconds"] = r.seconds
     return row
@@ -172,23 +183,35 @@ def image_arc_truth(n_frames: int, interval_s: float) -> tuple[np.ndarray, np.nd
     return time_s, gantry, rotations_from_angles(angles), translations
 
 
-def image_cases(work: Path) -> list[Case]:
+def rendered_arc(folder: Path, n_frames: int, interval_s: float, seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """An image arc of :func:`image_arc_truth` rendered into ``folder`` (once, then cached) and identified.
+
+    Returns the identification's run, the true points (N, n, 3) and the true gantry angles.
+    """
     from pm3opt.detect import detect_images
     from pm3opt.geometry import Geometry
     from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, write_image_arc
+
+    geometry, x = Geometry(), TWO_MARKER_REFERENCE_MM
+    time_s, gantry, rotations, translations = image_arc_truth(n_frames, interval_s)
+    truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
+    if not (folder / "images" / "frames.csv").exists():
+        print(f"  rendering {n_frames} projections into {folder}", file=sys.stderr, flush=True)
+        write_image_arc(folder / "images", geometry, truth, time_s, gantry, rotations=rotations,
+                        image_format="tiff", seed=seed)  # fmt: skip
+    return detect_images(folder / "images", geometry, x), truth, gantry
+
+
+def image_cases(work: Path) -> list[Case]:
+    from pm3opt.geometry import Geometry
+    from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
 
     geometry = Geometry()
     x = TWO_MARKER_REFERENCE_MM
     out = []
     for n_frames, interval in ((60, 0.5), (40, 3.0)):
-        time_s, gantry, rotations, translations = image_arc_truth(n_frames, interval)
-        truth = np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :]
-        folder = work / f"arc-{interval:g}s"
-        if not (folder / "images" / "frames.csv").exists():
-            print(f"  rendering {n_frames} projections into {folder}", file=sys.stderr, flush=True)
-            write_image_arc(folder / "images", geometry, truth, time_s, gantry, rotations=rotations,
-                            image_format="tiff", seed=n_frames)  # fmt: skip
-        run = detect_images(folder / "images", geometry, x)
+        time_s, _, rotations, translations = image_arc_truth(n_frames, interval)
+        run, truth, gantry = rendered_arc(work / f"arc-{interval:g}s", n_frames, interval, seed=n_frames)
         exact = geometry.project(truth, (gantry + geometry.kv_offset_deg)[:, None])
         found = np.isfinite(run.pixels[..., 0])
         noise_px = float(np.sqrt(np.mean((run.pixels - exact)[found] ** 2)))
@@ -257,19 +280,29 @@ def aggregate_sim2(results: dict[str, dict[str, dict[str, Any]]]) -> dict[str, d
             cells = [r[label] for r in rows]
             agg[label] = {
                 key: (None if cells[0].get(key) is None else np.mean([c[key] for c in cells], axis=0).tolist())
-                for key in ("rms_3d_mm", "rot_rms_deg", "mean_abs_deg", "rot_over_bound", "coverage", "seconds")
+                for key in (
+                    "rms_3d_mm",
+                    "rot_rms_deg",
+                    "mean_abs_deg",
+                    "rot_over_bound",
+                    "coverage",
+                    "coverage_laplace",
+                    "seconds",
+                )
             }
         out[f"{level} (mean of {len(rows)})"] = agg
     return out
 
 
 def print_coverage(results: dict[str, dict[str, dict[str, Any]]]) -> None:
-    print("\n2-sd coverage per component (t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si), settings with per-frame sd")
+    print("\n2-sd coverage per component (t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si), settings with per-frame sd;")
+    print("  'Laplace' rows: the statistical models' uncalibrated sd (as reported before the calibration)")
     for name, row in results.items():
         for label in SETTINGS:
-            cov = row[label].get("coverage")
-            if cov is not None:
-                print(f"  {name:<44}{label:<20}" + " ".join(f"{100 * c:5.1f}" for c in cov))
+            for key, suffix in (("coverage", ""), ("coverage_laplace", " Laplace")):
+                cov = row[label].get(key)
+                if cov is not None:
+                    print(f"  {name:<44}{label + suffix:<28}" + " ".join(f"{100 * c:5.1f}" for c in cov))
 
 
 def print_table3(results: dict[str, dict[str, dict[str, Any]]]) -> None:
