@@ -111,6 +111,7 @@ from .blocktridiag import inverse_cholesky_factor, single_threaded_blas, solve_b
 from .errors import InputError
 from .model import QuadraticModel, temporal_diagonal
 from .pm3 import PM3_TEMPORAL_WEIGHT
+from .poseschur import PoseSchurStep
 from .problem import DEFAULT_TOLERANCE, Problem
 from .result import Result, build_result
 from .so3 import horn_absolute_orientation
@@ -135,6 +136,9 @@ ZERO_OBJECTIVE = 1e-14
 
 #: ``lambda`` at or below which a predicted decrease is trusted for the stopping rule.
 TRUSTED_DAMPING = 1.0
+
+#: The linear algebra of a step (see :meth:`JointHessian.step`).
+LINEAR_SOLVERS = ("pose-schur", "banded", "cyclic-reduction")
 
 
 def _as_slice(index: NDArray[np.intp]) -> Any:
@@ -226,6 +230,10 @@ class JointHessian:
             where = _as_slice(np.flatnonzero(np.any(precision != 0.0, axis=(1, 2))))
             self._objective_prior = (where, np.ascontiguousarray(mean[where]), np.ascontiguousarray(precision[where]))
         self._upper_points: FloatArray | None = None
+        self._quadratic = model
+        self._pose_schur: PoseSchurStep | None = None
+        #: Steps the pose path could not vouch for, taken by the whole banded factorisation instead.
+        self.pose_fallbacks = 0
         self._banded_template: FloatArray | None = None
         self._pose_rows = self._pose_cols = self._pose_offsets = self._pose_sources = np.zeros(0, dtype=int)
         self._work = np.zeros((0, 0))
@@ -393,7 +401,7 @@ class JointHessian:
         constant, see :meth:`_fill_banded`), for ``"cyclic-reduction"`` the diagonal blocks
         (:meth:`gradient_and_blocks`).
         """
-        if linear_solver == "banded":
+        if linear_solver in ("banded", "pose-schur"):
             return self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
         return self.gradient_and_blocks(points_mm, rotations, translations_mm)
 
@@ -409,6 +417,14 @@ class JointHessian:
         ``(H_yy - W^T W) dy = -(g_y - W^T v)`` (blocks of ``3 n``, by
         :func:`solve_block_tridiagonal`), and then ``dp = -L_p^{-T} (v + W dy)``.
         """
+        if linear_solver == "pose-schur":
+            if self._pose_schur is None:
+                self._pose_schur = PoseSchurStep(self._quadratic.point_blocks(), self._coupling)
+            solution = self._pose_schur.solve(grad, hessian, damping)
+            if solution is not None:
+                return solution
+            self.pose_fallbacks += 1
+            linear_solver = "banded"
         if linear_solver == "banded":
             factor, info = dpbtrf(self._fill_banded(hessian, damping), lower=1, overwrite_ab=1)
             if info != 0:
@@ -470,8 +486,9 @@ def _check_fast_options(ftol: float, hessian: str, linear_solver: str, damping: 
     check_tolerance(ftol, "ftol")
     if hessian not in ("exact", "gauss-newton"):
         raise InputError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
-    if linear_solver not in ("cyclic-reduction", "banded"):
-        raise InputError(f"linear_solver must be 'cyclic-reduction' or 'banded', got {linear_solver!r}")
+    if linear_solver not in LINEAR_SOLVERS:
+        choices = ", ".join(repr(name) for name in LINEAR_SOLVERS)
+        raise InputError(f"linear_solver must be one of {choices}, got {linear_solver!r}")
     if not (np.isfinite(damping) and damping >= 0):
         raise InputError(f"damping must be finite and >= 0, got {damping!r}")
 
@@ -560,7 +577,7 @@ def solve_fast(
     damping: float = 1e-8,
     pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
     eliminate_points: bool = True,
-    linear_solver: str = "banded",
+    linear_solver: str = "pose-schur",
 ) -> Result:
     """Minimise F by damped Newton steps on the joint problem (see the module docstring).
 

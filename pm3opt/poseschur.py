@@ -1,0 +1,245 @@
+"""The fast solver's Newton system solved through the poses: exact Schur complement, iterative refinement.
+
+The damped Newton system of :mod:`pm3opt.fast` has, with the unknowns split into the points
+``Y`` and the poses ``p = (w, T)``, the form
+
+    [ A    B ] [d_y]     [g_y]
+    [ B^T  C ] [d_p] = - [g_p],
+
+where ``A`` (the y-y part: data, temporal, rigid and prior terms, plus the damping) does
+not depend on the poses, couples the frames only through the temporal term (diagonal
+``E_k = -diag(w_t c_k a_j)`` between frames k and k + 1) and separates by point; ``B`` is
+frame-local (``B_ki = w_r [R_k [x_i]_x, -I]``) and ``C`` block diagonal (6 x 6 per frame).
+The poses solve the Schur complement ``S d_p = -(g_p - B^T A^{-1} g_y)`` with
+``S = C - B^T A^{-1} B``, and then ``d_y = -A^{-1} (g_y + B d_p)``.
+
+``S`` is dense (``A^{-1}`` couples every pair of frames), but with ``D_k`` the diagonal
+3 x 3 blocks of ``A``, ``A^{-1} = D^{-1} - D^{-1} E D^{-1} + O(eps^2)`` with
+``eps = max ||D_k^{-1}|| (|E_{k-1}| + |E_k|)`` (:meth:`PoseSchurStep.coupling_ratio`): where
+the rigid term dominates the temporal one (the statistical model: ``w_r`` about 500,
+``w_t`` about 5e-4, ``eps`` about 1e-6) the entries of ``S`` two frames apart and
+further are ``eps`` times smaller than the neighbouring ones. So the block-tridiagonal
+
+    S_kk = C_k - W_k^T B_k,     S_k,k+1 = W_k^T E_k W_k+1,     W_k = D_k^{-1} B_k,
+
+(6 x 6 blocks, a band of 11 sub-diagonals over 6 N unknowns) is factored, and the exact
+solution follows by iterative refinement: with ``s = A^{-1} (g_y + B d_p)`` (one banded
+solve of the exact ``A``, three sub-diagonals per point), the residual of the pose rows is
+``r = -g_p - C d_p + B^T s`` exactly, and ``d_p <- d_p + S_b^{-1} r``. The error contracts
+by the spectral radius of ``I - S_b^{-1} S`` per correction (about 1e-6 on the statistical
+model's problems); the refinement stops once a correction is below
+:data:`REFINED` of ``d_p`` and at most :data:`CONTRACTION` of the previous one, and
+``d_y = -(s + W dd_p)`` takes the last correction ``dd_p`` through ``D^{-1}`` (its
+error ``eps |dd_p|``, far below rounding).
+
+Where it does not contract (a strong temporal term, ``eps`` near 1: the paper-temporal
+reading) or a factorisation fails (``H + lambda D`` not positive definite, or too close to
+it), :meth:`PoseSchurStep.solve` returns None and the caller takes the whole banded
+factorisation, which decides. The cost per step is one banded Cholesky of ``A`` (three
+sub-diagonals), one of ``S_b`` (11 sub-diagonals, 6 N unknowns), batched 3 x 3 and 6 x 6
+products over frames and points, and two refinement passes, instead of one banded Cholesky
+with ``3 n + 6`` sub-diagonals (33 for the statistical model's 9 points).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg.lapack import dpbtrf, dpbtrs
+
+
+__all__ = ["CONTRACTION", "MAX_COUPLING", "REFINED", "PoseSchurStep", "symmetric_inverse_3x3"]
+
+FloatArray = NDArray[np.float64]
+
+#: A refinement stops when its correction is at most this share of the pose step ...
+REFINED = 1e-9
+
+#: ... and at most this share of the previous correction (the measured contraction).
+CONTRACTION = 1e-2
+
+#: Refinement passes before giving up (the caller then factors the whole band).
+MAX_PASSES = 4
+
+#: Largest coupling ratio ``eps`` for which the pose path is tried at all.
+MAX_COUPLING = 1e-3
+
+#: Relative error of the series for ``A^{-1}`` (:meth:`PoseSchurStep.solve_points`), far below
+#: rounding: an error ``delta`` in ``A^{-1}`` reaches the pose step amplified by about
+#: ``|C| / lambda_min(S)`` (3e4 on the statistical model), so it must stay below 1e-18.
+SERIES_ERROR = 1e-20
+
+#: Pose unknowns per frame (rotation increment, translation).
+POSE = 6
+
+
+def symmetric_inverse_3x3(blocks: FloatArray) -> FloatArray:
+    """Inverses of symmetric 3 x 3 matrices by their adjugate, batched: shape (..., 3, 3).
+
+    Only the upper triangle is read. Meant for well-conditioned blocks (here diagonal blocks
+    dominated by ``w_r I``); there it equals ``numpy.linalg.inv`` to rounding, at a fifth of
+    its cost on a few hundred blocks.
+    """
+    a00, a01, a02 = blocks[..., 0, 0], blocks[..., 0, 1], blocks[..., 0, 2]
+    a11, a12, a22 = blocks[..., 1, 1], blocks[..., 1, 2], blocks[..., 2, 2]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    scale = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    out = np.empty(blocks.shape)
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c00 * scale, c01 * scale, c02 * scale
+    out[..., 1, 1], out[..., 1, 2], out[..., 2, 2] = c11 * scale, c12 * scale, c22 * scale
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = out[..., 0, 1], out[..., 0, 2], out[..., 1, 2]
+    return out
+
+
+#: Where the blocks of ``S_b`` go in its lower banded storage ``band[k, c, r - c]``: the lower
+#: triangle of each diagonal block (rows, columns), and every entry of ``S_{k+1, k}`` (rows of
+#: frame k + 1, columns of frame k, offsets 1 to 11).
+_DIAGONAL_ENTRIES = np.tril_indices(POSE)
+_LOWER_ENTRIES = tuple(index.ravel() for index in np.indices((POSE, POSE)))
+
+
+class PoseSchurStep:
+    """The Newton step of :class:`~pm3opt.fast.JointHessian` through the poses (module docstring).
+
+    Parameters
+    ----------
+    point_blocks : ndarray, shape (n, N, 3, 3)
+        Diagonal blocks of ``A`` without damping, ordered (point, frame), as
+        :meth:`~pm3opt.model.QuadraticModel.point_blocks` gives them.
+    coupling : ndarray, shape (N - 1, 3)
+        ``w_t c_k a_j``: ``A[k, k+1] = -diag(coupling[k])`` for every point.
+    """
+
+    def __init__(self, point_blocks: FloatArray, coupling: FloatArray) -> None:
+        n, n_frames = point_blocks.shape[:2]
+        self.n_points, self.n_frames = n, n_frames
+        self._blocks = np.ascontiguousarray(point_blocks.transpose(1, 0, 2, 3))  # D_k without damping, (N, n, 3, 3)
+        self._coupling = np.ascontiguousarray(coupling[:, None, :])  # -E_k, the same for every point, (N - 1, 1, 3)
+        self._off = -np.tile(coupling, (1, n))[:, :, None]  # E_k on the y entries, (N - 1, 3n, 1)
+        (self._d_rows, self._d_cols), (self._o_rows, self._o_cols) = _DIAGONAL_ENTRIES, _LOWER_ENTRIES
+        self._d_offsets = self._d_rows - self._d_cols
+        self._o_offsets = POSE + self._o_rows - self._o_cols
+        self.coupling_ratio = _coupling_ratio(self._blocks, coupling)
+        #: Terms of the series for ``A^{-1}``: ``eps^terms <= SERIES_ERROR``.
+        self.terms = _series_terms(self.coupling_ratio)
+
+    def solve_points(self, inverse_blocks: FloatArray, values: FloatArray) -> FloatArray:
+        """``A^{-1} v`` for ``v`` of shape (N, n, 3), by the series ``sum_j (-D^{-1} E)^j D^{-1} v``.
+
+        ``inverse_blocks`` holds ``D_k^{-1}`` per frame and point, (N, n, 3, 3). After
+        :attr:`terms` terms the error is at most ``eps^terms / (1 - eps)`` of ``|D^{-1} v|``
+        (:data:`SERIES_ERROR`, below rounding).
+        """
+        first = np.einsum("kiab,kib->kia", inverse_blocks, values)
+        out, shifted = first, np.empty_like(values)
+        for _ in range(self.terms - 1):
+            # (-E x)_k = c_{k-1} x_{k-1} + c_k x_{k+1}: the temporal coupling of frame k with its neighbours
+            shifted[0] = 0.0
+            np.multiply(self._coupling, out[:-1], out=shifted[1:])
+            shifted[:-1] += self._coupling * out[1:]
+            out = first + np.einsum("kiab,kib->kia", inverse_blocks, shifted)
+        return out
+
+    def _pose_factor(self, b: FloatArray, c: FloatArray, damping_p: FloatArray, w: FloatArray) -> FloatArray | None:
+        """Banded Cholesky factor of the block-tridiagonal ``S_b`` (lower, 11 sub-diagonals)."""
+        n_frames = self.n_frames
+        diagonal = c - b.transpose(0, 2, 1) @ w  # C_k - B_k^T D_k^{-1} B_k
+        diagonal[:, np.arange(POSE), np.arange(POSE)] += damping_p
+        lower = w[1:].transpose(0, 2, 1) @ (self._off * w[:-1])  # S_{k+1,k} = W_{k+1}^T E_k W_k
+        band = np.zeros((n_frames, POSE, 2 * POSE))  # band[k, c, r - c] = S[6k + r, 6k + c]
+        band[:, self._d_cols, self._d_offsets] = diagonal[:, self._d_rows, self._d_cols]
+        band[:-1, self._o_cols, self._o_offsets] = lower[:, self._o_rows, self._o_cols]
+        factor, info = dpbtrf(band.reshape(n_frames * POSE, 2 * POSE).T, lower=1, overwrite_ab=1)
+        return None if info != 0 else factor
+
+    def solve(self, grad: FloatArray, columns: FloatArray, damping: FloatArray) -> FloatArray | None:
+        """``-(H + diag(damping))^{-1} g``, shape (N, m); None where it cannot vouch for the result.
+
+        Parameters
+        ----------
+        grad : ndarray, shape (N, m)
+            The gradient, ``m = 3 n + 6`` entries per frame ordered ``(y_k1..y_kn, w_k, T_k)``.
+        columns : ndarray, shape (N, m, 6)
+            The Hessian's pose columns per frame (:meth:`~pm3opt.fast.JointHessian.gradient_and_hessian`
+            with ``"banded"``): ``B_k`` on the y rows, ``C_k`` on the pose rows.
+        damping : ndarray, shape (N, m)
+
+        Returns
+        -------
+        ndarray, shape (N, m), or None
+            None when the coupling is too strong for the series, ``S_b`` is not positive
+            definite or the refinement does not contract as required (then the whole banded
+            factorisation decides).
+        """
+        n_frames, n, a = self.n_frames, self.n_points, 3 * self.n_points
+        if self.coupling_ratio > MAX_COUPLING:
+            return None
+        b, c = columns[:, :a, :], columns[:, a:, :]
+        blocks = self._blocks.copy()
+        blocks[:, :, [0, 1, 2], [0, 1, 2]] += damping[:, :a].reshape(n_frames, n, 3)
+        inverse = symmetric_inverse_3x3(blocks)
+        w = (inverse @ b.reshape(n_frames, n, 3, POSE)).reshape(n_frames, a, POSE)
+        factor = self._pose_factor(b, c, damping[:, a:], w)
+        if factor is None:
+            return None
+        return self._refine(grad, b, c, damping[:, a:], w, inverse, factor)
+
+    def _refine(
+        self,
+        grad: FloatArray,
+        b: FloatArray,
+        c: FloatArray,
+        damping_p: FloatArray,
+        w: FloatArray,
+        inverse: FloatArray,
+        factor: FloatArray,
+    ) -> FloatArray | None:
+        """Iterative refinement of the pose step on the exact Schur complement (module docstring)."""
+        n_frames, n, a = self.n_frames, self.n_points, 3 * self.n_points
+        g_y, g_p = grad[:, :a], grad[:, a:]
+        b_t = b.transpose(0, 2, 1)
+        # First solve with D^{-1} for A^{-1} in the right-hand side (g_y is zero to rounding after a Y-step).
+        rhs = (w.transpose(0, 2, 1) @ g_y[:, :, None])[..., 0] - g_p
+        d_p = dpbtrs(factor, rhs.reshape(-1), lower=1)[0].reshape(n_frames, POSE)
+        previous = np.inf
+        for _ in range(MAX_PASSES):
+            load = (g_y + (b @ d_p[:, :, None])[..., 0]).reshape(n_frames, n, 3)
+            s = self.solve_points(inverse, load).reshape(n_frames, a)  # A^{-1} (g_y + B d_p): d_y = -s
+            residual = (b_t @ s[:, :, None])[..., 0] - g_p - (c @ d_p[:, :, None])[..., 0] - damping_p * d_p
+            correction = dpbtrs(factor, residual.reshape(-1), lower=1)[0].reshape(n_frames, POSE)
+            d_p = d_p + correction
+            size, scale = float(np.max(np.abs(correction))), REFINED * float(np.max(np.abs(d_p)))
+            # Done from the second pass on, when the correction is small and was either measured to
+            # contract or was small twice running (rounding).
+            if previous < np.inf and size <= scale and (size <= CONTRACTION * previous or previous <= scale):
+                d_y = -(s + (w @ correction[:, :, None])[..., 0])
+                return np.concatenate([d_y, d_p], axis=1)
+            if previous < np.inf and size > 0.5 * previous:
+                return None  # not contracting: not a problem for the pose path
+            previous = size
+        return None
+
+
+def _series_terms(ratio: float) -> int:
+    """Terms of the series for ``A^{-1}`` such that ``ratio^terms <= SERIES_ERROR`` (1 when uncoupled)."""
+    if ratio <= 0.0:
+        return 1
+    if ratio >= 1.0:
+        return 0
+    return max(1, int(np.ceil(np.log(SERIES_ERROR) / np.log(ratio))))
+
+
+def _coupling_ratio(blocks: FloatArray, coupling: FloatArray) -> float:
+    """``eps = max_k,i ||D_ki^{-1}|| (|E_{k-1}| + |E_k|)``, an upper bound by the blocks' smallest eigenvalues."""
+    n_frames = blocks.shape[0]
+    if n_frames < 2:
+        return 0.0
+    degree = np.zeros(n_frames)
+    strength = np.max(np.abs(coupling), axis=1)
+    degree[:-1] += strength
+    degree[1:] += strength
+    smallest = np.linalg.eigvalsh(blocks)[..., 0]  # (N, n)
+    if np.any(smallest <= 0):
+        return np.inf
+    return float(np.max(degree[:, None] / smallest))
