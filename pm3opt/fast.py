@@ -62,8 +62,9 @@ Damping and acceptance
 ----------------------
 The step solves ``(H + lambda D) delta = -g`` with ``D`` the diagonal of the
 Gauss-Newton Hessian (Marquardt's scaling, so ``lambda`` has no units). A step is
-accepted only if it lowers F (monotone; F by :meth:`JointHessian.objective`, the problem's
-objective without the zero terms, equal to it to rounding); ``lambda`` then shrinks by
+accepted only if it lowers F (monotone but for the last step, see the stopping rule; F by
+:meth:`JointHessian.objective`, the problem's objective without the zero terms, equal to it
+to rounding); ``lambda`` then shrinks by
 ``max(1/3, 1 - (2 rho - 1)^3)`` with ``rho`` the ratio of actual to predicted decrease
 (``lambda`` starts at ``damping``, 1e-8), and grows by a doubling factor after every
 rejection or failed factorisation (Nielsen's rule [1]_). Near the optimum the exact
@@ -76,8 +77,13 @@ Y (the alternation's norm, ``max_ki |dy_ki| / max_ki |y_ki|``) is at most ``tol`
 whose relative decrease of F is at most ``ftol`` (default 1e-12): either the actual
 decrease of an accepted step, ``(F_old - F_new) <= ftol F_new``, or the decrease the
 quadratic model predicts for an almost undamped step (``lambda <= 1``),
-``pred <= ftol F``, which covers a step below the rounding of F (then it is taken only
-if it does not raise F). It stops with ``"stalled"`` when ``lambda`` exceeds 1e16
+``pred <= ftol F``, which covers a step below the rounding of F. Such a step is taken
+unless it raises F by more than ``ftol F``: from a point this close to the optimum an exact
+Newton step lands closer still, while F, a sum of thousands of terms, is computed to about
+1e-14 of itself and cannot tell (on the statistical model's problems its rounding was
+2e-13 against a predicted decrease of 3e-13). Taken on F's comparison alone, the last step
+would be a coin toss at the rounding level, and two exact linear solvers would return
+points one step (up to ``tol``) apart. It stops with ``"stalled"`` when ``lambda`` exceeds 1e16
 without an accepted step (F cannot be lowered further in floating point; "converged" when
 F is then at most 1e-14 of its value at the start, that is zero to rounding) and with
 ``"max_iterations"`` at the cap. An iteration is one factorisation and trial step,
@@ -166,6 +172,25 @@ def _band_indices(n_points: int) -> tuple[NDArray[np.intp], NDArray[np.intp], ND
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """F at one point ``(Y, R, T)`` and the residuals its gradient reuses (:meth:`JointHessian.evaluate`).
+
+    ``misfit`` is ``r_ki = y_ki - R_k x_i - T_k`` (N, n, 3), ``perp`` ``P_ki (y_ki - s_k)`` over
+    the points with data, ``step`` ``y_{k+1} - y_k`` (N - 1, n, 3) and ``dev`` ``y_ki - mu_i``
+    over the points with a prior (None without).
+    """
+
+    points: FloatArray
+    rotations: FloatArray
+    translations: FloatArray
+    value: float
+    misfit: FloatArray
+    perp: FloatArray
+    step: FloatArray
+    dev: FloatArray | None
+
+
 class JointHessian:
     """Gradient and banded Hessian of ``F / 2`` in ``(Y, w, T)``, frame by frame.
 
@@ -189,36 +214,25 @@ class JointHessian:
         self._projectors = model.projectors  # (N, n, 3, 3)
         # Y-terms of the model (the motion prior): Lambda_i (zero without) on the y-y diagonal blocks.
         prior = model.point_precision()
-        self._has_prior = prior is not None
         self._prior = np.zeros((n, 3, 3)) if prior is None else prior  # (n, 3, 3)
         self._coupling = model.coupling  # (N-1, 3)
         w_r = problem.rigid_weight
         x = problem.reference_mm
-        # The constant part of the diagonal blocks (N, m, m): everything except H_yw, H_wT, H_ww.
-        const = np.zeros((n_frames, m, m))
-        degree = temporal_diagonal(self._coupling, n_frames)  # (N, 3)
+        self._degree = temporal_diagonal(self._coupling, n_frames)  # (N, 3)
+        self._const_blocks: FloatArray | None = None  # made when first needed (banded template, blocks)
         eye = np.eye(3)
-        t0 = 3 * n + 3
-        for i in range(n):  # loop over the few points, not over frames
-            sl = slice(3 * i, 3 * i + 3)
-            const[:, sl, sl] = self._projectors[:, i] + self._prior[i] + (degree[:, :, None] + w_r) * eye
-            const[:, sl, t0:] = -w_r * eye
-            const[:, t0:, sl] = -w_r * eye
-        const[:, t0:, t0:] = n * w_r * eye
-        self._const = const
+        # The constant entries of the pose columns (N, m, 6): H_yT = -w_r I and H_TT = n w_r I.
+        self._const_columns = np.zeros((n_frames, m, 6))
+        self._const_columns[:, : 3 * n, 3:] = np.tile(-w_r * eye, (n, 1))
+        self._const_columns[:, 3 * n + 3 :, 3:] = n * w_r * eye
         self._gram = w_r * (np.sum(x**2) * eye - x.T @ x)  # sum_i [x_i]_x^T [x_i]_x, weighted
         self._cross_x = w_r * so3.hat(x)  # (n, 3, 3)
         self._cross_wide = np.ascontiguousarray(self._cross_x.transpose(1, 0, 2).reshape(3, 3 * n))  # [a, 3i + c]
         self._cross_sum = w_r * so3.hat(x.sum(axis=0))
         # Temporal coupling of y_{k,i,j} with y_{k+1,i,j}, m places off the diagonal.
         self._off = -np.tile(self._coupling, (1, n))  # (N-1, 3n)
-        self._data_rhs = model.point_rhs().transpose(1, 0, 2)  # m_ki P_ki s_k (+ Lambda_i mu_i), (N, n, 3)
-        # Points with data and points with a prior (the statistical model's virtual points have no data,
-        # and only its centroid point a prior): the gradient's sums skip the zero blocks of the others.
+        # Points with data (the statistical model's virtual points have none): the data term's sums skip the others.
         self._data_points = _as_slice(np.flatnonzero(np.any(self._projectors != 0.0, axis=(0, 2, 3))))
-        self._data_projectors = np.ascontiguousarray(self._projectors[:, self._data_points])
-        self._prior_points = _as_slice(np.flatnonzero(np.any(self._prior != 0.0, axis=(1, 2))))
-        self._prior_of_points = np.ascontiguousarray(self._prior[self._prior_points])
         self._reference_t = np.ascontiguousarray(x.T)  # (3, n): R_k x_i by one batched product
         # The objective's constant arrays over the points with data (the others' data terms are zero).
         self._sources = problem.sources_mm[:, None, :]
@@ -238,6 +252,20 @@ class JointHessian:
         self._pose_rows = self._pose_cols = self._pose_offsets = self._pose_sources = np.zeros(0, dtype=int)
         self._work = np.zeros((0, 0))
 
+    @property
+    def _const(self) -> FloatArray:
+        """The constant part of the diagonal blocks (N, m, m): everything except H_yw, H_wT, H_ww."""
+        if self._const_blocks is None:
+            n, m, w_r, eye = self.n_points, self.block, self.problem.rigid_weight, np.eye(3)
+            const = np.zeros((self.n_frames, m, m))
+            for i in range(n):  # loop over the few points, not over frames
+                sl = slice(3 * i, 3 * i + 3)
+                const[:, sl, sl] = self._projectors[:, i] + self._prior[i] + (self._degree[:, :, None] + w_r) * eye
+            const[:, :, 3 * n :] = self._const_columns
+            const[:, 3 * n :, : 3 * n] = self._const_columns[:, : 3 * n].transpose(0, 2, 1)
+            self._const_blocks = const
+        return self._const_blocks
+
     def gradient_and_blocks(
         self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
@@ -250,11 +278,15 @@ class JointHessian:
         translations_mm : ndarray, shape (N, 3)
         """
         grad, columns = self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
+        return grad, self._blocks_from_columns(columns)
+
+    def _blocks_from_columns(self, columns: FloatArray) -> FloatArray:
+        """The diagonal blocks (N, m, m) from the pose columns (N, m, 6) and the constant y-y blocks."""
         blocks = self._const.copy()
         w0 = 3 * self.n_points
         blocks[:, :, w0:] = columns
         blocks[:, w0:, :w0] = columns[:, :w0].transpose(0, 2, 1)
-        return grad, blocks
+        return blocks
 
     def _fill_banded(self, columns: FloatArray, damping: FloatArray) -> FloatArray:
         """``H + diag(damping)`` in lower banded storage (Fortran order, a reused buffer), from the pose columns.
@@ -283,11 +315,23 @@ class JointHessian:
         band[:, :, 0] += damping
         return self._work.T
 
-    def objective(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> float:
-        """F at a point, the terms of :func:`~pm3opt.problem.objective_terms` without the zero ones.
+    def fitted(self, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
+        """``R_k x_i + T_k``, shape (N, n, 3)."""
+        return np.matmul(rotations, self._reference_t).transpose(0, 2, 1) + translations_mm[:, None, :]
 
-        The data term is summed over the points with data only and the prior term over the
-        points with a prior; the value equals :func:`~pm3opt.problem.objective`'s to rounding.
+    def evaluate(
+        self,
+        points_mm: FloatArray,
+        rotations: FloatArray,
+        translations_mm: FloatArray,
+        fitted: FloatArray | None = None,
+    ) -> Evaluation:
+        """F at a point, with the residuals the gradient reuses (:class:`Evaluation`).
+
+        F is the sum of the terms of :func:`~pm3opt.problem.objective_terms` without the zero
+        ones: the data term over the points with data only and the prior term over the points
+        with a prior; it equals :func:`~pm3opt.problem.objective`'s to rounding. ``fitted``
+        (:meth:`fitted` of the same pose) saves computing it again.
         """
         p, y = self.problem, points_mm
         rel = y[:, self._data_points] - self._sources
@@ -298,34 +342,42 @@ class JointHessian:
         step = y[1:] - y[:-1]
         diff2 = np.sum(step * step, axis=1)  # (N-1, 3): summed over points
         temporal = float(p.interval_weights @ diff2 @ p.temporal_axis_weights) if diff2.size else 0.0
-        misfit = y - (np.matmul(rotations, self._reference_t).transpose(0, 2, 1) + translations_mm[:, None, :])
+        misfit = y - (self.fitted(rotations, translations_mm) if fitted is None else fitted)
         total = data + p.temporal_weight * temporal + p.rigid_weight * float(np.sum(misfit * misfit))
+        dev = None
         if self._objective_prior is not None:
             where, mean, precision = self._objective_prior
             dev = y[:, where] - mean[None]
             total += float(np.einsum("kia,iab,kib->", dev, precision, dev))
-        return total
+        return Evaluation(points_mm, rotations, translations_mm, total, misfit, perp, step, dev)
+
+    def objective(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> float:
+        """F at a point (:meth:`evaluate`)."""
+        return self.evaluate(points_mm, rotations, translations_mm).value
 
     def gradient(self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
         """Gradient of ``F / 2`` at ``w = 0``, shape (N, m)."""
-        return self._gradient(points_mm, rotations, translations_mm)[0]
+        return self.gradient_at(self.evaluate(points_mm, rotations, translations_mm))
 
-    def _gradient(
-        self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """Gradient (N, m) and ``u_ki = R_k^T r_ki`` (N, n, 3)."""
-        p = self.problem
-        w_r = p.rigid_weight
-        y, rot, t = points_mm, rotations, translations_mm
-        residual = y - np.matmul(rot, self._reference_t).transpose(0, 2, 1) - t[:, None, :]  # r_ki
-        data, prior = self._data_points, self._prior_points
-        g_y = -self._data_rhs  # P y - data_rhs, with P y = 0 for the points without data
-        g_y[:, data] += (self._data_projectors @ y[:, data, :, None])[..., 0]
-        g_y += w_r * residual
-        if self._has_prior:
-            g_y[:, prior] += (self._prior_of_points @ y[:, prior, :, None])[..., 0]
+    def gradient_at(self, at: Evaluation) -> FloatArray:
+        """:meth:`gradient` at an evaluated point."""
+        return self._gradient(at)[0]
+
+    def _gradient(self, at: Evaluation) -> tuple[FloatArray, FloatArray]:
+        """Gradient (N, m) and ``u_ki = R_k^T r_ki`` (N, n, 3) at an evaluated point.
+
+        ``g_y = d P (y - s) + L y + w_r r + Lambda (y - mu)`` from the residuals of the
+        evaluation (the data term over the points with data, the prior over those with one).
+        """
+        w_r = self.problem.rigid_weight
+        residual, rot = at.misfit, at.rotations  # r_ki
+        g_y = w_r * residual
+        g_y[:, self._data_points] += self._data_weights[..., None] * at.perp
+        if at.dev is not None and self._objective_prior is not None:
+            where, _, precision = self._objective_prior
+            g_y[:, where] += (precision @ at.dev[..., None])[..., 0]
         if self.n_frames > 1:
-            flow = self._coupling[:, None, :] * np.diff(y, axis=0)  # (N-1, n, 3)
+            flow = self._coupling[:, None, :] * at.step  # (N-1, n, 3)
             g_y[:-1] -= flow
             g_y[1:] += flow
         u = residual @ rot  # u_ki = R_k^T r_ki
@@ -339,10 +391,14 @@ class JointHessian:
         self, points_mm: FloatArray, rotations: FloatArray, translations_mm: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """Gradient (N, m) and the Hessian's last six columns per frame, (N, m, 6): ``H[:, (w, T)]``."""
-        grad, u = self._gradient(points_mm, rotations, translations_mm)
-        n, w_r, x, rot = self.n_points, self.problem.rigid_weight, self.problem.reference_mm, rotations
+        return self.gradient_and_pose_columns_at(self.evaluate(points_mm, rotations, translations_mm))
+
+    def gradient_and_pose_columns_at(self, at: Evaluation) -> tuple[FloatArray, FloatArray]:
+        """:meth:`_gradient_and_pose_columns` at an evaluated point (its residuals reused)."""
+        grad, u = self._gradient(at)
+        n, w_r, x, rot = self.n_points, self.problem.rigid_weight, self.problem.reference_mm, at.rotations
         w0, t0 = 3 * n, 3 * n + 3
-        columns = self._const[:, :, w0:].copy()  # H_yT = -w_r I and H_TT = n w_r I
+        columns = self._const_columns.copy()  # H_yT = -w_r I and H_TT = n w_r I
         h_yw = (rot @ self._cross_wide).reshape(self.n_frames, 3, n, 3)  # w_r R_k [x_i]_x as [k, a, i, c]
         columns[:, :w0, :3] = h_yw.transpose(0, 2, 1, 3).reshape(self.n_frames, w0, 3)
         h_wt = self._cross_sum @ rot.transpose(0, 2, 1)  # w_r [sum x]_x R_k^T
@@ -361,8 +417,12 @@ class JointHessian:
 
         It does not depend on the current point (``[x_i]_x^T [x_i]_x`` is rotation-free).
         """
-        diag = np.diagonal(self._const, axis1=1, axis2=2).copy()
-        diag[:, 3 * self.n_points : 3 * self.n_points + 3] = np.diag(self._gram)
+        n, w_r = self.n_points, self.problem.rigid_weight
+        diag = np.empty((self.n_frames, self.block))
+        point_diagonal = np.diagonal(self._projectors, axis1=2, axis2=3) + np.diagonal(self._prior, axis1=1, axis2=2)
+        diag[:, : 3 * n] = (point_diagonal + (self._degree + w_r)[:, None, :]).reshape(self.n_frames, 3 * n)
+        diag[:, 3 * n : 3 * n + 3] = np.diag(self._gram)
+        diag[:, 3 * n + 3 :] = n * w_r
         return diag
 
     def banded(self, blocks: FloatArray, damping: FloatArray) -> FloatArray:
@@ -397,13 +457,18 @@ class JointHessian:
     ) -> tuple[FloatArray, FloatArray]:
         """Gradient and Hessian in the storage ``linear_solver`` takes in :meth:`step`.
 
-        For ``"banded"`` only the pose columns (N, m, 6) (the rest of the banded matrix is
-        constant, see :meth:`_fill_banded`), for ``"cyclic-reduction"`` the diagonal blocks
-        (:meth:`gradient_and_blocks`).
+        For ``"pose-schur"`` and ``"banded"`` only the pose columns (N, m, 6) (the rest of
+        the matrix is constant, see :meth:`_fill_banded`), for ``"cyclic-reduction"`` the
+        diagonal blocks (:meth:`gradient_and_blocks`).
         """
+        return self.gradient_and_hessian_at(self.evaluate(points_mm, rotations, translations_mm), linear_solver)
+
+    def gradient_and_hessian_at(self, at: Evaluation, linear_solver: str) -> tuple[FloatArray, FloatArray]:
+        """:meth:`gradient_and_hessian` at an evaluated point (its residuals reused)."""
+        grad, columns = self.gradient_and_pose_columns_at(at)
         if linear_solver in ("banded", "pose-schur"):
-            return self._gradient_and_pose_columns(points_mm, rotations, translations_mm)
-        return self.gradient_and_blocks(points_mm, rotations, translations_mm)
+            return grad, columns
+        return grad, self._blocks_from_columns(columns)
 
     def step(self, grad: FloatArray, hessian: FloatArray, damping: FloatArray, linear_solver: str) -> FloatArray | None:
         """``delta = -(H + diag(damping))^{-1} g``, shape (N, m); None if not positive definite.
@@ -458,12 +523,9 @@ def _split(step: FloatArray, n_points: int) -> tuple[FloatArray, FloatArray, Flo
 
 @dataclass
 class _Iterate:
-    """The Levenberg-Marquardt state of :func:`solve_fast` between steps."""
+    """The Levenberg-Marquardt state of :func:`solve_fast` between steps (the current point: ``at``)."""
 
-    points: FloatArray
-    rotations: FloatArray
-    translations: FloatArray
-    value: float
+    at: Evaluation
     history: list[float]
     lam: float
     nu: float = 2.0
@@ -472,6 +534,11 @@ class _Iterate:
     decrease: float = np.inf
     change: float = np.inf
     status: str = "max_iterations"
+
+    @property
+    def value(self) -> float:
+        """F at the current point."""
+        return self.at.value
 
     def damp_more(self) -> bool:
         """Raise lambda after a rejected or failed step; True when it is past :data:`MAX_DAMPING`."""
@@ -495,25 +562,37 @@ def _check_fast_options(ftol: float, hessian: str, linear_solver: str, damping: 
 
 def _start(
     model: JointHessian, initial: Initial, pm3_temporal_weight: float, ystep: YStep, eliminate_points: bool
-) -> tuple[FloatArray, FloatArray, FloatArray, list[float], str]:
-    """The start pose, then one Y-step and one Horn step: ``(Y, R, T, [F_start, F], name)``."""
+) -> tuple[Evaluation, list[float], str]:
+    """The start pose, then one Y-step and one Horn step: ``(evaluation, [F_start, F], name)``."""
     problem = model.problem
     rotations, translations, start_name = initial_pose(problem, initial, pm3_temporal_weight)
-    x = problem.reference_mm
-    first = model.objective(np.einsum("kab,ib->kia", rotations, x) + translations[:, None, :], rotations, translations)
-    points = ystep.solve(rotations, translations)
-    rotations, translations = horn_absolute_orientation(x, points)
+    fitted = model.fitted(rotations, translations)
+    first = model.evaluate(fitted, rotations, translations, fitted).value
+    points = ystep.solve_fitted(fitted)
+    rotations, translations = horn_absolute_orientation(problem.reference_mm, points)
+    fitted = model.fitted(rotations, translations)
     if eliminate_points:
-        points = ystep.solve(rotations, translations)
-    return points, rotations, translations, [first, model.objective(points, rotations, translations)], start_name
+        points = ystep.solve_fitted(fitted)
+    at = model.evaluate(points, rotations, translations, fitted)
+    return at, [first, at.value], start_name
 
 
-def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterate, options: dict[str, Any]) -> None:
+def _trial(model: JointHessian, ystep: YStep, at: Evaluation, step: FloatArray, eliminate_points: bool) -> Evaluation:
+    """The point one step from ``at``: ``R_k Exp(w_k)``, ``T_k + dT_k`` and Y at its optimum (or ``Y + dY``)."""
+    d_y, w, d_t = _split(step, model.n_points)
+    rotations = at.rotations @ so3.exp(w)
+    translations = at.translations + d_t
+    fitted = model.fitted(rotations, translations)
+    points = ystep.solve_fitted(fitted) if eliminate_points else at.points + d_y
+    return model.evaluate(points, rotations, translations, fitted)
+
+
+def _iterate(model: JointHessian, ystep: YStep, state: _Iterate, options: dict[str, Any]) -> None:
     """Damped Newton steps from ``state`` until a stopping rule holds (module docstring)."""
     tol, ftol, max_iterations = options["tol"], options["ftol"], options["max_iterations"]
     eliminate_points, linear_solver = options["eliminate_points"], options["linear_solver"]
     scale = model.gauss_newton_diagonal()
-    grad, hessian = model.gradient_and_hessian(state.points, state.rotations, state.translations, linear_solver)
+    grad, hessian = model.gradient_and_hessian_at(state.at, linear_solver)
     while state.iterations < max_iterations:
         state.iterations += 1
         step = model.step(grad, hessian, state.lam * scale, linear_solver)
@@ -524,26 +603,22 @@ def _iterate(problem: Problem, model: JointHessian, ystep: YStep, state: _Iterat
             continue
         # Predicted decrease of F (twice that of F / 2): -g.d - 1/2 d.H.d with H d = -g - lambda D d.
         predicted = float(-np.vdot(grad, step) + state.lam * np.vdot(scale * step, step))
-        d_y, w, d_t = _split(step, problem.n_points)
-        new_rotations = state.rotations @ so3.exp(w)
-        new_translations = state.translations + d_t
-        new_points = ystep.solve(new_rotations, new_translations) if eliminate_points else state.points + d_y
-        new_value = model.objective(new_points, new_rotations, new_translations)
-        state.change = relative_change(new_points, state.points)
+        trial = _trial(model, ystep, state.at, step, eliminate_points)
+        new_value = trial.value
+        state.change = relative_change(trial.points, state.at.points)
         value = state.value
         negligible = state.lam <= TRUSTED_DAMPING and predicted <= ftol * value and state.change <= tol
-        if new_value < value or (negligible and new_value <= value):
+        if new_value < value or (negligible and new_value <= value * (1.0 + ftol)):
             state.decrease = (value - new_value) / new_value if new_value > 0 else 0.0
             rho = (value - new_value) / predicted if predicted > 0 else 1.0
-            state.points, state.rotations, state.translations = new_points, new_rotations, new_translations
-            state.value = new_value
+            state.at = trial
             state.accepted += 1
             state.history.append(new_value)
             state.lam, state.nu = state.lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
             if negligible or (state.decrease <= ftol and state.change <= tol):
                 state.status = "converged"
                 return
-            grad, hessian = model.gradient_and_hessian(state.points, state.rotations, state.translations, linear_solver)
+            grad, hessian = model.gradient_and_hessian_at(state.at, linear_solver)
         else:
             state.history.append(value)
             if negligible:
@@ -625,19 +700,18 @@ def solve_fast(
         quadratic = QuadraticModel.from_problem(problem)
         ystep = YStep(problem, quadratic)
         model = JointHessian(problem, exact=hessian == "exact", model=quadratic)
-        points, rotations, translations, history, start_name = _start(
-            model, initial, pm3_temporal_weight, ystep, eliminate_points
-        )
-        state = _Iterate(points, rotations, translations, history[-1], history, float(damping))
-        _iterate(problem, model, ystep, state, {**options, "eliminate_points": eliminate_points,
-                                                 "linear_solver": linear_solver})  # fmt: skip
-        grad = model.gradient(state.points, state.rotations, state.translations)
+        at, history, start_name = _start(model, initial, pm3_temporal_weight, ystep, eliminate_points)
+        state = _Iterate(at, history, float(damping))
+        _iterate(model, ystep, state, {**options, "eliminate_points": eliminate_points,
+                                       "linear_solver": linear_solver})  # fmt: skip
+        grad = model.gradient_at(state.at)
     if state.status == "stalled" and state.value <= ZERO_OBJECTIVE * max(history[0], 1.0):
         state.status = "converged"  # F is zero to rounding (exact data): nothing is left to lower
     info = {**options, "initial": start_name, "hessian": hessian, **_state_info(state, grad)}
     status, iterations = state.status, state.iterations
+    at = state.at
     return build_result(
-        "fast", state.points, state.rotations, state.translations, objective=state.value, history=state.history,
+        "fast", at.points, at.rotations, at.translations, objective=state.value, history=state.history,
         iterations=iterations, status=status, started=start, info=info,
         log=(
             f"start: {start_name}, then one Y-step and one Horn step",

@@ -47,7 +47,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
-
 __all__ = ["CONTRACTION", "MAX_COUPLING", "REFINED", "PoseSchurStep", "symmetric_inverse_3x3"]
 
 FloatArray = NDArray[np.float64]

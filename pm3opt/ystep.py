@@ -100,9 +100,13 @@ class YStep:
         -------
         points_mm : ndarray, shape (N, n, 3)
         """
-        # R_k x_i + T_k, ordered (i, k, a)
-        fitted = np.matmul(rotations, self._reference_t).transpose(2, 0, 1) + translations_mm[None, :, :]
-        rhs = self.data_rhs + self.problem.rigid_weight * fitted
+        # R_k x_i + T_k, (N, n, 3)
+        fitted = np.matmul(rotations, self._reference_t).transpose(0, 2, 1) + translations_mm[:, None, :]
+        return self.solve_fitted(fitted)
+
+    def solve_fitted(self, fitted_mm: FloatArray) -> FloatArray:
+        """Y minimising F for the poses whose rigid positions ``R_k x_i + T_k`` are ``fitted_mm``, (N, n, 3)."""
+        rhs = self.data_rhs + self.problem.rigid_weight * fitted_mm.transpose(1, 0, 2)
         y, info = dpbtrs(self.factor, rhs.reshape(-1), lower=0)  # cho_solve_banded without its wrapper
         if info != 0:
             raise ValueError(f"dpbtrs: illegal value in argument {-info}")

@@ -14,7 +14,7 @@ from pm3opt import WEIGHT_READINGS, objective
 from pm3opt.alternation import solve_alternation
 from pm3opt.blocktridiag import inverse_cholesky_factor, solve_block_tridiagonal
 from pm3opt.errors import InputError
-from pm3opt.fast import JointHessian, solve_fast
+from pm3opt.fast import DEFAULT_FTOL, JointHessian, solve_fast
 from pm3opt.simulate import simulate
 from pm3opt.so3 import exp as rotation_exp
 from pm3opt.solvers import get_solver
@@ -169,8 +169,11 @@ def test_reaches_a_stationary_point_at_least_as_low_as_the_alternation(reading):
     assert result.status == "converged" and result.converged
     assert result.solver == "fast"
     assert result.objective == objective(problem, result.points_mm, result.rotations, result.translations_mm)
-    # Monotone acceptance: the history never rises.
-    assert np.all(np.diff(result.objective_history) <= 0.0)
+    # Monotone acceptance: the history never rises, but for a last step the quadratic model calls
+    # negligible (predicted decrease <= ftol F), by at most ftol F (F's rounding cannot tell).
+    history = np.asarray(result.objective_history)
+    assert np.all(np.diff(history[:-1]) <= 0.0)
+    assert history[-1] <= history[-2] * (1.0 + DEFAULT_FTOL)
     assert result.objective <= reference.objective * (1 + 1e-12)
     # Stationary: the gradient is at the rounding level of the gradient's terms.
     grad, _ = JointHessian(problem).gradient_and_blocks(result.points_mm, result.rotations, result.translations_mm)
