@@ -336,14 +336,13 @@ class JointHessian:
         p, y = self.problem, points_mm
         rel = y[:, self._data_points] - self._sources
         e = self._data_directions
-        along = np.sum(rel * e, axis=-1)
+        along = np.einsum("kia,kia->ki", rel, e)
         perp = rel - along[..., None] * e  # P_ki (y_ki - s_k), without cancellation
-        data = float(np.sum(self._data_weights * np.sum(perp * perp, axis=-1)))
+        data = float(np.einsum("ki,kia,kia->", self._data_weights, perp, perp))
         step = y[1:] - y[:-1]
-        diff2 = np.sum(step * step, axis=1)  # (N-1, 3): summed over points
-        temporal = float(p.interval_weights @ diff2 @ p.temporal_axis_weights) if diff2.size else 0.0
+        temporal = float(np.einsum("k,kia,a->", p.interval_weights, step * step, p.temporal_axis_weights))
         misfit = y - (self.fitted(rotations, translations_mm) if fitted is None else fitted)
-        total = data + p.temporal_weight * temporal + p.rigid_weight * float(np.sum(misfit * misfit))
+        total = data + p.temporal_weight * temporal + p.rigid_weight * float(np.vdot(misfit, misfit))
         dev = None
         if self._objective_prior is not None:
             where, mean, precision = self._objective_prior

@@ -225,8 +225,17 @@ class QuadraticModel:
         """Diagonal blocks of the Y-system, shape (n, N, 3, 3), ordered (point, frame).
 
         ``d_ki m_ki P_ki + (deg_k + w_r) I + Lambda_i``: data, the temporal Laplacian's
-        diagonal, the rigid term and the Y-terms.
+        diagonal, the rigid term and the Y-terms. Computed once per model (the Y-step and the
+        fast solver's pose path both need them) and returned read-only.
         """
+        cached = self.__dict__.get("_point_blocks")
+        if cached is None:
+            cached = self._point_blocks_uncached()
+            cached.setflags(write=False)
+            self.__dict__["_point_blocks"] = cached  # frozen dataclass: the cache bypasses __setattr__
+        return cached
+
+    def _point_blocks_uncached(self) -> FloatArray:
         shift = temporal_diagonal(self.coupling, self.problem.n_frames) + self.problem.rigid_weight  # (N, 3)
         blocks = self.projectors.transpose(1, 0, 2, 3) + shift[None, :, :, None] * np.eye(3)
         precision = self.point_precision()

@@ -63,13 +63,23 @@ MAX_PASSES = 4
 #: Largest coupling ratio ``eps`` for which the pose path is tried at all.
 MAX_COUPLING = 1e-3
 
-#: Relative error of the series for ``A^{-1}`` (:meth:`PoseSchurStep.solve_points`), far below
-#: rounding: an error ``delta`` in ``A^{-1}`` reaches the pose step amplified by about
-#: ``|C| / lambda_min(S)`` (3e4 on the statistical model), so it must stay below 1e-18.
-SERIES_ERROR = 1e-20
+#: Relative error of the series for ``A^{-1}`` (:meth:`PoseSchurStep.solve_points`): an error
+#: ``delta`` of ``s = A^{-1} v`` reaches the pose step amplified by about ``|C| / lambda_min(S)``
+#: (3e4 on the statistical model, where ``eps`` is 2e-6 and three terms leave 7e-18), so
+#: 1e-17 keeps it below 1e-12 of the step.
+SERIES_ERROR = 1e-17
 
 #: Pose unknowns per frame (rotation increment, translation).
 POSE = 6
+
+#: Rows of ``S_b``'s lower banded storage: the diagonal and 17 sub-diagonals (two frames).
+BAND_ROWS = 3 * POSE
+
+#: After the first refinement pass, a correction at most this share of the pose step ends it.
+ONE_PASS = 1e-10
+
+_POSE_DIAGONAL = np.arange(POSE)
+_POINT_DIAGONAL = np.arange(3)
 
 
 def symmetric_inverse_3x3(blocks: FloatArray) -> FloatArray:
@@ -140,16 +150,34 @@ class PoseSchurStep:
             out = first + np.einsum("kiab,kib->kia", inverse_blocks, shifted)
         return out
 
-    def _pose_factor(self, b: FloatArray, c: FloatArray, damping_p: FloatArray, w: FloatArray) -> FloatArray | None:
-        """Banded Cholesky factor of the block-tridiagonal ``S_b`` (lower, 11 sub-diagonals)."""
-        n_frames = self.n_frames
+    def _pose_factor(
+        self, b: FloatArray, c: FloatArray, damping_p: FloatArray, w: FloatArray, inverse: FloatArray
+    ) -> FloatArray | None:
+        """Banded Cholesky factor of the block-pentadiagonal ``S_b`` (lower, 17 sub-diagonals).
+
+        With ``U_k = E_k W_k``, ``V_k = E_k W_{k+1}`` (both for the interval k, k + 1):
+        ``S_kk = C_k - W_k^T B_k - U_k^T D_{k+1}^{-1} U_k - V_{k-1}^T D_{k-1}^{-1} V_{k-1}``,
+        ``S_{k+1,k} = W_{k+1}^T U_k`` and ``S_{k+2,k} = -V_{k+1}^T D_{k+1}^{-1} U_k``: the
+        terms of ``A^{-1} = D^{-1} - D^{-1} E D^{-1} + D^{-1} E D^{-1} E D^{-1}``; what is left
+        is of order ``eps^3`` relative.
+        """
+        n_frames, n, a = self.n_frames, self.n_points, 3 * self.n_points
         diagonal = c - b.transpose(0, 2, 1) @ w  # C_k - B_k^T D_k^{-1} B_k
-        diagonal[:, np.arange(POSE), np.arange(POSE)] += damping_p
-        lower = w[1:].transpose(0, 2, 1) @ (self._off * w[:-1])  # S_{k+1,k} = W_{k+1}^T E_k W_k
-        band = np.zeros((n_frames, POSE, 2 * POSE))  # band[k, c, r - c] = S[6k + r, 6k + c]
+        diagonal[:, _POSE_DIAGONAL, _POSE_DIAGONAL] += damping_p
+        band = np.zeros((n_frames, POSE, BAND_ROWS))  # band[k, c, r - c] = S[6k + r, 6k + c]
+        if n_frames > 1:
+            u, v = self._off * w[:-1], self._off * w[1:]  # E_k W_k, E_k W_{k+1}
+            p = (inverse[1:] @ u.reshape(n_frames - 1, n, 3, POSE)).reshape(n_frames - 1, a, POSE)
+            q = (inverse[:-1] @ v.reshape(n_frames - 1, n, 3, POSE)).reshape(n_frames - 1, a, POSE)
+            diagonal[:-1] -= u.transpose(0, 2, 1) @ p
+            diagonal[1:] -= v.transpose(0, 2, 1) @ q
+            lower = w[1:].transpose(0, 2, 1) @ u  # S_{k+1,k}
+            band[:-1, self._o_cols, self._o_offsets] = lower[:, self._o_rows, self._o_cols]
+            if n_frames > 2:
+                second = -(v[1:].transpose(0, 2, 1) @ p[:-1])  # S_{k+2,k}
+                band[:-2, self._o_cols, self._o_offsets + POSE] = second[:, self._o_rows, self._o_cols]
         band[:, self._d_cols, self._d_offsets] = diagonal[:, self._d_rows, self._d_cols]
-        band[:-1, self._o_cols, self._o_offsets] = lower[:, self._o_rows, self._o_cols]
-        factor, info = dpbtrf(band.reshape(n_frames * POSE, 2 * POSE).T, lower=1, overwrite_ab=1)
+        factor, info = dpbtrf(band.reshape(n_frames * POSE, BAND_ROWS).T, lower=1, overwrite_ab=1)
         return None if info != 0 else factor
 
     def solve(self, grad: FloatArray, columns: FloatArray, damping: FloatArray) -> FloatArray | None:
@@ -176,19 +204,18 @@ class PoseSchurStep:
             return None
         b, c = columns[:, :a, :], columns[:, a:, :]
         blocks = self._blocks.copy()
-        blocks[:, :, [0, 1, 2], [0, 1, 2]] += damping[:, :a].reshape(n_frames, n, 3)
+        blocks[:, :, _POINT_DIAGONAL, _POINT_DIAGONAL] += damping[:, :a].reshape(n_frames, n, 3)
         inverse = symmetric_inverse_3x3(blocks)
         w = (inverse @ b.reshape(n_frames, n, 3, POSE)).reshape(n_frames, a, POSE)
-        factor = self._pose_factor(b, c, damping[:, a:], w)
+        factor = self._pose_factor(b, c, damping[:, a:], w, inverse)
         if factor is None:
             return None
-        return self._refine(grad, b, c, damping[:, a:], w, inverse, factor)
+        return self._refine(grad, columns, damping[:, a:], w, inverse, factor)
 
     def _refine(
         self,
         grad: FloatArray,
-        b: FloatArray,
-        c: FloatArray,
+        columns: FloatArray,
         damping_p: FloatArray,
         w: FloatArray,
         inverse: FloatArray,
@@ -197,21 +224,22 @@ class PoseSchurStep:
         """Iterative refinement of the pose step on the exact Schur complement (module docstring)."""
         n_frames, n, a = self.n_frames, self.n_points, 3 * self.n_points
         g_y, g_p = grad[:, :a], grad[:, a:]
-        b_t = b.transpose(0, 2, 1)
+        b_t = columns[:, :a].transpose(0, 2, 1)
         # First solve with D^{-1} for A^{-1} in the right-hand side (g_y is zero to rounding after a Y-step).
         rhs = (w.transpose(0, 2, 1) @ g_y[:, :, None])[..., 0] - g_p
         d_p = dpbtrs(factor, rhs.reshape(-1), lower=1)[0].reshape(n_frames, POSE)
         previous = np.inf
         for _ in range(MAX_PASSES):
-            load = (g_y + (b @ d_p[:, :, None])[..., 0]).reshape(n_frames, n, 3)
-            s = self.solve_points(inverse, load).reshape(n_frames, a)  # A^{-1} (g_y + B d_p): d_y = -s
-            residual = (b_t @ s[:, :, None])[..., 0] - g_p - (c @ d_p[:, :, None])[..., 0] - damping_p * d_p
+            product = (columns @ d_p[:, :, None])[..., 0]  # (B d_p, C d_p)
+            s = self.solve_points(inverse, (g_y + product[:, :a]).reshape(n_frames, n, 3)).reshape(n_frames, a)
+            # The pose rows' residual with d_y = -s = -A^{-1} (g_y + B d_p), which solves the y rows exactly.
+            residual = (b_t @ s[:, :, None])[..., 0] - g_p - product[:, a:] - damping_p * d_p
             correction = dpbtrs(factor, residual.reshape(-1), lower=1)[0].reshape(n_frames, POSE)
             d_p = d_p + correction
-            size, scale = float(np.max(np.abs(correction))), REFINED * float(np.max(np.abs(d_p)))
-            # Done from the second pass on, when the correction is small and was either measured to
-            # contract or was small twice running (rounding).
-            if previous < np.inf and size <= scale and (size <= CONTRACTION * previous or previous <= scale):
+            size, scale = float(np.abs(correction).max()), float(np.abs(d_p).max())
+            if size <= (ONE_PASS if previous == np.inf else REFINED) * scale and (
+                previous == np.inf or size <= CONTRACTION * previous or previous <= REFINED * scale
+            ):
                 d_y = -(s + (w @ correction[:, :, None])[..., 0])
                 return np.concatenate([d_y, d_p], axis=1)
             if previous < np.inf and size > 0.5 * previous:
@@ -230,7 +258,11 @@ def _series_terms(ratio: float) -> int:
 
 
 def _coupling_ratio(blocks: FloatArray, coupling: FloatArray) -> float:
-    """``eps = max_k,i ||D_ki^{-1}|| (|E_{k-1}| + |E_k|)``, an upper bound by the blocks' smallest eigenvalues."""
+    """``eps``, bounded by ``max_k,i (|E_{k-1}| + |E_k|) / lambda_min(D_ki)``, ``lambda_min`` by Gershgorin's discs.
+
+    ``D_ki`` without damping: the damping only raises ``lambda_min``. Infinite where a disc
+    reaches zero (the bound says nothing; the caller does not try the pose path).
+    """
     n_frames = blocks.shape[0]
     if n_frames < 2:
         return 0.0
@@ -238,7 +270,9 @@ def _coupling_ratio(blocks: FloatArray, coupling: FloatArray) -> float:
     strength = np.max(np.abs(coupling), axis=1)
     degree[:-1] += strength
     degree[1:] += strength
-    smallest = np.linalg.eigvalsh(blocks)[..., 0]  # (N, n)
+    diagonal = np.diagonal(blocks, axis1=2, axis2=3)  # (N, n, 3)
+    radius = np.sum(np.abs(blocks), axis=3) - np.abs(diagonal)
+    smallest = np.min(diagonal - radius, axis=2)  # (N, n)
     if np.any(smallest <= 0):
         return np.inf
     return float(np.max(degree[:, None] / smallest))

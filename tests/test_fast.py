@@ -168,7 +168,9 @@ def test_reaches_a_stationary_point_at_least_as_low_as_the_alternation(reading):
     reference = solve_alternation(problem, max_iterations=2000, track_objective=False)
     assert result.status == "converged" and result.converged
     assert result.solver == "fast"
-    assert result.objective == objective(problem, result.points_mm, result.rotations, result.translations_mm)
+    # F as the solver sums it (JointHessian.evaluate) equals the problem's objective to rounding.
+    expected = objective(problem, result.points_mm, result.rotations, result.translations_mm)
+    assert result.objective == pytest.approx(expected, rel=1e-13)
     # Monotone acceptance: the history never rises, but for a last step the quadratic model calls
     # negligible (predicted decrease <= ftol F), by at most ftol F (F's rounding cannot tell).
     history = np.asarray(result.objective_history)
