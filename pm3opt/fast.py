@@ -143,6 +143,11 @@ ZERO_OBJECTIVE = 1e-14
 #: ``lambda`` at or below which a predicted decrease is trusted for the stopping rule.
 TRUSTED_DAMPING = 1.0
 
+#: Relative change of Y of the last step above which the next step need not be exact (the pose
+#: path's refinement skipped, :meth:`~pm3opt.poseschur.PoseSchurStep.solve`); the steps from closer
+#: to the optimum, the last ones, are exact.
+CERTIFIED_CHANGE = 0.05
+
 #: The linear algebra of a step (see :meth:`JointHessian.step`).
 LINEAR_SOLVERS = ("pose-schur", "banded", "cyclic-reduction")
 
@@ -469,7 +474,9 @@ class JointHessian:
             return grad, columns
         return grad, self._blocks_from_columns(columns)
 
-    def step(self, grad: FloatArray, hessian: FloatArray, damping: FloatArray, linear_solver: str) -> FloatArray | None:
+    def step(
+        self, grad: FloatArray, hessian: FloatArray, damping: FloatArray, linear_solver: str, certify: bool = True
+    ) -> FloatArray | None:
         """``delta = -(H + diag(damping))^{-1} g``, shape (N, m); None if not positive definite.
 
         ``hessian`` comes from :meth:`gradient_and_hessian` with the same ``linear_solver``.
@@ -484,7 +491,7 @@ class JointHessian:
         if linear_solver == "pose-schur":
             if self._pose_schur is None:
                 self._pose_schur = PoseSchurStep(self._quadratic.point_blocks(), self._coupling)
-            solution = self._pose_schur.solve(grad, hessian, damping)
+            solution = self._pose_schur.solve(grad, hessian, damping, certify)
             if solution is not None:
                 return solution
             self.pose_fallbacks += 1
@@ -592,9 +599,14 @@ def _iterate(model: JointHessian, ystep: YStep, state: _Iterate, options: dict[s
     eliminate_points, linear_solver = options["eliminate_points"], options["linear_solver"]
     scale = model.gauss_newton_diagonal()
     grad, hessian = model.gradient_and_hessian_at(state.at, linear_solver)
+    taken = True  # the last trial was taken (or this is the start)
     while state.iterations < max_iterations:
         state.iterations += 1
-        step = model.step(grad, hessian, state.lam * scale, linear_solver)
+        # Far from the optimum (the last step, taken, changed Y by more than CERTIFIED_CHANGE; or the
+        # first step) the pose path may skip its refinement: an inexact Newton step.
+        certify = not (eliminate_points and taken and state.change > CERTIFIED_CHANGE)
+        step = model.step(grad, hessian, state.lam * scale, linear_solver, certify)
+        taken = False
         if step is None:  # H + lambda D not positive definite: damp more
             state.history.append(state.value)
             if state.damp_more():
@@ -612,6 +624,7 @@ def _iterate(model: JointHessian, ystep: YStep, state: _Iterate, options: dict[s
             rho = (value - new_value) / predicted if predicted > 0 else 1.0
             state.at = trial
             state.accepted += 1
+            taken = True
             state.history.append(new_value)
             state.lam, state.nu = state.lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
             if negligible or (state.decrease <= ftol and state.change <= tol):

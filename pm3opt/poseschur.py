@@ -89,16 +89,16 @@ def symmetric_inverse_3x3(blocks: FloatArray) -> FloatArray:
     dominated by ``w_r I``); there it equals ``numpy.linalg.inv`` to rounding, at a fifth of
     its cost on a few hundred blocks.
     """
-    a00, a01, a02 = blocks[..., 0, 0], blocks[..., 0, 1], blocks[..., 0, 2]
-    a11, a12, a22 = blocks[..., 1, 1], blocks[..., 1, 2], blocks[..., 2, 2]
+    entries = np.ascontiguousarray(blocks.reshape(-1, 9).T)  # one contiguous row per entry
+    a00, a01, a02, _, a11, a12, _, _, a22 = entries
     c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
     c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
     scale = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
-    out = np.empty(blocks.shape)
-    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c00 * scale, c01 * scale, c02 * scale
-    out[..., 1, 1], out[..., 1, 2], out[..., 2, 2] = c11 * scale, c12 * scale, c22 * scale
-    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = out[..., 0, 1], out[..., 0, 2], out[..., 1, 2]
-    return out
+    out = np.empty_like(entries)
+    for row, cofactor in ((0, c00), (1, c01), (2, c02), (4, c11), (5, c12), (8, c22)):
+        np.multiply(cofactor, scale, out=out[row])
+    out[3], out[6], out[7] = out[1], out[2], out[5]
+    return np.ascontiguousarray(out.T).reshape(blocks.shape)
 
 
 #: Where the blocks of ``S_b`` go in its lower banded storage ``band[k, c, r - c]``: the lower
@@ -180,7 +180,9 @@ class PoseSchurStep:
         factor, info = dpbtrf(band.reshape(n_frames * POSE, BAND_ROWS).T, lower=1, overwrite_ab=1)
         return None if info != 0 else factor
 
-    def solve(self, grad: FloatArray, columns: FloatArray, damping: FloatArray) -> FloatArray | None:
+    def solve(
+        self, grad: FloatArray, columns: FloatArray, damping: FloatArray, certify: bool = True
+    ) -> FloatArray | None:
         """``-(H + diag(damping))^{-1} g``, shape (N, m); None where it cannot vouch for the result.
 
         Parameters
@@ -191,6 +193,12 @@ class PoseSchurStep:
             The Hessian's pose columns per frame (:meth:`~pm3opt.fast.JointHessian.gradient_and_hessian`
             with ``"banded"``): ``B_k`` on the y rows, ``C_k`` on the pose rows.
         damping : ndarray, shape (N, m)
+        certify : bool
+            Refine until the result is exact to rounding (the default). False: the solution
+            with ``S_b`` alone and ``d_y = -D^{-1} (g_y + B d_p)``, without a refinement pass
+            (an inexact Newton step, for steps far from the optimum: its error, of the order of
+            ``eps^3`` of the step for the pose part and ``eps`` for the points, only changes
+            the path, not the optimum; see :func:`pm3opt.fast.solve_fast`).
 
         Returns
         -------
@@ -210,6 +218,12 @@ class PoseSchurStep:
         factor = self._pose_factor(b, c, damping[:, a:], w, inverse)
         if factor is None:
             return None
+        if not certify:
+            g_y, g_p = grad[:, :a], grad[:, a:]
+            y_part = np.einsum("kiab,kib->kia", inverse, g_y.reshape(n_frames, n, 3)).reshape(n_frames, a)
+            rhs = (b.transpose(0, 2, 1) @ y_part[:, :, None])[..., 0] - g_p
+            d_p = dpbtrs(factor, rhs.reshape(-1), lower=1)[0].reshape(n_frames, POSE)
+            return np.concatenate([-(y_part + (w @ d_p[:, :, None])[..., 0]), d_p], axis=1)
         return self._refine(grad, columns, damping[:, a:], w, inverse, factor)
 
     def _refine(
