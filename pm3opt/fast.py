@@ -148,8 +148,13 @@ TRUSTED_DAMPING = 1.0
 #: to the optimum, the last ones, are exact.
 CERTIFIED_CHANGE = 0.05
 
-#: The linear algebra of a step (see :meth:`JointHessian.step`).
-LINEAR_SOLVERS = ("pose-schur", "banded", "cyclic-reduction")
+#: The linear algebra of a step (see :meth:`JointHessian.step`; ``"auto"`` chooses, :func:`solve_fast`).
+LINEAR_SOLVERS = ("auto", "pose-schur", "banded", "cyclic-reduction")
+
+#: Points from which ``linear_solver="auto"`` takes the pose path: with 9 points (33 unknowns a
+#: frame) it took 0.3 ms a step against 0.5 ms for the banded factorisation; with the paper's 4
+#: (18 a frame) the banded factorisation was the faster (2.6 against 3.2 ms a solve, TRM, N = 40).
+POSE_SCHUR_MIN_POINTS = 6
 
 
 def _as_slice(index: NDArray[np.intp]) -> Any:
@@ -664,7 +669,7 @@ def solve_fast(
     damping: float = 1e-8,
     pm3_temporal_weight: float = PM3_TEMPORAL_WEIGHT,
     eliminate_points: bool = True,
-    linear_solver: str = "pose-schur",
+    linear_solver: str = "auto",
 ) -> Result:
     """Minimise F by damped Newton steps on the joint problem (see the module docstring).
 
@@ -689,12 +694,19 @@ def solve_fast(
         Initial Levenberg-Marquardt ``lambda`` (relative to the Hessian's diagonal).
     pm3_temporal_weight : float
         Temporal weight of the translation-only PM3 start.
+    eliminate_points : bool
+        Put Y at its optimum for every trial pose (variable projection) instead of ``Y + dY``.
+    linear_solver : {"auto", "pose-schur", "banded", "cyclic-reduction"}
+        The linear algebra of a step (:meth:`JointHessian.step`). ``"auto"``: ``"pose-schur"``
+        for problems of at least :data:`POSE_SCHUR_MIN_POINTS` points (the statistical
+        model's 9), where it is the fastest, else ``"banded"``.
 
     Returns
     -------
     Result
         ``solver="fast"``; ``info`` holds the accepted steps, the final ``lambda``, the
-        last relative decrease and change, and the gradient's infinity norm.
+        last relative decrease and change, the gradient's infinity norm, the linear solver
+        and (``"pose-schur"``) the steps it left to the banded factorisation.
 
     Examples
     --------
@@ -706,6 +718,8 @@ def solve_fast(
     """
     cap = check_stopping(tol, max_iterations, MAX_ITERATIONS)
     _check_fast_options(ftol, hessian, linear_solver, damping)
+    if linear_solver == "auto":
+        linear_solver = "pose-schur" if problem.n_points >= POSE_SCHUR_MIN_POINTS else "banded"
     start = time.perf_counter()
     options: dict[str, Any] = {"tol": tol, "ftol": ftol, "max_iterations": cap}
     with single_threaded_blas():
@@ -719,7 +733,8 @@ def solve_fast(
         grad = model.gradient_at(state.at)
     if state.status == "stalled" and state.value <= ZERO_OBJECTIVE * max(history[0], 1.0):
         state.status = "converged"  # F is zero to rounding (exact data): nothing is left to lower
-    info = {**options, "initial": start_name, "hessian": hessian, **_state_info(state, grad)}
+    info = {**options, "initial": start_name, "hessian": hessian, **_state_info(state, grad),
+            "linear_solver": linear_solver, "pose_fallbacks": model.pose_fallbacks}  # fmt: skip
     status, iterations = state.status, state.iterations
     at = state.at
     return build_result(
