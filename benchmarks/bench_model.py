@@ -8,9 +8,11 @@ On a simulated TRM arc of N = 60 projections (2D noise 0.388 mm, 3 s apart; seed
   (the cold start a cross-check uses) and IPOPT (casadi build + solve, same start): time
   of each, their ratio measured side by side in the same run, and the relative difference
   of the objectives they reach;
-- one Newton step of the fast solver on that problem (factorisation and solve of the
-  banded system) with the default banded LAPACK Cholesky and with block cyclic reduction
-  (``linear_solver="cyclic-reduction"``), side by side.
+- one Newton step of the fast solver on that problem (the linear algebra alone) with each
+  of its linear solvers, side by side: the default for these 9-point problems, the pose
+  path (``"pose-schur"``: the Schur complement on the poses, refined), the banded LAPACK
+  Cholesky of the whole system (``"banded"``) and block cyclic reduction
+  (``"cyclic-reduction"``).
 
 Medians over the repetitions are printed, of the wall-clock time and of the process's CPU
 time (``time.process_time``, all threads): on a shared, loaded machine the wall-clock time
@@ -64,19 +66,23 @@ def _timed(wall_ms: list[float], cpu_ms: list[float], run: Callable[..., T], *ar
 def _step_times(problem: Problem, repeats: int = 50) -> dict[str, float]:
     """Median CPU time (ms) of one damped Newton step at the optimum, per linear solver.
 
-    Empty when the code base predates the banded default (to run this script on an older
-    commit for a side-by-side comparison).
+    Empty when the code base predates the banded default, and without ``"pose-schur"`` when
+    it predates that (to run this script on an older commit for a side-by-side comparison).
     """
     try:
         from pm3opt.blocktridiag import single_threaded_blas
     except ImportError:
         return {}
+    import pm3opt.fast
+
+    known = getattr(pm3opt.fast, "LINEAR_SOLVERS", ("banded", "cyclic-reduction"))
+    solvers = [name for name in known if name != "auto"]
     result = solve_fast(problem)
     model = JointHessian(problem)
     damping = 1e-8 * model.gauss_newton_diagonal()
     out = {}
     with single_threaded_blas():  # as solve_fast runs it
-        for solver in ("banded", "cyclic-reduction"):
+        for solver in solvers:
             grad, hessian = model.gradient_and_hessian(
                 result.points_mm, result.rotations, result.translations_mm, solver
             )
