@@ -151,7 +151,13 @@ class PoseSchurStep:
         return out
 
     def _pose_factor(
-        self, b: FloatArray, c: FloatArray, damping_p: FloatArray, w: FloatArray, inverse: FloatArray
+        self,
+        b: FloatArray,
+        c: FloatArray,
+        damping_p: FloatArray,
+        w: FloatArray,
+        inverse: FloatArray,
+        second_order: bool = True,
     ) -> FloatArray | None:
         """Banded Cholesky factor of the block-pentadiagonal ``S_b`` (lower, 17 sub-diagonals).
 
@@ -159,13 +165,17 @@ class PoseSchurStep:
         ``S_kk = C_k - W_k^T B_k - U_k^T D_{k+1}^{-1} U_k - V_{k-1}^T D_{k-1}^{-1} V_{k-1}``,
         ``S_{k+1,k} = W_{k+1}^T U_k`` and ``S_{k+2,k} = -V_{k+1}^T D_{k+1}^{-1} U_k``: the
         terms of ``A^{-1} = D^{-1} - D^{-1} E D^{-1} + D^{-1} E D^{-1} E D^{-1}``; what is left
-        is of order ``eps^3`` relative.
+        is of order ``eps^3`` relative. ``second_order=False`` keeps the first two terms only
+        (block tridiagonal, ``eps^2`` left; the third block row of the band stays zero).
         """
         n_frames, n, a = self.n_frames, self.n_points, 3 * self.n_points
         diagonal = c - b.transpose(0, 2, 1) @ w  # C_k - B_k^T D_k^{-1} B_k
         diagonal[:, _POSE_DIAGONAL, _POSE_DIAGONAL] += damping_p
         band = np.zeros((n_frames, POSE, BAND_ROWS))  # band[k, c, r - c] = S[6k + r, 6k + c]
-        if n_frames > 1:
+        if n_frames > 1 and not second_order:
+            lower = w[1:].transpose(0, 2, 1) @ (self._off * w[:-1])  # S_{k+1,k} = W_{k+1}^T E_k W_k
+            band[:-1, self._o_cols, self._o_offsets] = lower[:, self._o_rows, self._o_cols]
+        elif n_frames > 1:
             u, v = self._off * w[:-1], self._off * w[1:]  # E_k W_k, E_k W_{k+1}
             p = (inverse[1:] @ u.reshape(n_frames - 1, n, 3, POSE)).reshape(n_frames - 1, a, POSE)
             q = (inverse[:-1] @ v.reshape(n_frames - 1, n, 3, POSE)).reshape(n_frames - 1, a, POSE)
@@ -195,10 +205,10 @@ class PoseSchurStep:
         damping : ndarray, shape (N, m)
         certify : bool
             Refine until the result is exact to rounding (the default). False: the solution
-            with ``S_b`` alone and ``d_y = -D^{-1} (g_y + B d_p)``, without a refinement pass
-            (an inexact Newton step, for steps far from the optimum: its error, of the order of
-            ``eps^3`` of the step for the pose part and ``eps`` for the points, only changes
-            the path, not the optimum; see :func:`pm3opt.fast.solve_fast`).
+            with the block-tridiagonal ``S_b`` alone and ``d_y = -D^{-1} (g_y + B d_p)``,
+            without a refinement pass (an inexact Newton step, for steps far from the optimum:
+            its error, about 1e-6 of the step on the statistical model's problems, only
+            changes the path, not the optimum; see :func:`pm3opt.fast.solve_fast`).
 
         Returns
         -------
@@ -215,7 +225,7 @@ class PoseSchurStep:
         blocks[:, :, _POINT_DIAGONAL, _POINT_DIAGONAL] += damping[:, :a].reshape(n_frames, n, 3)
         inverse = symmetric_inverse_3x3(blocks)
         w = (inverse @ b.reshape(n_frames, n, 3, POSE)).reshape(n_frames, a, POSE)
-        factor = self._pose_factor(b, c, damping[:, a:], w, inverse)
+        factor = self._pose_factor(b, c, damping[:, a:], w, inverse, second_order=certify)
         if factor is None:
             return None
         if not certify:

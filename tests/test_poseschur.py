@@ -91,14 +91,16 @@ def test_pose_step_is_as_exact_as_the_banded_and_the_dense_solve(final_problem, 
 
 
 def test_uncertified_step_is_the_preconditioner_solve(final_problem):
-    """Without refinement (the steps far from the optimum) the pose part is still within 1e-9 of the exact one."""
+    """Without refinement (the steps far from the optimum; block-tridiagonal S_b, eps^2 = 4e-12 left out of S):
+    the pose part within 1e-5 of the exact one (about 1e-6 measured: the left-out part against S's smallest
+    eigenvalue)."""
     model, states = _states(final_problem)
     grad, columns = model.gradient_and_hessian_at(states[0], "banded")
     damping = 1e-8 * model.gauss_newton_diagonal()
     path = PoseSchurStep(model._quadratic.point_blocks(), model._coupling)
     exact, rough = path.solve(grad, columns, damping), path.solve(grad, columns, damping, certify=False)
     assert exact is not None and rough is not None
-    assert np.max(np.abs(rough[:, -6:] - exact[:, -6:])) <= 1e-9 * np.max(np.abs(exact[:, -6:]))
+    assert np.max(np.abs(rough[:, -6:] - exact[:, -6:])) <= 1e-5 * np.max(np.abs(exact[:, -6:]))
     assert np.max(np.abs(rough - exact)) <= 1e-4 * np.max(np.abs(exact))  # d_y through D^{-1} only
 
 
