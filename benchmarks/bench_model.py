@@ -64,10 +64,12 @@ def _timed(wall_ms: list[float], cpu_ms: list[float], run: Callable[..., T], *ar
 
 
 def _step_times(problem: Problem, repeats: int = 50) -> dict[str, float]:
-    """Median CPU time (ms) of one damped Newton step at the optimum, per linear solver.
+    """Median CPU time (ms) of one exact damped Newton step, per linear solver.
 
-    Empty when the code base predates the banded default, and without ``"pose-schur"`` when
-    it predates that (to run this script on an older commit for a side-by-side comparison).
+    At the point two steps from the PM3 start (a real step, not the rounding-level one at
+    the optimum), with the damping of a first step (1e-8). Empty when the code base
+    predates the banded default, and without ``"pose-schur"`` when it predates that (to run
+    this script on an older commit for a side-by-side comparison).
     """
     try:
         from pm3opt.blocktridiag import single_threaded_blas
@@ -77,7 +79,7 @@ def _step_times(problem: Problem, repeats: int = 50) -> dict[str, float]:
 
     known = getattr(pm3opt.fast, "LINEAR_SOLVERS", ("banded", "cyclic-reduction"))
     solvers = [name for name in known if name != "auto"]
-    result = solve_fast(problem)
+    result = solve_fast(problem, max_iterations=2)
     model = JointHessian(problem)
     damping = 1e-8 * model.gauss_newton_diagonal()
     out = {}
@@ -181,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     step_ms = _step_times(final)
     if step_ms:
         steps = ", ".join(f"{k} {v:.2f}" for k, v in step_ms.items())
-        print(f"  one Newton step on the final problem, CPU ms: {steps}")
+        print(f"  one exact Newton step on the final problem, CPU ms: {steps}")
     for seed, (f, i, m, status_i, status_f) in enumerate(fast_obj):
         print(f"    seed {seed}: fast {f:.12g} ({status_f}), ipopt {i:.12g} ({status_i}), model's own {m:.12g}")
     if args.dump:

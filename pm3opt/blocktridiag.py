@@ -3,9 +3,10 @@
 The Hessian of F, with the unknowns ordered frame by frame, is block tridiagonal because
 only the temporal term couples frames. :func:`solve_block_tridiagonal` (batched block
 cyclic reduction, no Python loop over frames) is the fast solver's
-``linear_solver="cyclic-reduction"`` (:mod:`pm3opt.fast`; its default step is LAPACK's
-banded Cholesky); :func:`block_tridiagonal_inverse_diagonal` gives the diagonal blocks of
-the inverse for per-frame uncertainty (a sequential recursion of N small factorisations);
+``linear_solver="cyclic-reduction"`` (:mod:`pm3opt.fast`; its default steps are the pose
+path of :mod:`pm3opt.poseschur` and LAPACK's banded Cholesky);
+:func:`block_tridiagonal_inverse_diagonal` gives the diagonal blocks of the inverse for
+per-frame uncertainty (a sequential recursion of N small factorisations);
 :func:`single_threaded_blas` runs BLAS and LAPACK on one thread for such small systems."""
 
 from __future__ import annotations

@@ -38,16 +38,28 @@ last two terms of ``H_ww`` are the second-order part of the rotation (the exact 
 ``hessian="gauss-newton"`` drops them. Only the temporal term couples frames, and only
 ``y_k`` with ``y_{k+1}`` through diagonal entries, so with the unknowns ordered frame by
 frame the Hessian is block tridiagonal (banded with ``m`` super-diagonals) and a step
-costs O(N m^3): by default (``linear_solver="banded"``) the whole band is factored by
-LAPACK's banded Cholesky (``dpbtrf``, in place, from a template of the constant entries:
-only the pose columns change with the point), with BLAS on one thread
-(:func:`~pm3opt.blocktridiag.single_threaded_blas`: threads only add synchronisation on
-systems this small, and on a loaded machine they made the same factorisation up to a
-thousand times slower); ``linear_solver="cyclic-reduction"`` eliminates each frame's pose
-(a 6 x 6 Schur complement) and solves the points' block-tridiagonal system by block cyclic
-reduction (:func:`solve_block_tridiagonal`, batched over frames), the same step in more,
-smaller numpy operations (the default until the statistical model's 9-point problems made
-it the slower one).
+costs O(N m^3). Three exact ways to solve it (``linear_solver``; ``"auto"``, the default,
+takes the first for problems of :data:`POSE_SCHUR_MIN_POINTS` points or more, the second
+otherwise), all with BLAS on one thread (:func:`~pm3opt.blocktridiag.single_threaded_blas`:
+threads only add synchronisation on systems this small, and on a loaded machine they made
+the same factorisation up to a thousand times slower):
+
+- ``"pose-schur"`` (:class:`~pm3opt.poseschur.PoseSchurStep`): the points eliminated, the
+  Schur complement on the poses (6 N unknowns) solved with a block-pentadiagonal
+  approximation and refined to the exact solution; it relies on the temporal coupling
+  being weak against the rigid term (the statistical model's problems) and hands any step
+  it cannot vouch for to ``"banded"``;
+- ``"banded"``: the whole band factored by LAPACK's banded Cholesky (``dpbtrf``, in place,
+  from a template of the constant entries: only the pose columns change with the point);
+- ``"cyclic-reduction"``: each frame's pose eliminated (a 6 x 6 Schur complement) and the
+  points' block-tridiagonal system solved by block cyclic reduction
+  (:func:`solve_block_tridiagonal`, batched over frames), the same step in more, smaller
+  numpy operations.
+
+Steps far from the optimum (the previous step changed Y by more than
+:data:`CERTIFIED_CHANGE`) are inexact Newton steps on the pose path (its refinement
+skipped, about 1e-6 of the step); the last ones, which decide the optimum and the
+quadratic convergence, are exact.
 
 Points eliminated
 -----------------
