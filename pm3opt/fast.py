@@ -158,7 +158,7 @@ TRUSTED_DAMPING = 1.0
 #: Relative change of Y of the last step above which the next step need not be exact (the pose
 #: path's refinement skipped, :meth:`~pm3opt.poseschur.PoseSchurStep.solve`); the steps from closer
 #: to the optimum, the last ones, are exact.
-CERTIFIED_CHANGE = 0.05
+CERTIFIED_CHANGE = 0.01
 
 #: The linear algebra of a step (see :meth:`JointHessian.step`; ``"auto"`` chooses, :func:`solve_fast`).
 LINEAR_SOLVERS = ("auto", "pose-schur", "banded", "cyclic-reduction")
@@ -338,8 +338,9 @@ class JointHessian:
         return self._work.T
 
     def fitted(self, rotations: FloatArray, translations_mm: FloatArray) -> FloatArray:
-        """``R_k x_i + T_k``, shape (N, n, 3)."""
-        return np.matmul(rotations, self._reference_t).transpose(0, 2, 1) + translations_mm[:, None, :]
+        """``R_k x_i + T_k``, shape (N, n, 3) (one matrix product: the rows of all R_k times ``x^T``)."""
+        rotated = (rotations.reshape(-1, 3) @ self._reference_t).reshape(self.n_frames, 3, self.n_points)
+        return rotated.transpose(0, 2, 1) + translations_mm[:, None, :]
 
     def evaluate(
         self,
