@@ -27,6 +27,7 @@ LAYERS = (
             "pm3opt.pm3",
             "pm3opt.alternation",
             "pm3opt.fast",
+            "pm3opt.poseschur",
             "pm3opt.variants",
         ),
     ),
