@@ -142,6 +142,8 @@ FloatArray = NDArray[np.float64]
 #: Relative decrease of F below which a step counts as converged (see the module docstring).
 DEFAULT_FTOL = 1e-12
 
+_EYE3 = np.eye(3)
+
 #: Iteration cap (trial steps) when ``max_iterations`` is None.
 MAX_ITERATIONS = 1000
 
@@ -421,16 +423,20 @@ class JointHessian:
         n, w_r, x, rot = self.n_points, self.problem.rigid_weight, self.problem.reference_mm, at.rotations
         w0, t0 = 3 * n, 3 * n + 3
         columns = self._const_columns.copy()  # H_yT = -w_r I and H_TT = n w_r I
-        h_yw = (rot @ self._cross_wide).reshape(self.n_frames, 3, n, 3)  # w_r R_k [x_i]_x as [k, a, i, c]
-        columns[:, :w0, :3] = h_yw.transpose(0, 2, 1, 3).reshape(self.n_frames, w0, 3)
+        h_yw = (rot.reshape(-1, 3) @ self._cross_wide).reshape(self.n_frames, 3, n, 3)  # w_r R_k [x_i]_x, [k, a, i, c]
+        y_rows = columns[:, :w0, :3].reshape(self.n_frames, n, 3, 3)  # [k, i, a, c], a view of the buffer
+        if np.may_share_memory(y_rows, columns):
+            y_rows[...] = h_yw.transpose(0, 2, 1, 3)
+        else:  # pragma: no cover - a C-ordered buffer's slice always reshapes to a view
+            columns[:, :w0, :3] = h_yw.transpose(0, 2, 1, 3).reshape(self.n_frames, w0, 3)
         h_wt = self._cross_sum @ rot.transpose(0, 2, 1)  # w_r [sum x]_x R_k^T
         columns[:, w0:t0, 3:] = h_wt
         columns[:, t0:, :3] = h_wt.transpose(0, 2, 1)
         h_ww = np.broadcast_to(self._gram, (self.n_frames, 3, 3))
         if self.exact:
             ux = u.transpose(0, 2, 1) @ x  # sum_i u_ki x_i^T
-            trace = np.trace(ux, axis1=1, axis2=2)
-            h_ww = h_ww - w_r * (0.5 * (ux + ux.transpose(0, 2, 1)) - trace[:, None, None] * np.eye(3))
+            trace = ux[:, 0, 0] + ux[:, 1, 1] + ux[:, 2, 2]
+            h_ww = h_ww - w_r * (0.5 * (ux + ux.transpose(0, 2, 1)) - trace[:, None, None] * _EYE3)
         columns[:, w0:t0, :3] = h_ww
         return grad, columns
 
