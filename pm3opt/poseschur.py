@@ -14,30 +14,32 @@ The poses solve the Schur complement ``S d_p = -(g_p - B^T A^{-1} g_y)`` with
 ``S = C - B^T A^{-1} B``, and then ``d_y = -A^{-1} (g_y + B d_p)``.
 
 ``S`` is dense (``A^{-1}`` couples every pair of frames), but with ``D_k`` the diagonal
-3 x 3 blocks of ``A``, ``A^{-1} = D^{-1} - D^{-1} E D^{-1} + O(eps^2)`` with
-``eps = max ||D_k^{-1}|| (|E_{k-1}| + |E_k|)`` (:meth:`PoseSchurStep.coupling_ratio`): where
-the rigid term dominates the temporal one (the statistical model: ``w_r`` about 500,
-``w_t`` about 5e-4, ``eps`` about 1e-6) the entries of ``S`` two frames apart and
-further are ``eps`` times smaller than the neighbouring ones. So the block-tridiagonal
-
-    S_kk = C_k - W_k^T B_k,     S_k,k+1 = W_k^T E_k W_k+1,     W_k = D_k^{-1} B_k,
-
-(6 x 6 blocks, a band of 11 sub-diagonals over 6 N unknowns) is factored, and the exact
-solution follows by iterative refinement: with ``s = A^{-1} (g_y + B d_p)`` (one banded
-solve of the exact ``A``, three sub-diagonals per point), the residual of the pose rows is
+3 x 3 blocks of ``A``, ``A^{-1} = D^{-1} - D^{-1} E D^{-1} + D^{-1} E D^{-1} E D^{-1} - ...``
+with ``eps = max ||D_k^{-1}|| (|E_{k-1}| + |E_k|)`` (:attr:`PoseSchurStep.coupling_ratio`,
+bounded by Gershgorin's discs): where the rigid term dominates the temporal one (the
+statistical model: ``w_r`` about 500, ``w_t`` about 5e-4, ``eps`` about 2e-6) the entries
+of ``S`` fall off by about ``eps`` per frame of distance. The first three terms give the
+block-pentadiagonal ``S_b`` (:meth:`PoseSchurStep._pose_factor`; 6 x 6 blocks, a band of
+17 sub-diagonals over 6 N unknowns), which is factored; what it leaves out is of order
+``eps^3``. The exact solution follows by iterative refinement: with
+``s = A^{-1} (g_y + B d_p)`` (:meth:`PoseSchurStep.solve_points`, the series to
+:data:`SERIES_ERROR`, three terms here), the residual of the pose rows is
 ``r = -g_p - C d_p + B^T s`` exactly, and ``d_p <- d_p + S_b^{-1} r``. The error contracts
-by the spectral radius of ``I - S_b^{-1} S`` per correction (about 1e-6 on the statistical
-model's problems); the refinement stops once a correction is below
-:data:`REFINED` of ``d_p`` and at most :data:`CONTRACTION` of the previous one, and
-``d_y = -(s + W dd_p)`` takes the last correction ``dd_p`` through ``D^{-1}`` (its
-error ``eps |dd_p|``, far below rounding).
+by the spectral radius of ``I - S_b^{-1} S`` per correction; the refinement stops after
+the first pass when its correction is at most :data:`ONE_PASS` of the step (the usual case:
+the step is then exact to the rounding of a direct solve), or later when a correction is at
+most :data:`REFINED` of the step and :data:`CONTRACTION` of the previous one; and
+``d_y = -(s + W dd_p)`` (``W = D^{-1} B``) takes the last correction ``dd_p`` through
+``D^{-1}`` (its error ``eps |dd_p|``, far below rounding). With ``certify=False`` (the
+fast solver's steps far from the optimum) only the block-tridiagonal part of ``S`` is
+factored and no refinement is made: an inexact Newton step, about 1e-6 of the step away.
 
-Where it does not contract (a strong temporal term, ``eps`` near 1: the paper-temporal
-reading) or a factorisation fails (``H + lambda D`` not positive definite, or too close to
-it), :meth:`PoseSchurStep.solve` returns None and the caller takes the whole banded
-factorisation, which decides. The cost per step is one banded Cholesky of ``A`` (three
-sub-diagonals), one of ``S_b`` (11 sub-diagonals, 6 N unknowns), batched 3 x 3 and 6 x 6
-products over frames and points, and two refinement passes, instead of one banded Cholesky
+Where ``eps`` exceeds :data:`MAX_COUPLING` (a strong temporal term: the paper-temporal
+reading), a factorisation fails (``H + lambda D`` not positive definite, or too close to
+it) or the refinement does not contract, :meth:`PoseSchurStep.solve` returns None and the
+caller takes the whole banded factorisation, which decides. The cost per exact step: one
+banded Cholesky of ``S_b`` (6 N unknowns), batched 3 x 3 and 6 x 6 products over frames and
+points and one refinement pass, instead of one banded Cholesky of ``(3 n + 6) N`` unknowns
 with ``3 n + 6`` sub-diagonals (33 for the statistical model's 9 points).
 """
 
