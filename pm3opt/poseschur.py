@@ -296,9 +296,10 @@ def _coupling_ratio(blocks: FloatArray, coupling: FloatArray) -> float:
     strength = np.max(np.abs(coupling), axis=1)
     degree[:-1] += strength
     degree[1:] += strength
-    diagonal = np.diagonal(blocks, axis1=2, axis2=3)  # (N, n, 3)
-    radius = np.sum(np.abs(blocks), axis=3) - np.abs(diagonal)
-    smallest = np.min(diagonal - radius, axis=2)  # (N, n)
-    if np.any(smallest <= 0):
+    magnitude = np.abs(blocks)
+    row_sums = magnitude[..., 0] + magnitude[..., 1] + magnitude[..., 2]  # (N, n, 3)
+    diagonal = np.diagonal(blocks, axis1=2, axis2=3)
+    discs = diagonal - (row_sums - np.abs(diagonal))  # Gershgorin: lambda_min >= the smallest of these
+    if np.any(discs <= 0):
         return np.inf
-    return float(np.max(degree[:, None] / smallest))
+    return float(np.max(degree[:, None, None] / discs))
