@@ -79,14 +79,19 @@ def test_trm_arcs_with_known_noise_are_covered_within_2_sd():
 
 
 def test_the_estimate_and_the_laplace_sd_are_unchanged_by_the_calibration():
-    """Poses, points and the Laplace sd as the model gave them before the sd were calibrated (to 1e-9)."""
+    """Poses, points and the Laplace sd as the model gave them before the sd were calibrated.
+
+    The calibration touches only the reported sd, so the estimate must match the saved one to the
+    whole model's reproducibility: its outer rounds amplify rounding-level differences between exact
+    linear solvers to about 1e-8 mm (docs/accuracy.md), far below any change of the estimate.
+    """
     saved = np.load(Path(__file__).parent / "data" / "statistical_poses_reference.npz")
     for name, noise, seed, n_frames in (("TRM", 0.388, 5, 20), ("TM", 0.776, 6, 30)):
         fit = fit_model(simulate(name, noise_mm=noise, seed=seed, n_frames=n_frames).problem, "statistical")
         key = f"{name}_{seed}"
-        np.testing.assert_allclose(fit.result.rotations, saved[key + "_rotations"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(fit.result.translations_mm, saved[key + "_translations_mm"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(fit.result.points_mm, saved[key + "_points_mm"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fit.result.rotations, saved[key + "_rotations"], rtol=0, atol=1e-7)
+        np.testing.assert_allclose(fit.result.translations_mm, saved[key + "_translations_mm"], rtol=0, atol=1e-7)
+        np.testing.assert_allclose(fit.result.points_mm, saved[key + "_points_mm"], rtol=0, atol=1e-7)
         np.testing.assert_allclose(fit.pose_sd_laplace, saved[key + "_laplace_sd"], rtol=1e-7)
         ratio = np.asarray((fit.info["rotation_prior"] or {}).get("axis_spread_ratio", np.ones(3)))
         np.testing.assert_allclose(fit.pose_sd, calibrated_standard_deviations(saved[key + "_laplace_sd"], ratio))
