@@ -1,62 +1,52 @@
-"""Fit the second pass's confidence model (:mod:`pm3opt.detect.confidence`) (slow).
+"""Fit the second pass's confidence model (:mod:`pm3opt.detect.confidence`) (slow once).
 
-Renders tuning scenes of the project's own simulator only (``--generator project`` of
-``hard_detection_study.py``, seed 7 and arc numbers from 50: none of them is used by the
-reported studies, which use seeds 0 and 1 and arcs from 0), runs the first and second
-pass, and fits the logistic model of "within 1 px in u and v" by maximum likelihood.
-Prints the coefficients (to be copied into ``COEFFICIENTS``) and the calibration table
-(confidence bin against the fraction within 1 px) on the tuning scenes.
+On the tuning scenes only (those of ``tune_detection.py``: the project's simulator, seed 7,
+arc numbers 50-53, rendered once into ``--cache``; none of them is used by the reported
+studies, which use seeds 0 and 1 and arcs from 0): the default first pass, the second pass
+with the default :class:`~pm3opt.detect.tracking.ReidentifySettings` (or ``--second-set``
+changes), and the logistic model of "within 1 px in u and v" fitted by maximum
+likelihood on all features (or the first ``--features``). Prints the coefficients (to be
+copied into ``COEFFICIENTS``) and the calibration table (confidence bin against the
+fraction within 1 px) on the tuning scenes.
 
-Run: ``nice -n 10 python benchmarks/calibrate_confidence.py [--arcs 4]``
+Run: ``nice -n 10 python benchmarks/calibrate_confidence.py --cache tuning-cache``
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
-from hard_detection_study import arc_images
+from hard_detection_study import settings_from, within
+from tune_detection import first_pass, second_pass_arcs, tuning_arcs
 
-from pm3opt.detect import identify_endpoints
-from pm3opt.detect.confidence import FEATURES, calibrated_confidence, end_features, fit_logistic
-from pm3opt.detect.tracking import reidentify_arc
-from pm3opt.geometry import Geometry
-from pm3opt.simulate import simulate
-from pm3opt.simulate.images import random_marker_pair
+from pm3opt.detect.confidence import FEATURES, calibrated_confidence, fit_logistic
+from pm3opt.detect.tracking import ReidentifySettings
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", type=Path, required=True, help="folder for the rendered tuning images")
     parser.add_argument("--arcs", type=int, default=4)
-    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--features", type=int, default=len(FEATURES), help="fit the first N features only")
+    parser.add_argument("--second-set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a ReidentifySettings field of the second pass")  # fmt: skip
     args = parser.parse_args()
-    geometry = Geometry()
-    rng = np.random.default_rng(args.seed)
-    features, within = [], []
-    for arc in range(args.arcs):
-        ref = random_marker_pair(rng)
-        trace = "lujan" if arc % 2 == 0 else "liver"
-        start = float(rng.uniform(0, 360))
-        sim = simulate("TRM", reference_mm=ref, n_frames=100, interval_s=0.6, gantry_start_deg=start, trace=trace)
-        phi = sim.problem.kv_source_deg
-        images = list(arc_images("project", geometry, sim, arc + 50, rng))
-        first = [identify_endpoints(im, geometry, ref, phi[k]) for k, im in enumerate(images)]
-        first_px, first_conf = np.stack([d.pixels for d in first]), np.stack([d.confidence for d in first])
-        result = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, first_conf,
-                                sim.problem.time_s, sim.problem.gantry_deg, phi)  # fmt: skip
-        f = end_features(result.pixels, result.sd_px, result.predicted, first_px, first_conf, result.snr)
-        features.append(f.reshape(-1, len(FEATURES)))
-        err = np.abs(np.nan_to_num(result.pixels - sim.pixels_exact, nan=99.0))
-        within.append(np.all(err <= 1.0, axis=-1).ravel())
-        print(f"arc {arc + 1}/{args.arcs}: second pass within 1 px {100 * within[-1].mean():.1f}%", flush=True)
-    f, ok = np.concatenate(features), np.concatenate(within)
+    settings = ReidentifySettings(**settings_from(args.second_set, ReidentifySettings, parser))  # type: ignore[arg-type]
+    done = second_pass_arcs(first_pass(args.cache, tuning_arcs(args.cache, args.arcs)), settings)
+    f = np.concatenate([a["features"].reshape(-1, len(FEATURES)) for a in done])[:, : args.features]
+    ok = np.concatenate([within(np.nan_to_num(a["second"] - a["truth"], nan=99.0), 1.0).ravel() for a in done])
     coef = fit_logistic(f, ok)
-    print("COEFFICIENTS = np.array([" + ", ".join(f"{c:.4f}" for c in coef) + "])  # intercept, " + ", ".join(FEATURES))
+    names = ", ".join(FEATURES[: args.features])
+    print("COEFFICIENTS = np.array([" + ", ".join(f"{c:.4f}" for c in coef) + "])  # intercept, " + names)
     p = calibrated_confidence(f, coef)
     for lo in np.arange(0.0, 1.0, 0.1):
         m = (p >= lo) & (p < lo + 0.1 + (1e-9 if lo >= 0.9 else 0.0))
         share = ok[m].mean() if m.any() else np.nan
         print(f"confidence {lo:.1f}-{lo + 0.1:.1f}: {m.sum():5d} ends, within 1 px {share:.3f}")
+    t98 = float(np.quantile(p, 0.02))
+    print(f"threshold keeping 98 %: {t98:.3f}, within 1 px of those kept {100 * ok[p >= t98].mean():.1f} %")
 
 
 if __name__ == "__main__":

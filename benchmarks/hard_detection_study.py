@@ -35,7 +35,7 @@ import numpy as np
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.confidence import FLAG_THRESHOLD
-from pm3opt.detect.tracking import ReidentifySettings, reidentify_arc
+from pm3opt.detect.tracking import ReidentifySettings, fourth_round_settings, reidentify_arc
 from pm3opt.fast import solve_fast
 from pm3opt.geometry import Geometry
 from pm3opt.metrics import rotation_errors, trajectory_errors
@@ -49,6 +49,7 @@ from pm3opt.simulate.images import (
     random_marker_pair,
 )
 from pm3opt.simulate.independent import IndependentScene, render_independent
+from pm3opt.statistical import fit_model
 
 
 def arc_images(generator: str, geometry: Geometry, sim, arc: int, rng: np.random.Generator):  # type: ignore[no-untyped-def]
@@ -153,8 +154,11 @@ def reliability_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]
 def run_arc(
     generator: str, geometry: Geometry, arc: int, seed: int, frames: int,
     settings: DetectorSettings | None = None, second_settings: ReidentifySettings | None = None,
+    compare_fourth: bool = False,
 ) -> dict[str, np.ndarray]:  # fmt: skip
-    """One arc: images, both passes and the end-to-end reconstructions; arrays to save."""
+    """One arc: images, both passes and the end-to-end reconstructions; arrays to save.
+    With ``compare_fourth`` the fourth round's second pass also runs on the same images
+    (arrays with the suffix ``_fourth``)."""
     rng = np.random.default_rng([seed, 0 if generator == "project" else 1, arc])
     ref = random_marker_pair(rng)
     sim = simulate(
@@ -165,28 +169,36 @@ def run_arc(
     images = list(arc_images(generator, geometry, sim, arc, rng))
     first = [identify_endpoints(image, geometry, ref, phi[k], settings) for k, image in enumerate(images)]
     first_px, conf1 = np.stack([d.pixels for d in first]), np.stack([d.confidence for d in first])
-    second = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, conf1,
-                            sim.problem.time_s, sim.problem.gantry_deg, phi, settings=second_settings)  # fmt: skip
-    out = {"first": first_px, "conf1": conf1, "second": second.pixels, "conf2": second.confidence, "truth": truth,
-           "sd2": second.sd_px, "t_first": np.array([d.seconds for d in first]), "t_second": second.seconds,
+    out = {"first": first_px, "conf1": conf1, "truth": truth, "t_first": np.array([d.seconds for d in first]),
            "truth_mm": sim.truth_points_mm, "truth_rot": sim.truth_rotations}  # fmt: skip
+    variants = {
+        "": second_settings or ReidentifySettings(),
+        **({"_fourth": fourth_round_settings()} if compare_fourth else {}),
+    }
     noisy = truth + np.random.default_rng([seed, arc, 99]).normal(0, 0.3, truth.shape)
-    inputs = (("detected", second.pixels, None), ("detected_weighted", second.pixels, second.confidence),
-              ("first_pass", first_px, None), ("noisy", noisy, None))  # fmt: skip
-    for name, px, weights in inputs:
+    inputs = [("first_pass", first_px, None, False), ("noisy", noisy, None, False),
+              ("first_pass_statistical", first_px, None, True), ("noisy_statistical", noisy, None, True)]  # fmt: skip
+    for suffix, variant in variants.items():
+        second = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, conf1,
+                                sim.problem.time_s, sim.problem.gantry_deg, phi, settings=variant)  # fmt: skip
+        out.update({f"second{suffix}": second.pixels, f"conf2{suffix}": second.confidence,
+                    f"sd2{suffix}": second.sd_px, f"t_second{suffix}": second.seconds})  # fmt: skip
+        inputs += [(f"detected{suffix}", second.pixels, None, False),
+                   (f"detected_weighted{suffix}", second.pixels, second.confidence, False),
+                   (f"detected_statistical{suffix}", second.pixels, None, True)]  # fmt: skip
+    for name, px, weights, statistical in inputs:
         problem = Problem.from_detections(geometry, ref, px, sim.problem.time_s, sim.problem.gantry_deg, phi)
         if weights is not None:
             problem = problem.with_options(data_weights=np.nan_to_num(weights, nan=0.0))
-        res = solve_fast(problem)
+        res = fit_model(problem, "statistical").result if statistical else solve_fast(problem)
         out[f"e2e_{name}_mm"], out[f"e2e_{name}_rot"] = res.points_mm, res.rotations
     return out
 
 
-E2E = ("detected", "detected_weighted", "first_pass", "noisy")
-
-
-def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float, numbers: list[int]) -> dict:
-    cat = {k: np.concatenate([a[k] for a in arcs]) for k in arcs[0]}
+def endpoint_summary(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshold: float) -> dict:
+    """Both passes' endpoint figures (``summarise``) by category, the counts of touching
+    and end-on projections, and the reliability curves (``_curves``)."""
+    cat = {k: np.concatenate([a[k] for a in arcs]) for k in ("first", "conf1", "second", "conf2", "truth")}
     low = np.concatenate([np.full(a["truth"].shape[:2], n % 2 == 1) for a, n in zip(arcs, numbers)]).ravel()
     truth = cat["truth"]
     sep = marker_separation_px(truth)
@@ -197,23 +209,39 @@ def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float,
     err2 = (cat["second"] - truth).reshape(-1, 2)
     masks = {"all": np.ones_like(touch), "apart": ~touch, "touching_or_crossing": touch, "end_on": endon,
              "demo_dose": ~low, "demo_dose_apart": ~low & ~touch, "low_dose": low}  # fmt: skip
-    results = {
+    return {
+        "projections": int(truth.shape[0]), "touching_projections": int(np.sum(sep < 3.0)),
+        "end_on_projections": int(np.sum((length < 15.0).any(axis=1))),
         "first_pass": summarise(err1, cat["conf1"].ravel(), masks, threshold),
         "second_pass": summarise(err2, cat["conf2"].ravel(), masks, threshold),
-    }
-    for name in E2E:
+        "_curves": {"first pass": (cat["conf1"].ravel(), within(np.nan_to_num(err1, nan=99), 1.0)),
+                    "second pass": (cat["conf2"].ravel(), within(np.nan_to_num(err2, nan=99), 1.0))},
+    }  # fmt: skip
+
+
+def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float, numbers: list[int]) -> dict:
+    cat = {k: np.concatenate([a[k] for a in arcs]) for k in arcs[0]}
+    ends = endpoint_summary(arcs, numbers, threshold)
+    results = {"first_pass": ends["first_pass"], "second_pass": ends["second_pass"]}
+    if "second_fourth" in cat:
+        fourth = [dict(a, second=a["second_fourth"], conf2=a["conf2_fourth"]) for a in arcs]
+        ends_fourth = endpoint_summary(fourth, numbers, threshold)
+        results["second_pass_fourth_round"] = ends_fourth["second_pass"]
+        ends["_curves"]["second pass, fourth round"] = ends_fourth["_curves"]["second pass"]
+    for name in sorted(k[4:-3] for k in cat if k.startswith("e2e_") and k.endswith("_mm")):
         rot = rotation_errors(cat[f"e2e_{name}_rot"], cat["truth_rot"])
         results[f"end_to_end_{name}"] = {
             "rms_3d_mm": trajectory_errors(cat[f"e2e_{name}_mm"], cat["truth_mm"])["rms_3d_mm"],
             "rot_total_mean_deg": rot["rot_total_mean_deg"], "rotation": rot,
         }  # fmt: skip
     return {
-        "generator": generator, "arcs": len(arcs), "projections": int(truth.shape[0]), "threshold": threshold,
-        "touching_projections": int(np.sum(sep < 3.0)), "end_on_projections": int(np.sum((length < 15.0).any(axis=1))),
+        "generator": generator, "arcs": len(arcs), "projections": ends["projections"], "threshold": threshold,
+        "touching_projections": ends["touching_projections"], "end_on_projections": ends["end_on_projections"],
         "first_pass_ms_median": 1000 * float(np.median(cat["t_first"])),
         "second_pass_ms_median": 1000 * float(np.median(cat["t_second"])), "results": results,
-        "_curves": {"first pass": (cat["conf1"].ravel(), within(np.nan_to_num(err1, nan=99), 1.0)),
-                    "second pass": (cat["conf2"].ravel(), within(np.nan_to_num(err2, nan=99), 1.0))},
+        **({"second_pass_fourth_round_ms_median": 1000 * float(np.median(cat["t_second_fourth"]))}
+           if "t_second_fourth" in cat else {}),
+        "_curves": ends["_curves"],
     }  # fmt: skip
 
 
@@ -231,6 +259,11 @@ def main() -> None:
                         help="a DetectorSettings field of the first pass (e.g. raw_fit=False)")  # fmt: skip
     parser.add_argument("--second-set", action="append", default=[], metavar="NAME=VALUE",
                         help="a ReidentifySettings field of the second pass (e.g. raw_fit=False)")  # fmt: skip
+    parser.add_argument(
+        "--compare-fourth",
+        action="store_true",
+        help="also run the fourth round's second pass (paper prediction) on the same images",
+    )
     args = parser.parse_args()
     settings = DetectorSettings(**settings_from(args.set, DetectorSettings, parser))  # type: ignore[arg-type]
     second = ReidentifySettings(**settings_from(args.second_set, ReidentifySettings, parser))  # type: ignore[arg-type]
@@ -238,7 +271,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.summary_only:
         for arc in range(args.first_arc, args.first_arc + args.arcs):
-            data = run_arc(args.generator, geometry, arc, args.seed, args.frames, settings, second)
+            data = run_arc(args.generator, geometry, arc, args.seed, args.frames, settings, second, args.compare_fourth)
             np.savez_compressed(args.out / f"arc_{arc:03d}.npz", **data)
             ok = within(np.nan_to_num(data["second"] - data["truth"], nan=99), 1.0).mean()
             ok1 = within(np.nan_to_num(data["first"] - data["truth"], nan=99), 1.0).mean()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,8 @@ from error_decomposition import decompose
 from hard_detection_study import arc_images, parse_value, settings_from, within
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
+from pm3opt.detect.confidence import FLAG_THRESHOLD
+from pm3opt.detect.tracking import ReidentifySettings, fourth_round_settings, reidentify_arc
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import marker_separation_px, random_marker_pair
@@ -149,6 +152,89 @@ def miss_causes(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings, d
     return dict(causes)
 
 
+def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    """The default first pass on each tuning arc (saved in ``cache`` on first use), with
+    each arc's times and gantry angles: ``first``, ``conf1``, ``time_s``, ``gantry_deg``."""
+    geometry = Geometry()
+    rng = np.random.default_rng(7)
+    out = []
+    for a in arcs:
+        ref = random_marker_pair(rng)
+        trace = "lujan" if (a["number"] - 50) % 2 == 0 else "liver"
+        start = float(rng.uniform(0, 360))
+        sim = simulate("TRM", reference_mm=ref, n_frames=100, interval_s=0.6, gantry_start_deg=start, trace=trace)
+        rng.uniform(0, 0.4)  # the bend drawn by arc_images
+        path = cache / f"tuning_first_{a['number']:03d}.npz"
+        if not path.exists():
+            det = [identify_endpoints(im, geometry, a["ref"], a["phi"][k]) for k, im in enumerate(a["images"])]
+            np.savez_compressed(
+                path, first=np.stack([d.pixels for d in det]), conf1=np.stack([d.confidence for d in det])
+            )
+        saved = dict(np.load(path))
+        out.append(dict(a, **saved, time_s=sim.problem.time_s, gantry_deg=sim.problem.gantry_deg))
+    return out
+
+
+def prediction_errors(arcs: list[dict[str, np.ndarray]], methods: list[str]) -> dict:
+    """Error (px, larger of u and v) of each prediction method's ends on the tuning arcs:
+    median, 90th and 99th percentile, apart and touching, per dose; and the share of ends
+    whose error is within 2 and 3 predicted sd (the sd's calibration)."""
+    import time
+
+    from pm3opt.detect.tracking import predict_with_sd
+
+    geometry = Geometry()
+    out: dict = {}
+    for method in methods:
+        errs, zs, touch, low, secs = [], [], [], [], []
+        for a in arcs:
+            t0 = time.perf_counter()
+            p = predict_with_sd(geometry, a["ref"], a["first"], a["time_s"], a["gantry_deg"], a["phi"], method=method)
+            secs.append(time.perf_counter() - t0)
+            err = np.abs(p.pixels - a["truth"])
+            errs.append(err.max(axis=-1).ravel())
+            zs.append(np.max(err / np.maximum(p.sd_px, 1e-9), axis=-1).ravel())
+            sep = marker_separation_px(a["truth"])
+            touch.append(np.repeat(sep[:, None] < 3.0, 4, axis=1).ravel())
+            low.append(np.full(err.shape[0] * 4, a["number"] % 2 == 1))
+        e, z, t, lo = (np.concatenate(v) for v in (errs, zs, touch, low))
+        rows = {}
+        for name, m in {"all": np.ones_like(t), "apart_demo": ~t & ~lo, "apart_quarter": ~t & lo,
+                        "touching": t}.items():  # fmt: skip
+            rows[name] = {"n": int(m.sum()), **{f"p{q}_px": float(np.percentile(e[m], q)) for q in (50, 90, 99)},
+                          "within_2sd_pct": 100 * float(np.mean(z[m] <= 2)),
+                          "within_3sd_pct": 100 * float(np.mean(z[m] <= 3))}  # fmt: skip
+        out[method] = {"seconds_per_arc": float(np.mean(secs)), **rows}
+    return out
+
+
+def second_pass_arcs(arcs: list[dict[str, np.ndarray]], settings: ReidentifySettings) -> list[dict[str, np.ndarray]]:
+    """The second pass on each tuning arc (from its cached first pass): the arrays of
+    ``hard_detection_study.run_arc`` the summary needs, and the confidence's features."""
+    from pm3opt.detect.confidence import end_features
+
+    geometry = Geometry()
+    out = []
+    for a in arcs:
+        r = reidentify_arc([lambda im=im: im for im in a["images"]], geometry, a["ref"], a["first"], a["conf1"],
+                           a["time_s"], a["gantry_deg"], a["phi"], settings=settings)  # fmt: skip
+        features = end_features(r.pixels, r.ridge_sd_px, r.predicted, a["first"], a["conf1"], r.snr,
+                                fit_sd_px=r.sd_px, predicted_sd_px=r.predicted_sd)  # fmt: skip
+        out.append({"first": a["first"], "conf1": a["conf1"], "second": r.pixels, "conf2": r.confidence,
+                    "truth": a["truth"], "t_second": r.seconds, "features": features})  # fmt: skip
+    return out
+
+
+def score_second(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshold: float) -> dict:
+    """The study's figures of the second pass (and the first beside) on the tuning arcs."""
+    from hard_detection_study import endpoint_summary
+
+    out = endpoint_summary(arcs, numbers, threshold)
+    out.pop("_curves")
+    out["second_pass_ms_median"] = 1000 * float(np.median(np.concatenate([a["t_second"] for a in arcs])))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, required=True, help="folder for the rendered tuning images")
@@ -159,6 +245,17 @@ def main() -> None:
     parser.add_argument("--noise-free", type=int, default=0, metavar="STEP",
                         help="score every STEP-th frame of the same arcs rendered without noise instead")  # fmt: skip
     parser.add_argument("--misses", action="store_true", help="also: why markers apart go missing at a quarter dose")
+    parser.add_argument(
+        "--second-set",
+        action="append",
+        default=None,
+        metavar="NAME=VALUE",
+        help="instead: score the second pass with these ReidentifySettings fields (may be "
+        "given with no value, '--second-set ='; 'fourth=True' for the fourth round's settings)",
+    )
+    parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
+                        help="instead: the second pass's prediction error of these methods (statistical, "
+                        "statistical-loo, paper) from the default first pass")  # fmt: skip
     args = parser.parse_args()
     import pm3opt.detect.endpoints as endpoints
 
@@ -172,6 +269,19 @@ def main() -> None:
     if args.noise_free:
         arcs = noise_free_arcs(args.cache, arcs, args.noise_free)
     settings = DetectorSettings(**changes)  # type: ignore[arg-type]
+    if args.second_set is not None:
+        items = [i for i in args.second_set if i and i != "="]
+        fourth = "fourth=True" in items
+        items = [i for i in items if i != "fourth=True"]
+        base = fourth_round_settings() if fourth else ReidentifySettings()
+        second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
+        done = second_pass_arcs(first_pass(args.cache, arcs), second)
+        info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
+        print(json.dumps({"second_settings": items, "fourth": fourth, **info}, indent=1, default=float))
+        return
+    if args.predictions:
+        print(json.dumps(prediction_errors(first_pass(args.cache, arcs), args.predictions), indent=1))
+        return
     out = {"settings": changes, "constants": args.constant, **score(arcs, settings)}
     if args.misses:
         out["quarter_dose_misses"] = miss_causes(arcs, settings)

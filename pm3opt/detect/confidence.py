@@ -23,9 +23,19 @@ with features (:func:`end_features`) that the second pass knows without the trut
 - ``marker_moved``: the larger distance from the prediction of the marker's two ends (px,
   clipped at 10): one gross end makes the other doubtful;
 - ``log_snr``: log of the marker's amplitude over the residual level of the two-marker
-  model (clipped to [0.1, 100]; 0.1 where not known).
+  model (clipped to [0.1, 100]; 0.1 where not known);
+- ``log_fit_sd`` (fifth round): log of the larger of the final sd (col, row), the raw-image
+  fit's where it was accepted (the ``col_sd_px,row_sd_px`` written), clipped to [0.01, 10];
+- ``z_moved`` (fifth round): the end's distance from its prediction over the combined sd,
+  the larger over col and row of ``|end - prediction| / sqrt(sd_pred^2 + sd_end^2)``
+  (clipped at 10; 10 where the prediction's sd is not known);
+- ``log_pred_sd`` (fifth round): log of the larger sd of the prediction (clipped to
+  [0.01, 10]).
 
-The coefficients :data:`COEFFICIENTS` were fitted (``benchmarks/calibrate_confidence.py``,
+There are two sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
+(:data:`COEFFICIENTS`, all twelve features, the default) and ``"fourth"``
+(:data:`COEFFICIENTS_FOURTH`, the first nine, fitted for the fourth round's second pass with
+the paper's prediction). The coefficients were fitted (``benchmarks/calibrate_confidence.py``,
 maximum likelihood) on scenes of the project's own simulator with seeds not used in the
 reported studies; the studies report on the project's simulator and the independent
 generator how well they hold (reliability plot). The documented flag threshold is
@@ -37,16 +47,34 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..errors import InputError
 from ..geometry import segment_distance_px
 
-__all__ = ["COEFFICIENTS", "FEATURES", "FLAG_THRESHOLD", "calibrated_confidence", "end_features", "fit_logistic"]
+__all__ = [
+    "COEFFICIENTS",
+    "COEFFICIENTS_FOURTH",
+    "CONFIDENCE_MODELS",
+    "FEATURES",
+    "FLAG_THRESHOLD",
+    "calibrated_confidence",
+    "end_features",
+    "fit_logistic",
+]
 
 FloatArray = NDArray[np.float64]
 
-FEATURES = ("moved", "log_sd", "close", "short", "change", "first", "length_dev", "marker_moved", "log_snr")
+FEATURES = ("moved", "log_sd", "close", "short", "change", "first", "length_dev", "marker_moved", "log_snr",
+            "log_fit_sd", "z_moved", "log_pred_sd")  # fmt: skip
 
-#: Intercept and one coefficient per feature (order of :data:`FEATURES`).
-COEFFICIENTS = np.array([-0.8993, -0.0797, -0.4798, 0.0660, 0.0324, -0.1418, 0.8248, -0.3250, -0.0187, 0.5308])
+#: The fourth round's intercept and coefficients of the first nine features.
+COEFFICIENTS_FOURTH = np.array([-0.8993, -0.0797, -0.4798, 0.0660, 0.0324, -0.1418, 0.8248, -0.3250, -0.0187, 0.5308])
+
+#: Intercept and one coefficient per feature (order of :data:`FEATURES`), fifth round.
+COEFFICIENTS = np.array([-0.6474, 0.1238, -0.2425, 0.0580, 0.0474, -0.0208, 1.2055, -0.3402, 0.1078, 0.6347, -0.3526,
+                         -1.3501, -0.6706])  # fmt: skip
+
+#: Named coefficient sets.
+CONFIDENCE_MODELS = ("fifth", "fourth")
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
@@ -59,9 +87,14 @@ def end_features(
     first_px: ArrayLike | None = None,
     first_confidence: ArrayLike | None = None,
     snr: ArrayLike | None = None,
+    *,
+    fit_sd_px: ArrayLike | None = None,
+    predicted_sd_px: ArrayLike | None = None,
 ) -> FloatArray:
-    """Features of each end (module notes), shape (..., 4, 9), for arrays of shape (..., 4, 2)
-    (``first_confidence`` of shape (..., 4), ``snr`` of shape (..., 2))."""
+    """Features of each end (module notes), shape (..., 4, 12), for arrays of shape (..., 4, 2)
+    (``first_confidence`` of shape (..., 4), ``snr`` of shape (..., 2)); ``sd_px`` is the
+    two-marker ridge model's sd, ``fit_sd_px`` the final one (default: ``sd_px``),
+    ``predicted_sd_px`` the prediction's (default: not known)."""
     px = np.asarray(pixels, dtype=float)
     sd = np.asarray(sd_px, dtype=float)
     pred = np.asarray(predicted_px, dtype=float)
@@ -81,20 +114,36 @@ def end_features(
     per_marker = [np.clip(length, 0, 40), length_dev, marker_moved, np.log(np.clip(s, 0.1, 100.0))]
     short, dev, mmoved, log_snr = (np.repeat(v, 2, axis=-1) for v in per_marker)
     close4 = np.repeat(close[..., None], 4, axis=-1)
-    return np.stack([moved, log_sd, close4, short, change, first, dev, mmoved, log_snr], axis=-1)
+    fit_sd = sd if fit_sd_px is None else np.asarray(fit_sd_px, dtype=float)
+    log_fit_sd = np.log(np.clip(np.nan_to_num(np.max(fit_sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
+    pred_sd = np.full(px.shape, np.nan) if predicted_sd_px is None else np.asarray(predicted_sd_px, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.max(np.abs(px - pred) / np.sqrt(pred_sd**2 + np.nan_to_num(fit_sd, nan=10.0) ** 2), axis=-1)
+    z_moved = np.clip(np.nan_to_num(z, nan=10.0, posinf=10.0), 0, 10)
+    log_pred_sd = np.log(np.clip(np.nan_to_num(np.max(pred_sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
+    return np.stack([moved, log_sd, close4, short, change, first, dev, mmoved, log_snr, log_fit_sd, z_moved,
+                     log_pred_sd], axis=-1)  # fmt: skip
 
 
-def calibrated_confidence(features: ArrayLike, coefficients: ArrayLike | None = None) -> FloatArray:
-    """The logistic confidence (module notes) of features of shape (..., 9)."""
-    c = COEFFICIENTS if coefficients is None else np.asarray(coefficients, dtype=float)
+def calibrated_confidence(
+    features: ArrayLike, coefficients: ArrayLike | None = None, *, model: str = "fifth"
+) -> FloatArray:
+    """The logistic confidence (module notes) of features of shape (..., 12); the
+    coefficients given, or those of ``model`` (:data:`CONFIDENCE_MODELS`). Coefficients
+    for fewer features use the first ones."""
+    if coefficients is None:
+        if model not in CONFIDENCE_MODELS:
+            raise InputError(f"unknown confidence model {model!r}; choose one of {', '.join(CONFIDENCE_MODELS)}")
+        coefficients = COEFFICIENTS if model == "fifth" else COEFFICIENTS_FOURTH
+    c = np.asarray(coefficients, dtype=float)
     f = np.asarray(features, dtype=float)
-    z = c[0] + f @ c[1:]
+    z = c[0] + f[..., : c.size - 1] @ c[1:]
     return np.asarray(1.0 / (1.0 + np.exp(-np.clip(z, -50, 50))), dtype=float)
 
 
 def fit_logistic(features: ArrayLike, within: ArrayLike, ridge: float = 1e-3) -> FloatArray:
     """Maximum-likelihood coefficients (intercept first) of the logistic model, with a small
-    ridge penalty; ``features`` (M, 9), ``within`` (M,) bool."""
+    ridge penalty; ``features`` (M, F), ``within`` (M,) bool."""
     from scipy.optimize import minimize
 
     f = np.asarray(features, dtype=float)

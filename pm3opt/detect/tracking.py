@@ -35,15 +35,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..errors import InputError
 from ..geometry import Geometry, segment_distance_px
 from .endpoints import refine_endpoints_profile, refine_ends_local, subtract_marker
 
 __all__ = [
+    "PREDICTIONS",
     "ArcReidentification",
     "FrameReidentification",
+    "Prediction",
     "ReidentifySettings",
     "consistent_with_prediction",
     "predict_endpoints",
+    "predict_with_sd",
+    "project_pose",
     "reidentify",
     "reidentify_arc",
     "reidentify_frame",
@@ -110,6 +115,68 @@ class ReidentifySettings:
     length_tol_px: float = 2.5
     angle_tol_deg: float = 15.0
     raw_fit: bool = True
+    prediction: str = "statistical"
+    gate_sd: float = 3.0
+    min_gate_px: float = 1.5
+    max_search_px: float = 10.0
+    max_end_search_px: float = 8.0
+    iterations: int = 2
+    confidence_model: str = "fifth"
+
+    def __post_init__(self) -> None:
+        from .confidence import CONFIDENCE_MODELS
+
+        if self.prediction not in PREDICTIONS:
+            raise InputError(f"unknown prediction {self.prediction!r}; choose one of {', '.join(PREDICTIONS)}")
+        if self.confidence_model not in CONFIDENCE_MODELS:
+            raise InputError(f"unknown confidence model {self.confidence_model!r}; choose one of "
+                             f"{', '.join(CONFIDENCE_MODELS)}")  # fmt: skip
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise InputError(f"iterations must be a whole number >= 1, got {self.iterations!r}")
+        if not (np.isfinite(self.gate_sd) and self.gate_sd >= 0):
+            raise InputError(f"gate_sd must be a number >= 0, got {self.gate_sd!r}")
+
+    def for_prediction_sd(self, sd_px: float) -> ReidentifySettings:
+        """These settings with the windows sized by a frame's predicted sd (px): the gate
+        ``gate_sd * sd`` within ``[min_gate_px, gate_px]``, the across search and the end
+        search no larger than it (``gate_sd`` 0 or an sd not known: unchanged)."""
+        from dataclasses import replace
+
+        if self.gate_sd <= 0 or not np.isfinite(sd_px):
+            return self
+        reach = self.gate_sd * sd_px
+        gate = float(np.clip(reach, self.min_gate_px, self.gate_px))
+        search = int(np.ceil(np.clip(reach, 1.0, self.max_search_px)))
+        return replace(self, gate_px=gate, search_px=search,
+                       end_search_px=float(np.clip(reach, 2.0, self.max_end_search_px)))  # fmt: skip
+
+
+def fourth_round_settings() -> ReidentifySettings:
+    """The fourth round's second pass: the paper's prediction, fixed windows, one iteration
+    and the fourth round's confidence coefficients (``--prediction paper``)."""
+    return ReidentifySettings(prediction="paper", gate_sd=0.0, iterations=1, confidence_model="fourth")
+
+
+#: Predictions of the second pass (:func:`predict_with_sd`); the first is the default.
+PREDICTIONS = ("statistical", "statistical-loo", "paper")
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Each frame's predicted endpoints and their standard deviations (geometry pixels).
+
+    Attributes
+    ----------
+    pixels, sd_px : ndarray, shape (N, 4, 2)
+        Predicted ends and the sd (col, row) of the prediction, propagated from the
+        reconstruction's per-frame pose covariance (:func:`pm3opt.uncertainty.pose_covariances`).
+    method : str
+        One of :data:`PREDICTIONS`.
+    """
+
+    pixels: FloatArray
+    sd_px: FloatArray
+    method: str
 
 
 def predict_endpoints(
@@ -123,29 +190,121 @@ def predict_endpoints(
     usable: ArrayLike | None = None,
     temporal_weight: float = 0.01,
 ) -> FloatArray:
-    """Endpoints (geometry pixel coordinates) predicted by a reconstruction, shape (N, 4, 2).
+    """Endpoints (geometry pixel coordinates) predicted by the paper's objective, shape (N, 4, 2).
 
-    ``pixels`` (N, 4, 2) are the first pass's detections (NaN where missing); ``usable``
-    (N, 4) selects those entering the reconstruction (default: all finite ones). The
-    reconstruction's temporal weight is lower than the paper's (0.01 instead of 1): at
-    0.5 s between frames the paper's weight smooths the breathing away (measured on the
-    tuning scenes: 90th percentile of the predicted ends' error 9 px at 1, 3.6 px at 0.01).
+    (The third and fourth rounds' prediction, ``prediction="paper"`` of
+    :func:`predict_with_sd`.) ``pixels`` (N, 4, 2) are the first pass's detections (NaN
+    where missing); ``usable`` (N, 4) selects those entering the reconstruction (default:
+    all finite ones). The reconstruction's temporal weight is lower than the paper's (0.01
+    instead of 1): at 0.5 s between frames the paper's weight smooths the breathing away
+    (measured on the tuning scenes: 90th percentile of the predicted ends' error 9 px at
+    1, 3.6 px at 0.01).
     """
-    from ..fast import solve_fast
+    return predict_with_sd(geometry, reference_mm, pixels, time_s, gantry_deg, kv_source_deg, usable=usable,
+                           method="paper", temporal_weight=temporal_weight, with_sd=False).pixels  # fmt: skip
+
+
+def predict_with_sd(
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    pixels: ArrayLike,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None = None,
+    *,
+    usable: ArrayLike | None = None,
+    method: str = "statistical",
+    temporal_weight: float = 0.01,
+    folds: int = 5,
+    with_sd: bool = True,
+) -> Prediction:
+    """Each frame's endpoints predicted from a reconstruction of the first pass, with sd.
+
+    ``method`` (:data:`PREDICTIONS`): ``"statistical"`` fits the statistical model
+    (:func:`pm3opt.statistical.fit_statistical`: weights estimated from the arc, a robust
+    loss that down-weights gross detections); ``"statistical-loo"`` the same, but each
+    frame predicted by a fit without its own detections (``folds`` fits, every
+    ``folds``-th frame left out of each: a gross first-pass end cannot pull its own
+    prediction); ``"paper"`` the paper's objective with ``temporal_weight`` (the
+    fourth round's prediction, :func:`predict_endpoints`). Each frame's rigid pose
+    ``R_k x + T_k`` of the reference is projected; the sd is the pose covariance
+    propagated through the projection (``with_sd=False``: NaN).
+    """
     from ..geometry import kv_source_angle_deg
     from ..problem import Problem
 
+    if method not in PREDICTIONS:
+        raise InputError(f"unknown prediction {method!r}; choose one of {', '.join(PREDICTIONS)}")
     px = np.array(pixels, dtype=float)
     if usable is not None:
         px[~np.asarray(usable, dtype=bool)] = np.nan
     x = np.asarray(reference_mm, dtype=float)
-    problem = Problem.from_detections(
-        geometry, x, px, time_s, gantry_deg, kv_source_deg, temporal_weight=temporal_weight, rigid_weight=1e-6
-    )
-    result = solve_fast(problem)
     phi = kv_source_angle_deg(np.asarray(gantry_deg, float), geometry.kv_offset_deg, kv_source_deg)
-    pose_points = np.einsum("kij,nj->kni", result.rotations, x) + result.translations_mm[:, None, :]
-    return np.asarray(geometry.project(pose_points, phi[:, None]), dtype=float)
+
+    def fit(p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        problem = Problem.from_detections(geometry, x, p, time_s, gantry_deg, kv_source_deg,
+                                          temporal_weight=temporal_weight, rigid_weight=1e-6)  # fmt: skip
+        return _pose_fit(problem, "paper" if method == "paper" else "statistical", with_sd)
+
+    if method == "statistical-loo" and px.shape[0] >= 2 * folds:
+        rot, trans, cov = np.empty((px.shape[0], 3, 3)), np.empty((px.shape[0], 3)), np.empty((px.shape[0], 6, 6))
+        for f in range(folds):
+            out = np.arange(f, px.shape[0], folds)
+            held = px.copy()
+            held[out] = np.nan
+            r, t, c = fit(held)
+            rot[out], trans[out] = r[out], t[out]
+            cov[out] = np.nan if c is None else c[out]
+    else:
+        rot, trans, c = fit(px)
+        cov = np.full((px.shape[0], 6, 6), np.nan) if c is None else c
+    pred, sd = project_pose(geometry, x, rot, trans, phi, cov)
+    return Prediction(pred, sd, method)
+
+
+def _pose_fit(problem: Any, model: str, with_sd: bool) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """Rotations (N, 3, 3), translations (N, 3) and pose covariances (N, 6, 6) or None."""
+    from ..fast import solve_fast
+    from ..statistical import fit_statistical, residual_noise_mm
+    from ..uncertainty import pose_covariances
+
+    if model == "statistical":
+        fitted = fit_statistical(problem)
+        result, final, noise = fitted.solution, fitted.problem, fitted.noise_mm
+    else:
+        result = solve_fast(problem)
+        final, noise = problem, residual_noise_mm(problem, result) if with_sd else 0.0
+    cov = None
+    if with_sd and np.isfinite(noise) and noise > 0:
+        try:
+            cov = pose_covariances(final, result, noise)
+        except InputError:
+            cov = None
+    return np.asarray(result.rotations, float), np.asarray(result.translations_mm, float), cov
+
+
+def project_pose(
+    geometry: Geometry,
+    reference_mm: FloatArray,
+    rotations: FloatArray,
+    translations_mm: FloatArray,
+    phi_deg: FloatArray,
+    covariances: FloatArray,
+    step: float = 1e-4,
+) -> tuple[FloatArray, FloatArray]:
+    """Projected ends ``R_k x + T_k`` (N, 4, 2) and their sd (N, 4, 2) under the pose
+    covariances (N, 6, 6; rotation about the patient axes in rad, then translation in mm),
+    by a central-difference Jacobian of the projection."""
+    body = np.einsum("kij,nj->kni", rotations, reference_mm)
+    points = body + translations_mm[:, None, :]
+    pixels = np.asarray(geometry.project(points, phi_deg[:, None]), dtype=float)
+    directions = np.concatenate([np.cross(np.eye(3)[:, None, None, :], body[None]), np.broadcast_to(
+        np.eye(3)[:, None, None, :], (3, *body.shape))])  # (6, N, 4, 3): d points / d pose  # fmt: skip
+    plus = geometry.project(points[None] + step * directions, phi_deg[None, :, None])
+    minus = geometry.project(points[None] - step * directions, phi_deg[None, :, None])
+    jac = np.moveaxis((np.asarray(plus) - np.asarray(minus)) / (2 * step), 0, -1)  # (N, 4, 2, 6)
+    var = np.einsum("knap,kpq,knaq->kna", jac, covariances, jac)
+    return pixels, np.sqrt(np.maximum(var, 0.0))
 
 
 def _segment_pixels(ends: FloatArray, box_shape: tuple[int, int]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -443,10 +602,14 @@ class ArcReidentification:
     pixels, sd_px, predicted : ndarray, shape (N, 4, 2)
     confidence : ndarray, shape (N, 4)
         Calibrated (:mod:`.confidence`), NaN where not found.
+    seconds : ndarray, shape (N,)
+        Re-identification time per frame (the reconstructions' share included).
     snr : ndarray, shape (N, 2)
         Each marker's signal-to-noise ratio under the two-marker model.
-    seconds : ndarray, shape (N,)
-        Re-identification time per frame (the reconstruction's share included).
+    predicted_sd : ndarray, shape (N, 4, 2), or None
+        The sd of the (last) prediction, NaN where not known.
+    ridge_sd_px : ndarray, shape (N, 4, 2), or None
+        The two-marker ridge model's sd of the ends (a feature of the confidence).
     """
 
     pixels: FloatArray
@@ -455,6 +618,8 @@ class ArcReidentification:
     confidence: FloatArray
     seconds: FloatArray
     snr: FloatArray
+    predicted_sd: FloatArray | None = None
+    ridge_sd_px: FloatArray | None = None
 
 
 def reidentify_arc(
@@ -471,33 +636,83 @@ def reidentify_arc(
     settings: ReidentifySettings | None = None,
 ) -> ArcReidentification:
     """Predict every frame's endpoints from the first pass and re-identify each frame around
-    them (module notes). ``images`` give each frame's image (callables, called once each);
+    them (module notes); with ``settings.iterations`` 2 or more, the result is reconstructed,
+    predicted and re-identified again (each time from the first pass's ends). ``images``
+    give each frame's image (callables; with iterations the images are kept in memory);
     ``shifts`` each image's pixel shift from the geometry (DICOM piercing points)."""
     import time
-
-    from .confidence import calibrated_confidence, end_features
 
     settings = settings or ReidentifySettings()
     first = np.asarray(first_px, dtype=float)
     conf = np.asarray(first_confidence, dtype=float)
-    start = time.perf_counter()
-    usable = np.isfinite(conf) & (conf >= settings.min_confidence)
-    pred = predict_endpoints(geometry, reference_mm, first, time_s, gantry_deg, kv_source_deg, usable=usable)
-    share = (time.perf_counter() - start) / max(len(images), 1)
     n = len(images)
+    cache: dict[int, NDArray[Any]] = {}
+
+    def load(k: int) -> NDArray[Any]:
+        if settings.iterations == 1:
+            return images[k]()
+        if k not in cache:
+            cache[k] = images[k]()
+        return cache[k]
+
+    current, usable = first, np.isfinite(conf) & (conf >= settings.min_confidence)
+    seconds = np.zeros(n)
+    for _ in range(settings.iterations):
+        start = time.perf_counter()
+        pred = predict_with_sd(geometry, reference_mm, current, time_s, gantry_deg, kv_source_deg, usable=usable,
+                               method=settings.prediction, with_sd=settings.gate_sd > 0)  # fmt: skip
+        share = (time.perf_counter() - start) / max(n, 1)
+        arc = _reidentify_frames(load, n, pred, first, shifts, settings)
+        seconds += arc[-1] + share
+        current, usable = arc[0], np.all(np.isfinite(arc[0]), axis=-1)
+    pixels, sd, snr, ridge_sd, _ = arc
+    confidence = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, settings.confidence_model)
+    return ArcReidentification(pixels, sd, pred.pixels, confidence, seconds, snr, pred.sd_px, ridge_sd)
+
+
+def _reidentify_frames(
+    load: Callable[[int], NDArray[Any]],
+    n: int,
+    pred: Prediction,
+    first: FloatArray,
+    shifts: Sequence[FloatArray | None] | None,
+    settings: ReidentifySettings,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Every frame re-identified around its prediction, windows sized by its predicted sd:
+    pixels, sd, snr, the ridge model's sd and seconds per frame."""
+    import time
+
     pixels, sd, seconds = np.full((n, 4, 2), np.nan), np.full((n, 4, 2), np.nan), np.zeros(n)
     snr, ridge_sd = np.zeros((n, 2)), np.full((n, 4, 2), np.nan)
-    for k, load in enumerate(images):
-        image = load()
+    for k in range(n):
+        image = load(k)
         t0 = time.perf_counter()
         shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
-        r = reidentify_image(image, pred[k] + shift, first_px=first[k] + shift, settings=settings)
+        frame_settings = settings.for_prediction_sd(float(np.max(pred.sd_px[k])))
+        r = reidentify_image(image, pred.pixels[k] + shift, first_px=first[k] + shift, settings=frame_settings)
         pixels[k], sd[k], snr[k] = r.pixels - shift, r.sd_px, r.snr
         ridge_sd[k] = r.sd_px if r.ridge_sd_px is None else r.ridge_sd_px
-        seconds[k] = time.perf_counter() - t0 + share
-    confidence = calibrated_confidence(end_features(pixels, ridge_sd, pred, first, conf, snr))
+        seconds[k] = time.perf_counter() - t0
+    return pixels, sd, snr, ridge_sd, seconds
+
+
+def _confidence(
+    pixels: FloatArray,
+    sd: FloatArray,
+    ridge_sd: FloatArray,
+    pred: Prediction,
+    first: FloatArray,
+    conf: FloatArray,
+    snr: FloatArray,
+    model: str,
+) -> FloatArray:
+    """The calibrated confidence of the ends (:mod:`.confidence`), NaN where not found."""
+    from .confidence import calibrated_confidence, end_features
+
+    features = end_features(pixels, ridge_sd, pred.pixels, first, conf, snr, fit_sd_px=sd, predicted_sd_px=pred.sd_px)
+    confidence = calibrated_confidence(features, model=model)
     confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
-    return ArcReidentification(pixels, sd, pred, confidence, seconds, snr)
+    return confidence
 
 
 def second_pass(
