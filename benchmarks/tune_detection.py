@@ -57,7 +57,8 @@ def tuning_arcs(cache: Path, arcs: int, seed: int = 7) -> list[dict[str, np.ndar
         else:
             rng.uniform(0, 0.4)  # the bend drawn by arc_images
         out.append({"images": np.load(path)["images"], "ref": ref, "phi": sim.problem.kv_source_deg,
-                    "truth": sim.pixels_exact, "number": arc + 50})  # fmt: skip
+                    "truth": sim.pixels_exact, "number": arc + 50, "time_s": sim.problem.time_s,
+                    "gantry_deg": sim.problem.gantry_deg})  # fmt: skip
     return out
 
 
@@ -153,25 +154,18 @@ def miss_causes(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings, d
 
 
 def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
-    """The default first pass on each tuning arc (saved in ``cache`` on first use), with
-    each arc's times and gantry angles: ``first``, ``conf1``, ``time_s``, ``gantry_deg``."""
+    """The tuning arcs with the default first pass's ``first`` and ``conf1`` (saved in
+    ``cache`` on first use)."""
     geometry = Geometry()
-    rng = np.random.default_rng(7)
     out = []
     for a in arcs:
-        ref = random_marker_pair(rng)
-        trace = "lujan" if (a["number"] - 50) % 2 == 0 else "liver"
-        start = float(rng.uniform(0, 360))
-        sim = simulate("TRM", reference_mm=ref, n_frames=100, interval_s=0.6, gantry_start_deg=start, trace=trace)
-        rng.uniform(0, 0.4)  # the bend drawn by arc_images
         path = cache / f"tuning_first_{a['number']:03d}.npz"
         if not path.exists():
             det = [identify_endpoints(im, geometry, a["ref"], a["phi"][k]) for k, im in enumerate(a["images"])]
             np.savez_compressed(
                 path, first=np.stack([d.pixels for d in det]), conf1=np.stack([d.confidence for d in det])
             )
-        saved = dict(np.load(path))
-        out.append(dict(a, **saved, time_s=sim.problem.time_s, gantry_deg=sim.problem.gantry_deg))
+        out.append(dict(a, **dict(np.load(path))))
     return out
 
 

@@ -6,12 +6,16 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 
 from ..errors import InputError
 from ..geometry import Geometry
 from ..io import read_reference
+
+if TYPE_CHECKING:
+    from ..detect.tracking import ReidentifySettings
 
 HELP = "2D marker endpoint identification: detections.csv from a folder of kV projections"
 
@@ -57,7 +61,27 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "identify each frame again around them (writes col_sd_px,row_sd_px and a calibrated confidence); "
         "without it every frame is read on its own",
     )  # fmt: skip
+    p.add_argument(
+        "--prediction", choices=("statistical", "statistical-loo", "paper"), default="statistical",
+        help="with --second-pass, how each frame's endpoints are predicted from the first pass: "
+        "'statistical' (default) fits the statistical model (weights estimated from the arc, a robust loss "
+        "that down-weights gross detections, per-frame pose sd), predicts two rounds (the second from the "
+        "second pass's own ends) and sizes each frame's search windows by the predicted sd (3 sd, gate "
+        "1.5-5 px, searches up to 10 px across and 8 px along); 'statistical-loo' the same model, each frame "
+        "predicted without its own detections (measured worse on the tuning scenes: the breathing between "
+        "frames is not predictable to a pixel); 'paper' the fourth round's second pass (the paper's "
+        "objective with temporal weight 0.01, fixed windows, one round, its confidence coefficients)",
+    )  # fmt: skip
     p.set_defaults(func=run)
+
+
+def _second_settings(prediction: str) -> ReidentifySettings:
+    """The second pass's settings for ``--prediction``."""
+    from ..detect.tracking import ReidentifySettings, fourth_round_settings
+
+    if prediction == "paper":
+        return fourth_round_settings()
+    return ReidentifySettings(prediction=prediction)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,10 +103,12 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and args.out.is_dir():
         raise InputError(f"{args.out}: is a folder, expected the detections.csv file to write")
     settings = DetectorSettings(motion_range_mm=args.motion_range_mm, refine=not args.no_refine)
+    second_settings = _second_settings(args.prediction)
     with console.status("identifying marker endpoints"):
         run_ = detect_images(
             args.images, geometry, reference.points_mm, settings,
             figures_dir=args.figures, figure_frames=args.figure_frames, second_pass=args.second_pass,
+            second_settings=second_settings,
         )  # fmt: skip
     if not run_.detections:
         first = f"; first: {run_.failures[0][1]}" if run_.failures else ""

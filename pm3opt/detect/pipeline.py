@@ -480,6 +480,7 @@ def detect_images(
     figure_frames: Sequence[int] | None = None,
     progress: Callable[[int, int], None] | None = None,
     second_pass: bool = False,
+    second_settings: Any = None,
 ) -> DetectionRun:
     """Identify the endpoints in every projection of an image folder.
 
@@ -494,7 +495,8 @@ def detect_images(
 
     With ``second_pass``, the tracking-aided second pass (:mod:`.tracking`) follows: the
     first pass is reconstructed, each frame's endpoints predicted, and every frame
-    identified again around its prediction (:func:`~.tracking.second_pass`).
+    identified again around its prediction (:func:`~.tracking.second_pass`), with
+    ``second_settings`` (a :class:`~.tracking.ReidentifySettings`; default: its defaults).
     """
     from .readers import read_image_folder
 
@@ -540,7 +542,8 @@ def detect_images(
         from .tracking import second_pass as run_second_pass
 
         return run_second_pass(run, [item.load for item in kept], geometry, x,
-                               shifts=[item.pixel_shift(geometry) for item in kept])  # fmt: skip
+                               shifts=[item.pixel_shift(geometry) for item in kept],
+                               settings=second_settings)  # fmt: skip
     return run
 
 

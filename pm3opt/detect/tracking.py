@@ -1,12 +1,17 @@
 """Tracking-aided second pass: re-identification in a tight window around the endpoints
 predicted from a first reconstruction.
 
-:func:`predict_endpoints` reconstructs the arc from the first pass's detections (those at
-or above a confidence, through the package's reconstruction, :func:`pm3opt.fast.solve_fast`
-by default) and projects each frame's rigid pose ``R_k x + T_k`` of the reference: since
-every pose is pulled by the neighbouring frames (the temporal term), a frame is not read in
-isolation. :func:`reidentify` then finds each marker again in that frame, starting from its
-predicted ends instead of the groups of step 4:
+:func:`predict_with_sd` reconstructs the arc from the first pass's detections (those at
+or above a confidence; by default with the statistical model,
+:func:`pm3opt.statistical.fit_statistical`, whose robust loss down-weights gross
+detections; ``prediction="paper"``: the paper's objective, :func:`predict_endpoints`) and
+projects each frame's rigid pose ``R_k x + T_k`` of the reference, with the pose
+covariance propagated to a per-end sd: since every pose is pulled by the neighbouring
+frames (the temporal term), a frame is not read in isolation. Each frame's search windows
+are sized by that sd (:meth:`ReidentifySettings.for_prediction_sd`), and by default the
+second pass's ends are reconstructed, predicted and re-identified once more
+(``iterations``). :func:`reidentify` then finds each marker again in that frame, starting
+from its predicted ends instead of the groups of step 4:
 
 1. the sub-pixel profile refinement of step 5 (:func:`~.endpoints.refine_endpoints_profile`)
    along the predicted segment, with a length prior tightened to the predicted projected
@@ -99,6 +104,21 @@ class ReidentifySettings:
         (:func:`~.rawfit.refine_raw`, the first pass's settings; both markers at once where
         they come within ``joint_refinement_px``); where it is not accepted the ends stay
         and the sd is the two-marker ridge model's.
+    prediction : str
+        How the ends are predicted (:func:`predict_with_sd`, :data:`PREDICTIONS`):
+        ``"statistical"`` (default since the fifth round), ``"statistical-loo"`` or
+        ``"paper"`` (the fourth round's).
+    gate_sd, min_gate_px, max_search_px, max_end_search_px : float
+        With ``gate_sd > 0`` each frame's windows are sized by the larger sd of its
+        prediction (:meth:`for_prediction_sd`): the gate ``gate_sd * sd`` within
+        ``[min_gate_px, gate_px]``, the across search within ``[1, max_search_px]`` and
+        the end search within ``[2, max_end_search_px]``; 0: the fixed ``gate_px``,
+        ``search_px`` and ``end_search_px``.
+    iterations : int
+        Rounds of predict and re-identify; from the second on, the prediction is made
+        from the previous round's ends (each round starts again from the first pass's).
+    confidence_model : str
+        The confidence's coefficients (:data:`~.confidence.CONFIDENCE_MODELS`).
     """
 
     window_px: float = 12.0

@@ -1,0 +1,92 @@
+"""The second pass's prediction: the statistical model against the paper's, its sd, and settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pm3opt.detect.confidence import FEATURES, calibrated_confidence, end_features
+from pm3opt.detect.tracking import ReidentifySettings, fourth_round_settings, predict_with_sd, project_pose
+from pm3opt.errors import InputError
+from pm3opt.geometry import Geometry
+from pm3opt.simulate import simulate
+from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
+
+GEOMETRY = Geometry()
+X = TWO_MARKER_REFERENCE_MM
+
+
+def _detections_with_gross_errors(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    sim = simulate("TRM", reference_mm=X, n_frames=60, interval_s=0.6)
+    px = sim.pixels_exact + rng.normal(0, 0.3, sim.pixels_exact.shape)
+    gross = rng.uniform(size=px.shape[:2]) < 0.05
+    px[gross] += rng.choice([-1, 1], size=(gross.sum(), 2)) * rng.uniform(8, 20, size=(gross.sum(), 2))
+    px[rng.uniform(size=px.shape[:2]) < 0.05] = np.nan
+    return sim, px, gross
+
+
+def test_the_statistical_prediction_is_not_pulled_by_gross_detections_and_its_sd_covers_the_error(rng):
+    sim, px, gross = _detections_with_gross_errors(rng)
+    p = sim.problem
+    stat = predict_with_sd(GEOMETRY, X, px, p.time_s, p.gantry_deg, p.kv_source_deg)
+    paper = predict_with_sd(GEOMETRY, X, px, p.time_s, p.gantry_deg, p.kv_source_deg, method="paper")
+    err_stat = np.abs(stat.pixels - sim.pixels_exact).max(axis=-1)
+    err_paper = np.abs(paper.pixels - sim.pixels_exact).max(axis=-1)
+    assert np.median(err_stat[gross]) < 0.6 * np.median(err_paper[gross])  # the robust loss
+    assert np.percentile(err_stat, 90) < np.percentile(err_paper, 90)
+    z = np.max(np.abs(stat.pixels - sim.pixels_exact) / stat.sd_px, axis=-1)
+    assert np.all(np.isfinite(stat.sd_px)) and np.all(stat.sd_px > 0)
+    assert np.mean(z <= 3.0) >= 0.95
+
+
+def test_the_predicted_sd_is_the_pose_covariance_through_the_projection(rng):
+    rotations = Rotation.from_rotvec(rng.normal(0, 0.05, (3, 3))).as_matrix()
+    translations = rng.normal(0, 3.0, (3, 3))
+    phi = np.array([10.0, 100.0, 250.0])
+    scale = np.diag([0.01] * 3 + [0.5] * 3)  # rad, mm
+    a = scale @ rng.normal(size=(3, 6, 6)) / np.sqrt(6)
+    cov = a @ a.transpose(0, 2, 1)
+    _, sd = project_pose(GEOMETRY, X, rotations, translations, phi, cov)
+    samples = np.stack([rng.multivariate_normal(np.zeros(6), c, size=4000) for c in cov], axis=1)  # (S, 3, 6)
+    rot = Rotation.from_rotvec(samples[..., :3].reshape(-1, 3)).as_matrix().reshape(4000, 3, 3, 3)
+    points = np.einsum("skij,kjl,nl->skni", rot, rotations, X) + (translations + samples[..., 3:])[:, :, None, :]
+    empirical = np.asarray(GEOMETRY.project(points, phi[None, :, None])).std(axis=0)
+    np.testing.assert_allclose(sd, empirical, rtol=0.1)
+
+
+def test_leaving_each_frame_out_still_predicts_every_frame(rng):
+    sim, px, _ = _detections_with_gross_errors(rng)
+    p = sim.problem
+    loo = predict_with_sd(GEOMETRY, X, px, p.time_s, p.gantry_deg, p.kv_source_deg, method="statistical-loo")
+    assert loo.pixels.shape == px.shape and np.all(np.isfinite(loo.pixels))
+
+
+def test_windows_follow_the_predicted_sd_within_their_bounds():
+    s = ReidentifySettings()
+    tight, wide = s.for_prediction_sd(0.2), s.for_prediction_sd(5.0)
+    assert tight.gate_px == s.min_gate_px and wide.gate_px == s.gate_px
+    assert tight.search_px < wide.search_px <= s.max_search_px
+    assert tight.end_search_px < wide.end_search_px <= s.max_end_search_px
+    assert s.for_prediction_sd(float("nan")) == s
+    fourth = fourth_round_settings()
+    assert fourth.for_prediction_sd(5.0) == fourth and fourth.iterations == 1
+
+
+@pytest.mark.parametrize(
+    "change", [{"prediction": "kalman"}, {"iterations": 0}, {"gate_sd": -1.0}, {"confidence_model": "x"}]
+)
+def test_bad_second_pass_settings_are_refused(change):
+    with pytest.raises(InputError):
+        ReidentifySettings(**change)
+
+
+def test_an_end_far_from_a_confident_prediction_gets_a_lower_confidence():
+    px = np.array([[[10.0, 10.0], [10.0, 40.0], [30.0, 10.0], [30.0, 40.0]]])
+    sd = np.full((1, 4, 2), 0.3)
+    moved = px + np.array([0.0, 2.0])
+    tight, loose = np.full((1, 4, 2), 0.3), np.full((1, 4, 2), 3.0)
+    f_tight = end_features(moved, sd, px, px, np.ones((1, 4)), np.full((1, 2), 20.0), predicted_sd_px=tight)
+    f_loose = end_features(moved, sd, px, px, np.ones((1, 4)), np.full((1, 2), 20.0), predicted_sd_px=loose)
+    assert f_tight.shape == (1, 4, len(FEATURES))
+    assert np.all(calibrated_confidence(f_tight) < calibrated_confidence(f_loose))
