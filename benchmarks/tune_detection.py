@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -193,8 +194,9 @@ def prediction_errors(arcs: list[dict[str, np.ndarray]], methods: list[str]) -> 
             low.append(np.full(err.shape[0] * 4, a["number"] % 2 == 1))
         e, z, t, lo = (np.concatenate(v) for v in (errs, zs, touch, low))
         rows = {}
-        for name, m in {"all": np.ones_like(t), "apart_demo": ~t & ~lo, "apart_quarter": ~t & lo,
-                        "touching": t}.items():  # fmt: skip
+        masks = {"all": np.ones_like(t), "apart_demo": ~t & ~lo, "apart_quarter": ~t & lo,
+                 "touching_demo": t & ~lo, "touching_quarter": t & lo}  # fmt: skip
+        for name, m in masks.items():
             rows[name] = {"n": int(m.sum()), **{f"p{q}_px": float(np.percentile(e[m], q)) for q in (50, 90, 99)},
                           "within_2sd_pct": 100 * float(np.mean(z[m] <= 2)),
                           "within_3sd_pct": 100 * float(np.mean(z[m] <= 3))}  # fmt: skip
@@ -215,7 +217,8 @@ def second_pass_arcs(arcs: list[dict[str, np.ndarray]], settings: ReidentifySett
         features = end_features(r.pixels, r.ridge_sd_px, r.predicted, a["first"], a["conf1"], r.snr,
                                 fit_sd_px=r.sd_px, predicted_sd_px=r.predicted_sd)  # fmt: skip
         out.append({"first": a["first"], "conf1": a["conf1"], "second": r.pixels, "conf2": r.confidence,
-                    "truth": a["truth"], "t_second": r.seconds, "features": features})  # fmt: skip
+                    "truth": a["truth"], "t_second": r.seconds, "features": features,
+                    "predicted": r.predicted})  # fmt: skip
     return out
 
 
@@ -226,6 +229,43 @@ def score_second(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshol
     out = endpoint_summary(arcs, numbers, threshold)
     out.pop("_curves")
     out["second_pass_ms_median"] = 1000 * float(np.median(np.concatenate([a["t_second"] for a in arcs])))
+    err = np.concatenate([np.abs(a["predicted"] - a["truth"]).max(axis=-1).ravel() for a in arcs])
+    touch = np.concatenate(
+        [np.repeat(marker_separation_px(a["truth"])[:, None] < 3.0, 4, axis=1).ravel() for a in arcs]
+    )
+    out["last_prediction_error_px"] = {
+        name: {f"p{q}": float(np.percentile(err[m], q)) for q in (50, 90, 99)}
+        for name, m in {"all": np.ones_like(touch), "apart": ~touch, "touching": touch}.items()
+    }
+    return out
+
+
+def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
+    """Milliseconds per projection of the fourth round's second pass and the default one, run
+    alternately on the same first tuning arc (``repeat`` times each; median per projection of
+    the best run, the reconstructions' share included), and the share of the predictions."""
+    import time
+
+    from pm3opt.detect.tracking import predict_with_sd
+
+    geometry = Geometry()
+    a = arcs[0]
+    n = len(a["images"])
+    variants = {"fourth": fourth_round_settings(), "fifth": ReidentifySettings()}
+    out: dict = {name: {"ms_median": np.inf} for name in variants}
+    for _ in range(repeat):
+        for name, settings in variants.items():
+            r = reidentify_arc([lambda im=im: im for im in a["images"]], geometry, a["ref"], a["first"], a["conf1"],
+                               a["time_s"], a["gantry_deg"], a["phi"], settings=settings)  # fmt: skip
+            t0 = time.perf_counter()
+            predict_with_sd(geometry, a["ref"], a["first"], a["time_s"], a["gantry_deg"], a["phi"],
+                            method=settings.prediction, with_sd=settings.gate_sd > 0)  # fmt: skip
+            share = 1000 * (time.perf_counter() - t0) / n
+            ms = 1000 * float(np.median(r.seconds))
+            if ms < out[name]["ms_median"]:
+                out[name] = {"ms_median": ms, "prediction_ms_per_projection": share, "rounds": settings.iterations}
+    out["ratio"] = out["fifth"]["ms_median"] / out["fourth"]["ms_median"]
+    out["load_average"] = os.getloadavg()[0]
     return out
 
 
@@ -247,6 +287,13 @@ def main() -> None:
         help="instead: score the second pass with these ReidentifySettings fields (may be "
         "given with no value, '--second-set ='; 'fourth=True' for the fourth round's settings)",
     )
+    parser.add_argument(
+        "--compare-speed",
+        type=int,
+        default=0,
+        metavar="REPEAT",
+        help="instead: time the fourth round's and the default second pass alternately",
+    )
     parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
                         help="instead: the second pass's prediction error of these methods (statistical, "
                         "statistical-loo, paper) from the default first pass")  # fmt: skip
@@ -263,6 +310,9 @@ def main() -> None:
     if args.noise_free:
         arcs = noise_free_arcs(args.cache, arcs, args.noise_free)
     settings = DetectorSettings(**changes)  # type: ignore[arg-type]
+    if args.compare_speed:
+        print(json.dumps(compare_speed(first_pass(args.cache, arcs), args.compare_speed), indent=1))
+        return
     if args.second_set is not None:
         items = [i for i in args.second_set if i and i != "="]
         fourth = "fourth=True" in items
