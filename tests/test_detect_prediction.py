@@ -90,3 +90,16 @@ def test_an_end_far_from_a_confident_prediction_gets_a_lower_confidence():
     f_loose = end_features(moved, sd, px, px, np.ones((1, 4)), np.full((1, 2), 20.0), predicted_sd_px=loose)
     assert f_tight.shape == (1, 4, len(FEATURES))
     assert np.all(calibrated_confidence(f_tight) < calibrated_confidence(f_loose))
+
+
+def test_detect_prediction_option_maps_to_the_settings_and_is_explained(capsys):
+    from pm3opt.cli import main
+    from pm3opt.commands.detect import _second_settings
+
+    assert _second_settings("paper") == fourth_round_settings()
+    assert _second_settings("statistical") == ReidentifySettings()
+    assert _second_settings("statistical-loo").prediction == "statistical-loo"
+    with pytest.raises(SystemExit):
+        main(["detect", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--prediction" in text and "statistical" in text and "fourth round" in text
