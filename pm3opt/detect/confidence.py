@@ -53,6 +53,7 @@ from ..geometry import segment_distance_px
 __all__ = [
     "COEFFICIENTS",
     "COEFFICIENTS_FOURTH",
+    "COEFFICIENTS_SELECTION",
     "CONFIDENCE_MODELS",
     "FEATURES",
     "FLAG_THRESHOLD",
@@ -70,11 +71,16 @@ FEATURES = ("moved", "log_sd", "close", "short", "change", "first", "length_dev"
 COEFFICIENTS_FOURTH = np.array([-0.8993, -0.0797, -0.4798, 0.0660, 0.0324, -0.1418, 0.8248, -0.3250, -0.0187, 0.5308])
 
 #: Intercept and one coefficient per feature (order of :data:`FEATURES`), fifth round.
-COEFFICIENTS = np.array([-0.6474, 0.1238, -0.2425, 0.0580, 0.0474, -0.0208, 1.2055, -0.3402, 0.1078, 0.6347, -0.3526,
-                         -1.3501, -0.6706])  # fmt: skip
+COEFFICIENTS = np.array([0.1140, 0.1982, -0.5872, -0.0092, 0.0233, -0.0041, 1.5039, -0.2975, 0.0895, 0.3803, -0.1496,
+                         -1.0426, -0.8045])  # fmt: skip
+
+#: The fifth round's coefficients for the second pass without ``refit_min_confidence``
+#: (fitted first): they choose the ends the second round's prediction is made from.
+COEFFICIENTS_SELECTION = np.array([-0.6474, 0.1238, -0.2425, 0.0580, 0.0474, -0.0208, 1.2055, -0.3402, 0.1078, 0.6347,
+                                   -0.3526, -1.3501, -0.6706])  # fmt: skip
 
 #: Named coefficient sets.
-CONFIDENCE_MODELS = ("fifth", "fourth")
+CONFIDENCE_MODELS = ("fifth", "fourth", "selection")
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
@@ -134,7 +140,9 @@ def calibrated_confidence(
     if coefficients is None:
         if model not in CONFIDENCE_MODELS:
             raise InputError(f"unknown confidence model {model!r}; choose one of {', '.join(CONFIDENCE_MODELS)}")
-        coefficients = COEFFICIENTS if model == "fifth" else COEFFICIENTS_FOURTH
+        coefficients = {"fifth": COEFFICIENTS, "fourth": COEFFICIENTS_FOURTH, "selection": COEFFICIENTS_SELECTION}[
+            model
+        ]
     c = np.asarray(coefficients, dtype=float)
     f = np.asarray(features, dtype=float)
     z = c[0] + f[..., : c.size - 1] @ c[1:]

@@ -114,9 +114,11 @@ class ReidentifySettings:
         ``[min_gate_px, gate_px]``, the across search within ``[1, max_search_px]`` and
         the end search within ``[2, max_end_search_px]``; 0: the fixed ``gate_px``,
         ``search_px`` and ``end_search_px``.
-    iterations : int
+    iterations, refit_min_confidence : int, float
         Rounds of predict and re-identify; from the second on, the prediction is made
-        from the previous round's ends (each round starts again from the first pass's).
+        from the previous round's ends whose confidence (the ``"selection"`` coefficients
+        of :mod:`.confidence`) is at least ``refit_min_confidence`` (each round starts
+        again from the first pass's ends).
     confidence_model : str
         The confidence's coefficients (:data:`~.confidence.CONFIDENCE_MODELS`).
     """
@@ -141,6 +143,7 @@ class ReidentifySettings:
     max_search_px: float = 10.0
     max_end_search_px: float = 8.0
     iterations: int = 2
+    refit_min_confidence: float = 0.3
     confidence_model: str = "fifth"
 
     def __post_init__(self) -> None:
@@ -153,6 +156,8 @@ class ReidentifySettings:
                              f"{', '.join(CONFIDENCE_MODELS)}")  # fmt: skip
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
             raise InputError(f"iterations must be a whole number >= 1, got {self.iterations!r}")
+        if not (0.0 <= self.refit_min_confidence < 1.0):
+            raise InputError(f"refit_min_confidence must be in [0, 1), got {self.refit_min_confidence!r}")
         if not (np.isfinite(self.gate_sd) and self.gate_sd >= 0):
             raise InputError(f"gate_sd must be a number >= 0, got {self.gate_sd!r}")
 
@@ -685,6 +690,9 @@ def reidentify_arc(
         arc = _reidentify_frames(load, n, pred, first, shifts, settings)
         seconds += arc[-1] + share
         current, usable = arc[0], np.all(np.isfinite(arc[0]), axis=-1)
+        if settings.refit_min_confidence > 0:
+            c = _confidence(arc[0], arc[1], arc[3], pred, first, conf, arc[2], "selection")
+            usable &= np.nan_to_num(c) >= settings.refit_min_confidence
     pixels, sd, snr, ridge_sd, _ = arc
     confidence = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, settings.confidence_model)
     return ArcReidentification(pixels, sd, pred.pixels, confidence, seconds, snr, pred.sd_px, ridge_sd)
