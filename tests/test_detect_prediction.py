@@ -74,7 +74,14 @@ def test_windows_follow_the_predicted_sd_within_their_bounds():
 
 
 @pytest.mark.parametrize(
-    "change", [{"prediction": "kalman"}, {"iterations": 0}, {"gate_sd": -1.0}, {"confidence_model": "x"}]
+    "change",
+    [
+        {"prediction": "kalman"},
+        {"iterations": 0},
+        {"gate_sd": -1.0},
+        {"confidence_model": "x"},
+        {"refit_min_confidence": 1.0},
+    ],
 )
 def test_bad_second_pass_settings_are_refused(change):
     with pytest.raises(InputError):

@@ -32,10 +32,12 @@ with features (:func:`end_features`) that the second pass knows without the trut
 - ``log_pred_sd`` (fifth round): log of the larger sd of the prediction (clipped to
   [0.01, 10]).
 
-There are two sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
-(:data:`COEFFICIENTS`, all twelve features, the default) and ``"fourth"``
-(:data:`COEFFICIENTS_FOURTH`, the first nine, fitted for the fourth round's second pass with
-the paper's prediction). The coefficients were fitted (``benchmarks/calibrate_confidence.py``,
+There are three sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
+(:data:`COEFFICIENTS`, all twelve features, the default), ``"selection"``
+(:data:`COEFFICIENTS_SELECTION`, fitted first, for the fifth round's second pass without
+its selection of the ends the second round's prediction is made from, which it now makes)
+and ``"fourth"`` (:data:`COEFFICIENTS_FOURTH`, the first nine, fitted for the fourth round's
+second pass with the paper's prediction). The coefficients were fitted (``benchmarks/calibrate_confidence.py``,
 maximum likelihood) on scenes of the project's own simulator with seeds not used in the
 reported studies; the studies report on the project's simulator and the independent
 generator how well they hold (reliability plot). The documented flag threshold is
