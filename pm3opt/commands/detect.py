@@ -66,8 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="with --second-pass, how each frame's endpoints are predicted from the first pass: "
         "'statistical' (default) fits the statistical model (weights estimated from the arc, a robust loss "
         "that down-weights gross detections, per-frame pose sd), predicts two rounds (the second from the "
-        "second pass's own ends) and sizes each frame's search windows by the predicted sd (3 sd, gate "
-        "1.5-5 px, searches up to 10 px across and 8 px along); 'statistical-loo' the same model, each frame "
+        "second pass's own ends of confidence >= 0.3) and sizes each frame's search windows by the "
+        "predicted sd (3 sd, gate 1.5-5 px, searches up to 10 px across and 8 px along); "
+        "'statistical-loo' the same model, each frame "
         "predicted without its own detections (measured worse on the tuning scenes: the breathing between "
         "frames is not predictable to a pixel); 'paper' the fourth round's second pass (the paper's "
         "objective with temporal weight 0.01, fixed windows, one round, its confidence coefficients)",
