@@ -183,9 +183,13 @@ def image_arc_truth(n_frames: int, interval_s: float) -> tuple[np.ndarray, np.nd
     return time_s, gantry, rotations_from_angles(angles), translations
 
 
-def rendered_arc(folder: Path, n_frames: int, interval_s: float, seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
+def rendered_arc(
+    folder: Path, n_frames: int, interval_s: float, seed: int, second_pass: bool = False
+) -> tuple[Any, np.ndarray, np.ndarray]:
     """An image arc of :func:`image_arc_truth` rendered into ``folder`` (once, then cached) and identified.
 
+    ``second_pass``: identified as ``pm3opt detect --second-pass`` does (first pass, reconstruction,
+    prediction, re-identification), else by the per-frame first pass alone (``pm3opt detect``).
     Returns the identification's run, the true points (N, n, 3) and the true gantry angles.
     """
     from pm3opt.detect import detect_images
@@ -199,10 +203,10 @@ def rendered_arc(folder: Path, n_frames: int, interval_s: float, seed: int) -> t
         print(f"  rendering {n_frames} projections into {folder}", file=sys.stderr, flush=True)
         write_image_arc(folder / "images", geometry, truth, time_s, gantry, rotations=rotations,
                         image_format="tiff", seed=seed)  # fmt: skip
-    return detect_images(folder / "images", geometry, x), truth, gantry
+    return detect_images(folder / "images", geometry, x, second_pass=second_pass), truth, gantry
 
 
-def image_cases(work: Path) -> list[Case]:
+def image_cases(work: Path, second_pass: bool = False) -> list[Case]:
     from pm3opt.geometry import Geometry
     from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
 
@@ -211,13 +215,15 @@ def image_cases(work: Path) -> list[Case]:
     out = []
     for n_frames, interval in ((60, 0.5), (40, 3.0)):
         time_s, _, rotations, translations = image_arc_truth(n_frames, interval)
-        run, truth, gantry = rendered_arc(work / f"arc-{interval:g}s", n_frames, interval, seed=n_frames)
+        folder = work / f"arc-{interval:g}s"
+        run, truth, gantry = rendered_arc(folder, n_frames, interval, seed=n_frames, second_pass=second_pass)
         exact = geometry.project(truth, (gantry + geometry.kv_offset_deg)[:, None])
         found = np.isfinite(run.pixels[..., 0])
         noise_px = float(np.sqrt(np.mean((run.pixels - exact)[found] ** 2)))
         problem = Problem.from_detections(geometry, x, run.pixels, run.time_s, run.gantry_deg, frame=run.frame)
         keep = np.searchsorted(time_s, run.time_s)
-        name = f"images {interval:g} s ({100 * found.mean():.0f}% found, {noise_px:.2f} px)"
+        detector = ", second pass" if second_pass else ""
+        name = f"images {interval:g} s{detector} ({100 * found.mean():.0f}% found, {noise_px:.2f} px)"
         out.append(Case("images", name, problem, truth[keep], rotations[keep], translations[keep], noise_px))
     return out
 
@@ -354,6 +360,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, default=default, help="the kim-qa folder")
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-harness"), help="cache of rendered images")
     parser.add_argument("--json", type=Path, help="also write every figure here")
+    parser.add_argument(
+        "--second-pass",
+        action="store_true",
+        help="identify the image arcs as `pm3opt detect --second-pass` does (default: the first pass alone)",
+    )
     args = parser.parse_args(argv)
     groups = [g.strip() for g in args.groups.split(",") if g.strip()]
     summary: dict[str, dict[str, dict[str, Any]]] = {}
@@ -371,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
             print_group("Simulation II: rotation error / bound", res, "rot_over_bound", 2)
             print_table3(res)
         elif group == "images":
-            res = run_cases(image_cases(args.work))
+            res = run_cases(image_cases(args.work, args.second_pass))
             print_group("Image arcs, true rotation 3.00 deg RMS: 3D RMS, mm", res, "rms_3d_mm")
             print_group("Image arcs: rotation RMS error, deg (skill: below 3.00)", res, "rot_rms_deg")
             print_group("Image arcs: rotation error / bound (target <= 1.5)", res, "rot_over_bound", 2)
