@@ -215,7 +215,8 @@ def second_pass_arcs(arcs: list[dict[str, np.ndarray]], settings: ReidentifySett
         r = reidentify_arc([lambda im=im: im for im in a["images"]], geometry, a["ref"], a["first"], a["conf1"],
                            a["time_s"], a["gantry_deg"], a["phi"], settings=settings)  # fmt: skip
         features = end_features(r.pixels, r.ridge_sd_px, r.predicted, a["first"], a["conf1"], r.snr,
-                                fit_sd_px=r.sd_px, predicted_sd_px=r.predicted_sd)  # fmt: skip
+                                fit_sd_px=r.sd_px, predicted_sd_px=r.predicted_sd, final_px=r.final_px,
+                                final_sd_px=r.final_sd_px)  # fmt: skip
         out.append({"first": a["first"], "conf1": a["conf1"], "second": r.pixels, "conf2": r.confidence,
                     "truth": a["truth"], "t_second": r.seconds, "features": features,
                     "predicted": r.predicted})  # fmt: skip

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pm3opt.detect.confidence import FEATURES, calibrated_confidence, end_features
+from pm3opt.detect.confidence import FEATURES, calibrated_confidence, cap_by_final, end_features
 from pm3opt.detect.tracking import ReidentifySettings, fourth_round_settings, predict_with_sd, project_pose
 from pm3opt.errors import InputError
 from pm3opt.geometry import Geometry
@@ -110,3 +110,38 @@ def test_detect_prediction_option_maps_to_the_settings_and_is_explained(capsys):
         main(["detect", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "--prediction" in text and "statistical" in text and "fourth round" in text
+
+
+def test_the_final_reconstruction_flags_a_gross_end_that_the_prediction_and_first_pass_agreed_on():
+    from pm3opt.detect.tracking import reidentify_arc
+    from pm3opt.simulate.images import Anatomy, ImageSettings, render_projection
+
+    sim = simulate("TRM", reference_mm=X, n_frames=12, interval_s=0.5)
+    p = sim.problem
+    phi = p.gantry_deg + GEOMETRY.kv_offset_deg
+    images = [render_projection(GEOMETRY, sim.truth_points_mm[k], phi[k], anatomy=Anatomy.phantom(0),
+                                settings=ImageSettings(i0_quanta=160000.0)) for k in range(12)]  # fmt: skip
+    first = sim.pixels_exact + np.random.default_rng(3).normal(0, 0.3, sim.pixels_exact.shape)
+    arc = reidentify_arc([lambda im=im: im for im in images], GEOMETRY, X, first, np.ones((12, 4)), p.time_s,
+                         p.gantry_deg, p.kv_source_deg)  # fmt: skip
+    assert arc.final_px is not None and arc.final_sd_px is not None
+    k, e = 6, 1  # one end of one frame moved 10 px across its marker, where prediction and first pass put it too
+    axis = sim.pixels_exact[k, e] - sim.pixels_exact[k, e - 1]
+    planted = arc.pixels.copy()
+    planted[k, e] += 10.0 * np.array([-axis[1], axis[0]]) / np.linalg.norm(axis)
+    pred = arc.predicted.copy()
+    pred[k, e] = planted[k, e]
+    final = predict_with_sd(GEOMETRY, X, planted, p.time_s, p.gantry_deg, p.kv_source_deg)
+    args = (planted, arc.ridge_sd_px, pred, planted, np.ones((12, 4)), arc.snr)
+    features = end_features(*args, fit_sd_px=arc.sd_px, predicted_sd_px=arc.predicted_sd, final_px=final.pixels,
+                            final_sd_px=final.sd_px)  # fmt: skip
+    unknown = end_features(*args, fit_sd_px=arc.sd_px, predicted_sd_px=arc.predicted_sd)
+    z_final = features[..., FEATURES.index("z_final")]
+    assert z_final[k, e] > 5.0 and np.median(z_final) < 1.0  # the robust loss left the gross end out
+    confidence = cap_by_final(calibrated_confidence(features), features)
+    assert confidence[k, e] < 0.5  # flagged
+    assert np.all(confidence[k, [2, 3]] >= 0.5) and np.mean(confidence >= 0.5) > 0.8  # the good ends kept
+    wrong = features.copy()
+    wrong[k, e, FEATURES.index("z_final")] = np.median(z_final)  # as if the reconstruction agreed with it
+    assert cap_by_final(calibrated_confidence(wrong), wrong)[k, e] >= 0.5  # only z_final sees it
+    assert np.all(unknown[..., FEATURES.index("z_final")] == 10.0)

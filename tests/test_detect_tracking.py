@@ -55,7 +55,7 @@ def test_ends_are_ordered_by_the_planned_direction_at_any_inclination():
 
 def test_confidence_fit_recovers_a_known_logistic_model(rng):
     features = rng.uniform(0, 1, size=(4000, len(FEATURES)))
-    truth = np.array([1.0, -3.0, -1.0, 0.5, 0.0, 2.0, 1.0, -1.5, 0.5, 0.0, 0.5, -1.0, 0.3])
+    truth = np.array([1.0, -3.0, -1.0, 0.5, 0.0, 2.0, 1.0, -1.5, 0.5, 0.0, 0.5, -1.0, 0.3, -0.8])
     p = calibrated_confidence(features, truth)
     within = rng.uniform(size=p.shape) < p
     coef = fit_logistic(features, within)

@@ -31,9 +31,20 @@ with features (:func:`end_features`) that the second pass knows without the trut
   (clipped at 10; 10 where the prediction's sd is not known);
 - ``log_pred_sd`` (fifth round): log of the larger sd of the prediction (clipped to
   [0.01, 10]).
+- ``z_final`` (fifth round, addendum): the end's distance from the final reconstruction's
+  reprojection over the combined sd, as ``z_moved`` but against the statistical model fitted
+  to the second pass's own final ends (its robust loss down-weights a gross end, which then
+  lies far from the reprojection; clipped at 10; 10 where not known).
 
-There are three sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
-(:data:`COEFFICIENTS`, all twelve features, the default), ``"selection"``
+Where the final reconstruction is known, an end more than :data:`FINAL_Z_CAP` combined sd
+from its reprojection is also flagged (:func:`cap_by_final`): the logistic model alone can
+keep such an end when everything else about it looks clean (a sharp, high-contrast end
+that the prediction and the first pass agreed on).
+
+There are four sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
+(:data:`COEFFICIENTS`, all thirteen features, the default), ``"fifth-12"``
+(:data:`COEFFICIENTS_FIFTH_12`, the first twelve, the fifth round's before its addendum),
+``"selection"``
 (:data:`COEFFICIENTS_SELECTION`, fitted first, for the fifth round's second pass without
 its selection of the ends the second round's prediction is made from, which it now makes)
 and ``"fourth"`` (:data:`COEFFICIENTS_FOURTH`, the first nine, fitted for the fourth round's
@@ -54,12 +65,15 @@ from ..geometry import segment_distance_px
 
 __all__ = [
     "COEFFICIENTS",
+    "COEFFICIENTS_FIFTH_12",
     "COEFFICIENTS_FOURTH",
     "COEFFICIENTS_SELECTION",
     "CONFIDENCE_MODELS",
     "FEATURES",
+    "FINAL_Z_CAP",
     "FLAG_THRESHOLD",
     "calibrated_confidence",
+    "cap_by_final",
     "end_features",
     "fit_logistic",
 ]
@@ -67,14 +81,18 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 FEATURES = ("moved", "log_sd", "close", "short", "change", "first", "length_dev", "marker_moved", "log_snr",
-            "log_fit_sd", "z_moved", "log_pred_sd")  # fmt: skip
+            "log_fit_sd", "z_moved", "log_pred_sd", "z_final")  # fmt: skip
 
 #: The fourth round's intercept and coefficients of the first nine features.
 COEFFICIENTS_FOURTH = np.array([-0.8993, -0.0797, -0.4798, 0.0660, 0.0324, -0.1418, 0.8248, -0.3250, -0.0187, 0.5308])
 
-#: Intercept and one coefficient per feature (order of :data:`FEATURES`), fifth round.
-COEFFICIENTS = np.array([0.1140, 0.1982, -0.5872, -0.0092, 0.0233, -0.0041, 1.5039, -0.2975, 0.0895, 0.3803, -0.1496,
-                         -1.0426, -0.8045])  # fmt: skip
+#: Intercept and one coefficient per feature (order of :data:`FEATURES`), fifth round's addendum.
+COEFFICIENTS = np.array([-0.0108, 0.2623, -0.5144, -0.0163, 0.0301, -0.0111, 1.4265, -0.1124, 0.0237, 0.5106, -0.3537,
+                         -0.6502, -0.7650, -0.9122])  # fmt: skip
+
+#: The fifth round's intercept and coefficients of the first twelve features (before ``z_final``).
+COEFFICIENTS_FIFTH_12 = np.array([0.1140, 0.1982, -0.5872, -0.0092, 0.0233, -0.0041, 1.5039, -0.2975, 0.0895, 0.3803,
+                                  -0.1496, -1.0426, -0.8045])  # fmt: skip
 
 #: The fifth round's coefficients for the second pass without ``refit_min_confidence``
 #: (fitted first): they choose the ends the second round's prediction is made from.
@@ -82,10 +100,14 @@ COEFFICIENTS_SELECTION = np.array([-0.6474, 0.1238, -0.2425, 0.0580, 0.0474, -0.
                                    -0.3526, -1.3501, -0.6706])  # fmt: skip
 
 #: Named coefficient sets.
-CONFIDENCE_MODELS = ("fifth", "fourth", "selection")
+CONFIDENCE_MODELS = ("fifth", "fifth-12", "fourth", "selection")
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
+
+#: Ends whose ``z_final`` exceeds this are flagged (:func:`cap_by_final`); chosen on the
+#: tuning scenes, where it changed none of the figures (5 of 1230 ends within 1 px lie above).
+FINAL_Z_CAP = 4.0
 
 
 def end_features(
@@ -98,11 +120,14 @@ def end_features(
     *,
     fit_sd_px: ArrayLike | None = None,
     predicted_sd_px: ArrayLike | None = None,
+    final_px: ArrayLike | None = None,
+    final_sd_px: ArrayLike | None = None,
 ) -> FloatArray:
-    """Features of each end (module notes), shape (..., 4, 12), for arrays of shape (..., 4, 2)
+    """Features of each end (module notes), shape (..., 4, 13), for arrays of shape (..., 4, 2)
     (``first_confidence`` of shape (..., 4), ``snr`` of shape (..., 2)); ``sd_px`` is the
     two-marker ridge model's sd, ``fit_sd_px`` the final one (default: ``sd_px``),
-    ``predicted_sd_px`` the prediction's (default: not known)."""
+    ``predicted_sd_px`` the prediction's (default: not known), ``final_px`` and
+    ``final_sd_px`` the final reconstruction's reprojection and its sd (default: not known)."""
     px = np.asarray(pixels, dtype=float)
     sd = np.asarray(sd_px, dtype=float)
     pred = np.asarray(predicted_px, dtype=float)
@@ -125,30 +150,48 @@ def end_features(
     fit_sd = sd if fit_sd_px is None else np.asarray(fit_sd_px, dtype=float)
     log_fit_sd = np.log(np.clip(np.nan_to_num(np.max(fit_sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
     pred_sd = np.full(px.shape, np.nan) if predicted_sd_px is None else np.asarray(predicted_sd_px, dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.max(np.abs(px - pred) / np.sqrt(pred_sd**2 + np.nan_to_num(fit_sd, nan=10.0) ** 2), axis=-1)
-    z_moved = np.clip(np.nan_to_num(z, nan=10.0, posinf=10.0), 0, 10)
+    z_moved = _normalised_distance(px, pred, pred_sd, fit_sd)
+    if final_px is None or final_sd_px is None:
+        z_final = np.full(moved.shape, 10.0)
+    else:
+        z_final = _normalised_distance(px, np.asarray(final_px, float), np.asarray(final_sd_px, float), fit_sd)
     log_pred_sd = np.log(np.clip(np.nan_to_num(np.max(pred_sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
     return np.stack([moved, log_sd, close4, short, change, first, dev, mmoved, log_snr, log_fit_sd, z_moved,
-                     log_pred_sd], axis=-1)  # fmt: skip
+                     log_pred_sd, z_final], axis=-1)  # fmt: skip
+
+
+def _normalised_distance(px: FloatArray, ref: FloatArray, ref_sd: FloatArray, sd: FloatArray) -> FloatArray:
+    """The larger over col and row of ``|px - ref| / sqrt(ref_sd^2 + sd^2)``, clipped at 10
+    (10 where not known; an unknown ``sd`` counts as 10 px)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.max(np.abs(px - ref) / np.sqrt(ref_sd**2 + np.nan_to_num(sd, nan=10.0) ** 2), axis=-1)
+    return np.clip(np.nan_to_num(z, nan=10.0, posinf=10.0), 0, 10)
 
 
 def calibrated_confidence(
     features: ArrayLike, coefficients: ArrayLike | None = None, *, model: str = "fifth"
 ) -> FloatArray:
-    """The logistic confidence (module notes) of features of shape (..., 12); the
+    """The logistic confidence (module notes) of features of shape (..., 13); the
     coefficients given, or those of ``model`` (:data:`CONFIDENCE_MODELS`). Coefficients
     for fewer features use the first ones."""
     if coefficients is None:
         if model not in CONFIDENCE_MODELS:
             raise InputError(f"unknown confidence model {model!r}; choose one of {', '.join(CONFIDENCE_MODELS)}")
-        coefficients = {"fifth": COEFFICIENTS, "fourth": COEFFICIENTS_FOURTH, "selection": COEFFICIENTS_SELECTION}[
-            model
-        ]
+        coefficients = {"fifth": COEFFICIENTS, "fifth-12": COEFFICIENTS_FIFTH_12, "fourth": COEFFICIENTS_FOURTH,
+                        "selection": COEFFICIENTS_SELECTION}[model]  # fmt: skip
     c = np.asarray(coefficients, dtype=float)
     f = np.asarray(features, dtype=float)
     z = c[0] + f[..., : c.size - 1] @ c[1:]
     return np.asarray(1.0 / (1.0 + np.exp(-np.clip(z, -50, 50))), dtype=float)
+
+
+def cap_by_final(confidence: ArrayLike, features: ArrayLike, z_cap: float = FINAL_Z_CAP) -> FloatArray:
+    """``confidence`` with the ends whose ``z_final`` feature (of ``features``, shape (..., 13),
+    the final reconstruction known) exceeds ``z_cap`` lowered below :data:`FLAG_THRESHOLD`."""
+    c = np.array(confidence, dtype=float)
+    far = np.asarray(features, dtype=float)[..., FEATURES.index("z_final")] > z_cap
+    c[far] = np.minimum(c[far], 0.99 * FLAG_THRESHOLD)
+    return c
 
 
 def fit_logistic(features: ArrayLike, within: ArrayLike, ridge: float = 1e-3) -> FloatArray:

@@ -28,7 +28,9 @@ from its predicted ends instead of the groups of step 4:
 5. the ends are named by the prediction (the permutation nearer to the predicted ends),
    so markers cannot be swapped;
 6. each end's uncertainty and confidence come from the two-marker model
-   (:mod:`.joint`) and the distance from the prediction (:mod:`.confidence`).
+   (:mod:`.joint`), the distance from the prediction and, after the last round, the
+   distance from the reprojection of the statistical model fitted to the final ends
+   (whose robust loss down-weights a gross end; :mod:`.confidence`).
 """
 
 from __future__ import annotations
@@ -635,6 +637,9 @@ class ArcReidentification:
         The sd of the (last) prediction, NaN where not known.
     ridge_sd_px : ndarray, shape (N, 4, 2), or None
         The two-marker ridge model's sd of the ends (a feature of the confidence).
+    final_px, final_sd_px : ndarray, shape (N, 4, 2), or None
+        The reprojection of the statistical model fitted to the final ends and its sd
+        (the ``z_final`` feature of the confidence; None where that is not used).
     """
 
     pixels: FloatArray
@@ -645,6 +650,8 @@ class ArcReidentification:
     snr: FloatArray
     predicted_sd: FloatArray | None = None
     ridge_sd_px: FloatArray | None = None
+    final_px: FloatArray | None = None
+    final_sd_px: FloatArray | None = None
 
 
 def reidentify_arc(
@@ -694,8 +701,14 @@ def reidentify_arc(
             c = _confidence(arc[0], arc[1], arc[3], pred, first, conf, arc[2], "selection")
             usable &= np.nan_to_num(c) >= settings.refit_min_confidence
     pixels, sd, snr, ridge_sd, _ = arc
-    confidence = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, settings.confidence_model)
-    return ArcReidentification(pixels, sd, pred.pixels, confidence, seconds, snr, pred.sd_px, ridge_sd)
+    final = None
+    if settings.confidence_model == "fifth":  # the only coefficients that use z_final
+        start = time.perf_counter()
+        final = predict_with_sd(geometry, reference_mm, pixels, time_s, gantry_deg, kv_source_deg)
+        seconds += (time.perf_counter() - start) / max(n, 1)
+    confidence = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, settings.confidence_model, final)
+    return ArcReidentification(pixels, sd, pred.pixels, confidence, seconds, snr, pred.sd_px, ridge_sd,
+                               *((final.pixels, final.sd_px) if final is not None else (None, None)))  # fmt: skip
 
 
 def _reidentify_frames(
@@ -733,12 +746,18 @@ def _confidence(
     conf: FloatArray,
     snr: FloatArray,
     model: str,
+    final: Prediction | None = None,
 ) -> FloatArray:
-    """The calibrated confidence of the ends (:mod:`.confidence`), NaN where not found."""
-    from .confidence import calibrated_confidence, end_features
+    """The calibrated confidence of the ends (:mod:`.confidence`), NaN where not found;
+    ``final`` the final reconstruction's reprojection (the ``z_final`` feature and its cap)."""
+    from .confidence import calibrated_confidence, cap_by_final, end_features
 
-    features = end_features(pixels, ridge_sd, pred.pixels, first, conf, snr, fit_sd_px=sd, predicted_sd_px=pred.sd_px)
+    features = end_features(pixels, ridge_sd, pred.pixels, first, conf, snr, fit_sd_px=sd, predicted_sd_px=pred.sd_px,
+                            final_px=None if final is None else final.pixels,
+                            final_sd_px=None if final is None else final.sd_px)  # fmt: skip
     confidence = calibrated_confidence(features, model=model)
+    if final is not None:
+        confidence = cap_by_final(confidence, features)
     confidence[~np.all(np.isfinite(pixels), axis=-1)] = np.nan
     return confidence
 
