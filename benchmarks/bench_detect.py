@@ -72,7 +72,7 @@ STAGES = {
 }
 
 
-def first_pass_in_turn(images, geometry, x, phi, repeat, runners):  # type: ignore[no-untyped-def]
+def first_pass_in_turn(images, phi, repeat, runners):  # type: ignore[no-untyped-def]
     """Wall-clock and CPU seconds (each best of ``repeat``), shape (len(runners), frames, 2),
     of each first pass ``runners[i](image, phi)`` on each image, the runners in turn frame by
     frame (a change of load falls on all alike)."""
@@ -105,15 +105,15 @@ def package_of_revision(revision: str, folder: Path):  # type: ignore[no-untyped
         sys.path.remove(str(target))
 
 
-def add_revision(revision, folder, runners, labels, images, geometry, x, phi):  # type: ignore[no-untyped-def]
+def add_revision(revision, folder, runners, labels, images, x, phi, ends):  # type: ignore[no-untyped-def]
     """Add the first pass of git ``revision`` (:func:`package_of_revision`) to ``runners`` and
-    ``labels``; returns ``(revision, largest difference of its ends from the present ones)``."""
+    ``labels``; returns ``(revision, largest difference of its ends from the present ones)``,
+    ``ends`` (frames, 4, 2) being the present first pass's."""
     rev_detect, rev_geometry = package_of_revision(revision, folder)
     rev_geo = rev_geometry.Geometry()
     runners.append(lambda im, p: rev_detect.identify_endpoints(im, rev_geo, x, p))
     labels.append(f"the first pass of {revision}")
     rev_ends = np.stack([rev_detect.identify_endpoints(im, rev_geo, x, p).pixels for im, p in zip(images, phi)])
-    ends = np.stack([identify_endpoints(im, geometry, x, p).pixels for im, p in zip(images, phi)])
     return revision, float(np.nanmax(np.abs(ends - rev_ends)))
 
 
@@ -198,10 +198,12 @@ def main() -> None:
                lambda im, p: identify_endpoints(im, geometry, x, p, no_fit)]  # fmt: skip
     labels = ["the same without the raw-image fit"]
     against = None
+    first = [identify_endpoints(images[k], geometry, x, phi[k]) for k in range(len(images))]
     with tempfile.TemporaryDirectory() as tmp:
         if args.against:
-            against = add_revision(args.against, Path(tmp), runners, labels, images, geometry, x, phi)
-        seconds = first_pass_in_turn(images, geometry, x, phi, args.repeat, runners)
+            ends = np.stack([d.pixels for d in first])
+            against = add_revision(args.against, Path(tmp), runners, labels, images, x, phi, ends)
+        seconds = first_pass_in_turn(images, phi, args.repeat, runners)
     templates = bar_templates()
     box = attenuation_image(images[0][230:430, 410:610], 1.5)
 
@@ -216,7 +218,6 @@ def main() -> None:
     stages = time_stages(images, geometry, x, phi)
     read_tif, read_dcm = reading_seconds(images[0], geometry, args.repeat * 5)
     ms = 1000 * seconds
-    first = [identify_endpoints(images[k], geometry, x, phi[k]) for k in range(len(images))]
     t0 = time.perf_counter()
     arc = reidentify_arc(
         [lambda im=im: im for im in images], geometry, x, np.stack([d.pixels for d in first]),

@@ -268,10 +268,7 @@ class QuadraticModel:
             ``sum_i M_ki (s_k - x_i) (+ sum_i Lambda_i (mu_i - x_i))``.
         """
         problem = self.problem
-        # Problem.temporal_coupling() with another temporal weight (without building a second Problem).
-        coupling = problem.n_points * (
-            temporal_weight * problem.interval_weights[:, None] * problem.temporal_axis_weights[None, :]
-        )
+        coupling = problem.n_points * problem.temporal_coupling(temporal_weight)
         degree = temporal_diagonal(coupling, problem.n_frames)
         blocks = self.projectors.sum(axis=1) + degree[:, :, None] * np.eye(3)
         rel = problem.sources_mm[:, None, :] - problem.reference_mm[None, :, :]

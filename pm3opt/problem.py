@@ -295,9 +295,11 @@ class Problem:
         w, v = np.linalg.eigh(self.motion_prior_precision)
         return np.asarray(v * np.sqrt(np.maximum(w, 0.0))[:, None, :], dtype=np.float64)
 
-    def temporal_coupling(self) -> FloatArray:
-        """``w_t c_k a_j``: weight of the temporal difference of interval k on axis j, shape (N-1, 3)."""
-        return self.temporal_weight * self.interval_weights[:, None] * self.temporal_axis_weights[None, :]
+    def temporal_coupling(self, temporal_weight: float | None = None) -> FloatArray:
+        """``w_t c_k a_j``: weight of the temporal difference of interval k on axis j, shape (N-1, 3)
+        (``w_t`` the problem's temporal weight, or the one given)."""
+        w = self.temporal_weight if temporal_weight is None else temporal_weight
+        return w * self.interval_weights[:, None] * self.temporal_axis_weights[None, :]
 
     def with_options(self, **changes: Any) -> Problem:
         """A copy with other weights or weight arrays (``data_weights``, ``interval_weights``,

@@ -747,6 +747,7 @@ def virtual_point_terms(
     """
     noise2 = model.noise_mm**2
     shares = COUPLING_SHARES if rotation is not None and rotation.coupling is not None else (0.0,)
+    excess = _excess_precision(problem, model)
     for share in shares:
         current, step = rotation, rotation_step_rad2
         if rotation is not None and rotation.coupling is not None:
@@ -761,7 +762,7 @@ def virtual_point_terms(
         lever = _lever_mm(problem, temporal_weight, noise2, step)
         if current is not None:
             lever = max(lever, _prior_lever_mm(model, current))
-        precision, means = rotation_prior_terms(model, current, lever, _excess_precision(problem, model))
+        precision, means = rotation_prior_terms(model, current, lever, excess)
         if precision is not None:
             return lever, precision, means, share if current is not None and current.coupling is not None else 0.0
     raise AssertionError("an uncoupled rotation prior is always representable")  # pragma: no cover
@@ -948,8 +949,10 @@ def estimate_layout_offsets(
 
     x = problem.reference_mm
     old = np.zeros_like(x) if offsets_mm is None else np.asarray(offsets_mm, dtype=np.float64)
+    if sd_mm <= 0:
+        return np.zeros_like(x)
     basis = layout_gauge_basis(x)
-    if sd_mm <= 0 or basis.shape[1] == 0:
+    if basis.shape[1] == 0:
         return np.zeros_like(x)
     rot = np.array(result.rotations, dtype=np.float64)
     centroid = np.einsum("kab,b->ka", rot, x.mean(axis=0)) + result.translations_mm
@@ -1090,7 +1093,7 @@ def fit_statistical(
         rotations = result.rotations
         real = result.points_mm[:, : problem.n_points]
         weights = _robust_weights(problem, real, gaussian.noise_mm, settings.robust_threshold)
-        if round_ < settings.rounds - 1:  # the next round's layout, from these poses
+        if settings.layout_sd_mm > 0 and round_ < settings.rounds - 1:  # the next round's layout, from these poses
             seen = problem.with_options(data_weights=weights)
             noise = frame_noise if frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm else gaussian.noise_mm
             layout = _next_layout(seen, result, layout, replace(gaussian, noise_mm=noise), rotation, settings)

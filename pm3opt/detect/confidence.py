@@ -99,8 +99,11 @@ COEFFICIENTS_FIFTH_12 = np.array([0.1140, 0.1982, -0.5872, -0.0092, 0.0233, -0.0
 COEFFICIENTS_SELECTION = np.array([-0.6474, 0.1238, -0.2425, 0.0580, 0.0474, -0.0208, 1.2055, -0.3402, 0.1078, 0.6347,
                                    -0.3526, -1.3501, -0.6706])  # fmt: skip
 
+_COEFFICIENT_SETS = {"fifth": COEFFICIENTS, "fifth-12": COEFFICIENTS_FIFTH_12, "fourth": COEFFICIENTS_FOURTH,
+                     "selection": COEFFICIENTS_SELECTION}  # fmt: skip
+
 #: Named coefficient sets.
-CONFIDENCE_MODELS = ("fifth", "fifth-12", "fourth", "selection")
+CONFIDENCE_MODELS = tuple(_COEFFICIENT_SETS)
 
 #: Ends of confidence below this are flagged.
 FLAG_THRESHOLD = 0.5
@@ -132,7 +135,7 @@ def end_features(
     sd = np.asarray(sd_px, dtype=float)
     pred = np.asarray(predicted_px, dtype=float)
     moved = np.clip(np.nan_to_num(np.linalg.norm(px - pred, axis=-1), nan=10.0), 0, 10)
-    log_sd = np.log(np.clip(np.nan_to_num(np.max(sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
+    log_sd = _log_max_sd(sd)
     close = np.clip(np.nan_to_num(segment_distance_px(px[..., 0:2, :], px[..., 2:4, :]), nan=10.0), 0, 10)
     length = np.linalg.norm(pred[..., [1, 3], :] - pred[..., [0, 2], :], axis=-1)
     found_length = np.linalg.norm(px[..., [1, 3], :] - px[..., [0, 2], :], axis=-1)
@@ -148,16 +151,27 @@ def end_features(
     short, dev, mmoved, log_snr = (np.repeat(v, 2, axis=-1) for v in per_marker)
     close4 = np.repeat(close[..., None], 4, axis=-1)
     fit_sd = sd if fit_sd_px is None else np.asarray(fit_sd_px, dtype=float)
-    log_fit_sd = np.log(np.clip(np.nan_to_num(np.max(fit_sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
+    log_fit_sd = _log_max_sd(fit_sd)
     pred_sd = np.full(px.shape, np.nan) if predicted_sd_px is None else np.asarray(predicted_sd_px, dtype=float)
     z_moved = _normalised_distance(px, pred, pred_sd, fit_sd)
     if final_px is None or final_sd_px is None:
         z_final = np.full(moved.shape, 10.0)
     else:
         z_final = _normalised_distance(px, np.asarray(final_px, float), np.asarray(final_sd_px, float), fit_sd)
-    log_pred_sd = np.log(np.clip(np.nan_to_num(np.max(pred_sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
+    log_pred_sd = _log_max_sd(pred_sd)
     return np.stack([moved, log_sd, close4, short, change, first, dev, mmoved, log_snr, log_fit_sd, z_moved,
                      log_pred_sd, z_final], axis=-1)  # fmt: skip
+
+
+def uses_final(model: str) -> bool:
+    """Whether the coefficients of ``model`` (:data:`CONFIDENCE_MODELS`) use the ``z_final``
+    feature, i.e. need the final reconstruction."""
+    return bool(_COEFFICIENT_SETS[model].size - 1 > FEATURES.index("z_final"))
+
+
+def _log_max_sd(sd: FloatArray) -> FloatArray:
+    """``log`` of the larger sd over col and row, clipped to [0.01, 10] px (10 where not known)."""
+    return np.log(np.clip(np.nan_to_num(np.max(sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
 
 
 def _normalised_distance(px: FloatArray, ref: FloatArray, ref_sd: FloatArray, sd: FloatArray) -> FloatArray:
@@ -177,8 +191,7 @@ def calibrated_confidence(
     if coefficients is None:
         if model not in CONFIDENCE_MODELS:
             raise InputError(f"unknown confidence model {model!r}; choose one of {', '.join(CONFIDENCE_MODELS)}")
-        coefficients = {"fifth": COEFFICIENTS, "fifth-12": COEFFICIENTS_FIFTH_12, "fourth": COEFFICIENTS_FOURTH,
-                        "selection": COEFFICIENTS_SELECTION}[model]  # fmt: skip
+        coefficients = _COEFFICIENT_SETS[model]
     c = np.asarray(coefficients, dtype=float)
     f = np.asarray(features, dtype=float)
     z = c[0] + f[..., : c.size - 1] @ c[1:]

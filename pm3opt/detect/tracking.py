@@ -35,6 +35,7 @@ from its predicted ends instead of the groups of step 4:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -591,16 +592,24 @@ def reidentify_image(
     return FrameReidentification(pixels, final_sd, kept, moved, snr, ridge_sd)
 
 
+@functools.lru_cache(maxsize=1)
+def _first_pass_defaults() -> Any:
+    """The first pass's default :class:`~.pipeline.DetectorSettings` (made once: read per frame)."""
+    from .pipeline import DetectorSettings
+
+    return DetectorSettings()
+
+
 def _raw_fit(
     raw: NDArray[np.float32], box: NDArray[Any], ends: FloatArray, sd: FloatArray, reach_px: float
 ) -> tuple[FloatArray, FloatArray]:
     """The found markers' ends (4, 2) and sd from the raw-image fit (:func:`~.rawfit.refine_markers`,
     the first pass's default options), both together where they come within ``reach_px``;
     the given sd where a fit is not accepted."""
-    from .pipeline import DetectorSettings, raw_fit_options
+    from .pipeline import raw_fit_options
     from .rawfit import refine_markers
 
-    d = DetectorSettings()
+    d = _first_pass_defaults()
     new, new_sd, ok = refine_markers(raw, box if d.raw_fit_weighted else None, ends.reshape(2, 2, 2),
                                      together_px=reach_px, **raw_fit_options(d))  # fmt: skip
     out_sd = np.where(ok[:, None, None], new_sd, sd.reshape(2, 2, 2))
@@ -674,6 +683,8 @@ def reidentify_arc(
     ``shifts`` each image's pixel shift from the geometry (DICOM piercing points)."""
     import time
 
+    from .confidence import uses_final
+
     settings = settings or ReidentifySettings()
     first = np.asarray(first_px, dtype=float)
     conf = np.asarray(first_confidence, dtype=float)
@@ -689,20 +700,21 @@ def reidentify_arc(
 
     current, usable = first, np.isfinite(conf) & (conf >= settings.min_confidence)
     seconds = np.zeros(n)
-    for _ in range(settings.iterations):
+    for round_ in range(settings.iterations):
         start = time.perf_counter()
         pred = predict_with_sd(geometry, reference_mm, current, time_s, gantry_deg, kv_source_deg, usable=usable,
                                method=settings.prediction, with_sd=settings.gate_sd > 0)  # fmt: skip
         share = (time.perf_counter() - start) / max(n, 1)
-        arc = _reidentify_frames(load, n, pred, first, shifts, settings)
-        seconds += arc[-1] + share
-        current, usable = arc[0], np.all(np.isfinite(arc[0]), axis=-1)
+        pixels, sd, snr, ridge_sd, frame_seconds = _reidentify_frames(load, n, pred, first, shifts, settings)
+        seconds += frame_seconds + share
+        if round_ == settings.iterations - 1:
+            break  # the next round's starting ends are not needed after the last one
+        current, usable = pixels, np.all(np.isfinite(pixels), axis=-1)
         if settings.refit_min_confidence > 0:
-            c = _confidence(arc[0], arc[1], arc[3], pred, first, conf, arc[2], "selection")
+            c = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, "selection")
             usable &= np.nan_to_num(c) >= settings.refit_min_confidence
-    pixels, sd, snr, ridge_sd, _ = arc
     final = None
-    if settings.confidence_model == "fifth":  # the only coefficients that use z_final
+    if uses_final(settings.confidence_model):
         start = time.perf_counter()
         final = predict_with_sd(geometry, reference_mm, pixels, time_s, gantry_deg, kv_source_deg)
         seconds += (time.perf_counter() - start) / max(n, 1)

@@ -105,7 +105,7 @@ class _Arc:
         self.gas = (float(rng.uniform(5, 40)), float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(-25, 25)),
                     float(rng.uniform(6, 14)), float(rng.uniform(4, 9)))  # fmt: skip
         self.diaphragm = (float(rng.uniform(30, 80)), float(rng.uniform(0.002, 0.006)))
-        self.gain_pattern = 1.0 + 0.004 * rng.normal(size=(geometry.rows, geometry.columns))
+        self.gain_pattern = 1.0 + NOISE_MODEL["gain_sd"] * rng.normal(size=(geometry.rows, geometry.columns))
         self.spr = float(rng.uniform(0.5, 1.2))
 
     def attenuation(self, phi_deg: float) -> FloatArray:
@@ -238,7 +238,7 @@ def expected_independent(
 ) -> FloatArray:
     """The expected detected quanta per pixel (before noise, gain pattern and the 14-bit
     scaling), float64, shape (rows, columns); arguments as :func:`render_independent`.
-    The noise :func:`render_independent` adds is :func:`noise_terms` of this image."""
+    The noise :func:`render_independent` adds to this image is described by :data:`NOISE_MODEL`."""
     import cv2
 
     scene = scene or IndependentScene()
