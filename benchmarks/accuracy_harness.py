@@ -206,25 +206,40 @@ def rendered_arc(
     return detect_images(folder / "images", geometry, x, second_pass=second_pass), truth, gantry
 
 
-def image_cases(work: Path, second_pass: bool = False) -> list[Case]:
+def identified_case(
+    name: str,
+    pixels: np.ndarray,
+    run: Any,
+    gantry_deg: np.ndarray,
+    truth: np.ndarray,
+    rotations: np.ndarray,
+    translations: np.ndarray,
+) -> Case:
+    """An image arc's case from identified ``pixels`` (N', n, 2) of ``run``'s frames: the problem, the truth
+    at those frames and the measured RMS identification error (px) against the exact projections, for the
+    bound. ``name`` gets the share found and that error appended."""
     from pm3opt.geometry import Geometry
     from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
 
-    geometry = Geometry()
-    x = TWO_MARKER_REFERENCE_MM
+    geometry, x = Geometry(), TWO_MARKER_REFERENCE_MM
+    keep = np.asarray(run.frame)  # the arc's frames are numbered 0, 1, ... in time order
+    exact = geometry.project(truth[keep], (gantry_deg[keep] + geometry.kv_offset_deg)[:, None])
+    found = np.isfinite(pixels[..., 0])
+    noise_px = float(np.sqrt(np.mean((pixels - exact)[found] ** 2)))
+    problem = Problem.from_detections(geometry, x, pixels, run.time_s, run.gantry_deg, frame=run.frame)
+    label = f"{name} ({100 * found.mean():.0f}% found, {noise_px:.2f} px)"
+    return Case("images", label, problem, truth[keep], rotations[keep], translations[keep], noise_px)
+
+
+def image_cases(work: Path, second_pass: bool = False) -> list[Case]:
     out = []
     for n_frames, interval in ((60, 0.5), (40, 3.0)):
-        time_s, _, rotations, translations = image_arc_truth(n_frames, interval)
+        _, _, rotations, translations = image_arc_truth(n_frames, interval)
         folder = work / f"arc-{interval:g}s"
         run, truth, gantry = rendered_arc(folder, n_frames, interval, seed=n_frames, second_pass=second_pass)
-        exact = geometry.project(truth, (gantry + geometry.kv_offset_deg)[:, None])
-        found = np.isfinite(run.pixels[..., 0])
-        noise_px = float(np.sqrt(np.mean((run.pixels - exact)[found] ** 2)))
-        problem = Problem.from_detections(geometry, x, run.pixels, run.time_s, run.gantry_deg, frame=run.frame)
-        keep = np.searchsorted(time_s, run.time_s)
         detector = ", second pass" if second_pass else ""
-        name = f"images {interval:g} s{detector} ({100 * found.mean():.0f}% found, {noise_px:.2f} px)"
-        out.append(Case("images", name, problem, truth[keep], rotations[keep], translations[keep], noise_px))
+        name = f"images {interval:g} s{detector}"
+        out.append(identified_case(name, run.pixels, run, gantry, truth, rotations, translations))
     return out
 
 
