@@ -130,8 +130,23 @@ def render(folder: Path, motion: ArcMotion) -> None:
     np.save(saved, truth)
 
 
-def arc_cases(folder: Path, motion: ArcMotion, name: str) -> dict[str, Case]:
-    """The arc identified by the first pass and by the second pass, one case each."""
+def identification_errors(case: Case, motion: ArcMotion, pixels: np.ndarray, run: Any) -> dict[str, Any]:
+    """The identification's 2D errors against the exact projections: RMS per coordinate (px), the median of
+    an end's error, the share of found ends more than 3 px off, and per frame the largest end error."""
+    from pm3opt.geometry import Geometry
+
+    geometry, keep = Geometry(), np.asarray(run.frame)
+    exact = geometry.project(true_points(motion)[keep], (motion.gantry_deg[keep] + geometry.kv_offset_deg)[:, None])
+    norm = np.linalg.norm(pixels - exact, axis=-1)
+    found = np.isfinite(norm)
+    return {"rms_px": case.noise_px, "found": float(found.mean()), "median_px": float(np.median(norm[found])),
+            "over_3px": float(np.mean(norm[found] > 3.0)),
+            "frame_max_px": np.where(found, norm, 0.0).max(axis=1)}  # fmt: skip
+
+
+def arc_cases(folder: Path, motion: ArcMotion, name: str) -> dict[str, tuple[Case, dict[str, Any]]]:
+    """The arc identified by the first pass and by the second pass: per pass the case and its
+    :func:`identification_errors`."""
     from pm3opt.detect import detect_images
     from pm3opt.geometry import Geometry
     from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
@@ -141,24 +156,36 @@ def arc_cases(folder: Path, motion: ArcMotion, name: str) -> dict[str, Case]:
     truth = true_points(motion)
     cases = {}
     for label, pixels in (("first", run.first_pass), ("second", run.pixels)):
-        cases[label] = identified_case(f"{name} {label} pass", pixels, run, motion.gantry_deg, truth,
-                                       motion.rotations, motion.translations_mm)  # fmt: skip
+        case = identified_case(f"{name} {label} pass", pixels, run, motion.gantry_deg, truth, motion.rotations,
+                               motion.translations_mm)  # fmt: skip
+        cases[label] = (case, identification_errors(case, motion, pixels, run))
     return cases
 
 
-def evaluate_case(case: Case, true_rms: float) -> dict[str, Any]:
-    """Every study setting on one case: the harness's figures, and per-frame errors and sd for the pooling."""
+def evaluate_case(case: Case, true_rms: float, ident: dict[str, Any]) -> dict[str, Any]:
+    """Every study setting on one case: the harness's figures, and per-frame errors and sd for the pooling
+    (with each frame's largest end error), the statistical model's noise estimate in detector px."""
+    from pm3opt.geometry import Geometry
+
     bound = bound_rms_deg(case)
     assert case.truth_rotations is not None and case.truth_translations_mm is not None
-    row: dict[str, Any] = {"case": case.name, "noise_px": case.noise_px, "bound_deg": bound, "true_rms_deg": true_rms}
+    row: dict[str, Any] = {"case": case.name, "noise_px": case.noise_px, "bound_deg": bound, "true_rms_deg": true_rms,
+                           "identification": {k: v for k, v in ident.items() if k != "frame_max_px"}}  # fmt: skip
     frames: dict[str, dict[str, np.ndarray]] = {}
+    geometry = Geometry()
     for label in STUDY_SETTINGS:
         fit = SETTINGS[label](case.problem)
         row[label] = {k: v for k, v in evaluate(fit, case, bound).items() if k in ("rms_3d_mm", "rot_rms_deg")}
         row[label]["rot_over_bound"] = row[label]["rot_rms_deg"] / bound if bound else None
         if label in SD_SETTINGS and fit.pose_sd is not None and fit.pose_sd_laplace is not None:
             err = pose_errors(fit.result, case.truth_rotations, case.truth_translations_mm)
-            frames[label] = {"err": err, "sd": fit.pose_sd, "laplace": fit.pose_sd_laplace}
+            frames[label] = {"err": err, "sd": fit.pose_sd, "laplace": fit.pose_sd_laplace,
+                             "frame_max_px": ident["frame_max_px"]}  # fmt: skip
+            prior = fit.info.get("rotation_prior") or {}
+            row[label].update(
+                sigma_d_px=fit.noise_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm,
+                coupling_share=prior.get("coupling_share"), axis_spread_ratio=prior.get("axis_spread_ratio"),
+            )  # fmt: skip
     row["_frames"] = frames
     return row
 
@@ -175,8 +202,8 @@ def run_study(
             motion = seeded_motion(seed, n_frames, interval)
             folder = work / f"arc-{interval:g}s-seed{seed}"
             cases = arc_cases(folder, motion, f"{interval:g} s seed {seed}")
-            for label, case in cases.items():
-                row = evaluate_case(case, motion.rotation_rms_deg)
+            for label, (case, ident) in cases.items():
+                row = evaluate_case(case, motion.rotation_rms_deg, ident)
                 row["seed"] = seed
                 groups.setdefault(f"{interval:g} s, {label} pass", []).append(row)
             print(f"  {interval:g} s seed {seed}: {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
@@ -257,6 +284,43 @@ def print_coverage(groups: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     return out
 
 
+def print_diagnosis(groups: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Why a coverage misses: the identification error against the model's noise estimate, the coupling share
+    and axis-spread ratio, and the calibrated sd's coverage on frames with every end within 3 px and the rest."""
+    print("\nDiagnosis (statistical): identification error (RMS / median end error, px; share of found ends > 3 px)")
+    print("  against the model's sigma_d in detector px; mean coupling share and axis-spread ratio (lr, ap, si);")
+    print("  2-sd coverage of the calibrated sd on frames whose ends are all within 3 px / on the other frames")
+    out: dict[str, Any] = {}
+    for group, rows in groups.items():
+        ident = [r["identification"] for r in rows]
+        stat = [r["statistical"] for r in rows]
+        share = [x["coupling_share"] for x in stat if x.get("coupling_share") is not None]
+        ratio = [x["axis_spread_ratio"] for x in stat if x.get("axis_spread_ratio") is not None]
+        err = np.concatenate([r["_frames"]["statistical"]["err"] for r in rows])
+        sd = np.concatenate([r["_frames"]["statistical"]["sd"] for r in rows])
+        clean = np.concatenate([r["_frames"]["statistical"]["frame_max_px"] for r in rows]) <= 3.0
+        inside = np.abs(err) <= 2.0 * sd
+        split = {k: (100.0 * inside[m].mean(axis=0)).tolist() if m.any() else None
+                 for k, m in (("clean", clean), ("outlier", ~clean))}  # fmt: skip
+        d = {"rms_px": float(np.mean([i["rms_px"] for i in ident])),
+             "median_px": float(np.mean([i["median_px"] for i in ident])),
+             "over_3px": float(np.mean([i["over_3px"] for i in ident])),
+             "sigma_d_px": float(np.mean([x["sigma_d_px"] for x in stat])),
+             "coupling_share": float(np.mean(share)) if share else None,
+             "axis_spread_ratio": np.mean(ratio, axis=0).tolist() if ratio else None,
+             "clean_frames": int(clean.sum()), "outlier_frames": int((~clean).sum()), "coverage": split}  # fmt: skip
+        out[group] = d
+        ax = "-" if d["axis_spread_ratio"] is None else "/".join(f"{v:.2f}" for v in d["axis_spread_ratio"])
+        cs = "-" if d["coupling_share"] is None else f"{d['coupling_share']:.2f}"
+        print(f"  {group}: identification {d['rms_px']:.2f} / {d['median_px']:.2f} px, {100 * d['over_3px']:.1f} % "
+              f"> 3 px; sigma_d {d['sigma_d_px']:.2f} px; coupling share {cs}; axis ratio {ax}")  # fmt: skip
+        for k, n in (("clean", d["clean_frames"]), ("outlier", d["outlier_frames"])):
+            cov = split[k]
+            cells = "-" if cov is None else " ".join(f"{c:5.1f}" for c in cov)
+            print(f"    {k + ' frames':<15}({n:4d}) {cells}")
+    return out
+
+
 def plot(path: Path, groups: dict[str, list[dict[str, Any]]]) -> None:
     """Rotation RMS error against the true rotation's RMS, one panel per setting, one point per arc and pass."""
     import matplotlib
@@ -267,22 +331,23 @@ def plot(path: Path, groups: dict[str, list[dict[str, Any]]]) -> None:
     fig, axes = plt.subplots(1, len(STUDY_SETTINGS), figsize=(3.1 * len(STUDY_SETTINGS), 3.6), sharey=True)
     style = {"0.5 s, first pass": ("o", "none", "C0"), "0.5 s, second pass": ("o", "C0", "C0"),
              "3 s, first pass": ("s", "none", "C3"), "3 s, second pass": ("s", "C3", "C3")}  # fmt: skip
-    top = max(max(r[s]["rot_rms_deg"] for s in STUDY_SETTINGS) for rows in groups.values() for r in rows)
+    cap = 8.0  # errors above are drawn at the cap
     for ax, setting in zip(axes, STUDY_SETTINGS):
         ax.fill_between([2.3, 3.7], [2.3, 3.7], [0, 0], color="0.92", zorder=0)
         ax.plot([2.3, 3.7], [2.3, 3.7], color="0.5", lw=0.8)
         for group, rows in groups.items():
             marker, face, edge = style.get(group, ("^", "k", "k"))
-            ax.scatter([r["true_rms_deg"] for r in rows], [r[setting]["rot_rms_deg"] for r in rows], marker=marker,
-                       facecolors=face, edgecolors=edge, s=22, label=group, zorder=2)  # fmt: skip
+            error = [min(r[setting]["rot_rms_deg"], cap) for r in rows]
+            ax.scatter([r["true_rms_deg"] for r in rows], error, marker=marker, facecolors=face, edgecolors=edge,
+                       s=22, label=group, zorder=2)  # fmt: skip
         ax.set_title(setting, fontsize=10)
         ax.set_xlim(2.3, 3.7)
-        ax.set_ylim(0, min(top * 1.05, 12))
+        ax.set_ylim(0, cap * 1.03)
         ax.set_xlabel("true rotation RMS, deg")
     axes[0].set_ylabel("rotation RMS error, deg")
     axes[-1].legend(fontsize=7, loc="upper right")
     fig.suptitle("Held-out image arcs: grey = skill (error below the true rotation's RMS); points above the "
-                 "panel's top are drawn at it", fontsize=10)  # fmt: skip
+                 "8 deg line are drawn on it", fontsize=10)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -310,12 +375,14 @@ def main(argv: list[str] | None = None) -> int:
     print_arcs(groups)
     summary = print_summary(groups)
     coverage = print_coverage(groups)
+    diagnosis = print_diagnosis(groups)
     if args.figure:
         args.figure.parent.mkdir(parents=True, exist_ok=True)
         plot(args.figure, groups)
     if args.json:
         plain = {g: [{k: v for k, v in r.items() if k != "_frames"} for r in rows] for g, rows in groups.items()}
-        args.json.write_text(json.dumps({"arcs": plain, "summary": summary, "coverage": coverage}, indent=1))
+        everything = {"arcs": plain, "summary": summary, "coverage": coverage, "diagnosis": diagnosis}
+        args.json.write_text(json.dumps(everything, indent=1))
     print(f"  (whole study: {time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
     return 0
 

@@ -90,6 +90,7 @@ def test_a_six_frame_arc_runs_end_to_end(tmp_path, capsys):
     study.print_arcs(groups)
     study.print_summary(groups)
     study.print_coverage(groups)
+    study.print_diagnosis(groups)
     study.plot(tmp_path / "f.png", groups)
     assert (tmp_path / "f.png").stat().st_size > 0
     assert "0.5 s, second pass" in capsys.readouterr().out
