@@ -4,7 +4,8 @@ For each tuning seed: Simulation II's TRM at the four paper noise levels, the
 ray-level copies of the accuracy harness's image-arc motion (rotating and still, 0.5 s
 and 3 s; :func:`rotation_model_tuning.ray_arc`) and, with ``--images N``, N rendered and
 identified image arcs of the harness's generator at render seeds 100, 101, ... (the
-harness reports render seeds 60 and 40 only). Per case family and component (t_lr,
+harness reports render seeds 60 and 40 only; the held-out arcs of ``image_arc_study.py``,
+each with its own motion, use seeds 5000 and up). Per case family and component (t_lr,
 t_ap, t_si, rot_lr, rot_ap, rot_si) it prints the share of frames whose true value lies
 within 2 reported sd (acceptance 90-98 %) and the RMS of the standardised error
 ``err / sd`` (1 when calibrated; 0.86-1.22 is the 90-98 % band for a Gaussian).
