@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "PairFit",
+    "best_pair_shift",
     "best_shift",
     "end_uncertainty",
     "fit_marker_pair",
@@ -141,6 +142,45 @@ def best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -
     out[[0, 2]] += ix - search_px
     out[[1, 3]] += iy - search_px
     return out
+
+
+def best_pair_shift(image: NDArray[np.float32], ends_px: FloatArray, search_px: int, blur_px: float = 1.0) -> FloatArray:
+    """The shift ``(dcol, drow)`` (px, sub-pixel) within ``search_px`` in both directions
+    that best matches the markers ``ends_px`` (m, 2, 2) as one rigid template on ``image``.
+
+    The template is the sum of the markers' unit-amplitude straight models
+    (:func:`marker_model`, blur ``blur_px``) over a box holding all of them, so their known
+    relative placement (touching or crossing included) is kept and every marker's signal is
+    pooled; the match is the normalised cross-correlation of the mean-removed template
+    (``cv2.TM_CCOEFF_NORMED``: insensitive to the background's level and the markers'
+    contrast), its maximum refined by a parabola in each direction. Returns zeros where the
+    search region leaves the image or the template is flat.
+    """
+    import cv2
+
+    ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
+    h, w = image.shape
+    lo = np.floor(ends.reshape(-1, 2).min(axis=0) - 3).astype(int)
+    hi = np.ceil(ends.reshape(-1, 2).max(axis=0) + 3).astype(int)
+    c0, r0, c1, r1 = lo[0] - search_px, lo[1] - search_px, hi[0] + search_px, hi[1] + search_px
+    if search_px < 1 or c0 < 0 or r0 < 0 or c1 >= w or r1 >= h:
+        return np.zeros(2)
+    yy, xx = np.mgrid[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1].astype(float)
+    log_s = float(np.log(blur_px))
+    template = sum(marker_model(np.r_[seg.ravel(), 0.0, 0.0, log_s], xx, yy) for seg in ends)
+    template = np.asarray(template, dtype=np.float32)
+    if float(template.std()) <= 0:
+        return np.zeros(2)
+    region = np.ascontiguousarray(image[r0 : r1 + 1, c0 : c1 + 1], dtype=np.float32)
+    score = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)
+    iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
+    shift = np.array([ix - search_px, iy - search_px], dtype=float)
+    for axis, (i, line) in enumerate([(ix, score[iy, :]), (iy, score[:, ix])]):
+        if 0 < i < line.size - 1:
+            denom = float(line[i - 1] - 2 * line[i] + line[i + 1])
+            if denom < 0:
+                shift[axis] += 0.5 * float(line[i - 1] - line[i + 1]) / denom
+    return shift
 
 
 def _start_params(

@@ -44,11 +44,75 @@ from scipy.special import ndtr
 from .endpoints import median
 from .joint import _pixels_near
 
-__all__ = ["RawFit", "Solution", "bar_and_jacobian", "levenberg_marquardt", "refine_markers", "refine_raw"]
+__all__ = [
+    "LayoutPrior",
+    "RawFit",
+    "Solution",
+    "bar_and_jacobian",
+    "levenberg_marquardt",
+    "refine_markers",
+    "refine_raw",
+]
 
 FloatArray = NDArray[np.float64]
 _N_BAR = 7  # x0, y0, x1, y1, log A, log s, bend (the layout of joint.marker_model)
 _SQRT_2PI = float(np.sqrt(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class LayoutPrior:
+    """A Gaussian prior on the markers' projected layout (the second pass's MAP end fit).
+
+    For each marker ``j`` with predicted ends ``q0, q1`` (unit direction ``u``, normal
+    ``n``, length ``L``) and fitted ends ``p0, p1``, the prior terms are
+
+        ((p1 - p0) . u - L) / sd_j        (the projected length)
+        ((p1 - p0) . n) / sd_j            (the direction: the across offset of one end
+                                           from the other, px)
+
+    and, for two markers fitted together, ``(c_B - c_A - (qc_B - qc_A)) / sd_offset`` (the
+    offset between the markers' centres, both components). All are linear in the ends: a
+    free common translation is left to the image. The terms enter the least squares in
+    units of the image residuals' robust level, so the fit is the maximum a posteriori
+    estimate and Gauss-Newton's covariance the posterior's.
+
+    Attributes
+    ----------
+    predicted_px : ndarray, shape (m, 2, 2)
+        The predicted ends of the markers being fitted (box pixels).
+    sd_px : ndarray, shape (m,)
+        Each marker's layout sd (length and direction terms).
+    offset_sd_px : float
+        The sd of the offset between two markers (unused for one).
+    """
+
+    predicted_px: FloatArray
+    sd_px: FloatArray
+    offset_sd_px: float
+
+    def rows(self, m: int) -> tuple[FloatArray, FloatArray]:
+        """The prior's terms as ``(A, b)``, residuals ``(A e - b) / sd`` with ``e`` the ends
+        ``(m * 4,)`` in the fit's order (``x0, y0, x1, y1`` per marker), sd already applied."""
+        q = np.asarray(self.predicted_px, dtype=float).reshape(m, 2, 2)
+        rows, rhs = [], []
+        for j in range(m):
+            d = q[j, 1] - q[j, 0]
+            length = max(float(np.hypot(*d)), 1e-6)
+            u = d / length
+            for vec, target in ((u, length), (np.array([-u[1], u[0]]), 0.0)):
+                row = np.zeros(4 * m)
+                row[4 * j : 4 * j + 4] = np.r_[-vec, vec] / self.sd_px[j]
+                rows.append(row)
+                rhs.append(target / self.sd_px[j])
+        if m == 2:
+            offset = q[1].mean(axis=0) - q[0].mean(axis=0)
+            for k in range(2):
+                row = np.zeros(8)
+                row[[k, k + 2]] = -0.5 / self.offset_sd_px
+                row[[4 + k, 6 + k]] = 0.5 / self.offset_sd_px
+                rows.append(row)
+                rhs.append(offset[k] / self.offset_sd_px)
+        return np.array(rows), np.array(rhs)
 
 
 @dataclass(frozen=True)
@@ -168,12 +232,15 @@ def refine_raw(
     xtol: float = 1e-4,
     ftol: float = 1e-5,
     solver: str = "normal",
+    prior: LayoutPrior | None = None,
 ) -> RawFit:
     """Fit the raw-image model (module notes) to one or two markers, ``ends_px`` shape
     (m, 2, 2) in box pixels ``(col, row)``; ``intensity`` (the same box of the raw image)
     gives the Poisson weights, None: unweighted. ``solver``: ``"normal"`` Levenberg-Marquardt
     on the normal equations (:func:`levenberg_marquardt`, the default: about 3 times
-    faster), ``"scipy"`` :func:`scipy.optimize.least_squares` (MINPACK), the cross-check."""
+    faster), ``"scipy"`` :func:`scipy.optimize.least_squares` (MINPACK), the cross-check.
+    ``prior``: the layout prior (:class:`LayoutPrior`) of the markers fitted, its terms
+    scaled by the robust level of the starting residuals (MAP); None: maximum likelihood."""
     from scipy.optimize import least_squares
 
     ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
@@ -199,10 +266,7 @@ def refine_raw(
     basis_t = np.ascontiguousarray(basis.T)
     weighted_basis_t = basis_t * weight
 
-    def model(p: FloatArray) -> tuple[FloatArray, FloatArray]:
-        key = p.tobytes()
-        if key in cache:
-            return cache[key]
+    def image_model(p: FloatArray) -> tuple[FloatArray, FloatArray]:
         jt = np.empty((n_par, x.size))
         value = p[m * _N_BAR :] @ basis_t - data
         jt[m * _N_BAR :] = weighted_basis_t
@@ -210,8 +274,19 @@ def refine_raw(
             rows = slice(j * _N_BAR, (j + 1) * _N_BAR)
             value += _bar(p[rows], xy, jt[rows])
         jt[: m * _N_BAR] *= weight
+        return weight * value, jt.T
+
+    add_prior = _prior_terms(prior, m, n_par, image_model(p0)[0]) if prior is not None else None
+
+    def model(p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = p.tobytes()
+        if key in cache:
+            return cache[key]
+        r, jac = image_model(p)
+        if add_prior is not None:
+            r, jac = add_prior(p, r, jac)
         cache.clear()
-        cache[key] = (weight * value, jt.T)
+        cache[key] = (r, jac)
         return cache[key]
 
     if solver == "scipy":
@@ -220,7 +295,29 @@ def refine_raw(
         solution = Solution(res.x, res.fun, res.jac, int(res.status) > 0)
     else:
         solution = levenberg_marquardt(model, p0, max_nfev=max_nfev, xtol=xtol, ftol=ftol)
-    return _accept(solution, ends, m, x.size - n_par, max_move_px, keep)
+    return _accept(solution, ends, m, x.size - n_par, max_move_px, keep, x.size)
+
+
+#: The end coordinates' places among a marker's bar params (``x0, y0, x1, y1``).
+_END_PARAMS = np.arange(4)
+
+
+def _prior_terms(
+    prior: LayoutPrior, m: int, n_par: int, start_residuals: FloatArray
+) -> Callable[[FloatArray, FloatArray, FloatArray], tuple[FloatArray, FloatArray]]:
+    """A function appending the layout prior's terms (:class:`LayoutPrior`), in units of the
+    image residuals' robust level at the start (1.4826 MAD), to residuals and Jacobian."""
+    level = 1.4826 * float(median(np.abs(start_residuals - median(start_residuals)))) + 1e-12
+    a, b = prior.rows(m)
+    idx = (np.arange(m)[:, None] * _N_BAR + _END_PARAMS[None, :]).ravel()
+    jac_rows = np.zeros((a.shape[0], n_par))
+    jac_rows[:, idx] = level * a
+    target = level * b
+
+    def add(p: FloatArray, r: FloatArray, jac: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return np.concatenate([r, jac_rows[:, idx] @ p[idx] - target]), np.vstack([jac, jac_rows])
+
+    return add
 
 
 def refine_markers(
@@ -229,12 +326,16 @@ def refine_markers(
     ends_px: FloatArray,
     *,
     together_px: float,
+    prior_sd_px: FloatArray | None = None,
+    predicted_px: FloatArray | None = None,
     **options: Any,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """:func:`refine_raw` of the markers ``ends_px`` (m, 2, 2; NaN where not found): two
     markers together where their segments come within ``together_px``, else each alone.
     Returns the ends (the given ones where the fit was not accepted), their sd (NaN there)
-    and which markers' fits were accepted."""
+    and which markers' fits were accepted. With ``predicted_px`` (m, 2, 2) and
+    ``prior_sd_px`` (m + 1: each marker's layout sd, then the offset's) each fit is the MAP
+    fit under the layout prior (:class:`LayoutPrior`)."""
     from ..geometry import segment_distance_px
 
     ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
@@ -242,7 +343,11 @@ def refine_markers(
     together = len(found) == 2 and float(segment_distance_px(ends[found[0]], ends[found[1]])) <= together_px
     out, sd, ok = ends.copy(), np.full(ends.shape, np.nan), np.zeros(ends.shape[0], dtype=bool)
     for group in [found] if together else [[j] for j in found]:
-        fit = refine_raw(attenuation, ends[group], intensity=intensity, **options)
+        prior = None
+        if predicted_px is not None and prior_sd_px is not None:
+            layout_sd = np.asarray(prior_sd_px, dtype=float)
+            prior = LayoutPrior(np.asarray(predicted_px, dtype=float)[group], layout_sd[group], float(layout_sd[-1]))
+        fit = refine_raw(attenuation, ends[group], intensity=intensity, prior=prior, **options)
         if fit.ok:
             out[group], sd[group], ok[group] = fit.ends_px, fit.sd_px, True
     return out, sd, ok
@@ -313,8 +418,12 @@ def _solve_positive(a: FloatArray, b: FloatArray) -> FloatArray | None:
         return None
 
 
-def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: float, keep: RawFit) -> RawFit:
-    """The fit's ends and covariance when it passes the checks of :func:`refine_raw`, else ``keep``."""
+def _accept(
+    res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: float, keep: RawFit, n_data: int
+) -> RawFit:
+    """The fit's ends and covariance when it passes the checks of :func:`refine_raw`, else
+    ``keep``; the residual level from the first ``n_data`` residuals (the image's: a prior's
+    terms follow them)."""
     p = np.asarray(res.x, dtype=float)
     bars = p[: m * _N_BAR].reshape(m, _N_BAR)
     new = bars[:, :4].reshape(m, 2, 2)
@@ -330,7 +439,7 @@ def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: floa
     if max(moves) > max_move_px:
         return keep
     jac = np.asarray(res.jac, dtype=float)
-    fun = np.asarray(res.fun, dtype=float)
+    fun = np.asarray(res.fun, dtype=float)[:n_data]
     sigma2 = float(fun @ fun) / max(dof, 1)
     diagonal = _inverse_diagonal(jac.T @ jac)
     if diagonal is None:

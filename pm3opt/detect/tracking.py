@@ -124,6 +124,19 @@ class ReidentifySettings:
         again from the first pass's ends).
     confidence_model : str
         The confidence's coefficients (:data:`~.confidence.CONFIDENCE_MODELS`).
+    pair_search, pair_refine_px : bool, int
+        The markers not kept are first placed together by the predicted layout as one
+        rigid template (:func:`~.joint.best_pair_shift` on the ridge image, both directions
+        within ``search_px``; a marker kept lends its offset from the prediction to the
+        other); the across search per marker then runs within ``pair_refine_px`` only.
+        False: the across search per marker alone (the fifth round).
+    layout_prior, prior_sd_scale, prior_floor_px, prior_max_move_px : bool, float, float, float
+        The raw-image end fit is the MAP fit under a Gaussian prior on the predicted layout
+        (:class:`~.rawfit.LayoutPrior`: each marker's projected length and direction, the
+        offset between the markers), each sd ``prior_sd_scale`` times the larger predicted
+        sd of the ends concerned and at least ``prior_floor_px``; it is accepted when no end
+        moves more than ``prior_max_move_px``. False: maximum likelihood (the first pass's
+        limit on the move).
     """
 
     window_px: float = 12.0
@@ -148,6 +161,12 @@ class ReidentifySettings:
     iterations: int = 2
     refit_min_confidence: float = 0.3
     confidence_model: str = "fifth"
+    pair_search: bool = False
+    pair_refine_px: int = 2
+    layout_prior: bool = False
+    prior_sd_scale: float = 1.0
+    prior_floor_px: float = 0.5
+    prior_max_move_px: float = 2.5
 
     def __post_init__(self) -> None:
         from .confidence import CONFIDENCE_MODELS
@@ -163,6 +182,10 @@ class ReidentifySettings:
             raise InputError(f"refit_min_confidence must be in [0, 1), got {self.refit_min_confidence!r}")
         if not (np.isfinite(self.gate_sd) and self.gate_sd >= 0):
             raise InputError(f"gate_sd must be a number >= 0, got {self.gate_sd!r}")
+        for name in ("prior_sd_scale", "prior_floor_px"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be a number > 0, got {value!r}")
 
     def for_prediction_sd(self, sd_px: float) -> ReidentifySettings:
         """These settings with the windows sized by a frame's predicted sd (px): the gate
@@ -446,7 +469,9 @@ def reidentify(
     with np.errstate(invalid="ignore"):
         kept = np.all(np.linalg.norm(first - pred, axis=-1) <= settings.gate_px, axis=1)
     start = pred
-    if settings.search_px > 0:
+    if settings.pair_search and settings.search_px > 0 and not kept.all():
+        start = _pair_start(ridge, pred, first, kept, settings)
+    elif settings.search_px > 0:
         start = _shift_search(ridge, pred, settings.search_px)
     start = np.where(kept[:, None, None], first, start)
     ends = start.copy()
@@ -464,6 +489,27 @@ def reidentify(
     if settings.keep_consistent:
         ends, kept = _prefer_first(fine, ends, first, pred, kept, settings)
     return ends.reshape(4, 2), kept
+
+
+def _pair_start(
+    ridge: NDArray[np.float32], pred: FloatArray, first: FloatArray, kept: NDArray[np.bool_],
+    settings: ReidentifySettings,
+) -> FloatArray:
+    """The markers not kept moved together as one rigid template of the predicted layout
+    (:func:`~.joint.best_pair_shift`, within ``search_px`` in both directions), then each
+    across itself within ``pair_refine_px`` (:func:`_shift_search`). A kept marker's offset
+    from its prediction moves the other's template first (the layout holds; the image
+    decides the rest)."""
+    from .joint import best_pair_shift
+
+    free = ~kept
+    moved = pred.copy()
+    if kept.any():
+        moved[free] += (first[kept].mean(axis=(0, 1)) - pred[kept].mean(axis=(0, 1)))[None, None, :]
+    moved[free] += best_pair_shift(ridge, moved[free], settings.search_px)[None, None, :]
+    if settings.pair_refine_px > 0:
+        moved = _shift_search(ridge, moved, settings.pair_refine_px)
+    return moved
 
 
 def consistent_with_prediction(first: FloatArray, pred: FloatArray, settings: ReidentifySettings) -> NDArray[np.bool_]:
@@ -554,12 +600,15 @@ def reidentify_image(
     predicted_px: ArrayLike,
     *,
     first_px: ArrayLike | None = None,
+    predicted_sd_px: ArrayLike | None = None,
     smoothing_px: float = 1.5,
     refine_smoothing_px: float = 0.7,
     tophat_px: int = 7,
     settings: ReidentifySettings | None = None,
 ) -> FrameReidentification:
-    """The second pass on one whole image (:class:`FrameReidentification`)."""
+    """The second pass on one whole image (:class:`FrameReidentification`);
+    ``predicted_sd_px`` (4, 2), the prediction's sd, sizes the layout prior
+    (``settings.layout_prior``; without it no prior is used)."""
     from .filters import attenuation_image, laplacian, ridge_image, smooth_image
     from .joint import end_uncertainty
 
@@ -586,7 +635,11 @@ def reidentify_image(
     ridge_sd = sd.reshape(4, 2)
     final, final_sd = ends, ridge_sd
     if settings.raw_fit:
-        final, final_sd = _raw_fit(raw, box, ends, ridge_sd, settings.joint_refinement_px)
+        prior = None
+        if settings.layout_prior and predicted_sd_px is not None:
+            prior = _layout_prior(ends, pred - origin, np.asarray(predicted_sd_px, dtype=float), settings)
+        final, final_sd = _raw_fit(raw, box, ends, ridge_sd, settings.joint_refinement_px, prior,
+                                   settings.prior_max_move_px)  # fmt: skip
     pixels = final + origin
     moved = np.linalg.norm(pixels - pred, axis=1)
     return FrameReidentification(pixels, final_sd, kept, moved, snr, ridge_sd)
@@ -600,18 +653,45 @@ def _first_pass_defaults() -> Any:
     return DetectorSettings()
 
 
+def _layout_prior(
+    ends: FloatArray, pred: FloatArray, pred_sd: FloatArray, settings: ReidentifySettings
+) -> tuple[FloatArray, FloatArray] | None:
+    """The layout prior's predicted ends (2, 2, 2; each marker's named like its found ends)
+    and sd (3: each marker's, then the offset's; ``prior_sd_scale`` times the larger
+    predicted sd concerned, floored at ``prior_floor_px``); None where the sd is not known."""
+    sd = np.asarray(pred_sd, dtype=float).reshape(2, 2, 2)
+    if not np.all(np.isfinite(sd)):
+        return None
+    found = ends.reshape(2, 2, 2)
+    named = np.stack([_name_ends(pred.reshape(2, 2, 2)[j], found[j]) for j in range(2)])
+    per_marker = np.r_[sd.reshape(2, 4).max(axis=1), sd.max()]
+    return named, np.maximum(settings.prior_sd_scale * per_marker, settings.prior_floor_px)
+
+
 def _raw_fit(
-    raw: NDArray[np.float32], box: NDArray[Any], ends: FloatArray, sd: FloatArray, reach_px: float
+    raw: NDArray[np.float32],
+    box: NDArray[Any],
+    ends: FloatArray,
+    sd: FloatArray,
+    reach_px: float,
+    prior: tuple[FloatArray, FloatArray] | None = None,
+    prior_max_move_px: float = 2.5,
 ) -> tuple[FloatArray, FloatArray]:
     """The found markers' ends (4, 2) and sd from the raw-image fit (:func:`~.rawfit.refine_markers`,
     the first pass's default options), both together where they come within ``reach_px``;
-    the given sd where a fit is not accepted."""
+    the given sd where a fit is not accepted. ``prior``: the layout prior's predicted ends
+    and sd (:func:`_layout_prior`), the fit then MAP and accepted within ``prior_max_move_px``."""
     from .pipeline import raw_fit_options
     from .rawfit import refine_markers
 
     d = _first_pass_defaults()
+    options = raw_fit_options(d)
+    predicted, prior_sd = (None, None) if prior is None else prior
+    if prior is not None:
+        options["max_move_px"] = prior_max_move_px
     new, new_sd, ok = refine_markers(raw, box if d.raw_fit_weighted else None, ends.reshape(2, 2, 2),
-                                     together_px=reach_px, **raw_fit_options(d))  # fmt: skip
+                                     together_px=reach_px, prior_sd_px=prior_sd, predicted_px=predicted,
+                                     **options)  # fmt: skip
     out_sd = np.where(ok[:, None, None], new_sd, sd.reshape(2, 2, 2))
     return new.reshape(4, 2), out_sd.reshape(4, 2)
 
@@ -742,7 +822,8 @@ def _reidentify_frames(
         t0 = time.perf_counter()
         shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
         frame_settings = settings.for_prediction_sd(float(np.max(pred.sd_px[k])))
-        r = reidentify_image(image, pred.pixels[k] + shift, first_px=first[k] + shift, settings=frame_settings)
+        r = reidentify_image(image, pred.pixels[k] + shift, first_px=first[k] + shift, predicted_sd_px=pred.sd_px[k],
+                             settings=frame_settings)  # fmt: skip
         pixels[k], sd[k], snr[k] = r.pixels - shift, r.sd_px, r.snr
         ridge_sd[k] = r.sd_px if r.ridge_sd_px is None else r.ridge_sd_px
         seconds[k] = time.perf_counter() - t0
