@@ -54,6 +54,7 @@ __all__ = [
     "Prediction",
     "ReidentifySettings",
     "consistent_with_prediction",
+    "fifth_round_settings",
     "predict_endpoints",
     "predict_with_sd",
     "project_pose",
@@ -129,14 +130,15 @@ class ReidentifySettings:
         rigid template (:func:`~.joint.best_pair_shift` on the ridge image, both directions
         within ``search_px``; a marker kept lends its offset from the prediction to the
         other); the across search per marker then runs within ``pair_refine_px`` only.
-        False: the across search per marker alone (the fifth round).
+        False: the across search per marker alone (the fifth round, :func:`fifth_round_settings`).
     layout_prior, prior_sd_scale, prior_floor_px, prior_max_move_px : bool, float, float, float
         The raw-image end fit is the MAP fit under a Gaussian prior on the predicted layout
         (:class:`~.rawfit.LayoutPrior`: each marker's projected length and direction, the
         offset between the markers), each sd ``prior_sd_scale`` times the larger predicted
         sd of the ends concerned and at least ``prior_floor_px``; it is accepted when no end
-        moves more than ``prior_max_move_px``. False: maximum likelihood (the first pass's
-        limit on the move).
+        moves more than ``prior_max_move_px``; with the prior the two markers are fitted
+        together (their offset's prior used) where they come within ``prior_together_px``.
+        False: maximum likelihood (the first pass's limit on the move).
     """
 
     window_px: float = 12.0
@@ -158,15 +160,16 @@ class ReidentifySettings:
     min_gate_px: float = 1.5
     max_search_px: float = 10.0
     max_end_search_px: float = 8.0
-    iterations: int = 2
+    iterations: int = 3
     refit_min_confidence: float = 0.3
     confidence_model: str = "fifth"
-    pair_search: bool = False
+    pair_search: bool = True
     pair_refine_px: int = 2
-    layout_prior: bool = False
+    layout_prior: bool = True
     prior_sd_scale: float = 1.0
     prior_floor_px: float = 0.5
-    prior_max_move_px: float = 2.5
+    prior_max_move_px: float = 8.0
+    prior_together_px: float = 6.0
 
     def __post_init__(self) -> None:
         from .confidence import CONFIDENCE_MODELS
@@ -202,10 +205,17 @@ class ReidentifySettings:
                        end_search_px=float(np.clip(reach, 2.0, self.max_end_search_px)))  # fmt: skip
 
 
+def fifth_round_settings() -> ReidentifySettings:
+    """The fifth round's second pass (its addendum's confidence): no pair search, no layout
+    prior, two rounds."""
+    return ReidentifySettings(pair_search=False, layout_prior=False, iterations=2)
+
+
 def fourth_round_settings() -> ReidentifySettings:
     """The fourth round's second pass: the paper's prediction, fixed windows, one iteration
     and the fourth round's confidence coefficients (``--prediction paper``)."""
-    return ReidentifySettings(prediction="paper", gate_sd=0.0, iterations=1, confidence_model="fourth")
+    return ReidentifySettings(prediction="paper", gate_sd=0.0, iterations=1, confidence_model="fourth",
+                              pair_search=False, layout_prior=False)  # fmt: skip
 
 
 #: Predictions of the second pass (:func:`predict_with_sd`); the first is the default.
@@ -638,8 +648,8 @@ def reidentify_image(
         prior = None
         if settings.layout_prior and predicted_sd_px is not None:
             prior = _layout_prior(ends, pred - origin, np.asarray(predicted_sd_px, dtype=float), settings)
-        final, final_sd = _raw_fit(raw, box, ends, ridge_sd, settings.joint_refinement_px, prior,
-                                   settings.prior_max_move_px)  # fmt: skip
+        together = settings.joint_refinement_px if prior is None else settings.prior_together_px
+        final, final_sd = _raw_fit(raw, box, ends, ridge_sd, together, prior, settings.prior_max_move_px)
     pixels = final + origin
     moved = np.linalg.norm(pixels - pred, axis=1)
     return FrameReidentification(pixels, final_sd, kept, moved, snr, ridge_sd)
