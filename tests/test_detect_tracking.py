@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,12 @@ from pm3opt.cli import main
 from pm3opt.detect.confidence import FEATURES, calibrated_confidence, end_features, fit_logistic
 from pm3opt.detect.endpoints import order_ends
 from pm3opt.detect.joint import end_uncertainty, fit_marker_pair, marker_model, model_residuals
-from pm3opt.detect.tracking import ReidentifySettings, consistent_with_prediction, reidentify_frame
+from pm3opt.detect.tracking import (
+    ReidentifySettings,
+    consistent_with_prediction,
+    fifth_round_settings,
+    reidentify_frame,
+)
 from pm3opt.geometry import Geometry
 from pm3opt.io import read_detections
 from pm3opt.simulate import simulate
@@ -101,10 +108,13 @@ def test_a_consistent_first_pass_survives_a_prediction_beyond_the_gate(offset):
     truth = GEOMETRY.project(X, phi)
     first = truth + np.array([[0.2, -0.1], [0.1, 0.2], [-0.2, 0.1], [0.0, -0.2]])
     predicted = truth + np.array([offset, -0.6 * offset])  # a poor prediction, same layout
-    pixels, _, kept, _ = reidentify_frame(image, predicted, first_px=first)
+    pixels, _, kept, _ = reidentify_frame(image, predicted, first_px=first, settings=fifth_round_settings())
     assert kept.any()  # a marker keeps its first-pass ends unless the image fits the new ones better
     assert np.abs(pixels - truth).max() <= np.abs(first - truth).max() + 1e-9
-    unchecked = ReidentifySettings(keep_consistent=False, raw_fit=False)  # the raw fit would mend it
+    # the pair search (default since the sixth round) finds both markers again from such a prediction
+    pixels, _, _, _ = reidentify_frame(image, predicted, first_px=first)
+    assert np.abs(pixels - truth).max() <= np.abs(first - truth).max() + 1e-9
+    unchecked = replace(fifth_round_settings(), keep_consistent=False, raw_fit=False)  # the raw fit would mend it
     old, _, _, _ = reidentify_frame(image, predicted, first_px=first, settings=unchecked)
     assert np.abs(old - truth).max() > 2.0  # without the check the poor prediction wins (the defect)
 

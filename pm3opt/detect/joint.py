@@ -144,7 +144,9 @@ def best_shift(image: NDArray[np.float32], params: FloatArray, search_px: int) -
     return out
 
 
-def best_pair_shift(image: NDArray[np.float32], ends_px: FloatArray, search_px: int, blur_px: float = 1.0) -> FloatArray:
+def best_pair_shift(
+    image: NDArray[np.float32], ends_px: FloatArray, search_px: int, blur_px: float = 1.0
+) -> FloatArray:
     """The shift ``(dcol, drow)`` (px, sub-pixel) within ``search_px`` in both directions
     that best matches the markers ``ends_px`` (m, 2, 2) as one rigid template on ``image``.
 

@@ -418,9 +418,7 @@ def _solve_positive(a: FloatArray, b: FloatArray) -> FloatArray | None:
         return None
 
 
-def _accept(
-    res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: float, keep: RawFit, n_data: int
-) -> RawFit:
+def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: float, keep: RawFit, n_data: int) -> RawFit:
     """The fit's ends and covariance when it passes the checks of :func:`refine_raw`, else
     ``keep``; the residual level from the first ``n_data`` residuals (the image's: a prior's
     terms follow them)."""

@@ -502,7 +502,10 @@ def reidentify(
 
 
 def _pair_start(
-    ridge: NDArray[np.float32], pred: FloatArray, first: FloatArray, kept: NDArray[np.bool_],
+    ridge: NDArray[np.float32],
+    pred: FloatArray,
+    first: FloatArray,
+    kept: NDArray[np.bool_],
     settings: ReidentifySettings,
 ) -> FloatArray:
     """The markers not kept moved together as one rigid template of the predicted layout
@@ -711,11 +714,12 @@ def reidentify_frame(
     predicted_px: ArrayLike,
     *,
     first_px: ArrayLike | None = None,
+    predicted_sd_px: ArrayLike | None = None,
     settings: ReidentifySettings | None = None,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
     """The second pass on one whole image (image pixel coordinates): ``pixels`` (4, 2),
     ``sd_px`` (4, 2), ``kept`` (2,) and ``moved_px`` (4,) of :func:`reidentify_image`."""
-    r = reidentify_image(image, predicted_px, first_px=first_px, settings=settings)
+    r = reidentify_image(image, predicted_px, first_px=first_px, predicted_sd_px=predicted_sd_px, settings=settings)
     return r.pixels, r.sd_px, r.kept, r.moved_px
 
 
