@@ -34,7 +34,7 @@ from hard_detection_study import arc_images, parse_value, settings_from, within
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.confidence import FLAG_THRESHOLD
-from pm3opt.detect.tracking import ReidentifySettings, fourth_round_settings, reidentify_arc
+from pm3opt.detect.tracking import ReidentifySettings, fifth_round_settings, fourth_round_settings, reidentify_arc
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import marker_separation_px, random_marker_pair
@@ -242,8 +242,8 @@ def score_second(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshol
 
 
 def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
-    """Milliseconds per projection of the fourth round's second pass and the default one, run
-    alternately on the same first tuning arc (``repeat`` times each; median per projection of
+    """Milliseconds per projection of the fourth and fifth rounds' second pass and the default
+    one, run alternately on the same first tuning arc (``repeat`` times each; median per projection of
     the best run, the reconstructions' share included), and the share of the predictions."""
     import time
 
@@ -252,7 +252,7 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
     geometry = Geometry()
     a = arcs[0]
     n = len(a["images"])
-    variants = {"fourth": fourth_round_settings(), "fifth": ReidentifySettings()}
+    variants = {"fourth": fourth_round_settings(), "fifth": fifth_round_settings(), "default": ReidentifySettings()}
     out: dict = {name: {"ms_median": np.inf} for name in variants}
     for _ in range(repeat):
         for name, settings in variants.items():
@@ -265,7 +265,8 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
             ms = 1000 * float(np.median(r.seconds))
             if ms < out[name]["ms_median"]:
                 out[name] = {"ms_median": ms, "prediction_ms_per_projection": share, "rounds": settings.iterations}
-    out["ratio"] = out["fifth"]["ms_median"] / out["fourth"]["ms_median"]
+    out["ratio_default_to_fifth"] = out["default"]["ms_median"] / out["fifth"]["ms_median"]
+    out["ratio_default_to_fourth"] = out["default"]["ms_median"] / out["fourth"]["ms_median"]
     out["load_average"] = os.getloadavg()[0]
     return out
 
@@ -286,14 +287,15 @@ def main() -> None:
         default=None,
         metavar="NAME=VALUE",
         help="instead: score the second pass with these ReidentifySettings fields (may be "
-        "given with no value, '--second-set ='; 'fourth=True' for the fourth round's settings)",
+        "given with no value, '--second-set ='; 'fourth=True' or 'fifth=True' for the fourth or "
+        "fifth round's settings)",
     )
     parser.add_argument(
         "--compare-speed",
         type=int,
         default=0,
         metavar="REPEAT",
-        help="instead: time the fourth round's and the default second pass alternately",
+        help="instead: time the fourth and fifth rounds' and the default second pass alternately",
     )
     parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
                         help="instead: the second pass's prediction error of these methods (statistical, "
@@ -316,13 +318,13 @@ def main() -> None:
         return
     if args.second_set is not None:
         items = [i for i in args.second_set if i and i != "="]
-        fourth = "fourth=True" in items
-        items = [i for i in items if i != "fourth=True"]
-        base = fourth_round_settings() if fourth else ReidentifySettings()
+        fourth, fifth = "fourth=True" in items, "fifth=True" in items
+        items = [i for i in items if i not in ("fourth=True", "fifth=True")]
+        base = fourth_round_settings() if fourth else fifth_round_settings() if fifth else ReidentifySettings()
         second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
         done = second_pass_arcs(first_pass(args.cache, arcs), second)
         info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
-        print(json.dumps({"second_settings": items, "fourth": fourth, **info}, indent=1, default=float))
+        print(json.dumps({"second_settings": items, "fourth": fourth, "fifth": fifth, **info}, indent=1, default=float))
         return
     if args.predictions:
         print(json.dumps(prediction_errors(first_pass(args.cache, arcs), args.predictions), indent=1))
