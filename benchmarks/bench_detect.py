@@ -1,23 +1,23 @@
 """Milliseconds per projection of the 2D marker endpoint identification.
 
-Renders ``--frames`` projections of a TRM arc (two-marker reference) in memory, then
-times :func:`pm3opt.detect.identify_endpoints` on each (best of ``--repeat``), then the
-time spent in each step over one more pass (the step functions of
-:mod:`pm3opt.detect.pipeline` wrapped by timers), the eight template matches by FFT
-beside eight calls of OpenCV's ``matchTemplate`` on the same box, and reading one 16-bit
-TIFF and one DICOM file; then the tracking-aided second pass over the same arc
-(:func:`pm3opt.detect.tracking.reidentify_arc`: the reconstruction's share and the
-re-identification per projection, reported separately). The first pass is also timed with
-the raw-image end fit switched off (``raw_fit=False``), frame by frame in turn with the
-default (each frame: the default, then without the fit, each best of ``--repeat``), so that
-a change of the machine's load falls on both alike. With ``--against REV`` the first pass of
-git revision ``REV`` (its whole ``pm3opt`` package, from ``git archive``, imported beside the
-present one as ``pm3opt_at_rev``) is timed in the same turn, on the same frames, and the
-largest difference of its ends from the present ones printed: a speed change measured
-before and after in one run. Wall-clock and CPU time (``time.process_time``, this process)
-are printed side by side.
-The paper reports about 310 ms per projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
-the load average is printed beside the figures.
+Renders ``--frames`` projections of a TRM arc (two-marker reference) in memory, then times
+:func:`pm3opt.detect.identify_endpoints` on each (best of ``--repeat``), then the time spent
+in each step over one more pass (the step functions of :mod:`pm3opt.detect.pipeline` wrapped
+by timers), the eight template matches by FFT beside eight calls of OpenCV's
+``matchTemplate`` on the same box, and reading one 16-bit TIFF and one DICOM file; then the
+tracking-aided second pass over the same arc (:func:`pm3opt.detect.tracking.reidentify_arc`:
+the reconstruction's share and the re-identification per projection, reported separately;
+the fifth round's second pass, :func:`~pm3opt.detect.tracking.fifth_round_settings`, in turn
+with it on the same frames). The first pass is also timed with the raw-image end fit
+switched off (``raw_fit=False``), frame by frame in turn with the default (each frame: the
+default, then without the fit, each best of ``--repeat``), so that a change of the machine's
+load falls on both alike. With ``--against REV`` the first pass of git revision ``REV`` (its
+whole ``pm3opt`` package, from ``git archive``, imported beside the present one as
+``pm3opt_at_rev``) is timed in the same turn, on the same frames, and the largest difference
+of its ends from the present ones printed: a speed change measured before and after in one
+run. Wall-clock and CPU time (``time.process_time``, this process) are printed side by side.
+The paper reports about 310 ms per projection in Matlab; the project's goal is at most 10
+ms. The machine is shared, so the load average is printed beside the figures.
 
 Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3] [--against main]``
 """
@@ -40,7 +40,7 @@ import pm3opt.detect.pipeline as pipeline
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.filters import attenuation_image, bar_templates, match_orientations
 from pm3opt.detect.readers import read_image_folder
-from pm3opt.detect.tracking import reidentify_arc
+from pm3opt.detect.tracking import ReidentifySettings, fifth_round_settings, reidentify_arc
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, iter_arc_images, write_dicom, write_image
@@ -179,6 +179,27 @@ def print_first_pass(ms, labels, against) -> None:  # type: ignore[no-untyped-de
         print(f"  ends of {against[0]} and the present differ by at most {against[1]:.1e} px")
 
 
+def second_pass_in_turn(images, geometry, sim, first, repeat):  # type: ignore[no-untyped-def]
+    """Milliseconds of the default and the fifth round's second pass, in turn, best of
+    ``repeat``: per projection (median of the re-identification with the reconstructions'
+    share) and all included per projection, each a dict by name."""
+    second_ms: dict[str, np.ndarray] = {}
+    second_total_ms: dict[str, float] = {}
+    x, phi = TWO_MARKER_REFERENCE_MM, sim.problem.kv_source_deg
+    for _ in range(repeat):
+        for name, settings in (("", ReidentifySettings()), (", fifth round", fifth_round_settings())):
+            t0 = time.perf_counter()
+            arc = reidentify_arc(
+                [lambda im=im: im for im in images], geometry, x, np.stack([d.pixels for d in first]),
+                np.stack([d.confidence for d in first]), sim.problem.time_s, sim.problem.gantry_deg, phi,
+                settings=settings,
+            )  # fmt: skip
+            total = 1000 * (time.perf_counter() - t0) / len(images)
+            if total < second_total_ms.get(name, np.inf):
+                second_ms[name], second_total_ms[name] = 1000 * arc.seconds, total
+    return second_ms, second_total_ms
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20, help="projections of the TRM arc rendered (default 20)")
@@ -218,13 +239,7 @@ def main() -> None:
     stages = time_stages(images, geometry, x, phi)
     read_tif, read_dcm = reading_seconds(images[0], geometry, args.repeat * 5)
     ms = 1000 * seconds
-    t0 = time.perf_counter()
-    arc = reidentify_arc(
-        [lambda im=im: im for im in images], geometry, x, np.stack([d.pixels for d in first]),
-        np.stack([d.confidence for d in first]), sim.problem.time_s, sim.problem.gantry_deg, phi,
-    )  # fmt: skip
-    second_total_ms = 1000 * (time.perf_counter() - t0) / len(images)
-    second_ms = 1000 * arc.seconds
+    second_ms, second_total_ms = second_pass_in_turn(images, geometry, sim, first, args.repeat)
     print(
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
         f"{len(images)} projections, best of {args.repeat}"
@@ -238,8 +253,11 @@ def main() -> None:
     print(f"{'  the same by 8 x cv2.matchTemplate':44s} {opencv_ms:8.2f}   ratio {opencv_ms / fft_ms:.2f}")
     print(f"{'read one 16-bit TIFF (listing + pixels)':44s} {1000 * read_tif:8.2f}")
     print(f"{'read one DICOM RT Image (listing + pixels)':44s} {1000 * read_dcm:8.2f}")
-    print(f"{'second pass, median per projection':44s} {np.median(second_ms):8.2f}")
-    print(f"{'second pass, all included / projection':44s} {second_total_ms:8.2f}")
+    for name in second_ms:
+        print(f"{'second pass' + name + ', median per projection':44s} {np.median(second_ms[name]):8.2f}")
+        print(f"{'second pass' + name + ', all included / projection':44s} {second_total_ms[name]:8.2f}")
+    ratio = second_total_ms[""] / second_total_ms[", fifth round"]
+    print(f"{'second pass, all included: default / fifth round':44s} {ratio:8.2f}")
     print(
         "paper (Matlab): 310 ms per projection; goal <= 10 ms; "
         f"median speed-up over the paper {310 / np.median(ms[0, :, 0]):.0f}x"
