@@ -28,6 +28,11 @@ The end covariance is Gauss-Newton's ``sigma^2 (J^T J)^-1`` at the solution, ``s
 weighted residual sum of squares over its degrees of freedom. A fit is accepted only when
 the solver converged, every end moved at most ``max_move_px``, the amplitude is positive and
 the blur and bend are sane (:func:`refine_raw`); otherwise the present ends are kept.
+
+With a :class:`LayoutPrior` (the second pass, sixth round) Gaussian terms on the markers'
+predicted layout are added to the least squares: the fit is then the maximum a posteriori
+estimate and the covariance the posterior's (the residual level from the image's residuals
+only).
 """
 
 from __future__ import annotations

@@ -9,10 +9,13 @@ projects each frame's rigid pose ``R_k x + T_k`` of the reference, with the pose
 covariance propagated to a per-end sd: since every pose is pulled by the neighbouring
 frames (the temporal term), a frame is not read in isolation. Each frame's search windows
 are sized by that sd (:meth:`ReidentifySettings.for_prediction_sd`), and by default the
-second pass's ends are reconstructed, predicted and re-identified once more
+second pass's ends are reconstructed, predicted and re-identified twice more
 (``iterations``). :func:`reidentify` then finds each marker again in that frame, starting
 from its predicted ends instead of the groups of step 4:
 
+0. the markers not kept from the first pass are placed together, as one rigid template of
+   their predicted layout, where it matches the ridge image best (``pair_search``,
+   :func:`~.joint.best_pair_shift`), then each across itself;
 1. the sub-pixel profile refinement of step 5 (:func:`~.endpoints.refine_endpoints_profile`)
    along the predicted segment, with a length prior tightened to the predicted projected
    length (``0.85 L - 2`` to ``1.15 L + 2`` px);
@@ -27,7 +30,10 @@ from its predicted ends instead of the groups of step 4:
    a poor prediction alone);
 5. the ends are named by the prediction (the permutation nearer to the predicted ends),
    so markers cannot be swapped;
-6. each end's uncertainty and confidence come from the two-marker model
+6. the final ends are fitted to the raw image under a Gaussian prior on the predicted
+   layout (each marker's length and direction, their offset; ``layout_prior``,
+   :class:`~.rawfit.LayoutPrior`): the MAP ends and the posterior's sd;
+7. each end's uncertainty and confidence come from the two-marker model
    (:mod:`.joint`), the distance from the prediction and, after the last round, the
    distance from the reprojection of the statistical model fitted to the final ends
    (whose robust loss down-weights a gross end; :mod:`.confidence`).
