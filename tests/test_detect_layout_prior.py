@@ -95,3 +95,10 @@ def test_with_the_pair_search_and_the_prior_off_the_second_pass_is_the_fifth_rou
 def test_bad_layout_prior_settings_are_refused(change):
     with pytest.raises(InputError, match=next(iter(change))):
         ReidentifySettings(**change)
+
+
+def test_a_malformed_layout_prior_is_refused():
+    with pytest.raises(InputError, match="expected predicted_px"):
+        LayoutPrior(np.zeros((2, 2)), np.ones(1), 1.0)
+    with pytest.raises(InputError, match="every sd > 0"):
+        LayoutPrior(np.zeros((1, 2, 2)), np.zeros(1), 1.0)

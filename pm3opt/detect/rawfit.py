@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr
 
+from ..errors import InputError
 from .endpoints import median
 from .joint import _pixels_near
 
@@ -94,6 +95,15 @@ class LayoutPrior:
     predicted_px: FloatArray
     sd_px: FloatArray
     offset_sd_px: float
+
+    def __post_init__(self) -> None:
+        ends = np.asarray(self.predicted_px, dtype=float)
+        sd = np.asarray(self.sd_px, dtype=float)
+        if ends.ndim != 3 or ends.shape[1:] != (2, 2) or sd.shape != (ends.shape[0],):
+            raise InputError(f"layout prior: expected predicted_px (m, 2, 2) and sd_px (m,), got "
+                             f"{ends.shape} and {sd.shape}")  # fmt: skip
+        if not (np.all(np.isfinite(ends)) and np.all(sd > 0) and self.offset_sd_px > 0):
+            raise InputError("layout prior: predicted_px must be finite and every sd > 0")
 
     def rows(self, m: int) -> tuple[FloatArray, FloatArray]:
         """The prior's terms as ``(A, b)``, residuals ``(A e - b) / sd`` with ``e`` the ends
