@@ -56,6 +56,11 @@ COMPONENTS = ("t_lr", "t_ap", "t_si", "rot_lr", "rot_ap", "rot_si")
 SPACINGS = ((60, 0.5, 0), (40, 3.0, 100))
 #: Seeds used by earlier choices or reports (tuning image arcs, harness arcs): refused here.
 USED_SEEDS = frozenset(range(100, 200)) | {40, 60}
+#: Seeds reserved for tuning arcs with their own motions (``--tuning``: 0.5 s at 300-399, 3 s at 400-499);
+#: refused for held-out runs, and tuning runs allow nothing else.
+TUNING_SEEDS = frozenset(range(300, 500))
+#: The held-out seeds of the report (0.5 s at 5000-5099, 3 s at 5100-5199): refused for tuning runs.
+HELD_OUT_FIRST_SEED = 5000
 
 
 @dataclass(frozen=True)
@@ -353,24 +358,45 @@ def plot(path: Path, groups: dict[str, list[dict[str, Any]]]) -> None:
     plt.close(fig)
 
 
+def check_seeds(arcs: int, first_seed: int, tuning: bool) -> str | None:
+    """Why these arcs' seeds may not be used (None when they may): tuning runs only within
+    :data:`TUNING_SEEDS`, other runs never on :data:`USED_SEEDS` or the tuning seeds."""
+    if arcs < 1:
+        return "--arcs must be >= 1"
+    seeds = {first_seed + off + k for _, _, off in SPACINGS for k in range(arcs)}
+    if tuning and not seeds <= TUNING_SEEDS:
+        return "with --tuning the seeds must lie within the reserved tuning range 300-499 (--arcs at most 100)"
+    if not tuning and (seeds & (USED_SEEDS | TUNING_SEEDS) or min(seeds) < 0):
+        return "the seeds must avoid 40, 60, 100-199 and the tuning range 300-499 (used for choices)"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--arcs", type=int, default=10, help="arcs per spacing (default 10)")
     parser.add_argument(
-        "--first-seed", type=int, default=5000,
-        help="seed of the first 0.5 s arc (default 5000; the 3 s arcs start 100 later); seeds 40, 60 and 100-199 "
-        "(the harness's and the tuning arcs) are refused",
+        "--first-seed", type=int,
+        help="seed of the first 0.5 s arc (default 5000, with --tuning 300; the 3 s arcs start 100 later); seeds "
+        "40, 60 and 100-199 (the harness's and the old tuning arcs) are refused, and 300-499 unless --tuning",
+    )  # fmt: skip
+    parser.add_argument(
+        "--tuning", action="store_true",
+        help="tuning arcs: seeds only within the reserved tuning range 300-499 (0.5 s at 300+, 3 s at 400+), "
+        "never the harness's or the held-out ones; for choices, not for reports",
     )  # fmt: skip
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
     parser.add_argument("--figure", type=Path, help="draw error against true rotation RMS to this PNG")
     parser.add_argument("--json", type=Path, help="also write every figure here")
     args = parser.parse_args(argv)
-    seeds = {args.first_seed + off + k for _, _, off in SPACINGS for k in range(args.arcs)}
-    if args.arcs < 1 or seeds & USED_SEEDS or min(seeds) < 0:
-        parser.error("--arcs must be >= 1 and the seeds must avoid 40, 60 and 100-199 (used for choices)")
+    if args.first_seed is None:
+        args.first_seed = 300 if args.tuning else HELD_OUT_FIRST_SEED
+    error = check_seeds(args.arcs, args.first_seed, args.tuning)
+    if error:
+        parser.error(error)
     start = time.perf_counter()
     groups = run_study(args.arcs, args.first_seed, args.work)
-    print(f"Held-out image arcs: {args.arcs} per spacing, seeds {args.first_seed}+ (0.5 s, 60 projections) and "
+    kind = "Tuning" if args.tuning else "Held-out"
+    print(f"{kind} image arcs: {args.arcs} per spacing, seeds {args.first_seed}+ (0.5 s, 60 projections) and "
           f"{args.first_seed + 100}+ (3 s, 40 projections)")  # fmt: skip
     print_arcs(groups)
     summary = print_summary(groups)

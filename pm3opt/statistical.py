@@ -144,7 +144,9 @@ __all__ = [
     "estimate_rotation_gaussian",
     "fit_model",
     "fit_statistical",
+    "frame_residual_ratios",
     "layout_gauge_basis",
+    "reported_standard_deviations",
     "rotation_prior_terms",
     "statistical_problem",
 ]
@@ -1279,7 +1281,8 @@ def _finish_fit(
     }
     laplace = pose_standard_deviations(final, result, gaussian.noise_mm)
     ratio = (extra or {}).get("rotation_prior") or {}
-    sd = calibrated_standard_deviations(laplace, np.asarray(ratio.get("axis_spread_ratio", np.ones(3))))
+    axis_ratio = np.asarray(ratio.get("axis_spread_ratio", np.ones(3)))
+    sd = reported_standard_deviations(final, result, gaussian.noise_mm, axis_ratio, settings.robust_threshold)
     full = replace(
         result, seconds=seconds, info={**result.info, **info},
         log=(*result.log, f"statistical model: sigma_d {gaussian.noise_mm:.4f} mm, {rounds} rounds"),
@@ -1289,19 +1292,22 @@ def _finish_fit(
 
 
 #: Per component (``t_lr, t_ap, t_si, rot_lr, rot_ap, rot_si``), the empirical factor on the
-#: statistical model's sd, chosen on tuning simulations only (``benchmarks/calibration_study.py``:
-#: the ray-level families of seeds 100-149 and the harness generator's image arcs rendered
-#: with seeds 100-109; checked on the ray-level seeds 150-199): per component, the factor
-#: (step 0.01) that puts the most tuning families' 2-sd coverage within 90-98 %, ties broken
-#: by the squared distance from 94 %. The Laplace posterior of a model whose weights were
-#: learnt is not the estimate's error distribution (docs/accuracy.md, "Per-frame
-#: uncertainty"); these are the remainder after the axis-spread term, said to be empirical.
-SD_CALIBRATION = (1.07, 0.94, 1.11, 0.94, 0.84, 0.85)
+#: statistical model's sd (after the curvature Hessian, the axis-spread term and the per-frame
+#: residual widening of :func:`reported_standard_deviations`), chosen on tuning material only
+#: (``benchmarks/sd_rechoice_study.py``: the ray-level families of seeds 100-149 and rendered
+#: image arcs with their own seeded motions, tuning seeds 300-309 at 0.5 s and 400-409 at 3 s,
+#: first and second pass): per component, the factor (step 0.01) that puts the most tuning
+#: families' 2-sd coverage within 90-98 %, ties broken by the squared distance from 94 %. The
+#: Laplace posterior of a model whose weights were learnt is not the estimate's error
+#: distribution (docs/accuracy.md, "Per-frame uncertainty"); these factors are empirical.
+SD_CALIBRATION = (0.72, 0.71, 0.74, 0.70, 0.65, 0.75)
 
 
-def calibrated_standard_deviations(laplace_sd: FloatArray, axis_spread_ratio: FloatArray) -> FloatArray:
-    """The reported sd (N, 6): the Laplace sd, the rotations widened where the prior is too tight, times
-    :data:`SD_CALIBRATION`.
+def calibrated_standard_deviations(
+    laplace_sd: FloatArray, axis_spread_ratio: FloatArray, frame_ratio: FloatArray | None = None
+) -> FloatArray:
+    """The reported sd (N, 6) from a Laplace sd: the rotations widened where the prior is too tight, each
+    frame widened by its residual, times :data:`SD_CALIBRATION`.
 
     Along rotation axis ``a`` the variance is multiplied by ``max(r_a, 1)``, ``r_a``
     :func:`axis_spread_ratio`: for a scalar Gaussian shrinkage problem (data information
@@ -1309,15 +1315,61 @@ def calibrated_standard_deviations(laplace_sd: FloatArray, axis_spread_ratio: Fl
     mean squared error is ``var + r (post - var)`` with ``post`` the Laplace variance and
     ``var`` its noise part, at most ``r post``. Axes the model holds looser than the learnt
     coupling says (``r_a < 1``) are not narrowed (on the tuning arcs that narrowed them too much).
+    Frame ``k``'s variance is multiplied by ``max(1, frame_ratio_k)`` (its Birge ratio,
+    :func:`frame_residual_ratios`): a frame whose rays the solution misses by more than the
+    noise level says (a grossly wrong end, down-weighted but not gone) is less certain than
+    the Hessian, which sees the end only through its robust weight, says.
 
     Parameters
     ----------
     laplace_sd : ndarray, shape (N, 6)
-        :func:`pm3opt.uncertainty.pose_standard_deviations`.
+        :func:`pm3opt.uncertainty.pose_standard_deviations` (or with the curvature blocks).
     axis_spread_ratio : ndarray, shape (3,)
+    frame_ratio : ndarray, shape (N,), optional
+        No per-frame widening when None.
     """
     widen = np.concatenate([np.ones(3), np.sqrt(np.maximum(np.asarray(axis_spread_ratio, dtype=float), 1.0))])
-    return np.asarray(laplace_sd * widen * np.asarray(SD_CALIBRATION))
+    sd = laplace_sd * widen * np.asarray(SD_CALIBRATION)
+    if frame_ratio is not None:
+        sd = sd * np.sqrt(np.maximum(np.asarray(frame_ratio, dtype=float), 1.0))[:, None]
+    return np.asarray(sd)
+
+
+def reported_standard_deviations(
+    final: Problem, result: Result, noise_mm: float, axis_spread_ratio: FloatArray, robust_threshold: float
+) -> FloatArray:
+    """The statistical model's reported sd (N, 6) at its solution ``result`` of ``final`` (with the virtual points).
+
+    The Laplace sd with the Cauchy loss's curvature in place of its IRLS weight in the
+    Hessian (:func:`pm3opt.uncertainty.robust_curvature_blocks`, scale ``robust_threshold
+    sigma_d``), then :func:`calibrated_standard_deviations` with each frame's robust-weighted
+    Birge ratio (:func:`frame_residual_ratios`). The estimate is not touched.
+    """
+    from .uncertainty import covariance_standard_deviations, pose_covariances, robust_curvature_blocks
+
+    curvature = robust_curvature_blocks(final, result, float(robust_threshold) * noise_mm)
+    curved = covariance_standard_deviations(pose_covariances(final, result, noise_mm, curvature))
+    return calibrated_standard_deviations(curved, axis_spread_ratio, frame_residual_ratios(final, result, noise_mm))
+
+
+def frame_residual_ratios(problem: Problem, result: Result, noise_mm: float, *, weighted: bool = True) -> FloatArray:
+    """Per frame, the Birge ratio ``chi2_k / dof_k`` of its data residual, shape (N,).
+
+    ``chi2_k = sum_i d_ki |P_ki (y_ki - s_k)|^2 / sigma_d^2`` over the frame's detected rays
+    (``d_ki`` the robust weights, or 1 with ``weighted=False``) and ``dof_k = 2 n_k - 6``
+    (``n_k`` the rays used; ``2 n_k`` with fewer than three, at least 1), as
+    :func:`residual_noise_mm` counts them: about 1 on a frame the model fits as well as the
+    arc's noise level says, far above where an end is grossly wrong.
+    """
+    used = problem.mask & (problem.data_weights > 0)
+    rel = result.points_mm[:, : problem.n_points] - problem.sources_mm[:, None, :]
+    u = problem.directions
+    perp = rel - np.einsum("kia,kia->ki", rel, u)[..., None] * u
+    weights = problem.data_weights if weighted else np.ones_like(problem.data_weights)
+    chi2 = np.sum(np.where(used, weights * np.sum(perp * perp, axis=-1), 0.0), axis=1) / float(noise_mm) ** 2
+    n_used = used.sum(axis=1)
+    dof = np.maximum(np.where(n_used >= 3, 2 * n_used - 6, 2 * n_used), 1)
+    return np.asarray(chi2 / dof)
 
 
 def residual_noise_mm(problem: Problem, result: Result) -> float:

@@ -51,6 +51,7 @@ __all__ = [
     "learnt_mean_covariances",
     "pose_covariances",
     "pose_standard_deviations",
+    "robust_curvature_blocks",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -82,7 +83,9 @@ def _to_patient_axes(result: Result, blocks: FloatArray) -> FloatArray:
     return np.asarray(rot @ blocks @ rot.transpose(0, 2, 1))
 
 
-def pose_covariances(problem: Problem, result: Result, noise_mm: float) -> FloatArray:
+def pose_covariances(
+    problem: Problem, result: Result, noise_mm: float, point_blocks: FloatArray | None = None
+) -> FloatArray:
     """Marginal covariances of each frame's pose (the Laplace posterior ``sigma_d^2 H^-1``), shape (N, 6, 6).
 
     Order ``(rot_lr, rot_ap, rot_si)`` in rad (a small rotation about the patient axes)
@@ -95,10 +98,19 @@ def pose_covariances(problem: Problem, result: Result, noise_mm: float) -> Float
     result : Result
     noise_mm : float
         ``sigma_d``.
+    point_blocks : ndarray, shape (N, n, 3, 3), optional
+        Added to the Hessian's per-point blocks (:func:`robust_curvature_blocks`); the exact
+        (else Gauss–Newton) Hessian alone when None.
     """
     _check_noise(noise_mm)
     a = 3 * problem.n_points
-    inverse = _hessian_blocks(problem, result)[3]
+    _, diagonal, upper, inverse = _hessian_blocks(problem, result)
+    if point_blocks is not None:
+        try:
+            with single_threaded_blas():
+                inverse = block_tridiagonal_inverse_diagonal(_on_points(diagonal, point_blocks), upper)
+        except LinAlgError:
+            pass  # the correction made H indefinite: keep the fixed-weight Hessian's inverse
     return float(noise_mm) ** 2 * _to_patient_axes(result, inverse[:, a:, a:])
 
 
@@ -121,6 +133,31 @@ def covariance_standard_deviations(covariances: FloatArray) -> FloatArray:
     var = np.einsum("kaa->ka", covariances)
     sd = np.sqrt(np.maximum(var, 0.0))
     return np.concatenate([sd[:, 3:], np.degrees(sd[:, :3])], axis=1)
+
+
+def robust_curvature_blocks(problem: Problem, result: Result, scale_mm: float) -> FloatArray:
+    """The Cauchy loss's curvature in place of its IRLS weight, as per-point corrections (N, n, 3, 3) of ``H``.
+
+    The data term ``d_ki |P_ki (y_ki - s_k)|^2`` of the fixed-weight problem stands for the
+    robust loss ``2 rho(r_ki)``, ``rho(r) = c^2 / 2 log(1 + r^2 / c^2)`` (``c = scale_mm``,
+    the robust threshold times ``sigma_d``), whose IRLS weight is ``w = rho'(r) / r =
+    1 / (1 + r^2 / c^2)``. The Hessian of ``rho(|P v|)`` is ``w P + (rho'' - w) n n^T``
+    (``n`` the unit residual), ``rho'' = (1 - r^2 / c^2) / (1 + r^2 / c^2)^2``, below ``w``
+    along the residual for every ``r > 0``. Returned: that Hessian, ``rho''`` clipped at 0
+    (a positive semi-definite term), minus the problem's ``d_ki P_ki``, on the detected rays.
+    """
+    rel = result.points_mm - problem.sources_mm[:, None, :]
+    u = problem.directions
+    perp = rel - np.einsum("kia,kia->ki", rel, u)[..., None] * u
+    r2 = np.einsum("kia,kia->ki", perp, perp)
+    q = r2 / float(scale_mm) ** 2
+    weight = 1.0 / (1.0 + q)
+    curvature = np.maximum((1.0 - q) / (1.0 + q) ** 2, 0.0)
+    unit = perp / np.sqrt(np.maximum(r2, 1e-300))[..., None]
+    projector = np.eye(3) - np.einsum("kia,kib->kiab", u, u)
+    blocks = (weight - problem.data_weights)[..., None, None] * projector
+    blocks += (curvature - weight)[..., None, None] * np.einsum("kia,kib->kiab", unit, unit)
+    return np.where(problem.mask[..., None, None], blocks, 0.0)
 
 
 def _data_projectors(problem: Problem, power: float) -> FloatArray:

@@ -94,3 +94,15 @@ def test_a_six_frame_arc_runs_end_to_end(tmp_path, capsys):
     study.plot(tmp_path / "f.png", groups)
     assert (tmp_path / "f.png").stat().st_size > 0
     assert "0.5 s, second pass" in capsys.readouterr().out
+
+
+def test_tuning_runs_use_only_the_reserved_seeds_and_held_out_runs_never_them():
+    assert study.check_seeds(10, 300, tuning=True) is None  # 300-309 and 400-409
+    assert study.check_seeds(10, 5000, tuning=False) is None
+    assert study.check_seeds(10, 5000, tuning=True)  # held-out seeds refused for tuning
+    assert study.check_seeds(10, 100, tuning=True)  # the old tuning arcs' and harness seeds too
+    assert study.check_seeds(10, 300, tuning=False)  # tuning seeds refused for a held-out report
+    assert study.check_seeds(10, 395, tuning=True)  # 0.5 s arcs would run into the 3 s range's end: 495-504
+    assert study.check_seeds(0, 5000, tuning=False)
+    with pytest.raises(SystemExit):
+        study.main(["--tuning", "--first-seed", "5000", "--arcs", "1"])

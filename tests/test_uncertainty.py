@@ -10,7 +10,13 @@ from scipy.spatial.transform import Rotation
 
 from pm3opt.errors import InputError
 from pm3opt.simulate import simulate
-from pm3opt.statistical import SD_CALIBRATION, calibrated_standard_deviations, fit_model
+from pm3opt.statistical import (
+    SD_CALIBRATION,
+    calibrated_standard_deviations,
+    fit_model,
+    frame_residual_ratios,
+    reported_standard_deviations,
+)
 from pm3opt.uncertainty import (
     _data_projectors,
     _hessian_blocks,
@@ -94,7 +100,8 @@ def test_the_estimate_and_the_laplace_sd_are_unchanged_by_the_calibration():
         np.testing.assert_allclose(fit.result.points_mm, saved[key + "_points_mm"], rtol=0, atol=1e-7)
         np.testing.assert_allclose(fit.pose_sd_laplace, saved[key + "_laplace_sd"], rtol=1e-7)
         ratio = np.asarray((fit.info["rotation_prior"] or {}).get("axis_spread_ratio", np.ones(3)))
-        np.testing.assert_allclose(fit.pose_sd, calibrated_standard_deviations(saved[key + "_laplace_sd"], ratio))
+        reported = reported_standard_deviations(fit.problem, fit.final_result, fit.noise_mm, ratio, 3.0)
+        np.testing.assert_allclose(fit.pose_sd, reported)
 
 
 def test_calibration_widens_only_the_axes_held_too_tight():
@@ -172,3 +179,69 @@ def test_covariances_refuse_a_noise_level_that_is_not_positive(small_fit):
             pose_covariances(small_fit.problem, small_fit.final_result, bad)
         with pytest.raises(InputError, match="noise_mm must be positive"):
             covariance_parts(small_fit.problem, small_fit.final_result, bad)
+
+
+def _with_gross_end(problem, frame: int, point: int, angle_rad: float):
+    """The problem with one ray turned by ``angle_rad`` (a miss of about angle x 1000 mm at the marker)."""
+    from dataclasses import replace
+
+    directions = problem.directions.copy()
+    u = directions[frame, point]
+    side = np.cross(u, [0.0, 0.0, 1.0])
+    directions[frame, point] = np.cos(angle_rad) * u + np.sin(angle_rad) * side / np.linalg.norm(side)
+    return replace(problem, directions=directions)
+
+
+def test_a_frame_with_a_gross_end_gets_a_wider_sd_and_exact_data_no_widening():
+    """The per-frame Birge widening: a planted 5 mm miss on frame 4 widens that frame's reported sd beyond
+    what the Laplace sd alone (which also grows, through sigma_d and the robust weight) give; exact rays
+    have every frame's ratio below 1, so the widening does nothing there."""
+    problem = simulate("TRM", noise_mm=0.388, seed=100, n_frames=10).problem
+    clean = fit_model(problem, "statistical")
+    gross = fit_model(_with_gross_end(problem, 4, 0, 5e-3), "statistical")
+    ratios = {k: frame_residual_ratios(f.problem, f.final_result, f.noise_mm) for k, f in (("c", clean), ("g", gross))}
+    assert ratios["g"][4] > 3.0 * max(ratios["c"][4], 1.0)  # the frame's residual says it is off
+    widening = {k: f.pose_sd / f.pose_sd_laplace for k, f in (("c", clean), ("g", gross))}
+    assert np.all(widening["g"][4] > 1.5 * widening["c"][4])
+    assert np.all(gross.pose_sd[4] > clean.pose_sd[4])
+    exact = fit_model(simulate("TRM", noise_mm=0.0, seed=100, n_frames=10).problem, "statistical")
+    assert np.all(frame_residual_ratios(exact.problem, exact.final_result, exact.noise_mm) < 1.0)
+    ratio = np.asarray((exact.info["rotation_prior"] or {}).get("axis_spread_ratio", np.ones(3)))
+    from pm3opt.uncertainty import covariance_standard_deviations, robust_curvature_blocks
+
+    final, solution, noise = exact.problem, exact.final_result, exact.noise_mm
+    curvature = robust_curvature_blocks(final, solution, 3.0 * noise)
+    curved = covariance_standard_deviations(pose_covariances(final, solution, noise, curvature))
+    np.testing.assert_allclose(exact.pose_sd, calibrated_standard_deviations(curved, ratio), rtol=1e-12)
+
+
+def test_calibration_widens_each_frame_by_its_birge_ratio_above_one():
+    laplace = np.ones((3, 6))
+    plain = calibrated_standard_deviations(laplace, np.ones(3))
+    frames = calibrated_standard_deviations(laplace, np.ones(3), np.array([0.2, 1.0, 9.0]))
+    np.testing.assert_allclose(frames[:2], plain[:2])
+    np.testing.assert_allclose(frames[2], 3.0 * plain[2])
+
+
+def test_the_cauchy_curvature_blocks_are_the_loss_hessian_minus_the_weighted_projector(small_fit):
+    """Per ray, the block plus ``d P`` is the numeric Hessian of ``rho(|P (y - s)|)`` (Cauchy, scale c)."""
+    from pm3opt.uncertainty import robust_curvature_blocks
+
+    p, r = small_fit.problem, small_fit.final_result
+    scale = 0.05  # well below the residuals of some rays: their curvature is clipped at 0, others not
+    blocks = robust_curvature_blocks(p, r, scale)
+    u, s = p.directions[2, 1], p.sources_mm[2]
+
+    def rho(y):
+        v = y - s
+        perp = v - (v @ u) * u
+        return 0.5 * scale**2 * np.log1p(perp @ perp / scale**2)
+
+    y0, h = r.points_mm[2, 1], 1e-4
+    numeric = np.array([[(rho(y0 + h * (e + f)) - rho(y0 + h * (e - f)) - rho(y0 - h * (e - f)) + rho(y0 - h * (e + f)))
+                         / (4 * h * h) for f in np.eye(3)] for e in np.eye(3)])  # fmt: skip
+    exact = np.maximum(np.linalg.eigvalsh(numeric), 0.0)  # rho'' clipped at 0, as the blocks do
+    projector = np.eye(3) - np.outer(u, u)
+    mine = np.linalg.eigvalsh(blocks[2, 1] + p.data_weights[2, 1] * projector)
+    np.testing.assert_allclose(np.sort(mine), np.sort(exact), atol=1e-6)
+    assert np.all(blocks[~p.mask] == 0.0)

@@ -1,0 +1,180 @@
+"""Re-choice of the statistical model's sd calibration on tuning material only (issue 15).
+
+Tuning material: Simulation II's TRM at the four paper noise levels and the ray-level
+copies of the harness's image-arc motion (``calibration_study.ray_cases``, seeds 100-149),
+and rendered image arcs **with their own seeded motions** from the reserved tuning range of
+``image_arc_study.py`` (0.5 s x 60 projections at seeds 300, 301, ...; 3 s x 40 at 400, 401,
+...), each identified by the first and by the second pass. No held-out seed is used.
+
+For every fit it forms the candidate sd before the per-component factors (all with the
+axis-spread term of :func:`pm3opt.statistical.calibrated_standard_deviations`):
+
+- ``laplace``: the Laplace sd (the current reported sd's base);
+- ``birge weighted`` / ``birge raw``: the variance times ``max(1, chi2_k / dof_k)``, the
+  frame's Birge ratio (:func:`pm3opt.statistical.frame_residual_ratios`, robust-weighted or
+  unweighted squared ray distances);
+- ``curvature``: the Laplace sd with the Cauchy loss's curvature in place of its IRLS weight
+  in the Hessian (:func:`pm3opt.uncertainty.robust_curvature_blocks`);
+- ``curvature, birge ...``: both.
+
+Per candidate it chooses the per-component factors as ``SD_CALIBRATION`` was chosen (step
+0.01, the most tuning families within 90-98 % 2-sd coverage, ties by the squared distance
+from 94 %), over all families, and prints the coverage per family with them, the count
+within 90-98 % and Simulation II's count alone; also the current reported sd
+(``SD_CALIBRATION`` as it is) for comparison.
+
+Usage (from the repository root; the image arcs rendered by
+``image_arc_study.py --tuning`` into the same ``--work``)::
+
+    nice -n 15 python benchmarks/sd_rechoice_study.py [--seeds 50] [--arcs 10] [--work DIR] [--cache FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from pm3opt.problem import Problem
+from pm3opt.statistical import SD_CALIBRATION, ModelFit, StatisticalSettings, fit_model, frame_residual_ratios
+from pm3opt.uncertainty import covariance_standard_deviations, pose_covariances, robust_curvature_blocks
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from accuracy_harness import pose_errors
+from calibration_study import COMPONENTS, ray_cases
+from image_arc_study import SPACINGS, TUNING_SEEDS, arc_cases, seeded_motion
+
+CANDIDATES = ("laplace", "birge weighted", "birge raw", "birge weighted q95", "birge raw q95", "curvature",
+              "curvature, birge weighted", "curvature, birge raw", "curvature, birge weighted q95",
+              "curvature, birge raw q95")  # fmt: skip
+FACTORS = np.round(np.arange(0.5, 2.505, 0.01), 2)
+
+
+def tuning_image_cases(arcs: int, work: Path) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray]]:
+    """(family, problem, true rotations, true translations) of the seeded tuning image arcs, both passes."""
+    for n_frames, interval, offset in SPACINGS:
+        for k in range(arcs):
+            seed = 300 + offset + k
+            assert seed in TUNING_SEEDS
+            motion = seeded_motion(seed, n_frames, interval)
+            cases = arc_cases(work / f"arc-{interval:g}s-seed{seed}", motion, f"{interval:g} s seed {seed}")
+            for label, (case, _) in cases.items():
+                assert case.truth_rotations is not None and case.truth_translations_mm is not None
+                yield f"tuning images {interval:g} s, {label}", case.problem, case.truth_rotations, \
+                    case.truth_translations_mm  # fmt: skip
+
+
+def candidate_bases(fit: ModelFit) -> dict[str, np.ndarray]:
+    """Per candidate the sd before the per-component factors, (N, 6) in the contract's order."""
+    assert fit.pose_sd_laplace is not None and fit.final_result is not None
+    ratio = np.asarray((fit.info.get("rotation_prior") or {}).get("axis_spread_ratio", np.ones(3)))
+    axis = np.sqrt(np.maximum(np.concatenate([np.ones(3), ratio]), 1.0))
+    final, solution, noise = fit.problem, fit.final_result, fit.noise_mm
+    scale = StatisticalSettings().robust_threshold * noise
+    curved = covariance_standard_deviations(
+        pose_covariances(final, solution, noise, robust_curvature_blocks(final, solution, scale))
+    )
+    weighted = frame_residual_ratios(final, solution, noise)
+    raw = frame_residual_ratios(final, solution, noise, weighted=False)
+    q95 = 5.991 / 2.0  # the 95 % quantile of chi2 with 2 degrees of freedom over 2 (four rays, six pose unknowns)
+    birge = {
+        "birge weighted": np.sqrt(np.maximum(weighted, 1.0))[:, None],
+        "birge raw": np.sqrt(np.maximum(raw, 1.0))[:, None],
+        "birge weighted q95": np.sqrt(np.maximum(weighted / q95, 1.0))[:, None],
+        "birge raw q95": np.sqrt(np.maximum(raw / q95, 1.0))[:, None],
+    }
+    out = {"laplace": fit.pose_sd_laplace * axis, "curvature": curved * axis}
+    for key, widen in birge.items():
+        out[key] = fit.pose_sd_laplace * axis * widen
+        out[f"curvature, {key}"] = curved * axis * widen
+    return out
+
+
+def coverage(rows: list[tuple[np.ndarray, np.ndarray]], factors: np.ndarray) -> np.ndarray:
+    """2-sd coverage % per component over the frames of a family's fits, (6,)."""
+    err = np.concatenate([e for e, _ in rows])
+    sd = np.concatenate([s for _, s in rows]) * factors
+    return np.asarray(100.0 * np.mean(np.abs(err) <= 2.0 * sd, axis=0))
+
+
+def choose_factors(families: dict[str, list[tuple[np.ndarray, np.ndarray]]]) -> np.ndarray:
+    """Per component the factor (step 0.01) with the most families within 90-98 %, ties by distance from 94 %."""
+    z = {f: np.abs(np.concatenate([e for e, _ in rows]) / np.concatenate([s for _, s in rows]))
+         for f, rows in families.items()}  # fmt: skip
+    chosen = np.ones(6)
+    for c in range(6):
+        best: tuple[float, float] | None = None
+        for factor in FACTORS:
+            cover = np.array([100.0 * np.mean(v[:, c] <= 2.0 * factor) for v in z.values()])
+            score = (-float(np.sum((cover >= 90.0) & (cover <= 98.0))), float(np.sum((cover - 94.0) ** 2)))
+            if best is None or score < best:
+                best, chosen[c] = score, factor
+    return chosen
+
+
+def collect(
+    cases: Iterator[tuple[str, Problem, np.ndarray, np.ndarray]],
+) -> list[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
+    """(family, errors, candidate bases) of every tuning fit."""
+    out = []
+    for family, problem, rotations, translations in cases:
+        fit = fit_model(problem, "statistical")
+        out.append((family, pose_errors(fit.result, rotations, translations), candidate_bases(fit)))
+    return out
+
+
+def report(fits: list[tuple[str, np.ndarray, dict[str, np.ndarray]]]) -> None:
+    """Per candidate: the chosen factors and each family's coverage with them."""
+    names = list(dict.fromkeys(f for f, _, _ in fits))
+    trm = [f for f in names if f.startswith("TRM")]
+    settings = [("current reported (SD_CALIBRATION as is)", "laplace", np.asarray(SD_CALIBRATION))]
+    settings += [(f"{c}, factors re-chosen", c, None) for c in CANDIDATES]
+    for title, key, factors in settings:
+        families = {f: [(e, b[key]) for g, e, b in fits if g == f] for f in names}
+        factors = choose_factors(families) if factors is None else factors
+        covers = {f: coverage(rows, factors) for f, rows in families.items()}
+        within = {f: int(np.sum((v >= 90.0) & (v <= 98.0))) for f, v in covers.items()}
+        print(f"\n{title}: factors {' '.join(f'{x:.2f}' for x in factors)}; within 90-98 %: "
+              f"{sum(within.values())} of {6 * len(names)} (Simulation II {sum(within[f] for f in trm)} of "
+              f"{6 * len(trm)})")  # fmt: skip
+        print(f"  {'family':<36}" + "".join(f"{c:>8}" for c in COMPONENTS))
+        for f, v in covers.items():
+            print(f"  {f:<36}" + "".join(f"{x:>8.1f}" for x in v) + f"   {within[f]} of 6")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=50, help="ray-level tuning seeds 100, 101, ... (default 50)")
+    parser.add_argument("--arcs", type=int, default=10, help="tuning image arcs per spacing (default 10)")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument(
+        "--cache", type=Path,
+        help="keep the fits' errors and candidates in CACHE-ray-S.pkl and CACHE-images-A.pkl (re-used if present)",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
+    if not (1 <= args.seeds <= 100 and 0 <= args.arcs <= 100):
+        parser.error("--seeds must lie in 1-100 (tuning seeds 100-199) and --arcs in 0-100")
+    fits = []
+    for part, cases in (("ray", lambda: ray_cases(range(100, 100 + args.seeds))),
+                        ("images", lambda: tuning_image_cases(args.arcs, args.work))):  # fmt: skip
+        size = args.seeds if part == "ray" else args.arcs
+        saved = None if args.cache is None else args.cache.with_name(f"{args.cache.name}-{part}-{size}.pkl")
+        if saved is not None and saved.exists():
+            fits += pickle.loads(saved.read_bytes())
+            continue
+        new = collect(cases()) if size else []
+        if saved is not None:
+            saved.write_bytes(pickle.dumps(new))
+        fits += new
+    print(f"Tuning material: ray-level seeds 100-{99 + args.seeds}, seeded image arcs 300-{299 + args.arcs} (0.5 s) "
+          f"and 400-{399 + args.arcs} (3 s), first and second pass")  # fmt: skip
+    report(fits)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
