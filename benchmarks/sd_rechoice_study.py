@@ -20,8 +20,9 @@ axis-spread term of :func:`pm3opt.statistical.calibrated_standard_deviations`):
 Per candidate it chooses the per-component factors as ``SD_CALIBRATION`` was chosen (step
 0.01, the most tuning families within 90-98 % 2-sd coverage, ties by the squared distance
 from 94 %), over all families, and prints the coverage per family with them, the count
-within 90-98 % and Simulation II's count alone; also the current reported sd
-(``SD_CALIBRATION`` as it is) for comparison.
+within 90-98 % and Simulation II's count alone; also the sd reported before the re-choice
+(the Laplace sd with ``SD_CALIBRATION_BEFORE``) and as reported now (``curvature, birge
+weighted`` with ``SD_CALIBRATION``, the candidate kept) for comparison.
 
 Usage (from the repository root; the image arcs rendered by
 ``image_arc_study.py --tuning`` into the same ``--work``)::
@@ -51,6 +52,8 @@ from image_arc_study import SPACINGS, TUNING_SEEDS, arc_cases, seeded_motion
 CANDIDATES = ("laplace", "birge weighted", "birge raw", "birge weighted q95", "birge raw q95", "curvature",
               "curvature, birge weighted", "curvature, birge raw", "curvature, birge weighted q95",
               "curvature, birge raw q95")  # fmt: skip
+#: The factors on the Laplace sd (with the axis-spread term) before this re-choice, for comparison.
+SD_CALIBRATION_BEFORE = (1.07, 0.94, 1.11, 0.94, 0.84, 0.85)
 FACTORS = np.round(np.arange(0.5, 2.505, 0.01), 2)
 
 
@@ -131,7 +134,9 @@ def report(fits: list[tuple[str, np.ndarray, dict[str, np.ndarray]]]) -> None:
     """Per candidate: the chosen factors and each family's coverage with them."""
     names = list(dict.fromkeys(f for f, _, _ in fits))
     trm = [f for f in names if f.startswith("TRM")]
-    settings = [("current reported (SD_CALIBRATION as is)", "laplace", np.asarray(SD_CALIBRATION))]
+    settings = [("before (the Laplace sd, SD_CALIBRATION of before)", "laplace", np.asarray(SD_CALIBRATION_BEFORE)),
+                ("reported (curvature, birge weighted, SD_CALIBRATION)", "curvature, birge weighted",
+                 np.asarray(SD_CALIBRATION))]  # fmt: skip
     settings += [(f"{c}, factors re-chosen", c, None) for c in CANDIDATES]
     for title, key, factors in settings:
         families = {f: [(e, b[key]) for g, e, b in fits if g == f] for f in names}

@@ -106,8 +106,8 @@ Python API (for online use)
 fixed-weight problem, ``fit.result`` its solution (a :class:`~pm3opt.result.Result`),
 ``fit.pose_sd`` the per-frame standard deviations (N, 6) in the contract's order
 ``t_lr, t_ap, t_si`` (mm), ``rot_lr, rot_ap, rot_si`` (deg), calibrated
-(:func:`calibrated_standard_deviations`; ``fit.pose_sd_laplace`` the Laplace sd they come
-from), ``fit.noise_mm`` the ``sigma_d`` they are scaled with, ``fit.info`` the estimated weights.
+(:func:`reported_standard_deviations`; ``fit.pose_sd_laplace`` the plain Laplace sd),
+``fit.noise_mm`` the ``sigma_d`` they are scaled with, ``fit.info`` the estimated weights.
 ``estimate_pose_gaussian(problem, rotations)`` and ``statistical_problem(problem, model, ...)``
 are the two halves of one round, for a caller that runs its own loop (for example on a
 sliding window). ``pose_covariances(problem, result, noise_mm)`` gives the per-frame 6 x 6
@@ -1263,8 +1263,6 @@ def _finish_fit(
     seconds: float,
     extra: dict[str, Any] | None = None,
 ) -> ModelFit:
-    from .uncertainty import pose_standard_deviations
-
     info = {
         "model": name,
         "noise_mm": gaussian.noise_mm,
@@ -1279,10 +1277,9 @@ def _finish_fit(
         "settings": {k: float(v) for k, v in vars(settings).items()},
         **(extra or {}),
     }
-    laplace = pose_standard_deviations(final, result, gaussian.noise_mm)
     ratio = (extra or {}).get("rotation_prior") or {}
     axis_ratio = np.asarray(ratio.get("axis_spread_ratio", np.ones(3)))
-    sd = reported_standard_deviations(final, result, gaussian.noise_mm, axis_ratio, settings.robust_threshold)
+    laplace, sd = _laplace_and_reported_sd(final, result, gaussian.noise_mm, axis_ratio, settings.robust_threshold)
     full = replace(
         result, seconds=seconds, info={**result.info, **info},
         log=(*result.log, f"statistical model: sigma_d {gaussian.noise_mm:.4f} mm, {rounds} rounds"),
@@ -1345,11 +1342,20 @@ def reported_standard_deviations(
     sigma_d``), then :func:`calibrated_standard_deviations` with each frame's robust-weighted
     Birge ratio (:func:`frame_residual_ratios`). The estimate is not touched.
     """
-    from .uncertainty import covariance_standard_deviations, pose_covariances, robust_curvature_blocks
+    return _laplace_and_reported_sd(final, result, noise_mm, axis_spread_ratio, robust_threshold)[1]
+
+
+def _laplace_and_reported_sd(
+    final: Problem, result: Result, noise_mm: float, axis_spread_ratio: FloatArray, robust_threshold: float
+) -> tuple[FloatArray, FloatArray]:
+    """The plain Laplace sd and :func:`reported_standard_deviations`, from one Hessian (two selected inversions)."""
+    from .uncertainty import covariance_standard_deviations, pose_covariance_pair, robust_curvature_blocks
 
     curvature = robust_curvature_blocks(final, result, float(robust_threshold) * noise_mm)
-    curved = covariance_standard_deviations(pose_covariances(final, result, noise_mm, curvature))
-    return calibrated_standard_deviations(curved, axis_spread_ratio, frame_residual_ratios(final, result, noise_mm))
+    plain, curved = pose_covariance_pair(final, result, noise_mm, curvature)
+    ratios = frame_residual_ratios(final, result, noise_mm)
+    reported = calibrated_standard_deviations(covariance_standard_deviations(curved), axis_spread_ratio, ratios)
+    return covariance_standard_deviations(plain), reported
 
 
 def frame_residual_ratios(problem: Problem, result: Result, noise_mm: float, *, weighted: bool = True) -> FloatArray:

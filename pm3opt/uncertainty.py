@@ -49,6 +49,7 @@ __all__ = [
     "covariance_parts",
     "covariance_standard_deviations",
     "learnt_mean_covariances",
+    "pose_covariance_pair",
     "pose_covariances",
     "pose_standard_deviations",
     "robust_curvature_blocks",
@@ -102,16 +103,25 @@ def pose_covariances(
         Added to the Hessian's per-point blocks (:func:`robust_curvature_blocks`); the exact
         (else Gauss–Newton) Hessian alone when None.
     """
+    return pose_covariance_pair(problem, result, noise_mm, point_blocks)[1]
+
+
+def pose_covariance_pair(
+    problem: Problem, result: Result, noise_mm: float, point_blocks: FloatArray | None
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`pose_covariances` without and with ``point_blocks`` (the same when None), from one Hessian."""
     _check_noise(noise_mm)
     a = 3 * problem.n_points
     _, diagonal, upper, inverse = _hessian_blocks(problem, result)
-    if point_blocks is not None:
-        try:
-            with single_threaded_blas():
-                inverse = block_tridiagonal_inverse_diagonal(_on_points(diagonal, point_blocks), upper)
-        except LinAlgError:
-            pass  # the correction made H indefinite: keep the fixed-weight Hessian's inverse
-    return float(noise_mm) ** 2 * _to_patient_axes(result, inverse[:, a:, a:])
+    plain = float(noise_mm) ** 2 * _to_patient_axes(result, inverse[:, a:, a:])
+    if point_blocks is None:
+        return plain, plain
+    try:
+        with single_threaded_blas():
+            corrected = block_tridiagonal_inverse_diagonal(_on_points(diagonal, point_blocks), upper)
+    except LinAlgError:
+        return plain, plain  # the correction made H indefinite: keep the fixed-weight Hessian's inverse
+    return plain, float(noise_mm) ** 2 * _to_patient_axes(result, corrected[:, a:, a:])
 
 
 def _check_noise(noise_mm: float) -> None:
