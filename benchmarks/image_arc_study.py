@@ -28,8 +28,13 @@ and the RMS of err / sd. The figures are on the detector as it is in the code ru
 
 Usage (from the repository root; about 2 minutes per arc pair on a shared 2-core machine)::
 
-    nice -n 10 python benchmarks/image_arc_study.py [--arcs 10] [--first-seed 5000]
+    nice -n 10 python benchmarks/image_arc_study.py [--arcs 10] [--first-seed 5000] [--tuning]
         [--work /tmp/pm3opt-image-arcs] [--figure docs/studies/image-arcs-heldout.png] [--json out.json]
+
+``--tuning`` runs tuning arcs instead, with the same generator at the seeds reserved for
+choices (0.5 s at 300, 301, ...; 3 s at 400, 401, ...; only 300-499 allowed, never the
+held-out or the harness's seeds; held-out runs refuse 300-499):
+``benchmarks/sd_rechoice_study.py`` re-chooses the sd calibration on them.
 """
 
 from __future__ import annotations

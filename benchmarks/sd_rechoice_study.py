@@ -151,6 +151,15 @@ def report(fits: list[tuple[str, np.ndarray, dict[str, np.ndarray]]]) -> None:
             print(f"  {f:<36}" + "".join(f"{x:>8.1f}" for x in v) + f"   {within[f]} of 6")
 
 
+def print_widening(fits: list[tuple[str, np.ndarray, dict[str, np.ndarray]]]) -> None:
+    """Per family: the share of frames the robust-weighted Birge ratio widens, its mean variance factor and
+    largest sd factor."""
+    print("\nPer-frame Birge widening (robust-weighted): frames widened, mean variance factor, largest sd factor")
+    for family in dict.fromkeys(f for f, _, _ in fits):
+        w = np.concatenate([(b["birge weighted"] / b["laplace"])[:, 0] for f, _, b in fits if f == family])
+        print(f"  {family:<36}{100 * np.mean(w > 1):6.1f} %{np.mean(w**2):7.2f}{w.max():7.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=50, help="ray-level tuning seeds 100, 101, ... (default 50)")
@@ -178,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Tuning material: ray-level seeds 100-{99 + args.seeds}, seeded image arcs 300-{299 + args.arcs} (0.5 s) "
           f"and 400-{399 + args.arcs} (3 s), first and second pass")  # fmt: skip
     report(fits)
+    print_widening(fits)
     return 0
 
 
