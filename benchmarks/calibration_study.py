@@ -99,8 +99,13 @@ def candidate_sds(fit: ModelFit) -> dict[str, np.ndarray]:
     }
 
 
-def plot_coverage(path: Path, table: dict[str, dict[str, list[np.ndarray]]]) -> None:
-    """Coverage per family and component, the Laplace sd beside the reported, the 90-98 % band shaded."""
+def plot_coverage(
+    path: Path,
+    table: dict[str, dict[str, list[np.ndarray]]],
+    labels: tuple[str, str] = ("laplace", "reported"),
+    title: str = "2-sd coverage on tuning cases",
+) -> None:
+    """Coverage per family and component, two sd of ``table`` (``labels``) side by side, the 90-98 % band shaded."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -111,7 +116,7 @@ def plot_coverage(path: Path, table: dict[str, dict[str, list[np.ndarray]]]) -> 
     y = np.arange(len(families))
     for c, ax in enumerate(axes):
         ax.axvspan(90, 98, color="0.9", zorder=0)
-        for label, marker, shift in (("laplace", "o", 0.15), ("reported", "s", -0.15)):
+        for label, marker, shift in ((labels[0], "o", 0.15), (labels[1], "s", -0.15)):
             if label not in table[families[0]]:
                 continue
             cover = [summarise(table[f]["err"], table[f][label])[0][c] for f in families]
@@ -122,7 +127,7 @@ def plot_coverage(path: Path, table: dict[str, dict[str, list[np.ndarray]]]) -> 
     axes[0].set_yticks(y, families)
     axes[0].invert_yaxis()
     axes[-1].legend(loc="lower left", fontsize=8)
-    fig.suptitle("2-sd coverage on tuning cases (grey: 90-98 %; points below 60 % drawn at 60)")
+    fig.suptitle(f"{title} (grey: 90-98 %; points below 60 % drawn at 60)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -46,7 +46,7 @@ from pm3opt.uncertainty import covariance_standard_deviations, pose_covariances,
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import pose_errors
-from calibration_study import COMPONENTS, ray_cases
+from calibration_study import COMPONENTS, plot_coverage, ray_cases
 from image_arc_study import SPACINGS, TUNING_SEEDS, arc_cases, seeded_motion
 
 CANDIDATES = ("laplace", "birge weighted", "birge raw", "birge weighted q95", "birge raw q95", "curvature",
@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=50, help="ray-level tuning seeds 100, 101, ... (default 50)")
     parser.add_argument("--arcs", type=int, default=10, help="tuning image arcs per spacing (default 10)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument("--figure", type=Path, help="draw the coverage before and as reported now to this PNG")
     parser.add_argument(
         "--cache", type=Path,
         help="keep the fits' errors and candidates in CACHE-ray-S.pkl and CACHE-images-A.pkl (re-used if present)",
@@ -188,6 +189,14 @@ def main(argv: list[str] | None = None) -> int:
           f"and 400-{399 + args.arcs} (3 s), first and second pass")  # fmt: skip
     report(fits)
     print_widening(fits)
+    if args.figure:
+        table: dict[str, dict[str, list[np.ndarray]]] = {}
+        for family, err, bases in fits:
+            row = table.setdefault(family, {"err": [], "before": [], "reported now": []})
+            row["err"].append(err)
+            row["before"].append(bases["laplace"] * np.asarray(SD_CALIBRATION_BEFORE))
+            row["reported now"].append(bases["curvature, birge weighted"] * np.asarray(SD_CALIBRATION))
+        plot_coverage(args.figure, table, ("before", "reported now"), "2-sd coverage on the tuning material")
     return 0
 
 
