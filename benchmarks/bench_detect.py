@@ -19,7 +19,9 @@ are printed side by side.
 The paper reports about 310 ms per projection in Matlab; the project's goal is at most 10 ms. The machine is shared, so
 the load average is printed beside the figures.
 
-Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3] [--against main]``
+Run: ``python benchmarks/bench_detect.py [--frames 20] [--repeat 3] [--against main] [--i0-quanta 10000]``
+(``--i0-quanta 10000``: the frames at a quarter of the demo dose, where the line search for a
+missing marker runs more often).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from pm3opt.detect.readers import read_image_folder
 from pm3opt.detect.tracking import reidentify_arc
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
-from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, iter_arc_images, write_dicom, write_image
+from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, ImageSettings, iter_arc_images, write_dicom, write_image
 
 
 def best_of(fn, repeat: int) -> float:
@@ -69,6 +71,7 @@ STAGES = {
     "step 5: ends and sub-pixel refinement": ("coarse_endpoints", "refine_endpoints_profile", "refine_endpoints"),
     "  of which touching markers refined again": ("_refine_touching",),
     "end refinement by the raw-image fit": ("_refine_raw",),
+    "line search's filters (markers left missing)": ("line_responses",),
 }
 
 
@@ -186,11 +189,18 @@ def main() -> None:
     parser.add_argument(
         "--against", metavar="REV", help="also time the first pass of git revision REV, in turn with the present one"
     )
+    parser.add_argument(
+        "--i0-quanta", type=float, default=None,
+        help="photons per pixel of the rendered frames (default: the simulator's, the demo dose; 10000: a quarter)",
+    )  # fmt: skip
     args = parser.parse_args()
     geometry = Geometry()
     sim = simulate("TRM", reference_mm=TWO_MARKER_REFERENCE_MM, n_frames=args.frames, interval_s=60.0 / args.frames)
     phi = sim.problem.kv_source_deg
-    images = list(iter_arc_images(geometry, sim.truth_points_mm, phi, rotations=sim.truth_rotations, seed=0))
+    settings = ImageSettings() if args.i0_quanta is None else ImageSettings(i0_quanta=args.i0_quanta)
+    images = list(
+        iter_arc_images(geometry, sim.truth_points_mm, phi, rotations=sim.truth_rotations, settings=settings, seed=0)
+    )
     x = TWO_MARKER_REFERENCE_MM
     identify_endpoints(images[0], geometry, x, phi[0])  # warm up OpenCV and the template cache
     no_fit = DetectorSettings(raw_fit=False)

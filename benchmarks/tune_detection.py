@@ -77,9 +77,14 @@ def score(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings) -> dict
     length = np.linalg.norm(truth[:, [1, 3]] - truth[:, [0, 2]], axis=-1)
     touch = np.repeat(sep[:, None] < 3.0, 4, axis=1).ravel()
     endon = np.repeat(length < 15.0, 2, axis=1).ravel()
-    ok = within(np.nan_to_num(px - truth, nan=99.0), 1.0).ravel()
+    diff = np.nan_to_num(px - truth, nan=99.0)
+    ok = within(diff, 1.0).ravel()
     masks = {"apart_demo": ~touch & ~low_dose, "apart_quarter": ~touch & low_dose, "touching": touch, "end_on": endon}
+    masks |= {"touching_demo": touch & ~low_dose, "touching_quarter": touch & low_dose}
     out = {f"within_1px_{k}_pct": 100 * float(ok[m].mean()) for k, m in masks.items() if m.any()}
+    seen, ok3 = np.isfinite(px[..., 0]).ravel(), within(diff, 3.0).ravel()
+    out |= {f"found_{k}_pct": 100 * float(seen[m].mean()) for k, m in masks.items() if m.any()}
+    out |= {f"within_3px_{k}_pct": 100 * float(ok3[m].mean()) for k, m in masks.items() if m.any()}
     out["ms_median"] = 1000 * float(np.median(times))
     arrays = [{"first": p, "truth": t} for p, t in zip(found, truths)]
     numbers = [a["number"] for a in arcs]

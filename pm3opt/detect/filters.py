@@ -20,7 +20,16 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["attenuation_image", "bar_templates", "laplacian", "match_orientations", "ridge_image", "smooth_image"]
+__all__ = [
+    "attenuation_image",
+    "bar_templates",
+    "laplacian",
+    "line_kernel",
+    "line_responses",
+    "match_orientations",
+    "ridge_image",
+    "smooth_image",
+]
 
 FloatArray = NDArray[np.float64]
 Float32Array = NDArray[np.float32]
@@ -177,3 +186,39 @@ def _template_spectra_ccs(key: tuple[tuple[tuple[int, ...], bytes], ...], shape:
         padded[: shp[0], : shp[1]] = (zero_mean[::-1, ::-1] / np.sqrt(np.sum(zero_mean * zero_mean))).astype(np.float32)
         out.append(np.asarray(cv2.dft(padded), dtype=np.float32))
     return out
+
+
+@lru_cache(maxsize=256)
+def line_kernel(length_px: int, angle_step: int, n_angles: int, width_px: float = 1.2) -> Float32Array:
+    """A zero-mean, unit-norm matched filter of a thin bar ``length_px`` long at the angle
+    ``pi * angle_step / n_angles`` (the convention of :func:`bar_templates`), float32.
+
+    Across the bar, a Gaussian of ``width_px`` minus the mean of the same Gaussian 4 px to
+    either side (so that a local background and its linear slope cancel); along it, a box of
+    ``length_px`` with soft ends. Its response to white noise of sd 1 has sd 1.
+    """
+    half = (length_px + 7) // 2
+    y, x = np.mgrid[-half : half + 1, -half : half + 1].astype(float)
+    theta = np.pi * angle_step / n_angles
+    along = x * np.cos(theta) - y * np.sin(theta)
+    across = x * np.sin(theta) + y * np.cos(theta)
+
+    def gauss(d: FloatArray) -> FloatArray:
+        return np.exp(-0.5 * (d / width_px) ** 2)
+
+    section = gauss(across) - 0.5 * (gauss(across - 4.0) + gauss(across + 4.0))
+    kernel = section * np.clip(0.5 * length_px + 0.5 - np.abs(along), 0.0, 1.0)
+    kernel -= kernel.mean()
+    return (kernel / np.sqrt(np.sum(kernel * kernel))).astype(np.float32)
+
+
+def line_responses(image: Float32Array, length_px: int, angle_steps: tuple[int, ...], n_angles: int) -> Float32Array:
+    """Responses of ``image`` to :func:`line_kernel` at the given angles, shape
+    ``(len(angle_steps), h, w)``, float32 (each centred on its pixel; borders reflected)."""
+    import cv2
+
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    return np.stack([
+        cv2.filter2D(img, cv2.CV_32F, line_kernel(length_px, k, n_angles), borderType=cv2.BORDER_REFLECT)
+        for k in angle_steps
+    ])  # fmt: skip

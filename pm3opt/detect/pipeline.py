@@ -34,7 +34,15 @@ from .endpoints import (
     refine_endpoints_profile,
     subtract_marker,
 )
-from .filters import attenuation_image, bar_templates, laplacian, match_orientations, ridge_image, smooth_image
+from .filters import (
+    attenuation_image,
+    bar_templates,
+    laplacian,
+    line_responses,
+    match_orientations,
+    ridge_image,
+    smooth_image,
+)
 from .groups import find_groups
 from .roi import marker_roi, roi_radius_px
 
@@ -108,6 +116,17 @@ class DetectorSettings:
     raw_fit_iterations, raw_fit_solver : int, str
         Its largest number of model evaluations and its solver (``"normal"`` or
         ``"scipy"``, :func:`~.rawfit.refine_raw`).
+    line_search_min_z : float
+        Where steps 4-5 leave a marker missing, it is looked for by a matched filter of a
+        bar of its planned projected length (:func:`~.filters.line_responses`, directions
+        allowed by ``max_rotation_deg``), near where the other marker and the planned
+        layout put it (else in its ROI circle); the best response is taken when it stands
+        this many robust standard deviations above the search window's (0: never).
+    line_search_alone_min_z : float
+        The same where neither marker was found, so that the search covers the whole ROI
+        circle (more positions, more chance of a line of the anatomy standing out).
+    line_search_step_deg : float
+        Angle step of that search.
     """
 
     motion_range_mm: float = 30.0
@@ -143,6 +162,9 @@ class DetectorSettings:
     raw_fit_weighted: bool = True
     raw_fit_iterations: int = 20
     raw_fit_solver: str = "normal"
+    line_search_min_z: float = 4.0
+    line_search_alone_min_z: float = 6.0
+    line_search_step_deg: float = 5.0
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -315,12 +337,16 @@ def identify_endpoints(
         if any(_same_marker(candidate.endpoints_px, f.endpoints_px) for f in fits):
             continue  # a fragment of a marker already found (the refinement grew it)
         fits.append(candidate)
+    mismatch_px = settings.max_pair_mismatch_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
+    if settings.line_search_min_z > 0 and settings.refine and settings.profile_ends:
+        search = _LineSearch(ridges, fine, lap, score, mask, roi, origin, radius, mismatch_px,
+                             (planned_px, full_px, max_length_px), settings)  # fmt: skip
+        fits = search.complete(fits, profile_args)
     if len(fits) == 2 and settings.joint_refinement_px > 0 and all(f.group_id in profile_args for f in fits):
         fits = _refine_touching(fits, fine, lap, origin, profile_args, settings.joint_refinement_px)
     if settings.raw_fit and settings.refine and fits:
         fits = _refine_raw(fits, raw, box, origin, settings)
     # Step 6: correspondence.
-    mismatch_px = settings.max_pair_mismatch_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
     assigned = assign_markers(fits, roi.centres_px, mismatch_px)
     pixels = np.full((n_points, 2), np.nan)
     confidence = np.full(n_points, np.nan)
@@ -438,6 +464,141 @@ def raw_fit_options(settings: DetectorSettings) -> dict[str, Any]:
     """The keyword options of :func:`~.rawfit.refine_raw` given by ``settings``."""
     return {"reach_px": settings.raw_fit_reach_px, "background_degree": settings.raw_fit_degree,
             "max_nfev": settings.raw_fit_iterations, "solver": settings.raw_fit_solver}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _LineSearch:
+    """The search for a marker that steps 4-5 left missing (``line_search_min_z``): the
+    matched filter of a bar of its planned projected length, in the directions a rotation
+    of up to ``max_rotation_deg`` allows, near where the other marker and the planned layout
+    put it (within the pair check's ``mismatch_px``), else within its ROI circle. All
+    positions in box coordinates except ``roi``'s and ``origin``."""
+
+    ridges: NDArray[np.float32]
+    fine: NDArray[np.float32]
+    lap: NDArray[np.float32]
+    score: NDArray[np.float32]
+    mask: NDArray[np.bool_]
+    roi: Any
+    origin: FloatArray
+    radius_px: float
+    mismatch_px: float
+    lengths: tuple[FloatArray, float, float]  # planned_px (2,), full_px, max_length_px
+    settings: DetectorSettings
+
+    def complete(self, fits: list[MarkerFit], profile_args: dict[int, tuple[Any, ...]]) -> list[MarkerFit]:
+        """``fits`` with a marker added for each one the correspondence would leave missing
+        (the fits it would keep, plus those found here)."""
+        assigned = assign_markers(fits, self.roi.centres_px, self.mismatch_px)
+        if all(f is not None for f in assigned) or (len(fits) == 1 and assigned == [None, None]):
+            return fits  # both there, or one marker that fits neither place clearly: left as it is
+        kept = [f for f in assigned if f is not None]
+        out = list(kept)
+        for j in (0, 1):
+            if assigned[j] is not None:
+                continue
+            other = assigned[1 - j]
+            if other is not None:
+                centre = other.centre_px + self.roi.centres_px[j] - self.roi.centres_px[1 - j]
+                reach = self.mismatch_px
+            else:
+                centre, reach = self.roi.centres_px[j], self.radius_px
+            min_z = self.settings.line_search_min_z if other is not None else self.settings.line_search_alone_min_z
+            found = self._search(j, centre - self.origin, reach, profile_args, out, min_z)
+            if found is not None and not any(_same_marker(found.endpoints_px, f.endpoints_px) for f in out):
+                out.append(found)
+        return out if len(out) > len(kept) else fits  # nothing found: as the correspondence would have it
+
+    def _n_angles(self) -> int:
+        return max(round(180.0 / self.settings.line_search_step_deg), 4)
+
+    def _angles(self, j: int) -> tuple[int, ...]:
+        """Angle steps (of ``n`` per 180 deg) within reach of marker j's planned direction."""
+        planned_px, full_px, _ = self.lengths
+        n = self._n_angles()
+        d = self.roi.endpoints_px[j, 1] - self.roi.endpoints_px[j, 0]
+        planned = float(np.degrees(np.arctan2(-d[1], d[0]))) % 180.0
+        alpha = float(np.arcsin(np.clip(planned_px[j] / max(full_px, 1e-9), 0.0, 1.0)))
+        theta = np.radians(self.settings.max_rotation_deg)
+        if alpha <= theta + 1e-9:
+            return tuple(range(n))
+        spread = (
+            float(np.degrees(np.arcsin(min(1.0, np.sin(theta) / np.sin(alpha))))) + self.settings.line_search_step_deg
+        )
+        steps = np.arange(n) * 180.0 / n
+        off = np.abs((steps - planned + 90.0) % 180.0 - 90.0)
+        return tuple(int(k) for k in np.flatnonzero(off <= spread))
+
+    def _search(
+        self,
+        j: int,
+        centre: FloatArray,
+        reach: float,
+        profile_args: dict[int, tuple[Any, ...]],
+        found: list[MarkerFit],
+        min_z: float,
+    ) -> MarkerFit | None:
+        length = int(np.clip(round(0.7 * self.lengths[0][j]), 9, 25))
+        h, w = self.ridges.shape
+        pad = reach + length // 2 + 6
+        r0, r1 = max(int(centre[1] - pad), 0), min(int(centre[1] + pad) + 1, h)
+        c0, c1 = max(int(centre[0] - pad), 0), min(int(centre[0] + pad) + 1, w)
+        if r1 - r0 < length or c1 - c0 < length:
+            return None
+        steps = self._angles(j)
+        n = self._n_angles()
+        yy, xx = np.mgrid[r0:r1, c0:c1]
+        window = self.ridges[r0:r1, c0:c1].copy()
+        for f in found:  # the markers already found are blanked, so the search cannot return to them
+            window[_point_segment_distance(xx, yy, f.endpoints_px - self.origin) <= 2.5] = 0.0
+        resp = line_responses(window, length, steps, n)
+        disc = ((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= reach * reach) & self.mask[r0:r1, c0:c1]
+        if disc.sum() < 20:
+            return None
+        values = resp[:, disc]
+        mid = float(np.median(values))
+        sd = 1.4826 * float(np.median(np.abs(values - mid))) + 1e-12
+        k, i = np.unravel_index(int(np.argmax(values)), values.shape)
+        if (values[k, i] - mid) / sd < min_z:
+            return None
+        peak = np.array([xx[disc][i], yy[disc][i]], dtype=float)
+        theta = np.pi * steps[k] / n
+        axis = np.array([np.cos(theta), -np.sin(theta)])
+        coarse = np.stack([peak - 0.5 * length * axis, peak + 0.5 * length * axis])
+        return self._fit(j, coarse, profile_args)
+
+    def _fit(self, j: int, coarse: FloatArray, profile_args: dict[int, tuple[Any, ...]]) -> MarkerFit | None:
+        """The profile refinement of the segment ``coarse`` (box coordinates) and the checks
+        of steps 5-6 on its result."""
+        planned_px, full_px, max_length_px = self.lengths
+        h, w = self.ridges.shape
+        n_px = int(np.ceil(np.linalg.norm(coarse[1] - coarse[0]))) + 1
+        pts = np.rint(coarse[0] + np.linspace(0.0, 1.0, n_px)[:, None] * (coarse[1] - coarse[0])).astype(np.int64)
+        pts = np.unique(np.clip(pts, 0, [w - 1, h - 1]), axis=0)
+        cols, rows = pts[:, 0], pts[:, 1]
+        lo, hi = length_range(planned_px[j], full_px, max_length_px, self.settings)
+        extension = max(max_length_px - float(np.linalg.norm(coarse[1] - coarse[0])), 0.0) + 4.0
+        ends, cnr, ok = refine_endpoints_profile(
+            self.fine, self.lap, cols, rows, coarse, extension_px=extension, min_length_px=lo, max_length_px=hi
+        )
+        found_length = float(np.linalg.norm(ends[1] - ends[0]))
+        centre = ends.mean(axis=0) + self.origin
+        if not ok or not lo <= found_length <= hi or np.linalg.norm(centre - self.roi.centres_px[j]) > self.radius_px:
+            return None
+        group_id = -(j + 1)  # not a group of step 4
+        profile_args[group_id] = (cols, rows, coarse, extension, lo, hi)
+        return MarkerFit(
+            endpoints_px=ends + self.origin, coarse_px=coarse + self.origin, group_id=group_id,
+            size_px=int(cols.size), r2=1.0, score=float(np.mean(self.score[rows, cols])), cnr=float(cnr), refined=True,
+        )  # fmt: skip
+
+
+def _point_segment_distance(cols: NDArray[Any], rows: NDArray[Any], segment_px: FloatArray) -> FloatArray:
+    """Distance of the points ``(cols, rows)`` (any shape) from a segment, shape (2, 2)."""
+    d = segment_px[1] - segment_px[0]
+    qc, qr = cols - segment_px[0, 0], rows - segment_px[0, 1]
+    t = np.clip((qc * d[0] + qr * d[1]) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.hypot(qc - t * d[0], qr - t * d[1])
 
 
 def _same_marker(a_px: FloatArray, b_px: FloatArray, tolerance_px: float = 3.0) -> bool:
