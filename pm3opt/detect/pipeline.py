@@ -127,6 +127,10 @@ class DetectorSettings:
         circle (more positions, more chance of a line of the anatomy standing out).
     line_search_step_deg : float
         Angle step of that search.
+    line_search_min_cnr : float
+        Smallest contrast-to-noise ratio of the profile refinement's plateau
+        (:func:`~.endpoints.refine_endpoints_profile`) for a marker found by that search
+        (0: no such check; docs/identification.md, sixth round, gives what 3 and 4 do).
     """
 
     motion_range_mm: float = 30.0
@@ -165,6 +169,7 @@ class DetectorSettings:
     line_search_min_z: float = 4.0
     line_search_alone_min_z: float = 6.0
     line_search_step_deg: float = 5.0
+    line_search_min_cnr: float = 0.0
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -583,7 +588,9 @@ class _LineSearch:
         )
         found_length = float(np.linalg.norm(ends[1] - ends[0]))
         centre = ends.mean(axis=0) + self.origin
-        if not ok or not lo <= found_length <= hi or np.linalg.norm(centre - self.roi.centres_px[j]) > self.radius_px:
+        if not ok or cnr < self.settings.line_search_min_cnr or not lo <= found_length <= hi:
+            return None
+        if np.linalg.norm(centre - self.roi.centres_px[j]) > self.radius_px:
             return None
         group_id = -(j + 1)  # not a group of step 4
         profile_args[group_id] = (cols, rows, coarse, extension, lo, hi)
