@@ -178,6 +178,11 @@ class DetectorSettings:
             raise InputError(f"motion_range_mm must be >= 0, got {self.motion_range_mm}")
         if not 1 <= self.min_groups <= self.max_groups:
             raise InputError(f"need 1 <= min_groups <= max_groups, got {self.min_groups}, {self.max_groups}")
+        for name in ("line_search_min_z", "line_search_alone_min_z", "line_search_min_cnr"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.line_search_step_deg <= 45:
+            raise InputError(f"line_search_step_deg must be in (0, 45], got {self.line_search_step_deg}")
 
 
 @dataclass(frozen=True)
@@ -561,8 +566,10 @@ class _LineSearch:
         if disc.sum() < 20:
             return None
         values = resp[:, disc]
-        mid = float(np.median(values))
-        sd = 1.4826 * float(np.median(np.abs(values - mid))) + 1e-12
+        # the window's level and robust sd from every 4th position (as good, 4 times cheaper)
+        sample = values[:, ::4].ravel()
+        mid = float(np.median(sample))
+        sd = 1.4826 * float(np.median(np.abs(sample - mid))) + 1e-12
         k, i = np.unravel_index(int(np.argmax(values)), values.shape)
         if (values[k, i] - mid) / sd < min_z:
             return None
