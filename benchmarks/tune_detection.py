@@ -159,6 +159,88 @@ def miss_causes(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings, d
     return dict(causes)
 
 
+def separate_frames(cache: Path, n: int = 300) -> dict[str, np.ndarray]:
+    """A separate simulation for the first pass's choices (neither tuning nor study scenes):
+    ``n`` single frames, each a random marker pair at a random angle shifted by a few mm
+    (sd 2.5 mm per axis) in the anatomy with the bone edge and gas pocket next to the markers,
+    a quarter of the demo dose on odd seeds (cached in ``cache``)."""
+    from pm3opt.simulate.images import Anatomy, ImageSettings, render_projection
+
+    path = cache / f"separate_{n}.npz"
+    if not path.exists():
+        geometry, out = Geometry(), {"images": [], "refs": [], "phis": [], "truths": []}
+        for seed in range(n):
+            rng = np.random.default_rng(seed)
+            ref = random_marker_pair(rng)
+            phi = float(rng.uniform(0, 360))
+            points = ref + rng.normal(0, 2.5, 3)
+            settings = ImageSettings(i0_quanta=10000.0 if seed % 2 else 40000.0)
+            image = render_projection(
+                geometry, points, phi, anatomy=Anatomy.near_markers(seed), settings=settings, rng=rng
+            )
+            for key, value in zip(out, (image, ref, phi, geometry.project(points, phi))):
+                out[key].append(value)
+        np.savez_compressed(path, **{k: np.stack(v) for k, v in out.items()})
+    return dict(np.load(path))
+
+
+def score_separate(frames: dict[str, np.ndarray], settings: DetectorSettings) -> dict:
+    """Ends within 1 px, beyond 3 px and missing (% of the ends where the markers are apart),
+    per dose, on :func:`separate_frames`."""
+    geometry = Geometry()
+    px = np.stack([identify_endpoints(im, geometry, r, p, settings).pixels
+                   for im, r, p in zip(frames["images"], frames["refs"], frames["phis"])])  # fmt: skip
+    truth = frames["truths"]
+    err = np.max(np.abs(px - truth), axis=-1)
+    apart = np.repeat(marker_separation_px(truth)[:, None] >= 3.0, 4, axis=1)
+    quarter = np.repeat((np.arange(len(truth)) % 2 == 1)[:, None], 4, axis=1)
+    out = {}
+    for name, m in (("quarter_apart", quarter & apart), ("demo_apart", ~quarter & apart)):
+        e = err[m]
+        out[name] = {
+            "ends": int(m.sum()),
+            "within_1px_pct": 100 * float(np.mean(e <= 1)),
+            "beyond_3px_pct": 100 * float(np.mean(e > 3)),
+            "missing_pct": 100 * float(np.mean(np.isnan(e))),
+        }
+    return out
+
+
+def false_markers(cache: Path, settings: DetectorSettings) -> dict:
+    """Markers reported on projections with no marker in the ROI: the tuning arcs' motion,
+    anatomy and angles (every 5th frame, both doses), the markers rendered 80 mm away along
+    si (out of the ROI), cached in ``cache``."""
+    from pm3opt.simulate.images import Anatomy, ImageSettings, render_projection
+
+    geometry = Geometry()
+    path = cache / "no_markers.npz"
+    if not path.exists():
+        rng = np.random.default_rng(7)
+        images, refs, phis = [], [], []
+        for arc in range(4):
+            ref = random_marker_pair(rng)
+            trace = "lujan" if arc % 2 == 0 else "liver"
+            start = float(rng.uniform(0, 360))
+            sim = simulate("TRM", reference_mm=ref, n_frames=100, interval_s=0.6, gantry_start_deg=start, trace=trace)
+            for i0 in (40000.0, 10000.0):
+                local = np.random.default_rng(900 + arc + int(i0))
+                for k in range(0, 100, 5):
+                    phi = sim.problem.kv_source_deg[k]
+                    images.append(render_projection(
+                        geometry, sim.truth_points_mm[k] + np.array([0.0, 0.0, 80.0]), phi,
+                        anatomy=Anatomy.near_markers(2050 + arc), settings=ImageSettings(i0_quanta=i0), rng=local,
+                    ))  # fmt: skip
+                    refs.append(ref)
+                    phis.append(phi)
+        np.savez_compressed(path, images=np.stack(images), refs=np.stack(refs), phis=np.array(phis))
+    d = np.load(path)
+    found = np.array([identify_endpoints(im, geometry, r, p, settings).found
+                      for im, r, p in zip(d["images"], d["refs"], d["phis"])])  # fmt: skip
+    quarter = np.arange(len(found)) % 40 >= 20
+    return {"projections": len(found), "marker_slots": 2 * len(found), "false_markers": int(found.sum()),
+            "demo_dose": int(found[~quarter].sum()), "quarter_dose": int(found[quarter].sum())}  # fmt: skip
+
+
 def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
     """The tuning arcs with the default first pass's ``first`` and ``conf1`` (saved in
     ``cache`` on first use)."""
@@ -286,6 +368,16 @@ def main() -> None:
                         help="score every STEP-th frame of the same arcs rendered without noise instead")  # fmt: skip
     parser.add_argument("--misses", action="store_true", help="also: why markers apart go missing at a quarter dose")
     parser.add_argument(
+        "--separate",
+        action="store_true",
+        help="instead: score the first pass on a separate simulation of 300 single frames",
+    )
+    parser.add_argument(
+        "--no-markers",
+        action="store_true",
+        help="instead: count the markers reported on 160 projections without markers in the ROI",
+    )
+    parser.add_argument(
         "--second-set",
         action="append",
         default=None,
@@ -312,6 +404,12 @@ def main() -> None:
             parser.error(f"--constant: no constant {name!r} in pm3opt.detect.endpoints")
         setattr(endpoints, name, parse_value(text))
     changes = settings_from(args.set, DetectorSettings, parser)
+    if args.separate or args.no_markers:
+        fixed = DetectorSettings(**changes)  # type: ignore[arg-type]
+        args.cache.mkdir(parents=True, exist_ok=True)
+        info = score_separate(separate_frames(args.cache), fixed) if args.separate else false_markers(args.cache, fixed)
+        print(json.dumps({"settings": changes, **info}, indent=1))
+        return
     arcs = tuning_arcs(args.cache, args.arcs)
     if args.noise_free:
         arcs = noise_free_arcs(args.cache, arcs, args.noise_free)
