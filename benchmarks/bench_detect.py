@@ -177,7 +177,8 @@ def print_first_pass(ms, labels, against) -> None:  # type: ignore[no-untyped-de
     for i, label in enumerate(labels, start=1):
         w, c = np.median(ms[i], axis=0)
         print(f"{'  ' + label + ', median':44s} {w:8.2f}   ratio {np.median(wall) / w:.2f}; "
-              f"CPU {c:.2f}, ratio {np.median(ms[0, :, 1]) / c:.2f}")  # fmt: skip
+              f"CPU {c:.2f}, ratio {np.median(ms[0, :, 1]) / c:.2f}; "
+              f"mean {ms[i, :, 0].mean():.2f}, ratio {wall.mean() / ms[i, :, 0].mean():.2f}")  # fmt: skip
     if against is not None:
         print(f"  ends of {against[0]} and the present differ by at most {against[1]:.1e} px")
 
