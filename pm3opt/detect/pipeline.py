@@ -9,7 +9,10 @@ A marker is reported only when its group passes plausibility checks (line fit
 ``R^2 >= min_r2``, projected length within ``min_length_fraction`` to
 ``max_length_fraction`` of the planned projection, centre inside an ROI circle, and the
 pair consistent with the planned vector between the markers);
-otherwise it is left out, never guessed.
+otherwise it is left out, never guessed. Where steps 4-5 leave a marker missing, a matched
+filter of a bar of its planned length looks for it where the other marker and the planned
+layout put it (else in its ROI circle); what it finds passes the same checks
+(``DetectorSettings.line_search_min_z``).
 """
 
 from __future__ import annotations
