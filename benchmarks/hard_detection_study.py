@@ -219,10 +219,35 @@ def endpoint_summary(arcs: list[dict[str, np.ndarray]], numbers: list[int], thre
     }  # fmt: skip
 
 
+def along_across(arcs: list[dict[str, np.ndarray]], numbers: list[int], key: str = "second") -> dict:
+    """Per dose: mean and sd (px) of the ends' errors along their marker (outward positive) and across it,
+    over the markers longer than 15 px whose two ends both lie within 3 px (the placement, gross ends apart)."""
+    out = {}
+    for dose, parity in (("demo_dose", 0), ("low_dose", 1)):
+        along, across = [], []
+        for a in (a for a, n in zip(arcs, numbers) if n % 2 == parity):
+            truth, est = a["truth"], a[key]
+            for m in (0, 1):
+                axis = truth[:, 2 * m + 1] - truth[:, 2 * m]
+                length = np.linalg.norm(axis, axis=1)
+                u = axis / np.where(length > 0, length, 1.0)[:, None]
+                v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+                e0, e1 = est[:, 2 * m] - truth[:, 2 * m], est[:, 2 * m + 1] - truth[:, 2 * m + 1]
+                ok = (length > 15) & (np.linalg.norm(e0, axis=1) < 3) & (np.linalg.norm(e1, axis=1) < 3)
+                along += [-np.sum(e0 * u, axis=1)[ok], np.sum(e1 * u, axis=1)[ok]]
+                across += [np.sum(e0 * v, axis=1)[ok], np.sum(e1 * v, axis=1)[ok]]
+        if along:
+            al, ac = np.concatenate(along), np.concatenate(across)
+            out[dose] = {"ends": int(al.size), "along_mean_px": float(al.mean()), "along_sd_px": float(al.std()),
+                         "across_mean_px": float(ac.mean()), "across_sd_px": float(ac.std())}  # fmt: skip
+    return out
+
+
 def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float, numbers: list[int]) -> dict:
     cat = {k: np.concatenate([a[k] for a in arcs]) for k in arcs[0]}
     ends = endpoint_summary(arcs, numbers, threshold)
     results = {"first_pass": ends["first_pass"], "second_pass": ends["second_pass"]}
+    results["second_pass_placement"] = along_across(arcs, numbers)
     if "second_fourth" in cat:
         fourth = [dict(a, second=a["second_fourth"], conf2=a["conf2_fourth"]) for a in arcs]
         ends_fourth = endpoint_summary(fourth, numbers, threshold)
