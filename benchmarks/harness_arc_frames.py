@@ -39,18 +39,23 @@ def main() -> None:
     parser.add_argument("--drop", type=int, default=3, help="worst frames left out of the second RMS (default 3)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-harness"), help="cache of rendered images")
     args = parser.parse_args()
+    if args.drop < 0:
+        parser.error(f"--drop must be >= 0, got {args.drop}")
     for case in image_cases(args.work, args.second_pass):
         fit = fit_model(case.problem, "statistical")
         ang = frame_angles_deg(fit.result.rotations, case.truth_rotations)
         true = frame_angles_deg(case.truth_rotations, np.broadcast_to(np.eye(3), case.truth_rotations.shape))
         worst = np.sort(ang)
+        if args.drop >= worst.size:
+            parser.error(f"--drop must be below the arc's {worst.size} frames, got {args.drop}")
         axes = angles_deg_from_matrix(fit.result.rotations) - angles_deg_from_matrix(case.truth_rotations)
         print(case.name)
         largest = ", ".join(f"{v:.1f}" for v in worst[::-1][:5])
         print(f"  rotation error RMS {np.sqrt(np.mean(ang**2)):.2f} deg, median {np.median(ang):.2f}, "
               f"largest {largest}; true rotation RMS {np.sqrt(np.mean(true**2)):.2f}")  # fmt: skip
         rms_axes, mean_axes = np.round(np.sqrt(np.mean(axes**2, axis=0)), 2), np.round(axes.mean(0), 2)
-        print(f"  RMS without the worst {args.drop} frames: {np.sqrt(np.mean(worst[: -args.drop] ** 2)):.2f} deg; "
+        kept_rms = np.sqrt(np.mean(worst[: worst.size - args.drop] ** 2))
+        print(f"  RMS without the worst {args.drop} frames: {kept_rms:.2f} deg; "
               f"per axis (lr, ap, si) RMS {rms_axes}, mean {mean_axes}; "
               f"rays down-weighted {fit.result.info.get('downweighted')}")  # fmt: skip
 

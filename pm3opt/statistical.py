@@ -883,7 +883,7 @@ class ModelFit:
         than the data (the statistical model's virtual centroid point).
     pose_sd_laplace : ndarray, shape (N, 6), or None
         The statistical model's uncalibrated sd (the Laplace posterior ``sigma_d^2 H^-1``
-        alone); :attr:`pose_sd` is it calibrated (:func:`calibrated_standard_deviations`).
+        alone); :attr:`pose_sd` are the reported sd (:func:`reported_standard_deviations`).
     """
 
     model: str
@@ -1367,6 +1367,8 @@ def frame_residual_ratios(problem: Problem, result: Result, noise_mm: float, *, 
     :func:`residual_noise_mm` counts them: about 1 on a frame the model fits as well as the
     arc's noise level says, far above where an end is grossly wrong.
     """
+    if not (np.isfinite(noise_mm) and noise_mm > 0):
+        raise InputError(f"noise_mm must be positive, got {noise_mm!r}")
     used = problem.mask & (problem.data_weights > 0)
     rel = result.points_mm[:, : problem.n_points] - problem.sources_mm[:, None, :]
     u = problem.directions

@@ -28,9 +28,11 @@ sandwich variance ``sigma_d^2 H^-1 M H^-1`` over the 2D noise, by a central diff
 of two more selected inversions, and the priors' pull ``H^-1 g_prior``), and
 :func:`learnt_mean_covariances` adds the uncertainty of the priors' learnt means (the
 arrow Hessian with the means as six more unknowns); all O(N). The statistical model's
-reported sd are calibrated from the Laplace sd by
+reported sd come from :func:`pm3opt.statistical.reported_standard_deviations`: the
+Hessian with the Cauchy loss's curvature (:func:`robust_curvature_blocks`), a per-frame
+Birge widening and the calibration of
 :func:`pm3opt.statistical.calibrated_standard_deviations` (docs/accuracy.md, "Per-frame
-uncertainty", says what was kept and why).
+uncertainty" and "Calibration, re-chosen on seeded tuning arcs", say what was kept and why).
 """
 
 from __future__ import annotations
@@ -156,6 +158,7 @@ def robust_curvature_blocks(problem: Problem, result: Result, scale_mm: float) -
     along the residual for every ``r > 0``. Returned: that Hessian, ``rho''`` clipped at 0
     (a positive semi-definite term), minus the problem's ``d_ki P_ki``, on the detected rays.
     """
+    _check_noise(scale_mm)
     rel = result.points_mm - problem.sources_mm[:, None, :]
     u = problem.directions
     perp = rel - np.einsum("kia,kia->ki", rel, u)[..., None] * u
@@ -167,7 +170,8 @@ def robust_curvature_blocks(problem: Problem, result: Result, scale_mm: float) -
     projector = np.eye(3) - np.einsum("kia,kib->kiab", u, u)
     blocks = (weight - problem.data_weights)[..., None, None] * projector
     blocks += (curvature - weight)[..., None, None] * np.einsum("kia,kib->kiab", unit, unit)
-    return np.where(problem.mask[..., None, None], blocks, 0.0)
+    used = problem.mask & (problem.data_weights > 0)
+    return np.where(used[..., None, None], blocks, 0.0)
 
 
 def _data_projectors(problem: Problem, power: float) -> FloatArray:

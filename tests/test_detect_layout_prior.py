@@ -91,7 +91,19 @@ def test_with_the_pair_search_and_the_prior_off_the_second_pass_is_the_fifth_rou
     np.testing.assert_allclose(sd, expected_sd, atol=1e-6)
 
 
-@pytest.mark.parametrize("change", [{"prior_sd_scale": 0.0}, {"prior_floor_px": -1.0}, {"prior_floor_px": np.nan}])
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"prior_sd_scale": 0.0},
+        {"prior_floor_px": -1.0},
+        {"prior_floor_px": np.nan},
+        {"prior_max_move_px": np.nan},
+        {"prior_max_move_px": -1.0},
+        {"prior_together_px": -1.0},
+        {"pair_refine_px": -1},
+        {"pair_refine_px": 1.5},
+    ],
+)
 def test_bad_layout_prior_settings_are_refused(change):
     with pytest.raises(InputError, match=next(iter(change))):
         ReidentifySettings(**change)

@@ -94,7 +94,14 @@ def test_photon_noise_without_markers_gives_no_marker():
 
 
 @pytest.mark.parametrize(
-    "field", [{"line_search_min_z": -1.0}, {"line_search_step_deg": 0.0}, {"line_search_alone_min_z": -2.0}]
+    "field",
+    [
+        {"line_search_min_z": -1.0},
+        {"line_search_min_z": float("nan")},
+        {"line_search_step_deg": 0.0},
+        {"line_search_alone_min_z": -2.0},
+        {"line_search_min_cnr": -1.0},
+    ],
 )
 def test_bad_line_search_settings_are_input_errors(field):
     with pytest.raises(InputError, match=next(iter(field))):

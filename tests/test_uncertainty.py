@@ -12,6 +12,7 @@ from pm3opt.errors import InputError
 from pm3opt.simulate import simulate
 from pm3opt.statistical import (
     SD_CALIBRATION,
+    StatisticalSettings,
     calibrated_standard_deviations,
     fit_model,
     frame_residual_ratios,
@@ -100,7 +101,9 @@ def test_the_estimate_and_the_laplace_sd_are_unchanged_by_the_calibration():
         np.testing.assert_allclose(fit.result.points_mm, saved[key + "_points_mm"], rtol=0, atol=1e-7)
         np.testing.assert_allclose(fit.pose_sd_laplace, saved[key + "_laplace_sd"], rtol=1e-7)
         ratio = np.asarray((fit.info["rotation_prior"] or {}).get("axis_spread_ratio", np.ones(3)))
-        reported = reported_standard_deviations(fit.problem, fit.final_result, fit.noise_mm, ratio, 3.0)
+        reported = reported_standard_deviations(
+            fit.problem, fit.final_result, fit.noise_mm, ratio, StatisticalSettings().robust_threshold
+        )
         np.testing.assert_allclose(fit.pose_sd, reported)
 
 

@@ -47,6 +47,7 @@ from .filters import (
     smooth_image,
 )
 from .groups import find_groups
+from .joint import _point_segment_px
 from .roi import marker_roi, roi_radius_px
 
 __all__ = ["DetectorSettings", "FrameDetection", "detect_images", "identify_endpoints", "write_detections"]
@@ -124,7 +125,8 @@ class DetectorSettings:
         bar of its planned projected length (:func:`~.filters.line_responses`, directions
         allowed by ``max_rotation_deg``), near where the other marker and the planned
         layout put it (else in its ROI circle); the best response is taken when it stands
-        this many robust standard deviations above the search window's (0: never).
+        this many robust standard deviations above the search window's (0: never). Only
+        where the ends are refined (``refine`` and ``profile_ends`` both on).
     line_search_alone_min_z : float
         The same where neither marker was found, so that the search covers the whole ROI
         circle (more positions, more chance of a line of the anatomy standing out).
@@ -563,11 +565,11 @@ class _LineSearch:
         yy, xx = np.mgrid[r0:r1, c0:c1]
         window = self.ridges[r0:r1, c0:c1].copy()
         for f in found:  # the markers already found are blanked, so the search cannot return to them
-            window[_point_segment_distance(xx, yy, f.endpoints_px - self.origin) <= 2.5] = 0.0
-        resp = line_responses(window, length, steps, n)
+            window[_point_segment_px(xx, yy, f.endpoints_px - self.origin) <= 2.5] = 0.0
         disc = ((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= reach * reach) & self.mask[r0:r1, c0:c1]
         if disc.sum() < 20:
             return None
+        resp = line_responses(window, length, steps, n)
         values = resp[:, disc]
         # the window's level and robust sd from every 4th position (as good, 4 times cheaper)
         sample = values[:, ::4].ravel()
@@ -608,14 +610,6 @@ class _LineSearch:
             endpoints_px=ends + self.origin, coarse_px=coarse + self.origin, group_id=group_id,
             size_px=int(cols.size), r2=1.0, score=float(np.mean(self.score[rows, cols])), cnr=float(cnr), refined=True,
         )  # fmt: skip
-
-
-def _point_segment_distance(cols: NDArray[Any], rows: NDArray[Any], segment_px: FloatArray) -> FloatArray:
-    """Distance of the points ``(cols, rows)`` (any shape) from a segment, shape (2, 2)."""
-    d = segment_px[1] - segment_px[0]
-    qc, qr = cols - segment_px[0, 0], rows - segment_px[0, 1]
-    t = np.clip((qc * d[0] + qr * d[1]) / max(float(d @ d), 1e-12), 0.0, 1.0)
-    return np.hypot(qc - t * d[0], qr - t * d[1])
 
 
 def _same_marker(a_px: FloatArray, b_px: FloatArray, tolerance_px: float = 3.0) -> bool:

@@ -137,7 +137,7 @@ class ReidentifySettings:
         within ``search_px``; a marker kept lends its offset from the prediction to the
         other); the across search per marker then runs within ``pair_refine_px`` only.
         False: the across search per marker alone (the fifth round, :func:`fifth_round_settings`).
-    layout_prior, prior_sd_scale, prior_floor_px, prior_max_move_px : bool, float, float, float
+    layout_prior, prior_sd_scale, prior_floor_px, prior_max_move_px, prior_together_px : bool and floats
         The raw-image end fit is the MAP fit under a Gaussian prior on the predicted layout
         (:class:`~.rawfit.LayoutPrior`: each marker's projected length and direction, the
         offset between the markers), each sd ``prior_sd_scale`` times the larger predicted
@@ -191,10 +191,20 @@ class ReidentifySettings:
             raise InputError(f"refit_min_confidence must be in [0, 1), got {self.refit_min_confidence!r}")
         if not (np.isfinite(self.gate_sd) and self.gate_sd >= 0):
             raise InputError(f"gate_sd must be a number >= 0, got {self.gate_sd!r}")
+        self._check_prior_settings()
+
+    def _check_prior_settings(self) -> None:
+        """The pair search's and layout prior's settings (one InputError naming the field)."""
         for name in ("prior_sd_scale", "prior_floor_px"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be a number > 0, got {value!r}")
+        for name in ("prior_max_move_px", "prior_together_px"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be a number >= 0, got {value!r}")
+        if not (isinstance(self.pair_refine_px, int) and self.pair_refine_px >= 0):
+            raise InputError(f"pair_refine_px must be a whole number >= 0, got {self.pair_refine_px!r}")
 
     def for_prediction_sd(self, sd_px: float) -> ReidentifySettings:
         """These settings with the windows sized by a frame's predicted sd (px): the gate
