@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import LinAlgError, cholesky_banded
 
 from .errors import InputError, SolverError
@@ -46,6 +46,7 @@ __all__ = [
     "factor_banded",
     "path_degree",
     "ray_projectors",
+    "ray_residuals_mm",
     "temporal_diagonal",
 ]
 
@@ -65,6 +66,14 @@ def ray_projectors(problem: Problem) -> FloatArray:
     p = eye - e[..., :, None] * e[..., None, :]
     weight = np.where(problem.mask, problem.data_weights, 0.0)
     return weight[..., None, None] * p
+
+
+def ray_residuals_mm(problem: Problem, points_mm: ArrayLike) -> FloatArray:
+    """``P_ki (y_ki - s_k)``: each point's offset from its ray, perpendicular to it, shape (N, n, 3)
+    (every ray, detected or not)."""
+    rel = np.asarray(points_mm, dtype=float) - problem.sources_mm[:, None, :]
+    e = problem.directions
+    return np.asarray(rel - np.einsum("kia,kia->ki", rel, e)[..., None] * e)
 
 
 def temporal_diagonal(coupling: FloatArray, n_frames: int) -> FloatArray:

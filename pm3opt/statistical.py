@@ -125,7 +125,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .model import ray_projectors
+from .model import ray_projectors, ray_residuals_mm
 from .problem import WEIGHT_READINGS, Problem, objective_terms
 from .result import Result
 
@@ -854,9 +854,7 @@ def _robust_weights(problem: Problem, points_mm: FloatArray, noise_mm: float, th
     """Cauchy weights ``1 / (1 + (r / (c sigma_d))^2)`` of the distances to the rays (zero where undetected)."""
     if not np.isfinite(threshold):
         return np.where(problem.mask, 1.0, 0.0)
-    rel = points_mm - problem.sources_mm[:, None, :]
-    along = np.einsum("kij,kij->ki", rel, problem.directions)
-    dist = np.linalg.norm(rel - along[..., None] * problem.directions, axis=-1)
+    dist = np.linalg.norm(ray_residuals_mm(problem, points_mm), axis=-1)
     return np.where(problem.mask, 1.0 / (1.0 + (dist / (threshold * noise_mm)) ** 2), 0.0)
 
 
@@ -1370,9 +1368,7 @@ def frame_residual_ratios(problem: Problem, result: Result, noise_mm: float, *, 
     if not (np.isfinite(noise_mm) and noise_mm > 0):
         raise InputError(f"noise_mm must be positive, got {noise_mm!r}")
     used = problem.mask & (problem.data_weights > 0)
-    rel = result.points_mm[:, : problem.n_points] - problem.sources_mm[:, None, :]
-    u = problem.directions
-    perp = rel - np.einsum("kia,kia->ki", rel, u)[..., None] * u
+    perp = ray_residuals_mm(problem, result.points_mm)
     weights = problem.data_weights if weighted else np.ones_like(problem.data_weights)
     chi2 = np.sum(np.where(used, weights * np.sum(perp * perp, axis=-1), 0.0), axis=1) / float(noise_mm) ** 2
     n_used = used.sum(axis=1)

@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from .blocktridiag import block_tridiagonal_inverse_diagonal, single_threaded_blas, solve_block_tridiagonal
 from .errors import InputError
+from .model import ray_residuals_mm
 from .problem import Problem
 from .result import Result
 
@@ -159,9 +160,8 @@ def robust_curvature_blocks(problem: Problem, result: Result, scale_mm: float) -
     (a positive semi-definite term), minus the problem's ``d_ki P_ki``, on the detected rays.
     """
     _check_noise(scale_mm)
-    rel = result.points_mm - problem.sources_mm[:, None, :]
     u = problem.directions
-    perp = rel - np.einsum("kia,kia->ki", rel, u)[..., None] * u
+    perp = ray_residuals_mm(problem, result.points_mm)
     r2 = np.einsum("kia,kia->ki", perp, perp)
     q = r2 / float(scale_mm) ** 2
     weight = 1.0 / (1.0 + q)

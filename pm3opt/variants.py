@@ -75,7 +75,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .alternation import solve_alternation
 from .errors import InputError
-from .model import ray_projectors
+from .model import ray_projectors, ray_residuals_mm
 from .pm3 import pm3_translations
 from .problem import DEFAULT_TOLERANCE, Problem, objective_terms
 from .result import Result, build_result, rebuild
@@ -174,11 +174,7 @@ def correlation_weights(
 # ---------------------------------------------------------------------------- residuals, robust loss
 def ray_distances_mm(problem: Problem, points_mm: ArrayLike) -> FloatArray:
     """``|P_ki (y_ki - s_k)|``: distance of each point to its ray, shape (N, n), NaN where undetected."""
-    y = np.asarray(points_mm, dtype=float)
-    rel = y - problem.sources_mm[:, None, :]
-    along = np.einsum("kij,kij->ki", rel, problem.directions)
-    perp = rel - along[..., None] * problem.directions
-    return np.where(problem.mask, np.linalg.norm(perp, axis=-1), np.nan)
+    return np.where(problem.mask, np.linalg.norm(ray_residuals_mm(problem, points_mm), axis=-1), np.nan)
 
 
 def _robust_scale_mm(distances: FloatArray) -> float:
