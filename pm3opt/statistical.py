@@ -138,6 +138,7 @@ __all__ = [
     "RotationGaussian",
     "StatisticalSettings",
     "ar1_rotation_terms",
+    "cauchy_consistency",
     "chordal_mean",
     "estimate_layout_offsets",
     "estimate_pose_gaussian",
@@ -146,8 +147,10 @@ __all__ = [
     "fit_statistical",
     "frame_residual_ratios",
     "layout_gauge_basis",
+    "reliable_frames",
     "reported_standard_deviations",
     "rotation_prior_terms",
+    "rotation_step_variance",
     "statistical_problem",
 ]
 
@@ -204,6 +207,14 @@ class StatisticalSettings:
         layout is taken as exact (no offsets). :data:`LAYOUT_SD_MM` is the value chosen on
         the tuning simulations; it is not the default because it did not pay on the
         acceptance cases (docs/accuracy.md, "The layout model").
+    robust_rotation : bool
+        Learn the rotation model (step, spread, coupling) from round 1's reliable frames only
+        (:func:`reliable_frames`): a run of badly identified frames then does not inflate
+        the rotation walk; False: from every frame (as before).
+    robust_scale : bool
+        Round 2's ``sigma_d`` and Cauchy weights re-estimated together to a fixed point
+        (:func:`_rescaled_weights`, Fisher-consistent for Gaussian noise): gross errors no
+        longer inflate the scale at which they are down-weighted; False: as before.
     """
 
     deformation_mm: float = 0.01
@@ -219,6 +230,8 @@ class StatisticalSettings:
     min_rotation_sd_deg: float = 0.02
     rotation_coupling: bool = True
     layout_sd_mm: float = 0.0
+    robust_rotation: bool = True
+    robust_scale: bool = True
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.layout_sd_mm) and self.layout_sd_mm >= 0):
@@ -323,6 +336,7 @@ def estimate_rotation_gaussian(
     *,
     floor_rad2: float,
     covariates_mm: FloatArray | None = None,
+    frames: FloatArray | None = None,
     iterations: int = 500,
     tol: float = 1e-10,
 ) -> RotationGaussian:
@@ -341,6 +355,8 @@ def estimate_rotation_gaussian(
     ``covariates_mm`` (the centroids' departures ``c_k - m``, shape (N, 3)) the mean is
     ``mu + B (c_k - m)`` and the M-step regresses the posterior means on ``(1, c_k - m)``:
     ``B`` is the coupling of :class:`RotationGaussian`, ``s^2`` the residual spread.
+    ``frames`` (boolean, shape (N,)): the others carry no information (their rotations are
+    missing data to the EM; :func:`reliable_frames`).
     """
     from .so3 import exp, log
 
@@ -353,11 +369,14 @@ def estimate_rotation_gaussian(
     info = posterior_info - eye / prior.variance_rad2
     val, vec = np.linalg.eigh(0.5 * (info + info.transpose(0, 2, 1)))
     info = np.einsum("kab,kb,kcb->kac", vec, np.maximum(val, 0.0), vec)
+    if frames is not None:
+        unused = ~np.asarray(frames, bool)
+        info[unused], h[unused] = 0.0, 0.0
     design = np.ones((w.shape[0], 1))
     if covariates_mm is not None:
         design = np.column_stack([design, covariates_mm])
     coef = np.zeros((design.shape[1], 3))
-    s2 = max(float(np.mean(w**2)), floor_rad2)
+    s2 = max(float(np.mean(w[frames] ** 2 if frames is not None else w**2)), floor_rad2)
     count = 0
     while count < iterations:
         count += 1
@@ -826,6 +845,7 @@ def rotation_step_variance(
     reference_interval_s: float,
     floor_rad2: float,
     raw_fraction: float = 0.1,
+    frames: FloatArray | None = None,
 ) -> float:
     """``q_w^2``: variance per axis of the rotation step over ``dt_ref``, without the estimates' own noise.
 
@@ -836,18 +856,53 @@ def rotation_step_variance(
     which needs no model of ``v`` (the lag-one moment estimator of the local-level model).
     Never below ``raw_fraction`` of ``mean |dz_k|^2 / 3`` (a moment estimate can reach zero
     when the per-frame noise exceeds the motion, and would then freeze the rotation) nor
-    below ``floor_rad2``.
+    below ``floor_rad2``. ``frames`` (boolean, shape (N,)): only these frames' rotations
+    are read, the steps taken between consecutive kept frames over their own intervals
+    (a random walk's step over ``m`` intervals has ``m`` times the variance), so that
+    badly identified frames (:func:`reliable_frames`) do not inflate it.
     """
     from .so3 import log
 
-    if problem.n_frames < 3:
+    keep = np.ones(problem.n_frames, bool) if frames is None else np.asarray(frames, bool)
+    if keep.shape != (problem.n_frames,):
+        raise InputError(f"Expected frames of shape ({problem.n_frames},), got {keep.shape}")
+    if int(keep.sum()) < 3:
         return floor_rad2
-    rot = result.rotations
+    rot, time_s = result.rotations[keep], problem.time_s[keep]
     steps = log(np.einsum("kba,kbc->kac", rot[:-1], rot[1:]))
-    steps = steps * np.sqrt(reference_interval_s / np.diff(problem.time_s))[:, None]
+    steps = steps * np.sqrt(reference_interval_s / np.diff(time_s))[:, None]
     raw = float(np.mean(np.sum(steps**2, axis=1))) / 3.0
     lag = float(np.mean(np.sum(steps[1:] * steps[:-1], axis=1))) / 3.0
     return max(raw + 2.0 * lag, raw_fraction * raw, floor_rad2)
+
+
+#: A frame whose largest rotation variance in round 1 exceeds this multiple of the arc's median
+#: is too weakly observed to tell the rotation model anything (a marker missing, no detection).
+WEAK_FRAME_RATIO = 10.0
+
+#: A frame with a ray whose Cauchy weight after round 1 is below this (a distance above the Cauchy
+#: scale) is read as badly identified by :func:`reliable_frames`.
+OUTLIER_WEIGHT = 0.5
+
+
+def reliable_frames(covariances_rad2: FloatArray, data_weights: FloatArray, mask: FloatArray) -> FloatArray:
+    """Frames whose round-1 rotation may teach the rotation model, boolean shape (N,).
+
+    A frame is left out when its largest rotation variance (``covariances_rad2``, the rotation
+    blocks of :func:`pose_covariances`, shape (N, 3, 3)) exceeds :data:`WEAK_FRAME_RATIO`
+    times the arc's median (too few detections to fix the rotation: the vague prior or the
+    start decides it) or when one of its detected rays has a robust weight (``data_weights``
+    after round 1, shape (N, n)) below :data:`OUTLIER_WEIGHT`: a wrongly identified end that
+    a per-frame fit turned the pose to meet. All frames are kept when fewer than half (or
+    three) would be.
+    """
+    largest = np.linalg.eigvalsh(0.5 * (covariances_rad2 + covariances_rad2.transpose(0, 2, 1)))[:, -1]
+    weak = largest > WEAK_FRAME_RATIO * float(np.median(largest))
+    outlier = np.any(np.asarray(mask, bool) & (np.asarray(data_weights) < OUTLIER_WEIGHT), axis=1)
+    keep = ~(weak | outlier)
+    if int(keep.sum()) < max(3, keep.size // 2):
+        return np.ones(keep.size, bool)
+    return np.asarray(keep)
 
 
 def _robust_weights(problem: Problem, points_mm: FloatArray, noise_mm: float, threshold: float) -> FloatArray:
@@ -1074,6 +1129,8 @@ def fit_statistical(
             current, rotations, rotation_dof=round_ > 0, min_std_mm=settings.min_std_mm,
             min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise, start=gaussian,
         )  # fmt: skip
+        if round_ == 1 and settings.robust_scale and result is not None:
+            gaussian, weights, current = _rescaled_weights(problem, planned, result, rotations, gaussian, settings)
         # A per-frame rigid fit's residual far below the EM's sigma_d means the EM read the model's
         # bias (the shrunk rotations of round 1) as noise, as on exact rays: take the residual then.
         if round_ == 1 and frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm:
@@ -1082,7 +1139,7 @@ def fit_statistical(
                 min_noise_mm=settings.min_noise_mm, noise_mm=frame_noise, start=gaussian,
             )  # fmt: skip
         rotation_step, rotation, kept_step = _rotation_round(
-            round_, final, result, rotation, kept_step, previous_noise, gaussian, settings
+            round_, final, result, rotation, kept_step, previous_noise, gaussian, settings, weights
         )
         previous_noise, rounds = gaussian.noise_mm, round_ + 1
         # Round 1 knows no rotation yet (sigma_d then holds the rotation's misfit): no random
@@ -1103,6 +1160,59 @@ def fit_statistical(
     if rotation is not None and rotation.coupling is not None and rounds > 1 and extra["rotation_prior"]:
         extra["rotation_prior"].update(_coupling_info(problem, gaussian, final.temporal_weight, kept_step, rotation))
     return _finish_fit("statistical", final, result, gaussian, settings, rounds, time.perf_counter() - start, extra)
+
+
+#: Iterations of the robust scale at round 2 (:func:`_rescaled_weights`).
+NOISE_SCALE_ITERATIONS = 10
+
+
+def cauchy_consistency(threshold: float) -> float:
+    """``kappa``: the Cauchy-weighted scale of 2D Gaussian residuals over their sd, at the true sd.
+
+    With weights ``w = 1 / (1 + |r|^2 / (c sigma)^2)`` and ``|r|^2 / sigma^2 ~ chi2_2``,
+    ``kappa^2 = E[w |r|^2] / (2 sigma^2) = (a / 2) (1 - (a / 2) e^{a/2} E_1(a / 2))``,
+    ``a = c^2`` (0.849 at ``c = 3``): dividing the weighted estimate by it makes the true
+    sd the fixed point of the re-weighting on Gaussian data (Fisher consistency).
+    """
+    from scipy.special import exp1
+
+    if not np.isfinite(threshold):
+        return 1.0
+    half = 0.5 * float(threshold) ** 2
+    return float(np.sqrt(half * (1.0 - half * np.exp(half) * exp1(half))))
+
+
+def _rescaled_weights(
+    problem: Problem,
+    planned: Problem,
+    result: Result,
+    rotations: FloatArray | None,
+    gaussian: PoseGaussian,
+    settings: StatisticalSettings,
+) -> tuple[PoseGaussian, FloatArray, Problem]:
+    """Round 2's ``sigma_d`` and Cauchy weights as a joint fixed point (an M-estimate of scale).
+
+    Round 1's weights were taken at round 1's ``sigma_d``, which gross errors inflate (every
+    ray weighs 1 there): at that scale the errors keep weights of 0.1-0.5 and pull the pose.
+    Re-weighting round 1's solution at the EM's new ``sigma_d`` (over
+    :func:`cauchy_consistency`, so that Gaussian noise keeps its sd) and re-estimating it,
+    until it changes by less than 1 %, lets the scale fall to the good rays' while the gross
+    errors lose their weight.
+    """
+    real = result.points_mm[:, : problem.n_points]
+    kappa = cauchy_consistency(settings.robust_threshold)
+    weights = np.where(problem.mask, 1.0, 0.0)
+    current, noise = planned, gaussian.noise_mm
+    options = {"rotation_dof": True, "min_std_mm": settings.min_std_mm, "min_noise_mm": settings.min_noise_mm}
+    for _ in range(NOISE_SCALE_ITERATIONS):
+        weights = _robust_weights(problem, real, noise, settings.robust_threshold)
+        current = planned.with_options(data_weights=weights)
+        before, gaussian = noise, estimate_pose_gaussian(current, rotations, start=gaussian, **options)
+        noise = max(gaussian.noise_mm / kappa, settings.min_noise_mm)
+        if abs(noise - before) <= 0.01 * before:
+            break
+    gaussian = estimate_pose_gaussian(current, rotations, noise_mm=noise, start=gaussian, **options)
+    return gaussian, weights, current
 
 
 def _coupling_info(
@@ -1146,24 +1256,46 @@ def _rotation_round(
     previous_noise: float,
     gaussian: PoseGaussian,
     settings: StatisticalSettings,
+    weights: FloatArray | None = None,
 ) -> tuple[float | None, RotationGaussian | None, float | None]:
     """This round's rotation step ``q_w^2``, rotation model and the step kept for later rounds.
 
     The rotation model (spread, coupling and step) is learnt from round 1's per-frame
     rotations only, then kept: re-estimated from a solution it has smoothed, it would read
-    its own smoothing. Without a rotation model the step is re-estimated every round.
+    its own smoothing. Without a rotation model the step is re-estimated every round. With
+    :attr:`StatisticalSettings.robust_rotation` round 1's :func:`reliable_frames` (from its
+    rotation covariances and the robust ``weights`` of its solution) alone teach it.
     """
     step = None
-    if result is not None and (round_ == 1 or rotation is None):  # from the last solution
+    if result is None:
+        return step, rotation, kept_step
+    learn = round_ == 1 and rotation is not None
+    wanted = learn or (round_ == 1 and settings.robust_rotation)
+    cov = _round_one_covariances(final, result, gaussian.noise_mm) if wanted else None
+    frames = None
+    if settings.robust_rotation and cov is not None and weights is not None:
+        frames = reliable_frames(cov, weights, final.mask[:, : weights.shape[1]])
+    if round_ == 1 or rotation is None:  # from the last solution
         floor = np.radians(settings.min_rotation_step_deg) ** 2
         interval = gaussian.reference_interval_s
-        step = rotation_step_variance(final, result, interval, floor, settings.rotation_step_fraction)
-    if round_ == 1 and rotation is not None and result is not None:
-        rotation = _learn_rotation(final, result, rotation, previous_noise, gaussian, settings)
+        step = rotation_step_variance(final, result, interval, floor, settings.rotation_step_fraction, frames)
+    if learn:
+        assert rotation is not None
+        rotation = _learn_rotation(cov, result, rotation, previous_noise, gaussian, settings, frames)
         kept_step = step
     elif round_ > 1 and rotation is not None:
         step = kept_step
     return step, rotation, kept_step
+
+
+def _round_one_covariances(final: Problem, result: Result, noise_mm: float) -> FloatArray | None:
+    """The rotation blocks (N, 3, 3) of :func:`pose_covariances` at round 1's solution; None when singular."""
+    from .uncertainty import pose_covariances
+
+    try:
+        return np.asarray(pose_covariances(final, result, noise_mm)[:, :3, :3])
+    except InputError:
+        return None
 
 
 def rotation_model_info(rotation: RotationGaussian | None, step_rad2: float | None) -> dict[str, Any]:
@@ -1185,35 +1317,32 @@ def rotation_model_info(rotation: RotationGaussian | None, step_rad2: float | No
 
 
 def _learn_rotation(
-    final: Problem,
+    cov: FloatArray | None,
     result: Result,
     prior: RotationGaussian,
     fit_noise_mm: float,
     gaussian: PoseGaussian,
     settings: StatisticalSettings,
+    frames: FloatArray | None = None,
 ) -> RotationGaussian | None:
     """The rotation Gaussian from round 1's solution (per-frame rotations under the vague prior).
 
-    Its covariances are scaled with this round's ``sigma_d``; the vague prior's share of the
-    information was ``sigma_fit^2 / s_0^2`` in these units. None (no rotation prior) when the
-    Hessian there is singular. With :attr:`StatisticalSettings.rotation_coupling` the
-    rotation's mean follows the pose Gaussian's posterior centroids (``B``).
+    ``cov``: its rotation covariances at this round's ``sigma_d``; the vague prior's share of
+    the information was ``sigma_fit^2 / s_0^2`` in these units. None (no rotation prior) when
+    the Hessian there is singular. With :attr:`StatisticalSettings.rotation_coupling` the
+    rotation's mean follows the pose Gaussian's posterior centroids (``B``). ``frames``: the
+    frames that inform it (all by default).
     """
-    from .uncertainty import pose_covariances
-
-    noise_mm = gaussian.noise_mm
-
-    try:
-        cov = pose_covariances(final, result, noise_mm)[:, :3, :3]
-    except InputError:
+    if cov is None:
         return None
+    noise_mm = gaussian.noise_mm
     seen = replace(prior, variance_rad2=prior.variance_rad2 * noise_mm**2 / fit_noise_mm**2)
     floor = np.radians(settings.min_rotation_sd_deg) ** 2
     if not settings.rotation_coupling:
-        return estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor)
+        return estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor, frames=frames)
     # The si motion is seen by every projection; lr and ap are partly depth, poorly known per frame.
     si = (gaussian.posterior_mean_mm - gaussian.mean_mm)[:, 2:]
-    fit = estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor, covariates_mm=si)
+    fit = estimate_rotation_gaussian(result.rotations, cov, seen, floor_rad2=floor, covariates_mm=si, frames=frames)
     assert fit.coupling is not None and fit.coupling_sd is not None
     # Keep only what the arc shows (|b| > 2 sd): a coupling learnt from noise would invent rotation.
     keep = np.where(np.abs(fit.coupling) > COUPLING_SIGNIFICANCE * fit.coupling_sd, fit.coupling, 0.0)
