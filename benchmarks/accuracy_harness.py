@@ -370,9 +370,18 @@ def print_summary(all_rows: dict[str, dict[str, dict[str, Any]]]) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     default = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "kim-qa"
-    parser.add_argument("--groups", default="sim1,sim2,images,kim", help="comma-separated case groups")
+    parser.add_argument(
+        "--groups", default="sim1,sim2,images,kim",
+        help="comma-separated case groups, any of sim1 (Simulation I, noise-free), sim2 (Simulation II, TRM at "
+        "the paper's four noise levels), images (the two rendered image arcs, 0.5 s and 3 s) and kim (the 9 Varian "
+        "KIM cases); default all four. Split a long run by groups",
+    )  # fmt: skip
     parser.add_argument("--seeds", type=int, default=20, help="seeds per Simulation II noise level (default 20)")
-    parser.add_argument("--data", type=Path, default=default, help="the kim-qa folder")
+    parser.add_argument(
+        "--data", type=Path, default=default,
+        help="the KIM data folder (kim-qa) the kim group reads; default: shared/data/kim-qa beside the repository "
+        "(../shared/data/kim-qa from the repository root)",
+    )  # fmt: skip
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-harness"), help="cache of rendered images")
     parser.add_argument("--json", type=Path, help="also write every figure here")
     parser.add_argument(

@@ -9,17 +9,19 @@ only (no reported case):
   simulator's own pixels, planted);
 - ray-level arcs with the seeded motions of ``image_arc_study.py``'s tuning range (0.5 s x
   60 projections at seeds 310, 311, ...; 3 s x 40 at 410, 411, ...), 1 px of 2D noise;
-- optionally (``--images FILE``) the rendered tuning image arcs, identified (a pickle of
-  ``(family, seed, problem, true rotations, true translations, ...)`` rows, seeds 300-499).
+- with ``--images K`` the rendered tuning image arcs of ``image_arc_study.py --tuning``
+  (K per spacing, seeds 300+ and 400+, rendered into ``--work`` if not there), identified by
+  the first and the second pass (``--cache FILE`` keeps the identified arcs).
 
 Printed per family, clean and planted: the mean rotation RMS error (deg), the mean of the
 largest frame error, the mean 3D RMS (mm) and the arcs with a runaway frame (a rotation
-error above 3x the arc's true rotation RMS and above 5 deg). Candidates are switched by
-``StatisticalSettings.robust_rotation`` (``--compare``: off and on, side by side).
+error above 4x the arc's median frame error and above 5 deg). With ``--compare`` also the
+model before (``StatisticalSettings(robust_rotation=False, robust_scale=False)``) and with
+the reliable frames alone (``robust_scale=False``), side by side.
 
 Usage (from the repository root)::
 
-    nice -n 10 python benchmarks/bad_run_study.py [--seeds 20] [--arcs 20] [--images FILE] [--compare]
+    nice -n 10 python benchmarks/bad_run_study.py [--seeds 20] [--arcs 20] [--images 10 --work DIR] [--compare]
 """
 
 from __future__ import annotations
@@ -97,7 +99,8 @@ def ray_level_arc(
 Row = tuple[str, int, Problem, Geometry, np.ndarray, np.ndarray]
 
 
-def tuning_cases(seeds: int, arcs: int, images: Path | None) -> Iterator[Row]:
+def tuning_cases(seeds: int, arcs: int, images: int = 0, work: Path = Path("/tmp/pm3opt-image-arcs"),
+                 cache: Path | None = None) -> Iterator[Row]:  # fmt: skip
     """(family, seed, problem, geometry, true rotations, true translations) of the tuning material."""
     for seed in range(100, 100 + seeds):
         for noise in PAPER_NOISE_MM:
@@ -107,11 +110,34 @@ def tuning_cases(seeds: int, arcs: int, images: Path | None) -> Iterator[Row]:
         for seed in range(first, first + arcs):
             problem, rotations, translations = ray_level_arc(seed, n_frames, interval, 1.0)
             yield f"ray arc {interval:g} s", seed, problem, Geometry(), rotations, translations
-    if images is not None:
-        for family, seed, problem, rotations, translations, *_ in pickle.loads(images.read_bytes()):
-            if seed not in TUNING_SEEDS:
-                raise ValueError(f"tuning image arcs only (seeds 300-499), got {seed}")
-            yield family, seed, problem, Geometry(), rotations, translations
+    if images:
+        yield from tuning_image_arcs(images, work, cache)
+
+
+def tuning_image_arcs(arcs: int, work: Path, cache: Path | None) -> Iterator[Row]:
+    """The rendered tuning image arcs (``image_arc_study.py --tuning``: 0.5 s at 300, 301, ...; 3 s at 400, ...)
+    identified by the first and the second pass; identified once into ``cache`` (a pickle) when given."""
+    from image_arc_study import SPACINGS, arc_cases
+
+    if cache is not None and cache.exists():
+        rows = pickle.loads(cache.read_bytes())
+    else:
+        rows = []
+        for n_frames, interval, offset in SPACINGS:
+            for seed in range(300 + offset, 300 + offset + arcs):
+                motion = seeded_motion(seed, n_frames, interval)
+                found = arc_cases(work / f"arc-{interval:g}s-seed{seed}", motion, f"{interval:g} s seed {seed}")
+                for label, (case, _) in found.items():
+                    rows.append((f"images {interval:g} s, {label}", seed, case.problem, case.truth_rotations,
+                                 case.truth_translations_mm))  # fmt: skip
+        if cache is not None:
+            cache.write_bytes(pickle.dumps(rows))
+    for family, seed, problem, rotations, translations, *_ in rows:
+        if seed not in TUNING_SEEDS:
+            raise ValueError(f"tuning image arcs only (seeds 300-499), got {seed}")
+        if seed % 100 >= arcs:
+            continue
+        yield family, seed, problem, Geometry(), rotations, translations
 
 
 def scores(problem: Problem, rotations: np.ndarray, translations: np.ndarray, settings: StatisticalSettings) -> dict:
@@ -142,29 +168,31 @@ def run(cases: Iterator[Row], variants: dict[str, StatisticalSettings]) -> dict[
 
 def report(table: dict[str, dict[str, list[dict]]]) -> None:
     """Per family and variant: mean rotation RMS error, mean largest frame error, mean 3D RMS, runaways."""
-    print(f"{'family':<26}{'variant':<24}{'rot RMS':>9}{'max frame':>11}{'3D RMS':>9}{'runaway':>10}")
+    print(f"{'family':<26}{'variant':<36}{'rot RMS':>9}{'max frame':>11}{'3D RMS':>9}{'runaway':>10}")
     for family, variants in table.items():
         for name, rows in variants.items():
             rot, big = np.mean([r["rot"] for r in rows]), np.mean([r["max"] for r in rows])
             d3, bad = np.mean([r["3d"] for r in rows]), sum(r["runaway"] for r in rows)
-            print(f"{family:<26}{name:<24}{rot:9.3f}{big:11.2f}{d3:9.3f}{bad:>6} of {len(rows)}")
+            print(f"{family:<26}{name:<36}{rot:9.3f}{big:11.2f}{d3:9.3f}{bad:>6} of {len(rows)}")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=20, help="Simulation II tuning seeds 100, 101, ... (default 20)")
     parser.add_argument("--arcs", type=int, default=20, help="ray-level tuning arcs per spacing (default 20)")
-    parser.add_argument("--images", type=Path, help="pickle of identified tuning image arcs (seeds 300-499)")
-    parser.add_argument("--compare", action="store_true", help="fit with the robust rotation model off and on")
+    parser.add_argument("--images", type=int, default=0, help="rendered tuning image arcs per spacing (default 0)")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument("--cache", type=Path, help="keep the identified image arcs in this pickle (re-used if present)")
+    parser.add_argument("--compare", action="store_true", help="also fit as before and with the reliable frames alone")
     args = parser.parse_args(argv)
-    if not (0 <= args.seeds <= 100 and 0 <= args.arcs <= 90):
-        parser.error("--seeds must lie in 0-100 (tuning seeds 100-199) and --arcs in 0-90")
+    if not (0 <= args.seeds <= 100 and 0 <= args.arcs <= 90 and 0 <= args.images <= 10):
+        parser.error("--seeds must lie in 0-100 (tuning seeds 100-199), --arcs in 0-90 and --images in 0-10")
     variants = {"default": StatisticalSettings()}
     if args.compare:
         base = StatisticalSettings()
-        variants = {"not robust": replace(base, robust_rotation=False), **variants,
-                    "frames+scale": replace(base, robust_scale=True)}  # fmt: skip
-    report(run(tuning_cases(args.seeds, args.arcs, args.images), variants))
+        variants = {"before": replace(base, robust_rotation=False, robust_scale=False),
+                    "reliable frames only": replace(base, robust_scale=False), **variants}  # fmt: skip
+    report(run(tuning_cases(args.seeds, args.arcs, args.images, args.work, args.cache), variants))
     return 0
 
 

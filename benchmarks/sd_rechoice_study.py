@@ -15,7 +15,13 @@ axis-spread term of :func:`pm3opt.statistical.calibrated_standard_deviations`):
   unweighted squared ray distances);
 - ``curvature``: the Laplace sd with the Cauchy loss's curvature in place of its IRLS weight
   in the Hessian (:func:`pm3opt.uncertainty.robust_curvature_blocks`);
-- ``curvature, birge ...``: both.
+- ``curvature, birge ...``: both;
+- ``... misfit``: the variance of the priors' bias on the arc added
+  (:func:`pm3opt.uncertainty.prior_misfit_variance`: each frame fitted from its own rays
+  against the model's estimate);
+- ``... jitter``: the variance of an error common to a frame's rays added
+  (:func:`pm3opt.uncertainty.frame_jitter_variance`: the lag-one moment of the per-frame
+  fits' steps).
 
 Per candidate it chooses the per-component factors as ``SD_CALIBRATION`` was chosen (step
 0.01, the most tuning families within 90-98 % 2-sd coverage, ties by the squared distance
@@ -42,7 +48,13 @@ import numpy as np
 
 from pm3opt.problem import Problem
 from pm3opt.statistical import SD_CALIBRATION, ModelFit, StatisticalSettings, fit_model, frame_residual_ratios
-from pm3opt.uncertainty import covariance_standard_deviations, pose_covariances, robust_curvature_blocks
+from pm3opt.uncertainty import (
+    covariance_standard_deviations,
+    frame_jitter_variance,
+    pose_covariances,
+    prior_misfit_variance,
+    robust_curvature_blocks,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import pose_errors
@@ -51,27 +63,26 @@ from image_arc_study import SPACINGS, TUNING_SEEDS, arc_cases, seeded_motion
 
 CANDIDATES = ("laplace", "birge weighted", "birge raw", "birge weighted q95", "birge raw q95", "curvature",
               "curvature, birge weighted", "curvature, birge raw", "curvature, birge weighted q95",
-              "curvature, birge raw q95")  # fmt: skip
+              "curvature, birge raw q95", "laplace, misfit", "curvature, birge weighted, misfit",
+              "laplace, jitter", "curvature, birge weighted, jitter")  # fmt: skip
 #: The factors on the Laplace sd (with the axis-spread term) before this re-choice, for comparison.
 SD_CALIBRATION_BEFORE = (1.07, 0.94, 1.11, 0.94, 0.84, 0.85)
 FACTORS = np.round(np.arange(0.5, 2.505, 0.01), 2)
 
 
-def tuning_image_cases(arcs: int, work: Path) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray]]:
-    """(family, problem, true rotations, true translations) of the seeded tuning image arcs, both passes."""
-    for n_frames, interval, offset in SPACINGS:
-        for k in range(arcs):
-            seed = 300 + offset + k
-            assert seed in TUNING_SEEDS
-            motion = seeded_motion(seed, n_frames, interval)
-            cases = arc_cases(work / f"arc-{interval:g}s-seed{seed}", motion, f"{interval:g} s seed {seed}")
-            for label, (case, _) in cases.items():
-                assert case.truth_rotations is not None and case.truth_translations_mm is not None
-                yield f"tuning images {interval:g} s, {label}", case.problem, case.truth_rotations, \
-                    case.truth_translations_mm  # fmt: skip
+def tuning_image_cases(
+    arcs: int, work: Path, identified: Path | None = None
+) -> Iterator[tuple[str, Problem, np.ndarray, np.ndarray]]:
+    """(family, problem, true rotations, true translations) of the seeded tuning image arcs, both passes
+    (identified once into ``identified``, a pickle shared with ``bad_run_study.py --cache``, when given)."""
+    from bad_run_study import tuning_image_arcs
+
+    for family, seed, problem, _, rotations, translations in tuning_image_arcs(arcs, work, identified):
+        assert seed in TUNING_SEEDS
+        yield f"tuning {family}", problem, rotations, translations
 
 
-def candidate_bases(fit: ModelFit) -> dict[str, np.ndarray]:
+def candidate_bases(fit: ModelFit, problem: Problem) -> dict[str, np.ndarray]:
     """Per candidate the sd before the per-component factors, (N, 6) in the contract's order."""
     assert fit.pose_sd_laplace is not None and fit.final_result is not None
     ratio = np.asarray((fit.info.get("rotation_prior") or {}).get("axis_spread_ratio", np.ones(3)))
@@ -94,6 +105,13 @@ def candidate_bases(fit: ModelFit) -> dict[str, np.ndarray]:
     for key, widen in birge.items():
         out[key] = fit.pose_sd_laplace * axis * widen
         out[f"curvature, {key}"] = curved * axis * widen
+    data = problem.with_options(data_weights=final.data_weights[:, : problem.n_points])
+    misfit = prior_misfit_variance(data, final, solution, noise)
+    out["curvature, birge weighted, misfit"] = np.sqrt(out["curvature, birge weighted"] ** 2 + misfit)
+    out["laplace, misfit"] = np.sqrt(out["laplace"] ** 2 + misfit)
+    jitter = frame_jitter_variance(data, final, solution, noise)
+    out["curvature, birge weighted, jitter"] = np.sqrt(out["curvature, birge weighted"] ** 2 + jitter)
+    out["laplace, jitter"] = np.sqrt(out["laplace"] ** 2 + jitter)
     return out
 
 
@@ -126,7 +144,7 @@ def collect(
     out = []
     for family, problem, rotations, translations in cases:
         fit = fit_model(problem, "statistical")
-        out.append((family, pose_errors(fit.result, rotations, translations), candidate_bases(fit)))
+        out.append((family, pose_errors(fit.result, rotations, translations), candidate_bases(fit, problem)))
     return out
 
 
@@ -166,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arcs", type=int, default=10, help="tuning image arcs per spacing (default 10)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
     parser.add_argument("--figure", type=Path, help="draw the coverage before and as reported now to this PNG")
+    parser.add_argument("--identified", type=Path, help="keep the identified tuning image arcs in this pickle")
     parser.add_argument(
         "--cache", type=Path,
         help="keep the fits' errors and candidates in CACHE-ray-S.pkl and CACHE-images-A.pkl (re-used if present)",
@@ -175,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--seeds must lie in 1-100 (tuning seeds 100-199) and --arcs in 0-100")
     fits = []
     for part, cases in (("ray", lambda: ray_cases(range(100, 100 + args.seeds))),
-                        ("images", lambda: tuning_image_cases(args.arcs, args.work))):  # fmt: skip
+                        ("images", lambda: tuning_image_cases(args.arcs, args.work, args.identified))):  # fmt: skip
         size = args.seeds if part == "ray" else args.arcs
         saved = None if args.cache is None else args.cache.with_name(f"{args.cache.name}-{part}-{size}.pkl")
         if saved is not None and saved.exists():

@@ -1130,7 +1130,8 @@ def fit_statistical(
             min_noise_mm=settings.min_noise_mm, noise_mm=None if round_ < 2 else previous_noise, start=gaussian,
         )  # fmt: skip
         if round_ == 1 and settings.robust_scale and result is not None:
-            gaussian, weights, current = _rescaled_weights(problem, planned, result, rotations, gaussian, settings)
+            gaussian, weights = _rescaled_weights(problem, planned, result, rotations, gaussian, weights, settings)
+            current = planned.with_options(data_weights=weights)
         # A per-frame rigid fit's residual far below the EM's sigma_d means the EM read the model's
         # bias (the shrunk rotations of round 1) as noise, as on exact rays: take the residual then.
         if round_ == 1 and frame_noise < NOISE_BIAS_RATIO * gaussian.noise_mm:
@@ -1165,6 +1166,15 @@ def fit_statistical(
 #: Iterations of the robust scale at round 2 (:func:`_rescaled_weights`).
 NOISE_SCALE_ITERATIONS = 10
 
+#: The share of detected rays :func:`_rescaled_weights` may down-weight (Gaussian noise: 1.1 %; chosen
+#: between 0.05, 0.10 and 0.15 on planted runs of the tuning arcs 320-331 and Simulation I at seed 100).
+MAX_OUTLIER_SHARE = 0.10
+
+#: :func:`_rescaled_weights` is kept only when the scale fell below this share of the EM's (chosen on the
+#: tuning material of ``benchmarks/bad_run_study.py``: clean Gaussian arcs 0.86-1.0, identified image
+#: arcs 0.49-0.82, planted runs 0.58-0.94).
+SCALE_CHANGE = 0.85
+
 
 def cauchy_consistency(threshold: float) -> float:
     """``kappa``: the Cauchy-weighted scale of 2D Gaussian residuals over their sd, at the true sd.
@@ -1188,8 +1198,9 @@ def _rescaled_weights(
     result: Result,
     rotations: FloatArray | None,
     gaussian: PoseGaussian,
+    weights: FloatArray,
     settings: StatisticalSettings,
-) -> tuple[PoseGaussian, FloatArray, Problem]:
+) -> tuple[PoseGaussian, FloatArray]:
     """Round 2's ``sigma_d`` and Cauchy weights as a joint fixed point (an M-estimate of scale).
 
     Round 1's weights were taken at round 1's ``sigma_d``, which gross errors inflate (every
@@ -1197,22 +1208,29 @@ def _rescaled_weights(
     Re-weighting round 1's solution at the EM's new ``sigma_d`` (over
     :func:`cauchy_consistency`, so that Gaussian noise keeps its sd) and re-estimating it,
     until it changes by less than 1 %, lets the scale fall to the good rays' while the gross
-    errors lose their weight.
+    errors lose their weight. It stops before a step that would down-weight (below 0.5) more
+    than :data:`MAX_OUTLIER_SHARE` of the detected rays: there the residuals are the model's
+    bias, not gross errors (exact rays, where round 1's shrunk rotations miss every ray). The
+    result is kept only when the scale fell below :data:`SCALE_CHANGE` of the EM's: else the
+    arc shows no gross errors worth the change, and round 2 goes on as before.
     """
     real = result.points_mm[:, : problem.n_points]
     kappa = cauchy_consistency(settings.robust_threshold)
-    weights = np.where(problem.mask, 1.0, 0.0)
-    current, noise = planned, gaussian.noise_mm
+    noise = start_noise = gaussian.noise_mm
+    start = (gaussian, weights)
     options = {"rotation_dof": True, "min_std_mm": settings.min_std_mm, "min_noise_mm": settings.min_noise_mm}
+    detected = max(int(problem.mask.sum()), 1)
     for _ in range(NOISE_SCALE_ITERATIONS):
-        weights = _robust_weights(problem, real, noise, settings.robust_threshold)
-        current = planned.with_options(data_weights=weights)
-        before, gaussian = noise, estimate_pose_gaussian(current, rotations, start=gaussian, **options)
+        trial = _robust_weights(problem, real, noise, settings.robust_threshold)
+        if np.sum(problem.mask & (trial < OUTLIER_WEIGHT)) > MAX_OUTLIER_SHARE * detected:
+            break
+        weights = trial
+        before = noise
+        gaussian = estimate_pose_gaussian(planned.with_options(data_weights=weights), rotations, start=gaussian, **options)
         noise = max(gaussian.noise_mm / kappa, settings.min_noise_mm)
         if abs(noise - before) <= 0.01 * before:
             break
-    gaussian = estimate_pose_gaussian(current, rotations, noise_mm=noise, start=gaussian, **options)
-    return gaussian, weights, current
+    return (gaussian, weights) if noise < SCALE_CHANGE * start_noise else start
 
 
 def _coupling_info(
@@ -1428,7 +1446,9 @@ SD_CALIBRATION = (0.72, 0.71, 0.74, 0.70, 0.65, 0.75)
 
 
 def calibrated_standard_deviations(
-    laplace_sd: FloatArray, axis_spread_ratio: FloatArray, frame_ratio: FloatArray | None = None
+    laplace_sd: FloatArray,
+    axis_spread_ratio: FloatArray,
+    frame_ratio: FloatArray | None = None,
 ) -> FloatArray:
     """The reported sd (N, 6) from a Laplace sd: the rotations widened where the prior is too tight, each
     frame widened by its residual, times :data:`SD_CALIBRATION`.
@@ -1453,10 +1473,10 @@ def calibrated_standard_deviations(
         No per-frame widening when None.
     """
     widen = np.concatenate([np.ones(3), np.sqrt(np.maximum(np.asarray(axis_spread_ratio, dtype=float), 1.0))])
-    sd = laplace_sd * widen * np.asarray(SD_CALIBRATION)
+    sd = laplace_sd * widen
     if frame_ratio is not None:
         sd = sd * np.sqrt(np.maximum(np.asarray(frame_ratio, dtype=float), 1.0))[:, None]
-    return np.asarray(sd)
+    return np.asarray(sd * np.asarray(SD_CALIBRATION))
 
 
 def reported_standard_deviations(

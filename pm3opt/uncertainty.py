@@ -284,3 +284,146 @@ def learnt_mean_covariances(problem: Problem, result: Result, noise_mm: float) -
     except LinAlgError:
         return None
     return float(noise_mm) ** 2 * _to_patient_axes(result, 0.5 * (extra + extra.transpose(0, 2, 1)))
+
+
+#: Frames whose data-only variance of a component exceeds this multiple of the arc's median
+#: (too few detections) are left out of :func:`prior_misfit_variance` for that component.
+MISFIT_WEAK_RATIO = 100.0
+
+#: :func:`prior_misfit_variance` keeps a component's estimate only above this many of its standard errors.
+MISFIT_SIGNIFICANCE = 2.0
+
+
+def _sd_order(covariances: FloatArray) -> FloatArray:
+    """Diagonals of pose covariances (N, 6, 6) in the contract's sd order: t (mm^2), then rotations (deg^2)."""
+    diag = np.diagonal(covariances, axis1=1, axis2=2)
+    return np.concatenate([diag[:, 3:], diag[:, :3] * np.degrees(1.0) ** 2], axis=1)
+
+
+def data_only_poses(
+    problem: Problem, rotations: FloatArray, translations_mm: FloatArray, iterations: int = 3
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Each frame's rigid pose from its own rays alone (no prior), by Gauss-Newton from a given pose.
+
+    Minimises ``sum_i d_ki |P_ki (R_k x_i + T_k - s_k)|^2`` per frame (batched), the pose
+    perturbed as ``R -> Exp(w) R``, ``T -> T + t`` (rotations about the patient axes, as
+    :func:`pose_covariances`). Returns the rotations (N, 3, 3), translations (N, 3) and the
+    information ``J_k = sum_i d_ki G_ki^T P_ki G_ki`` (N, 6, 6) at the result (``G = [-[R x]_x,
+    I]``; the data-only covariance is ``sigma_d^2 J_k^{-1}``). Started near the optimum (a
+    model's solution) a few steps reach it to second order in the distance.
+    """
+    from .so3 import exp
+
+    rot, trans = np.array(rotations, dtype=float), np.array(translations_mm, dtype=float)
+    weights = np.where(problem.mask, problem.data_weights, 0.0)
+    proj = np.eye(3) - np.einsum("kia,kib->kiab", problem.directions, problem.directions)
+    proj = proj * weights[:, :, None, None]
+    ridge = 1e-12 * np.eye(6)
+    info = np.zeros((problem.n_frames, 6, 6))
+    for _ in range(iterations + 1):
+        moved = np.einsum("kab,ib->kia", rot, problem.reference_mm)
+        jac = np.zeros((*moved.shape[:2], 3, 6))
+        jac[..., 0, 1], jac[..., 0, 2] = moved[..., 2], -moved[..., 1]
+        jac[..., 1, 0], jac[..., 1, 2] = -moved[..., 2], moved[..., 0]
+        jac[..., 2, 0], jac[..., 2, 1] = moved[..., 1], -moved[..., 0]
+        jac[..., 3:] = np.eye(3)
+        resid = moved + trans[:, None, :] - problem.sources_mm[:, None, :]
+        info = np.einsum("kiax,kiab,kiby->kxy", jac, proj, jac)
+        if _ == iterations:
+            break
+        grad = np.einsum("kiax,kiab,kib->kx", jac, proj, resid)
+        scale = np.trace(info, axis1=1, axis2=2)[:, None, None] + 1.0
+        step = -np.linalg.solve(info + ridge * scale, grad[..., None])[..., 0]
+        rot = np.einsum("kab,kbc->kac", exp(step[:, :3]), rot)
+        trans = trans + step[:, 3:]
+    return rot, trans, info
+
+
+def prior_misfit_variance(data_problem: Problem, problem: Problem, result: Result, noise_mm: float) -> FloatArray:
+    """The priors' bias on this arc as a variance per pose component, shape (6,) (mm^2, deg^2; sd order).
+
+    ``z_k`` is each frame's pose from its own rays alone (:func:`data_only_poses` on
+    ``data_problem``: the rays, reference points and robust weights of the data, started at
+    ``result``), covariance ``C_k = sigma_d^2 J_k^{-1}``; ``x_k`` the model's solution
+    ``result`` of ``problem``, Laplace covariance ``P_k`` (:func:`pose_covariances`). Per
+    frame, to first order, ``x_k = P_k C_k^{-1} z_k + (I - P_k C_k^{-1}) mu_k`` (``mu_k`` what
+    the priors predict) shrinks ``z_k`` toward the priors, so that for one fixed motion
+    ``d_k = z_k - x_k`` has covariance ``V_k = (C_k - P_k) C_k^{-1} (C_k - P_k)`` from the
+    noise, plus ``b_k b_k^T`` from the bias ``b_k`` the priors put on ``x_k``. The mean over
+    frames of ``d_kc^2 - V_k,cc`` estimates the mean ``b_kc^2`` of component ``c``: an arc
+    whose motion the priors describe gets about zero, one they over-smooth a positive
+    variance. Kept only where it exceeds :data:`MISFIT_SIGNIFICANCE` standard errors (its
+    scatter over the frames used), else 0; frames with fewer than three detections, or a
+    data-only variance above :data:`MISFIT_WEAK_RATIO` times the median, are left out.
+    Exact rays give ``d = V = 0``: no widening.
+    """
+    from .so3 import log
+
+    _check_noise(noise_mm)
+    rot, trans, info = data_only_poses(data_problem, result.rotations, result.translations_mm)
+    used = data_problem.mask & (data_problem.data_weights > 0)
+    seen = used.sum(axis=1) >= 3
+    data_cov = np.zeros(info.shape)
+    data_cov[seen] = float(noise_mm) ** 2 * np.linalg.inv(info[seen])
+    model_cov = pose_covariances(problem, result, noise_mm)
+    gap = data_cov[seen] - model_cov[seen]
+    noise_part = _sd_order(gap @ np.linalg.solve(data_cov[seen], gap))
+    diff = np.concatenate(
+        [trans - result.translations_mm, np.degrees(log(np.einsum("kab,kcb->kac", rot, result.rotations)))], axis=1
+    )[seen]
+    data_var = _sd_order(data_cov[seen])
+    frames = data_var <= MISFIT_WEAK_RATIO * np.median(data_var, axis=0)
+    out = np.zeros(6)
+    for c in range(6):
+        excess = (diff[:, c] ** 2 - noise_part[:, c])[frames[:, c]]
+        if excess.size < 3:
+            continue
+        mean, error = float(np.mean(excess)), float(np.std(excess)) / np.sqrt(excess.size)
+        out[c] = mean if mean > MISFIT_SIGNIFICANCE * error else 0.0
+    return out
+
+
+def frame_jitter_variance(data_problem: Problem, problem: Problem, result: Result, noise_mm: float) -> FloatArray:
+    """Per frame and pose component, the variance of an error common to the frame's rays, shape (N, 6).
+
+    An identification error shared by all ends of a frame (a common shift of the found
+    ends) moves the pose and leaves no residual, so ``sigma_d`` (read from the residuals)
+    does not see it. It shows across frames: each frame's pose from its own rays alone
+    (:func:`data_only_poses`, ``z_k``, covariance ``C_k``) jitters about the motion by more
+    than ``C_k``. For a motion that persists from frame to frame plus white errors of
+    variance ``v_c``, the steps ``dz_k = z_{k+1} - z_k`` have ``E dz_k,c dz_{k+1},c = -v_c``
+    (the lag-one moment, as :func:`pm3opt.statistical.rotation_step_variance` reads it); the
+    excess ``tau_c^2 = v_c - mean_k C_k,cc`` is kept where it exceeds
+    :data:`MISFIT_SIGNIFICANCE` standard errors (of the mean of the products), else 0. A
+    persistent motion makes the lag-one product positive, so the estimate errs low. Frame
+    ``k``'s model estimate follows that error by ``P_k,cc / C_k,cc`` (its Laplace variance over
+    the data-only one, at most 1): the variance added is ``tau_c^2 (P_k,cc / C_k,cc)^2``.
+    Frames with fewer than three detections are left out of the estimate and get none.
+    Exact rays give ``z = x``... and no jitter: zeros.
+    """
+    from .so3 import log
+
+    _check_noise(noise_mm)
+    rot, trans, info = data_only_poses(data_problem, result.rotations, result.translations_mm)
+    used = data_problem.mask & (data_problem.data_weights > 0)
+    seen = used.sum(axis=1) >= 3
+    out = np.zeros((data_problem.n_frames, 6))
+    if int(seen.sum()) < 4:
+        return out
+    data_var = np.zeros((data_problem.n_frames, 6))
+    data_var[seen] = _sd_order(float(noise_mm) ** 2 * np.linalg.inv(info[seen]))
+    model_var = _sd_order(pose_covariances(problem, result, noise_mm))
+    steps = np.concatenate(
+        [np.diff(trans, axis=0), np.degrees(log(np.einsum("kab,kcb->kac", rot[1:], rot[:-1])))], axis=1
+    )
+    pair = seen[:-2] & seen[1:-1] & seen[2:]
+    if int(pair.sum()) < 3:
+        return out
+    products = -(steps[:-1] * steps[1:])[pair]
+    mean, error = products.mean(axis=0), products.std(axis=0) / np.sqrt(products.shape[0])
+    excess = mean - data_var[seen].mean(axis=0)
+    tau2 = np.where(excess > MISFIT_SIGNIFICANCE * error, excess, 0.0)
+    share = np.zeros_like(model_var)
+    share[seen] = np.clip(model_var[seen] / data_var[seen], 0.0, 1.0)
+    out[seen] = tau2 * share[seen] ** 2
+    return out

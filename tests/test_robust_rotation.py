@@ -80,3 +80,37 @@ def test_rotation_step_variance_reads_only_the_kept_frames() -> None:
     assert rotation_step_variance(sim.problem, turned, interval, 1e-12, frames=keep) < 1.5 * clean
     with pytest.raises(InputError, match="frames of shape"):
         rotation_step_variance(sim.problem, result, interval, 1e-12, frames=np.ones(3, bool))
+
+
+def test_prior_misfit_and_jitter_are_zero_on_exact_rays() -> None:
+    from pm3opt.simulate import simulate
+    from pm3opt.uncertainty import frame_jitter_variance, prior_misfit_variance
+
+    sim = simulate("TRM", noise_mm=0.0, seed=100)
+    fit = fit_model(sim.problem, "statistical")
+    assert fit.final_result is not None
+    data = sim.problem.with_options(data_weights=fit.problem.data_weights[:, : sim.problem.n_points])
+    assert np.all(prior_misfit_variance(data, fit.problem, fit.final_result, fit.noise_mm) == 0.0)
+    assert np.all(frame_jitter_variance(data, fit.problem, fit.final_result, fit.noise_mm) == 0.0)
+
+
+def test_prior_misfit_variance_reads_a_planted_bias() -> None:
+    from pm3opt.simulate import simulate
+    from pm3opt.so3 import exp
+    from pm3opt.uncertainty import prior_misfit_variance
+
+    sim = simulate("TRM", noise_mm=0.22, seed=101)
+    fit = fit_model(sim.problem, "statistical")
+    assert fit.final_result is not None
+    n = sim.problem.n_points
+    data = sim.problem.with_options(data_weights=fit.problem.data_weights[:, :n])
+    honest = prior_misfit_variance(data, fit.problem, fit.final_result, fit.noise_mm)
+    # Plant a bias: the model's rotations turned by 2 deg about ap and its si translations moved by
+    # 0.5 mm, as if the priors had pulled every frame that far.
+    turned = np.einsum("ab,kbc->kac", exp(np.radians([0.0, 2.0, 0.0])), fit.final_result.rotations)
+    moved = fit.final_result.translations_mm + np.array([0.0, 0.0, 0.5])
+    biased = replace(fit.final_result, rotations=turned, translations_mm=moved)
+    planted = prior_misfit_variance(data, fit.problem, biased, fit.noise_mm)
+    assert honest[4] < 0.5 and honest[2] < 0.05  # TRM's motion is one the priors describe
+    assert planted[4] == pytest.approx(4.0, rel=0.35)  # 2 deg squared, give or take the noise part
+    assert planted[2] == pytest.approx(0.25, rel=0.35)

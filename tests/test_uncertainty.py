@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -90,11 +91,15 @@ def test_the_estimate_and_the_laplace_sd_are_unchanged_by_the_calibration():
 
     The calibration touches only the reported sd, so the estimate must match the saved one to the
     whole model's reproducibility: its outer rounds amplify rounding-level differences between exact
-    linear solvers to about 1e-8 mm (docs/accuracy.md), far below any change of the estimate.
+    linear solvers to about 1e-8 mm (docs/accuracy.md), far below any change of the estimate. The
+    saved estimate is the model's before its robust rotation model and scale (issue 15), which
+    change the estimate by design: with both off it is reproduced.
     """
     saved = np.load(Path(__file__).parent / "data" / "statistical_poses_reference.npz")
+    before = replace(StatisticalSettings(), robust_rotation=False, robust_scale=False)
     for name, noise, seed, n_frames in (("TRM", 0.388, 5, 20), ("TM", 0.776, 6, 30)):
-        fit = fit_model(simulate(name, noise_mm=noise, seed=seed, n_frames=n_frames).problem, "statistical")
+        problem = simulate(name, noise_mm=noise, seed=seed, n_frames=n_frames).problem
+        fit = fit_model(problem, "statistical", settings=before)
         key = f"{name}_{seed}"
         np.testing.assert_allclose(fit.result.rotations, saved[key + "_rotations"], rtol=0, atol=1e-7)
         np.testing.assert_allclose(fit.result.translations_mm, saved[key + "_translations_mm"], rtol=0, atol=1e-7)
