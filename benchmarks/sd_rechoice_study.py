@@ -59,7 +59,7 @@ from pm3opt.uncertainty import (
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import pose_errors
 from calibration_study import COMPONENTS, plot_coverage, ray_cases
-from image_arc_study import SPACINGS, TUNING_SEEDS, arc_cases, seeded_motion
+from image_arc_study import TUNING_SEEDS
 
 CANDIDATES = ("laplace", "birge weighted", "birge raw", "birge weighted q95", "birge raw q95", "curvature",
               "curvature, birge weighted", "curvature, birge raw", "curvature, birge weighted q95",

@@ -336,7 +336,7 @@ def estimate_rotation_gaussian(
     *,
     floor_rad2: float,
     covariates_mm: FloatArray | None = None,
-    frames: FloatArray | None = None,
+    frames: NDArray[np.bool_] | None = None,
     iterations: int = 500,
     tol: float = 1e-10,
 ) -> RotationGaussian:
@@ -845,7 +845,7 @@ def rotation_step_variance(
     reference_interval_s: float,
     floor_rad2: float,
     raw_fraction: float = 0.1,
-    frames: FloatArray | None = None,
+    frames: NDArray[np.bool_] | None = None,
 ) -> float:
     """``q_w^2``: variance per axis of the rotation step over ``dt_ref``, without the estimates' own noise.
 
@@ -885,7 +885,9 @@ WEAK_FRAME_RATIO = 10.0
 OUTLIER_WEIGHT = 0.5
 
 
-def reliable_frames(covariances_rad2: FloatArray, data_weights: FloatArray, mask: FloatArray) -> FloatArray:
+def reliable_frames(
+    covariances_rad2: FloatArray, data_weights: FloatArray, mask: NDArray[np.bool_]
+) -> NDArray[np.bool_]:
     """Frames whose round-1 rotation may teach the rotation model, boolean shape (N,).
 
     A frame is left out when its largest rotation variance (``covariances_rad2``, the rotation
@@ -1218,7 +1220,6 @@ def _rescaled_weights(
     kappa = cauchy_consistency(settings.robust_threshold)
     noise = start_noise = gaussian.noise_mm
     start = (gaussian, weights)
-    options = {"rotation_dof": True, "min_std_mm": settings.min_std_mm, "min_noise_mm": settings.min_noise_mm}
     detected = max(int(problem.mask.sum()), 1)
     for _ in range(NOISE_SCALE_ITERATIONS):
         trial = _robust_weights(problem, real, noise, settings.robust_threshold)
@@ -1226,7 +1227,10 @@ def _rescaled_weights(
             break
         weights = trial
         before = noise
-        gaussian = estimate_pose_gaussian(planned.with_options(data_weights=weights), rotations, start=gaussian, **options)
+        gaussian = estimate_pose_gaussian(
+            planned.with_options(data_weights=weights), rotations, rotation_dof=True,
+            min_std_mm=settings.min_std_mm, min_noise_mm=settings.min_noise_mm, start=gaussian,
+        )  # fmt: skip
         noise = max(gaussian.noise_mm / kappa, settings.min_noise_mm)
         if abs(noise - before) <= 0.01 * before:
             break
@@ -1341,7 +1345,7 @@ def _learn_rotation(
     fit_noise_mm: float,
     gaussian: PoseGaussian,
     settings: StatisticalSettings,
-    frames: FloatArray | None = None,
+    frames: NDArray[np.bool_] | None = None,
 ) -> RotationGaussian | None:
     """The rotation Gaussian from round 1's solution (per-frame rotations under the vague prior).
 
