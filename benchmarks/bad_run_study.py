@@ -15,13 +15,15 @@ only (no reported case):
 
 Printed per family, clean and planted: the mean rotation RMS error (deg), the mean of the
 largest frame error, the mean 3D RMS (mm) and the arcs with a runaway frame (a rotation
-error above 4x the arc's median frame error and above 5 deg). With ``--compare`` also the
-model before (``StatisticalSettings(robust_rotation=False, robust_scale=False)``) and with
-the reliable frames alone (``robust_scale=False``), side by side.
+error above 4x the arc's median frame error and above 5 deg), fitted with
+:data:`pm3opt.statistical.ROBUST_SETTINGS`; with ``--compare`` also with the default model
+(the earlier one) and with the reliable frames alone (``robust_scale=False``), side by side.
+``--timing`` times the whole model, default and robust, side by side.
 
 Usage (from the repository root)::
 
     nice -n 10 python benchmarks/bad_run_study.py [--seeds 20] [--arcs 20] [--images 10 --work DIR] [--compare]
+    python benchmarks/bad_run_study.py --timing
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from pm3opt.geometry import Geometry
 from pm3opt.problem import Problem
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM
-from pm3opt.statistical import StatisticalSettings, fit_model
+from pm3opt.statistical import ROBUST_SETTINGS, StatisticalSettings, fit_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import rms_3d_mm
@@ -176,6 +178,25 @@ def report(table: dict[str, dict[str, list[dict]]]) -> None:
             print(f"{family:<26}{name:<36}{rot:9.3f}{big:11.2f}{d3:9.3f}{bad:>6} of {len(rows)}")
 
 
+def timing(repeats: int = 3) -> None:
+    """CPU ms of the whole model, default and robust alternately, on Simulation II's TRM at 0.388 mm, N = 60,
+    tuning seeds 100-104 (median over seeds and repeats), measured side by side in one process."""
+    import time
+
+    problems = [simulate("TRM", noise_mm=0.388, seed=seed, n_frames=60).problem for seed in range(100, 105)]
+    ways = {"default": StatisticalSettings(), "robust": ROBUST_SETTINGS}
+    for problem in problems:  # warm up
+        fit_model(problem, "statistical")
+    spent: dict[str, list[float]] = {w: [] for w in ways}
+    for _ in range(repeats):
+        for way, settings in ways.items():
+            for problem in problems:
+                start = time.process_time()
+                fit_model(problem, "statistical", settings=settings)
+                spent[way].append(time.process_time() - start)
+    print("whole model, CPU ms (median): " + ", ".join(f"{w} {1000 * np.median(v):.1f}" for w, v in spent.items()))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=20, help="Simulation II tuning seeds 100, 101, ... (default 20)")
@@ -184,14 +205,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
     parser.add_argument("--cache", type=Path, help="keep the identified image arcs in this pickle (re-used if present)")
     parser.add_argument("--compare", action="store_true", help="also fit as before and with the reliable frames alone")
+    parser.add_argument("--timing", action="store_true", help="only time the whole model, default and robust")
     args = parser.parse_args(argv)
     if not (0 <= args.seeds <= 100 and 0 <= args.arcs <= 90 and 0 <= args.images <= 10):
         parser.error("--seeds must lie in 0-100 (tuning seeds 100-199), --arcs in 0-90 and --images in 0-10")
-    variants = {"default": StatisticalSettings()}
+    if args.timing:
+        timing()
+        return 0
+    variants = {"robust": ROBUST_SETTINGS}
     if args.compare:
-        base = StatisticalSettings()
-        variants = {"before": replace(base, robust_rotation=False, robust_scale=False),
-                    "reliable frames only": replace(base, robust_scale=False), **variants}  # fmt: skip
+        variants = {"before (the default)": StatisticalSettings(),
+                    "reliable frames only": replace(ROBUST_SETTINGS, robust_scale=False), **variants}  # fmt: skip
     report(run(tuning_cases(args.seeds, args.arcs, args.images, args.work, args.cache), variants))
     return 0
 

@@ -178,6 +178,39 @@ def print_widening(fits: list[tuple[str, np.ndarray, dict[str, np.ndarray]]]) ->
         print(f"  {family:<36}{100 * np.mean(w > 1):6.1f} %{np.mean(w**2):7.2f}{w.max():7.2f}")
 
 
+def print_common_error(arcs: int, work: Path, identified: Path | None) -> None:
+    """Per tuning image family: the RMS (u, v px) of the error common to a frame's four found ends (their mean
+    error against the exact projections), and what independent errors of the same size would give (their RMS
+    about the frame's mean over sqrt(3): the mean of four independent errors has 1/4 of their variance, their
+    scatter about it 3/4). Frames with an end missing or more than 3 px off are left out."""
+    from bad_run_study import tuning_image_arcs
+    from image_arc_study import seeded_motion, true_points
+
+    from pm3opt.geometry import Geometry
+
+    geometry, table = Geometry(), {}
+    for family, seed, problem, _, _, _ in tuning_image_arcs(arcs, work, identified):
+        interval = 0.5 if "0.5 s" in family else 3.0
+        motion = seeded_motion(seed, 60 if interval == 0.5 else 40, interval)
+        keep = np.searchsorted(motion.time_s, problem.time_s)
+        exact = geometry.project(true_points(motion)[keep], problem.kv_source_deg[:, None])
+        assert problem.pixels is not None
+        err = problem.pixels - exact
+        size = np.linalg.norm(err, axis=-1)
+        good = np.all(np.isfinite(size), axis=1) & (np.nanmax(np.where(np.isfinite(size), size, 0), axis=1) < 3.0)
+        common = err[good].mean(axis=1)
+        table.setdefault(family, []).append((common, err[good] - common[:, None]))
+    print("\nError common to a frame's ends (tuning image arcs): RMS of the frame's mean end error, u / v px, "
+          "against independent errors of the same scatter")  # fmt: skip
+    for family, rows in table.items():
+        common = np.concatenate([c for c, _ in rows])
+        scatter = np.concatenate([r for _, r in rows])
+        independent = np.sqrt(np.mean(scatter**2, axis=(0, 1)) * 4.0 / 3.0) / 2.0
+        measured = np.sqrt(np.mean(common**2, axis=0))
+        print(f"  {family:<28} common {measured[0]:.3f} / {measured[1]:.3f}   independent would give "
+              f"{independent[0]:.3f} / {independent[1]:.3f}")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=50, help="ray-level tuning seeds 100, 101, ... (default 50)")
@@ -186,12 +219,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figure", type=Path, help="draw the coverage before and as reported now to this PNG")
     parser.add_argument("--identified", type=Path, help="keep the identified tuning image arcs in this pickle")
     parser.add_argument(
+        "--common-error", action="store_true",
+        help="only print the identification error common to a frame's ends on the tuning image arcs",
+    )  # fmt: skip
+    parser.add_argument(
         "--cache", type=Path,
         help="keep the fits' errors and candidates in CACHE-ray-S.pkl and CACHE-images-A.pkl (re-used if present)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     if not (1 <= args.seeds <= 100 and 0 <= args.arcs <= 100):
         parser.error("--seeds must lie in 1-100 (tuning seeds 100-199) and --arcs in 0-100")
+    if args.common_error:
+        print_common_error(args.arcs, args.work, args.identified)
+        return 0
     fits = []
     for part, cases in (("ray", lambda: ray_cases(range(100, 100 + args.seeds))),
                         ("images", lambda: tuning_image_cases(args.arcs, args.work, args.identified))):  # fmt: skip

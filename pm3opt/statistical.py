@@ -133,6 +133,7 @@ __all__ = [
     "DEFAULT_MODEL",
     "LAYOUT_SD_MM",
     "MODEL_NAMES",
+    "ROBUST_SETTINGS",
     "ModelFit",
     "PoseGaussian",
     "RotationGaussian",
@@ -210,11 +211,14 @@ class StatisticalSettings:
     robust_rotation : bool
         Learn the rotation model (step, spread, coupling) from round 1's reliable frames only
         (:func:`reliable_frames`): a run of badly identified frames then does not inflate
-        the rotation walk; False: from every frame (as before).
+        the rotation walk; False (the default): from every frame.
     robust_scale : bool
         Round 2's ``sigma_d`` and Cauchy weights re-estimated together to a fixed point
         (:func:`_rescaled_weights`, Fisher-consistent for Gaussian noise): gross errors no
-        longer inflate the scale at which they are down-weighted; False: as before.
+        longer inflate the scale at which they are down-weighted; False (the default): as
+        before. :data:`ROBUST_SETTINGS` sets both; they are off by default because the
+        detector's second pass, which predicts from this model, identified some tuning arcs
+        worse with them (docs/accuracy.md, "Robust to runs of bad frames").
     """
 
     deformation_mm: float = 0.01
@@ -230,8 +234,8 @@ class StatisticalSettings:
     min_rotation_sd_deg: float = 0.02
     rotation_coupling: bool = True
     layout_sd_mm: float = 0.0
-    robust_rotation: bool = True
-    robust_scale: bool = True
+    robust_rotation: bool = False
+    robust_scale: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.layout_sd_mm) and self.layout_sd_mm >= 0):
@@ -246,6 +250,12 @@ class StatisticalSettings:
             raise InputError(f"min_rigid_weight must be positive, got {self.min_rigid_weight!r}")
         if int(self.rounds) < 1:
             raise InputError(f"rounds must be >= 1, got {self.rounds!r}")
+
+
+#: The statistical model robust to runs of badly identified frames (issue 15): the rotation model learnt
+#: from reliable frames, round 2's scale re-estimated with the weights. Better on first-pass identifications
+#: (tuning and held out), not the default (docs/accuracy.md, "Robust to runs of bad frames").
+ROBUST_SETTINGS = StatisticalSettings(robust_rotation=True, robust_scale=True)
 
 
 @dataclass(frozen=True)

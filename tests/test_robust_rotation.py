@@ -12,6 +12,7 @@ import pytest
 from pm3opt.errors import InputError
 from pm3opt.geometry import Geometry
 from pm3opt.statistical import (
+    ROBUST_SETTINGS,
     StatisticalSettings,
     cauchy_consistency,
     fit_model,
@@ -26,15 +27,15 @@ from harness_arc_frames import frame_angles_deg
 #: Before the robust rotation model, these tuning arcs (two markers, 30 projections 0.5 s apart,
 #: 0.3 px of 2D noise) ran away in the planted run: 11.0, 9.2 and 12.7 deg in one frame.
 RUNAWAY_SEEDS = (320, 321, 331)
-NOT_ROBUST = replace(StatisticalSettings(), robust_rotation=False, robust_scale=False)
+NOT_ROBUST = StatisticalSettings()  # the default
 
 
 @pytest.mark.parametrize("seed", RUNAWAY_SEEDS)
 def test_planted_run_of_bad_frames_does_not_turn_the_pose_far(seed: int) -> None:
     problem, rotations, _ = ray_level_arc(seed, 30, 0.5, 0.3)
     planted, run = plant_bad_run(problem, Geometry(), seed)
-    clean = frame_angles_deg(fit_model(problem, "statistical").result.rotations, rotations)
-    robust = frame_angles_deg(fit_model(planted, "statistical").result.rotations, rotations)
+    clean = frame_angles_deg(fit_model(problem, "statistical", settings=ROBUST_SETTINGS).result.rotations, rotations)
+    robust = frame_angles_deg(fit_model(planted, "statistical", settings=ROBUST_SETTINGS).result.rotations, rotations)
     before = frame_angles_deg(fit_model(planted, "statistical", settings=NOT_ROBUST).result.rotations, rotations)
     # The case is one that fails without the robust model (so this test can fail) ...
     assert before.max() > 8.0
