@@ -47,7 +47,14 @@ from pathlib import Path
 import numpy as np
 
 from pm3opt.problem import Problem
-from pm3opt.statistical import SD_CALIBRATION, ModelFit, StatisticalSettings, fit_model, frame_residual_ratios
+from pm3opt.statistical import (
+    ROBUST_SETTINGS,
+    SD_CALIBRATION,
+    ModelFit,
+    StatisticalSettings,
+    fit_model,
+    frame_residual_ratios,
+)
 from pm3opt.uncertainty import (
     covariance_standard_deviations,
     frame_jitter_variance,
@@ -138,12 +145,12 @@ def choose_factors(families: dict[str, list[tuple[np.ndarray, np.ndarray]]]) -> 
 
 
 def collect(
-    cases: Iterator[tuple[str, Problem, np.ndarray, np.ndarray]],
+    cases: Iterator[tuple[str, Problem, np.ndarray, np.ndarray]], settings: StatisticalSettings | None = None
 ) -> list[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
-    """(family, errors, candidate bases) of every tuning fit."""
+    """(family, errors, candidate bases) of every tuning fit (the model with ``settings``, default its own)."""
     out = []
     for family, problem, rotations, translations in cases:
-        fit = fit_model(problem, "statistical")
+        fit = fit_model(problem, "statistical", settings=settings)
         out.append((family, pose_errors(fit.result, rotations, translations), candidate_bases(fit, problem)))
     return out
 
@@ -218,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
     parser.add_argument("--figure", type=Path, help="draw the coverage before and as reported now to this PNG")
     parser.add_argument("--identified", type=Path, help="keep the identified tuning image arcs in this pickle")
+    parser.add_argument("--robust", action="store_true", help="fit the robust model (ROBUST_SETTINGS) instead")
     parser.add_argument(
         "--common-error", action="store_true",
         help="only print the identification error common to a frame's ends on the tuning image arcs",
@@ -240,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         if saved is not None and saved.exists():
             fits += pickle.loads(saved.read_bytes())
             continue
-        new = collect(cases()) if size else []
+        new = collect(cases(), ROBUST_SETTINGS if args.robust else None) if size else []
         if saved is not None:
             saved.write_bytes(pickle.dumps(new))
         fits += new
