@@ -16,7 +16,8 @@ crossing (projected segments within 3 px) and end-on (projected length < 15 px),
 endpoints beyond 3 px that are not flagged (confidence below ``--threshold``), the
 confidence threshold keeping 98 % and the fraction within 1 px of those kept; and the
 end-to-end 3D RMS and rotation error (fast solver, default weights) from the second pass's
-endpoints against the exact endpoints with 0.3 px Gaussian noise. Writes
+endpoints against the exact endpoints with 0.3 px Gaussian noise (with the statistical model
+also from the unflagged ends alone, ``detected_statistical_unflagged``). Writes
 ``hard_study.json`` and ``reliability.png`` (confidence vs fraction within 1 px).
 
 Run::
@@ -181,11 +182,15 @@ def run_arc(
     for suffix, variant in variants.items():
         second = reidentify_arc([lambda im=im: im for im in images], geometry, ref, first_px, conf1,
                                 sim.problem.time_s, sim.problem.gantry_deg, phi, settings=variant)  # fmt: skip
+        mended = np.zeros(len(images), bool) if second.check is None else second.check.mended
         out.update({f"second{suffix}": second.pixels, f"conf2{suffix}": second.confidence,
-                    f"sd2{suffix}": second.sd_px, f"t_second{suffix}": second.seconds})  # fmt: skip
+                    f"sd2{suffix}": second.sd_px, f"t_second{suffix}": second.seconds,
+                    f"mended{suffix}": mended})  # fmt: skip
+        confident = np.where((np.nan_to_num(second.confidence) >= FLAG_THRESHOLD)[..., None], second.pixels, np.nan)
         inputs += [(f"detected{suffix}", second.pixels, None, False),
                    (f"detected_weighted{suffix}", second.pixels, second.confidence, False),
-                   (f"detected_statistical{suffix}", second.pixels, None, True)]  # fmt: skip
+                   (f"detected_statistical{suffix}", second.pixels, None, True),
+                   (f"detected_statistical_unflagged{suffix}", confident, None, True)]  # fmt: skip
     for name, px, weights, statistical in inputs:
         problem = Problem.from_detections(geometry, ref, px, sim.problem.time_s, sim.problem.gantry_deg, phi)
         if weights is not None:
@@ -264,6 +269,7 @@ def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float,
         "touching_projections": ends["touching_projections"], "end_on_projections": ends["end_on_projections"],
         "first_pass_ms_median": 1000 * float(np.median(cat["t_first"])),
         "second_pass_ms_median": 1000 * float(np.median(cat["t_second"])), "results": results,
+        "frames_mended": int(np.sum(cat["mended"])) if "mended" in cat else 0,
         **({"second_pass_fourth_round_ms_median": 1000 * float(np.median(cat["t_second_fourth"]))}
            if "t_second_fourth" in cat else {}),
         "_curves": ends["_curves"],

@@ -59,7 +59,8 @@ def tuning_arcs(cache: Path, arcs: int, seed: int = 7) -> list[dict[str, np.ndar
             rng.uniform(0, 0.4)  # the bend drawn by arc_images
         out.append({"images": np.load(path)["images"], "ref": ref, "phi": sim.problem.kv_source_deg,
                     "truth": sim.pixels_exact, "number": arc + 50, "time_s": sim.problem.time_s,
-                    "gantry_deg": sim.problem.gantry_deg})  # fmt: skip
+                    "gantry_deg": sim.problem.gantry_deg, "truth_mm": sim.truth_points_mm,
+                    "truth_rot": sim.truth_rotations})  # fmt: skip
     return out
 
 
@@ -306,7 +307,46 @@ def second_pass_arcs(arcs: list[dict[str, np.ndarray]], settings: ReidentifySett
                                 final_sd_px=r.final_sd_px)  # fmt: skip
         out.append({"first": a["first"], "conf1": a["conf1"], "second": r.pixels, "conf2": r.confidence,
                     "truth": a["truth"], "t_second": r.seconds, "features": features,
-                    "predicted": r.predicted})  # fmt: skip
+                    "predicted": r.predicted, "mended": 0 if r.check is None else int(r.check.mended.sum()),
+                    **{k: a[k] for k in _ARC_KEYS}})  # fmt: skip
+    return out
+
+
+_ARC_KEYS = ("ref", "phi", "time_s", "gantry_deg", "number", "truth_mm", "truth_rot")
+
+
+def end_to_end(arcs: list[dict[str, np.ndarray]], thresholds: tuple[float, ...] = (0.3, 0.5)) -> dict:
+    """The statistical model's 3D RMS (mm) and mean rotation error (deg) on the tuning arcs from the
+    second pass's ends: all of them, those at or above each confidence threshold only (the flagged
+    ends left out, as ``pm3opt reconstruct --min-confidence``), and the exact ends with 0.3 px of
+    Gaussian noise (the reference; the same noise draws as the study's). (The statistical model
+    estimates its own data weights, so an sd column or confidence weights do not reach it; leaving
+    ends out does.)"""
+    from pm3opt.metrics import rotation_errors, trajectory_errors
+    from pm3opt.problem import Problem
+    from pm3opt.statistical import fit_model
+
+    geometry = Geometry()
+    inputs: dict[str, list[np.ndarray]] = {"all": [], **{f"conf>={t:g}": [] for t in thresholds}, "exact+0.3px": []}
+    for a in arcs:
+        inputs["all"].append(a["second"])
+        for t in thresholds:
+            inputs[f"conf>={t:g}"].append(np.where((np.nan_to_num(a["conf2"]) >= t)[..., None], a["second"], np.nan))
+        noise = np.random.default_rng([7, int(a["number"]), 99]).normal(0, 0.3, a["truth"].shape)
+        inputs["exact+0.3px"].append(a["truth"] + noise)
+    out = {}
+    for name, pixels in inputs.items():
+        points, rots = [], []
+        for a, px in zip(arcs, pixels):
+            problem = Problem.from_detections(geometry, a["ref"], px, a["time_s"], a["gantry_deg"], a["phi"])
+            res = fit_model(problem, "statistical").result
+            points.append(res.points_mm)
+            rots.append(res.rotations)
+        truth_mm = np.concatenate([a["truth_mm"] for a in arcs])
+        truth_rot = np.concatenate([a["truth_rot"] for a in arcs])
+        rot = rotation_errors(np.concatenate(rots), truth_rot)["rot_total_mean_deg"]
+        rms = trajectory_errors(np.concatenate(points), truth_mm)["rms_3d_mm"]
+        out[name] = {"rms_3d_mm": rms, "rot_total_mean_deg": rot}
     return out
 
 
@@ -394,6 +434,9 @@ def main() -> None:
         metavar="REPEAT",
         help="instead: time the fourth and fifth rounds' and the default second pass alternately",
     )
+    parser.add_argument("--end-to-end", action="store_true",
+                        help="with --second-set: also the statistical model's 3D and rotation errors from the "
+                        "second pass's ends (all, flagged ends left out) and from the exact ends + 0.3 px")  # fmt: skip
     parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
                         help="instead: the second pass's prediction error of these methods (statistical, "
                         "statistical-loo, paper) from the default first pass")  # fmt: skip
@@ -427,6 +470,9 @@ def main() -> None:
         second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
         done = second_pass_arcs(first_pass(args.cache, arcs), second)
         info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
+        info["frames_mended"] = int(sum(a["mended"] for a in done))
+        if args.end_to_end:
+            info["end_to_end_statistical"] = end_to_end(done)
         print(json.dumps({"second_settings": items, "fourth": fourth, "fifth": fifth, **info}, indent=1, default=float))
         return
     if args.predictions:

@@ -73,9 +73,11 @@ __all__ = [
     "FINAL_Z_CAP",
     "FLAG_THRESHOLD",
     "calibrated_confidence",
+    "cap_above",
     "cap_by_final",
     "end_features",
     "fit_logistic",
+    "normalised_distance",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -153,11 +155,11 @@ def end_features(
     fit_sd = sd if fit_sd_px is None else np.asarray(fit_sd_px, dtype=float)
     log_fit_sd = _log_max_sd(fit_sd)
     pred_sd = np.full(px.shape, np.nan) if predicted_sd_px is None else np.asarray(predicted_sd_px, dtype=float)
-    z_moved = _normalised_distance(px, pred, pred_sd, fit_sd)
+    z_moved = normalised_distance(px, pred, pred_sd, fit_sd)
     if final_px is None or final_sd_px is None:
         z_final = np.full(moved.shape, 10.0)
     else:
-        z_final = _normalised_distance(px, np.asarray(final_px, float), np.asarray(final_sd_px, float), fit_sd)
+        z_final = normalised_distance(px, np.asarray(final_px, float), np.asarray(final_sd_px, float), fit_sd)
     log_pred_sd = _log_max_sd(pred_sd)
     return np.stack([moved, log_sd, close4, short, change, first, dev, mmoved, log_snr, log_fit_sd, z_moved,
                      log_pred_sd, z_final], axis=-1)  # fmt: skip
@@ -174,7 +176,7 @@ def _log_max_sd(sd: FloatArray) -> FloatArray:
     return np.log(np.clip(np.nan_to_num(np.max(sd, axis=-1), nan=10.0, posinf=10.0), 0.01, 10.0))
 
 
-def _normalised_distance(px: FloatArray, ref: FloatArray, ref_sd: FloatArray, sd: FloatArray) -> FloatArray:
+def normalised_distance(px: FloatArray, ref: FloatArray, ref_sd: FloatArray, sd: FloatArray) -> FloatArray:
     """The larger over col and row of ``|px - ref| / sqrt(ref_sd^2 + sd^2)``, clipped at 10
     (10 where not known; an unknown ``sd`` counts as 10 px)."""
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -201,8 +203,17 @@ def calibrated_confidence(
 def cap_by_final(confidence: ArrayLike, features: ArrayLike, z_cap: float = FINAL_Z_CAP) -> FloatArray:
     """``confidence`` with the ends whose ``z_final`` feature (of ``features``, shape (..., 13),
     the final reconstruction known) exceeds ``z_cap`` lowered below :data:`FLAG_THRESHOLD`."""
+    return cap_above(confidence, np.asarray(features, dtype=float)[..., FEATURES.index("z_final")], z_cap)
+
+
+def cap_above(confidence: ArrayLike, z: ArrayLike, z_cap: float) -> FloatArray:
+    """``confidence`` with the ends whose normalised distance ``z`` (same shape) exceeds ``z_cap``
+    lowered below :data:`FLAG_THRESHOLD` (NaN ``z``: unchanged); the caps of the final
+    reconstruction (:func:`cap_by_final`) and of the leave-out check
+    (:func:`pm3opt.detect.tracking.leave_out_check`)."""
     c = np.array(confidence, dtype=float)
-    far = np.asarray(features, dtype=float)[..., FEATURES.index("z_final")] > z_cap
+    with np.errstate(invalid="ignore"):
+        far = np.asarray(z, dtype=float) > z_cap
     c[far] = np.minimum(c[far], 0.99 * FLAG_THRESHOLD)
     return c
 

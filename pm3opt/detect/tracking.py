@@ -54,13 +54,18 @@ from ..geometry import Geometry, segment_distance_px
 from .endpoints import refine_endpoints_profile, refine_ends_local, subtract_marker
 
 __all__ = [
+    "FRAME_PREDICTIONS",
     "PREDICTIONS",
     "ArcReidentification",
     "FrameReidentification",
+    "LeaveOutCheck",
     "Prediction",
     "ReidentifySettings",
     "consistent_with_prediction",
     "fifth_round_settings",
+    "leave_end_out",
+    "leave_out_check",
+    "mend_frames",
     "predict_endpoints",
     "predict_with_sd",
     "project_pose",
@@ -69,6 +74,8 @@ __all__ = [
     "reidentify_frame",
     "reidentify_image",
     "second_pass",
+    "sixth_round_settings",
+    "trajectory_prediction",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -145,6 +152,26 @@ class ReidentifySettings:
         moves more than ``prior_max_move_px``; with the prior the two markers are fitted
         together (their offset's prior used) where they come within ``prior_together_px``.
         False: maximum likelihood (the first pass's limit on the move).
+    leave_out, frame_prediction, leave_out_folds : bool, str, int
+        The leave-out check of the final ends (:func:`leave_out_check`, seventh round): each
+        frame predicted without its own ends (``frame_prediction``, :data:`FRAME_PREDICTIONS`:
+        ``"trajectory"``, its translation from the neighbouring frames' fitted trajectory,
+        :func:`trajectory_prediction`; ``"refit"``, ``leave_out_folds`` refits of the
+        statistical model, every ``leave_out_folds``-th frame left out of each) and each end
+        by the final fit's cavity without that end (:func:`leave_end_out`).
+    frame_z_cap, end_z_cap, end_floor_px : float
+        An end more than ``frame_z_cap`` (resp. ``end_z_cap``) sd from its frame's (resp. its
+        own) leave-out prediction is flagged (``frame_z_cap`` is off, inf, by default: on the
+        tuning scenes it flagged ends within 1 px and no gross one); the cavity residual's sd
+        is floored at ``end_floor_px``
+        (:func:`~.confidence.cap_above`). Needs the final reconstruction (a confidence model
+        with ``z_final``); False: the sixth round's output.
+    mend, mend_z, mend_ends : bool, float, bool
+        With ``leave_out``: a frame that the check contradicts as a whole (an end more than
+        ``mend_z`` sd from the frame's leave-out prediction; with ``mend_ends`` also one with
+        an end beyond ``end_z_cap`` from its cavity) is re-identified once more around the
+        leave-out prediction (:func:`mend_frames`) and the new ends kept where they agree
+        better with it and the two-marker image model fits them at least as well.
     """
 
     window_px: float = 12.0
@@ -176,6 +203,15 @@ class ReidentifySettings:
     prior_floor_px: float = 0.5
     prior_max_move_px: float = 8.0
     prior_together_px: float = 6.0
+    leave_out: bool = True
+    frame_prediction: str = "trajectory"
+    leave_out_folds: int = 5
+    frame_z_cap: float = float("inf")
+    end_z_cap: float = 4.0
+    end_floor_px: float = 0.15
+    mend: bool = True
+    mend_z: float = 3.0
+    mend_ends: bool = False
 
     def __post_init__(self) -> None:
         from .confidence import CONFIDENCE_MODELS
@@ -205,6 +241,15 @@ class ReidentifySettings:
                 raise InputError(f"{name} must be a number >= 0, got {value!r}")
         if not (isinstance(self.pair_refine_px, int) and self.pair_refine_px >= 0):
             raise InputError(f"pair_refine_px must be a whole number >= 0, got {self.pair_refine_px!r}")
+        if self.frame_prediction not in FRAME_PREDICTIONS:
+            raise InputError(f"unknown frame_prediction {self.frame_prediction!r}; choose one of "
+                             f"{', '.join(FRAME_PREDICTIONS)}")  # fmt: skip
+        if not (isinstance(self.leave_out_folds, int) and self.leave_out_folds >= 2):
+            raise InputError(f"leave_out_folds must be a whole number >= 2, got {self.leave_out_folds!r}")
+        for name in ("frame_z_cap", "end_z_cap", "end_floor_px", "mend_z"):
+            value = getattr(self, name)
+            if not (value > 0):  # inf switches a cap off
+                raise InputError(f"{name} must be a number > 0, got {value!r}")
 
     def for_prediction_sd(self, sd_px: float) -> ReidentifySettings:
         """These settings with the windows sized by a frame's predicted sd (px): the gate
@@ -224,18 +269,26 @@ class ReidentifySettings:
 def fifth_round_settings() -> ReidentifySettings:
     """The fifth round's second pass (its addendum's confidence): no pair search, no layout
     prior, two rounds."""
-    return ReidentifySettings(pair_search=False, layout_prior=False, iterations=2)
+    return ReidentifySettings(pair_search=False, layout_prior=False, iterations=2, leave_out=False)
+
+
+def sixth_round_settings() -> ReidentifySettings:
+    """The sixth round's second pass: no leave-out check, no mend."""
+    return ReidentifySettings(leave_out=False)
 
 
 def fourth_round_settings() -> ReidentifySettings:
     """The fourth round's second pass: the paper's prediction, fixed windows, one iteration
     and the fourth round's confidence coefficients (``--prediction paper``)."""
     return ReidentifySettings(prediction="paper", gate_sd=0.0, iterations=1, confidence_model="fourth",
-                              pair_search=False, layout_prior=False)  # fmt: skip
+                              pair_search=False, layout_prior=False, leave_out=False)  # fmt: skip
 
 
 #: Predictions of the second pass (:func:`predict_with_sd`); the first is the default.
 PREDICTIONS = ("statistical", "statistical-loo", "paper")
+
+#: Leave-frame-out predictions of the check (:func:`leave_out_check`); the first is the default.
+FRAME_PREDICTIONS = ("trajectory", "refit")
 
 
 @dataclass(frozen=True)
@@ -249,11 +302,15 @@ class Prediction:
         reconstruction's per-frame pose covariance (:func:`pm3opt.uncertainty.pose_covariances`).
     method : str
         One of :data:`PREDICTIONS`.
+    rotations, translations_mm : ndarray, shape (N, 3, 3) and (N, 3), or None
+        The poses projected.
     """
 
     pixels: FloatArray
     sd_px: FloatArray
     method: str
+    rotations: FloatArray | None = None
+    translations_mm: FloatArray | None = None
 
 
 def predict_endpoints(
@@ -336,7 +393,7 @@ def predict_with_sd(
         rot, trans, c = fit(px)
         cov = np.full((px.shape[0], 6, 6), np.nan) if c is None else c
     pred, sd = project_pose(geometry, x, rot, trans, phi, cov)
-    return Prediction(pred, sd, method)
+    return Prediction(pred, sd, method, rot, trans)
 
 
 def _pose_fit(problem: Any, model: str, with_sd: bool) -> tuple[FloatArray, FloatArray, FloatArray | None]:
@@ -759,6 +816,8 @@ class ArcReidentification:
     final_px, final_sd_px : ndarray, shape (N, 4, 2), or None
         The reprojection of the statistical model fitted to the final ends and its sd
         (the ``z_final`` feature of the confidence; None where that is not used).
+    check : LeaveOutCheck or None
+        The leave-out check of the final ends (``settings.leave_out``; None where off).
     """
 
     pixels: FloatArray
@@ -771,6 +830,7 @@ class ArcReidentification:
     ridge_sd_px: FloatArray | None = None
     final_px: FloatArray | None = None
     final_sd_px: FloatArray | None = None
+    check: LeaveOutCheck | None = None
 
 
 def reidentify_arc(
@@ -793,7 +853,7 @@ def reidentify_arc(
     ``shifts`` each image's pixel shift from the geometry (DICOM piercing points)."""
     import time
 
-    from .confidence import uses_final
+    from .confidence import cap_above, uses_final
 
     settings = settings or ReidentifySettings()
     first = np.asarray(first_px, dtype=float)
@@ -823,14 +883,306 @@ def reidentify_arc(
         if settings.refit_min_confidence > 0:
             c = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, "selection")
             usable &= np.nan_to_num(c) >= settings.refit_min_confidence
-    final = None
+    final, check = None, None
     if uses_final(settings.confidence_model):
         start = time.perf_counter()
-        final = predict_with_sd(geometry, reference_mm, pixels, time_s, gantry_deg, kv_source_deg)
+        fit = functools.partial(_final_and_check, geometry, reference_mm, time_s, gantry_deg, kv_source_deg, settings)
+        (pixels, sd, ridge_sd, snr), final, check = _final_stage(fit, load, (pixels, sd, ridge_sd, snr), shifts,
+                                                                 settings)  # fmt: skip
         seconds += (time.perf_counter() - start) / max(n, 1)
     confidence = _confidence(pixels, sd, ridge_sd, pred, first, conf, snr, settings.confidence_model, final)
+    if check is not None:
+        confidence = cap_above(cap_above(confidence, check.z_frame, settings.frame_z_cap), check.z_end,
+                               settings.end_z_cap)  # fmt: skip
     return ArcReidentification(pixels, sd, pred.pixels, confidence, seconds, snr, pred.sd_px, ridge_sd,
-                               *((final.pixels, final.sd_px) if final is not None else (None, None)))  # fmt: skip
+                               final_px=None if final is None else final.pixels,
+                               final_sd_px=None if final is None else final.sd_px, check=check)  # fmt: skip
+
+
+_Ends = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def _final_stage(
+    fit: Callable[[FloatArray, FloatArray], tuple[Prediction, LeaveOutCheck | None]],
+    load: Callable[[int], NDArray[Any]],
+    ends: _Ends,
+    shifts: Sequence[FloatArray | None] | None,
+    settings: ReidentifySettings,
+) -> tuple[_Ends, Prediction, LeaveOutCheck | None]:
+    """The final fit and the leave-out check of the final ``ends`` (pixels, sd, ridge sd, snr),
+    the contradicted frames mended (``settings.mend``) and, where any was, both again."""
+    from dataclasses import replace
+
+    final, check = fit(ends[0], ends[1])
+    if check is None or not settings.mend or not check.contradicted(settings).any():
+        return ends, final, check
+    *mended_ends, mended = mend_frames(load, *ends, check, shifts, settings)
+    if not mended.any():
+        return ends, final, check
+    final, check = fit(mended_ends[0], mended_ends[1])
+    assert check is not None
+    return (mended_ends[0], mended_ends[1], mended_ends[2], mended_ends[3]), final, replace(check, mended=mended)
+
+
+def _final_and_check(
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None,
+    settings: ReidentifySettings,
+    pixels: FloatArray,
+    sd: FloatArray,
+) -> tuple[Prediction, LeaveOutCheck | None]:
+    """The statistical model fitted to the final ends, and the leave-out check (``settings.leave_out``)."""
+    final = predict_with_sd(geometry, reference_mm, pixels, time_s, gantry_deg, kv_source_deg)
+    if not settings.leave_out:
+        return final, None
+    check = leave_out_check(geometry, reference_mm, pixels, sd, time_s, gantry_deg, kv_source_deg, final=final,
+                            frame_prediction=settings.frame_prediction, folds=settings.leave_out_folds,
+                            exclude_z=min(settings.frame_z_cap, settings.mend_z),
+                            floor_px=settings.end_floor_px)  # fmt: skip
+    return final, check
+
+
+@dataclass(frozen=True)
+class LeaveOutCheck:
+    """The leave-out check of an arc's final ends (geometry pixels; :func:`leave_out_check`).
+
+    Attributes
+    ----------
+    frame_px, frame_sd_px : ndarray, shape (N, 4, 2)
+        Each frame's ends predicted by the statistical model refitted without that frame's
+        ends (its neighbours' prediction), and the sd of that prediction.
+    z_frame : ndarray, shape (N, 4)
+        Each end's distance from ``frame_px`` over the combined sd (larger of col and row;
+        :func:`~.confidence.normalised_distance`, clipped at 10).
+    end_px, end_sd_px : ndarray, shape (N, 4, 2)
+        Each end predicted by the final fit without that end (its cavity,
+        :func:`leave_end_out`), and the sd.
+    z_end : ndarray, shape (N, 4)
+        Each end's distance from ``end_px`` over its sd with the arc's noise level.
+    noise_px : float
+        The arc's noise level of an end about the final fit (px).
+    mended : ndarray of bool, shape (N,)
+        Frames whose ends :func:`mend_frames` replaced.
+    """
+
+    frame_px: FloatArray
+    frame_sd_px: FloatArray
+    z_frame: FloatArray
+    end_px: FloatArray
+    end_sd_px: FloatArray
+    z_end: FloatArray
+    noise_px: float
+    mended: NDArray[np.bool_]
+
+    def contradicted(self, settings: ReidentifySettings) -> NDArray[np.bool_]:
+        """Frames (N,) to mend: an end beyond ``settings.mend_z`` from the frame's leave-out
+        prediction or (``settings.mend_ends``) beyond ``settings.end_z_cap`` from its cavity."""
+        with np.errstate(invalid="ignore"):
+            far = self.z_frame > settings.mend_z
+            if settings.mend_ends:
+                far |= self.z_end > settings.end_z_cap
+        return np.asarray(np.any(far, axis=1))
+
+
+def leave_end_out(
+    pixels: ArrayLike, final_px: ArrayLike, final_sd_px: ArrayLike, floor_px: float = 0.15
+) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """Each end's cavity of the final fit: the prediction of the end by the fit without it.
+
+    For an end ``y`` with residual ``r = y - f`` from the final reprojection ``f`` (sd ``s``
+    per axis) and noise variance ``R`` (the arc's: the robust mean square residual plus the
+    median ``s^2``, the same for every end), the linear-Gaussian leave-one-out identities
+    give, per axis, the residual's variance ``R - s^2``, the cavity prediction
+    ``y - r R / (R - s^2)`` and its variance ``s^2 R / (R - s^2)``. Where ``R - s^2`` is below
+    ``floor_px^2`` (the fit leaves the end little redundancy, or its sd is larger than the
+    arc's scatter) the residual's sd is taken as ``floor_px`` and the cavity is NaN. Returns
+    the cavity predictions (N, 4, 2), their sd, ``z`` (N, 4: the larger over col and row of
+    ``|r| / sqrt(R - s^2)``, clipped at 10, NaN where not found) and ``sqrt(R)`` (px).
+    """
+    px, fin = np.asarray(pixels, dtype=float), np.asarray(final_px, dtype=float)
+    s2 = np.asarray(final_sd_px, dtype=float) ** 2
+    res = px - fin
+    ok = np.isfinite(res) & np.isfinite(s2)
+    if not ok.any():
+        nan = np.full(px.shape, np.nan)
+        return nan, nan, np.full(px.shape[:-1], np.nan), float("nan")
+    noise2 = float(np.median(res[ok] ** 2) / 0.4549 + np.median(s2[ok]))  # 0.4549: median of chi-square(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        redundant = noise2 - s2 >= floor_px**2
+        var = np.where(redundant, noise2 - s2, floor_px**2)
+        cavity = np.where(redundant, px - res * noise2 / var, np.nan)  # little redundancy: no cavity prediction
+        cavity_sd = np.where(redundant, np.sqrt(s2 * noise2 / var), np.nan)
+        z = np.clip(np.max(np.abs(res) / np.sqrt(var), axis=-1), 0.0, 10.0)
+    return cavity, cavity_sd, z, float(np.sqrt(noise2))
+
+
+def leave_out_check(
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    pixels: ArrayLike,
+    sd_px: ArrayLike,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None = None,
+    *,
+    final: Prediction | None = None,
+    frame_prediction: str = "trajectory",
+    folds: int = 5,
+    exclude_z: float = 3.0,
+    floor_px: float = 0.15,
+) -> LeaveOutCheck:
+    """The leave-out check of final ends ``pixels`` (N, 4, 2; ``sd_px`` their sd): each frame
+    against a prediction without its own ends (a frame misplaced as a whole is contradicted
+    by its neighbours even where the final fit follows it): ``"trajectory"``
+    (:func:`trajectory_prediction`, the frames with an end beyond ``exclude_z`` left out of the
+    neighbours' trajectory and every frame predicted again) or ``"refit"`` (``folds`` exact
+    refits, :func:`predict_with_sd` ``"statistical-loo"``); and each end against the final
+    fit's cavity without it (:func:`leave_end_out` with ``floor_px``). ``final``: the final
+    fit's reprojection (fitted here when not given)."""
+    from .confidence import normalised_distance
+
+    if frame_prediction not in FRAME_PREDICTIONS:
+        raise InputError(f"unknown frame_prediction {frame_prediction!r}; choose one of {', '.join(FRAME_PREDICTIONS)}")
+    px, sd = np.asarray(pixels, dtype=float), np.asarray(sd_px, dtype=float)
+    if final is None:
+        final = predict_with_sd(geometry, reference_mm, px, time_s, gantry_deg, kv_source_deg)
+    found = np.all(np.isfinite(px), axis=-1)
+    if frame_prediction == "refit":
+        frame = predict_with_sd(geometry, reference_mm, px, time_s, gantry_deg, kv_source_deg,
+                                method="statistical-loo", folds=folds)  # fmt: skip
+        frame_px, frame_sd = frame.pixels, frame.sd_px
+    else:
+        frame_px, frame_sd = trajectory_prediction(geometry, reference_mm, final, time_s, gantry_deg, kv_source_deg)
+        far = np.any(normalised_distance(px, frame_px, frame_sd, sd) > exclude_z, axis=1)
+        if far.any():  # a misplaced frame pulls its neighbours' predictions: left out of the trajectory
+            frame_px, frame_sd = trajectory_prediction(geometry, reference_mm, final, time_s, gantry_deg,
+                                                       kv_source_deg, exclude=far)  # fmt: skip
+    z_frame = np.where(found, normalised_distance(px, frame_px, frame_sd, sd), np.nan)
+    end_px, end_sd, z_end, noise = leave_end_out(px, final.pixels, final.sd_px, floor_px)
+    return LeaveOutCheck(frame_px, frame_sd, z_frame, end_px, end_sd, z_end, noise, np.zeros(px.shape[0], bool))
+
+
+def trajectory_prediction(
+    geometry: Geometry,
+    reference_mm: ArrayLike,
+    final: Prediction,
+    time_s: ArrayLike,
+    gantry_deg: ArrayLike,
+    kv_source_deg: ArrayLike | None = None,
+    *,
+    halfwidth: int = 2,
+    exclude: ArrayLike | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Each frame's ends predicted from its neighbours' fitted trajectory, without its own ends:
+    the translation ``T_k`` of the final fit's poses (``final.rotations, final.translations_mm``)
+    replaced by the least-squares polynomial in time (degree 2, 1 with two neighbours) through
+    the translations of the frames within ``halfwidth`` of it (``exclude``: frames (N,) not
+    used as neighbours), its own rotation kept (the layout is its own data's; the translation
+    is what a frame misplaced as a whole gets wrong), projected with the sd per axis of ``T_k``
+    about its prediction: the larger of the arc's robust spread (1.4826 MAD) and the mean square
+    over the frames within ``2 halfwidth`` (not the frame and its two nearest: a misplaced frame
+    pulls theirs). NaN where fewer than two neighbours are left."""
+    from ..geometry import kv_source_angle_deg
+
+    if final.rotations is None or final.translations_mm is None:
+        raise InputError("the trajectory prediction needs the final fit's poses")
+    trans, t = np.asarray(final.translations_mm, float), np.asarray(time_s, dtype=float)
+    n = trans.shape[0]
+    skip = np.zeros(n, bool) if exclude is None else np.asarray(exclude, dtype=bool)
+    predicted = np.full_like(trans, np.nan)
+    for k in range(n):
+        near = [j for j in range(max(k - halfwidth, 0), min(k + halfwidth + 1, n)) if j != k and not skip[j]]
+        if len(near) >= 2:
+            design = np.vander(t[near] - t[k], min(3, len(near)))
+            predicted[k] = np.linalg.lstsq(design, trans[near], rcond=None)[0][-1]
+    ok = np.all(np.isfinite(predicted), axis=1) & ~skip
+    cov = np.full((n, 6, 6), np.nan)
+    if ok.sum() >= 3:
+        d = np.where(ok[:, None], trans - predicted, np.nan)
+        overall = (1.4826 * np.nanmedian(np.abs(d - np.nanmedian(d, axis=0)), axis=0)) ** 2
+        cov[:] = 0.0
+        for k in range(n):  # where the motion is fast its frames are predicted worse: the local spread
+            near = [j for j in range(max(k - 2 * halfwidth, 0), min(k + 2 * halfwidth + 1, n)) if abs(j - k) > 1]
+            local = d[near][np.all(np.isfinite(d[near]), axis=1)]
+            spread = np.mean(local**2, axis=0) if local.shape[0] >= 2 else overall
+            cov[k, 3:, 3:] = np.diag(np.maximum(overall, spread))
+    phi = kv_source_angle_deg(np.asarray(gantry_deg, float), geometry.kv_offset_deg, kv_source_deg)
+    body = np.where(np.isfinite(predicted), predicted, trans)
+    pixels, sd = project_pose(geometry, np.asarray(reference_mm, float), np.asarray(final.rotations, float), body,
+                              phi, cov)  # fmt: skip
+    missing = ~np.all(np.isfinite(predicted), axis=1)
+    pixels[missing], sd[missing] = np.nan, np.nan
+    return pixels, sd
+
+
+def mend_frames(
+    load: Callable[[int], NDArray[Any]],
+    pixels: FloatArray,
+    sd: FloatArray,
+    ridge_sd: FloatArray,
+    snr: FloatArray,
+    check: LeaveOutCheck,
+    shifts: Sequence[FloatArray | None] | None,
+    settings: ReidentifySettings,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """The frames the check contradicts (:meth:`LeaveOutCheck.contradicted`) re-identified once
+    more (:func:`reidentify_image`) around the leave-out prediction: the frame's
+    (``frame_px``, its sd) where an end exceeds ``mend_z``, else the final ends with
+    each contradicted end moved to its cavity (``end_px``); the markers of the contradicted
+    ends are found again, the others may keep their ends. The new ends are kept when (1) their
+    largest distance from that prediction over the combined sd is smaller than the old
+    ends' and (2) the two-marker model fits them on the ridge image at least as well
+    (:func:`~.joint.model_residuals` on the same pixels). Returns the arrays, the mended ones
+    replaced, and which frames were mended."""
+    from .confidence import normalised_distance
+
+    pixels, sd, ridge_sd, snr = pixels.copy(), sd.copy(), ridge_sd.copy(), snr.copy()
+    mended = np.zeros(pixels.shape[0], dtype=bool)
+    for k in map(int, np.flatnonzero(check.contradicted(settings))):
+        whole = bool(np.any(check.z_frame[k] > settings.mend_z))
+        bad = check.z_frame[k] > settings.mend_z if whole else check.z_end[k] > settings.end_z_cap
+        if whole:
+            pred, pred_sd = check.frame_px[k], check.frame_sd_px[k]
+        else:
+            pred = np.where(bad[:, None], check.end_px[k], pixels[k])
+            pred_sd = np.where(bad[:, None], check.end_sd_px[k], sd[k])
+        shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
+        image = load(k)
+        with np.errstate(invalid="ignore"):
+            inside = np.all((pred + shift >= 0) & (pred + shift <= np.array(image.shape[::-1]) - 1))
+        if not (inside and np.all(np.isfinite(pred_sd))):
+            continue  # no usable prediction of this frame
+        first = pixels[k].copy()
+        first[np.repeat(bad.reshape(2, 2).any(axis=1), 2)] = np.nan  # the contradicted markers found again
+        r = reidentify_image(image, pred + shift, first_px=first + shift, predicted_sd_px=pred_sd,
+                             settings=settings.for_prediction_sd(float(np.max(pred_sd))))  # fmt: skip
+        new = r.pixels - shift
+        if not np.all(np.isfinite(new)):
+            continue
+        z_old = normalised_distance(pixels[k], pred, pred_sd, sd[k])[bad].max()
+        z_new = normalised_distance(new, pred, pred_sd, r.sd_px)[bad].max()
+        if z_new < z_old and _image_prefers(image, pixels[k] + shift, r.pixels):
+            pixels[k], sd[k], snr[k], mended[k] = new, r.sd_px, r.snr, True
+            ridge_sd[k] = r.sd_px if r.ridge_sd_px is None else r.ridge_sd_px
+    return pixels, sd, ridge_sd, snr, mended
+
+
+def _image_prefers(image: NDArray[Any], old_px: FloatArray, new_px: FloatArray, pad: float = 12.0) -> bool:
+    """Whether the two-marker model on the ridge image of the box around both sets of ends
+    (image pixels, (4, 2) each) fits ``new_px`` at least as well as ``old_px``."""
+    from .filters import attenuation_image, ridge_image, smooth_image
+    from .joint import model_residuals
+
+    both = np.concatenate([old_px, new_px])
+    lo = np.maximum(np.floor(both.min(axis=0) - pad).astype(int), 0)
+    hi = np.minimum(np.ceil(both.max(axis=0) + pad).astype(int), np.array(image.shape[::-1]) - 1)
+    box = np.asarray(image)[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
+    ridge = ridge_image(smooth_image(attenuation_image(box, 0.0), 0.7), 7)
+    rss = model_residuals(ridge, np.stack([old_px - lo, new_px - lo]).reshape(2, 2, 2, 2))
+    return bool(np.isfinite(rss[1]) and rss[1] <= rss[0])
 
 
 def _reidentify_frames(
