@@ -7,8 +7,9 @@ by timers), the eight template matches by FFT beside eight calls of OpenCV's
 ``matchTemplate`` on the same box, and reading one 16-bit TIFF and one DICOM file; then the
 tracking-aided second pass over the same arc (:func:`pm3opt.detect.tracking.reidentify_arc`:
 the reconstruction's share and the re-identification per projection, reported separately;
-the fifth round's second pass, :func:`~pm3opt.detect.tracking.fifth_round_settings`, in turn
-with it on the same frames). The first pass is also timed with the raw-image end fit
+the sixth round's, :func:`~pm3opt.detect.tracking.sixth_round_settings`, without the leave-out
+check and the mend, and the fifth round's, :func:`~pm3opt.detect.tracking.fifth_round_settings`,
+in turn with it on the same frames). The first pass is also timed with the raw-image end fit
 switched off (``raw_fit=False``), frame by frame in turn with the default (each frame: the
 default, then without the fit, each best of ``--repeat``), so that a change of the machine's
 load falls on both alike. With ``--against REV`` the first pass of git revision ``REV`` (its
@@ -42,7 +43,7 @@ import pm3opt.detect.pipeline as pipeline
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.filters import attenuation_image, bar_templates, match_orientations
 from pm3opt.detect.readers import read_image_folder
-from pm3opt.detect.tracking import ReidentifySettings, fifth_round_settings, reidentify_arc
+from pm3opt.detect.tracking import ReidentifySettings, fifth_round_settings, reidentify_arc, sixth_round_settings
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, ImageSettings, iter_arc_images, write_dicom, write_image
@@ -184,14 +185,17 @@ def print_first_pass(ms, labels, against) -> None:  # type: ignore[no-untyped-de
 
 
 def second_pass_in_turn(images, geometry, sim, first, repeat):  # type: ignore[no-untyped-def]
-    """Milliseconds of the default and the fifth round's second pass, in turn, best of
+    """Milliseconds of the default, the sixth round's (no leave-out check) and the fifth round's
+    second pass, in turn, best of
     ``repeat``: per projection (median of the re-identification with the reconstructions'
     share) and all included per projection, each a dict by name."""
     second_ms: dict[str, np.ndarray] = {}
     second_total_ms: dict[str, float] = {}
     x, phi = TWO_MARKER_REFERENCE_MM, sim.problem.kv_source_deg
     for _ in range(repeat):
-        for name, settings in (("", ReidentifySettings()), (", fifth round", fifth_round_settings())):
+        variants = (("", ReidentifySettings()), (", sixth round", sixth_round_settings()),
+                    (", fifth round", fifth_round_settings()))  # fmt: skip
+        for name, settings in variants:
             t0 = time.perf_counter()
             arc = reidentify_arc(
                 [lambda im=im: im for im in images], geometry, x, np.stack([d.pixels for d in first]),
@@ -267,8 +271,9 @@ def main() -> None:
     for name in second_ms:
         print(f"{'second pass' + name + ', median per projection':44s} {np.median(second_ms[name]):8.2f}")
         print(f"{'second pass' + name + ', all included / projection':44s} {second_total_ms[name]:8.2f}")
-    ratio = second_total_ms[""] / second_total_ms[", fifth round"]
-    print(f"{'second pass, all included: default / fifth round':44s} {ratio:8.2f}")
+    for other in (", sixth round", ", fifth round"):
+        ratio = second_total_ms[""] / second_total_ms[other]
+        print(f"{'second pass, all included: default / ' + other[2:]:44s} {ratio:8.2f}")
     print(
         "paper (Matlab): 310 ms per projection; goal <= 10 ms; "
         f"median speed-up over the paper {310 / np.median(ms[0, :, 0]):.0f}x"

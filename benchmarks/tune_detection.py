@@ -34,7 +34,13 @@ from hard_detection_study import arc_images, parse_value, settings_from, within
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.confidence import FLAG_THRESHOLD
-from pm3opt.detect.tracking import ReidentifySettings, fifth_round_settings, fourth_round_settings, reidentify_arc
+from pm3opt.detect.tracking import (
+    ReidentifySettings,
+    fifth_round_settings,
+    fourth_round_settings,
+    reidentify_arc,
+    sixth_round_settings,
+)
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import marker_separation_px, random_marker_pair
@@ -308,6 +314,12 @@ def second_pass_arcs(arcs: list[dict[str, np.ndarray]], settings: ReidentifySett
         out.append({"first": a["first"], "conf1": a["conf1"], "second": r.pixels, "conf2": r.confidence,
                     "truth": a["truth"], "t_second": r.seconds, "features": features,
                     "predicted": r.predicted, "mended": 0 if r.check is None else int(r.check.mended.sum()),
+                    "z_frame": np.full(r.confidence.shape, np.nan) if r.check is None else r.check.z_frame,
+                    "z_end": np.full(r.confidence.shape, np.nan) if r.check is None else r.check.z_end,
+                    "frame_err": np.full(r.confidence.shape, np.nan) if r.check is None
+                    else np.abs(r.check.frame_px - a["truth"]).max(axis=-1),
+                    "frame_sd": np.full(r.confidence.shape, np.nan) if r.check is None
+                    else r.check.frame_sd_px.max(axis=-1),
                     **{k: a[k] for k in _ARC_KEYS}})  # fmt: skip
     return out
 
@@ -365,12 +377,38 @@ def score_second(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshol
         name: {f"p{q}": float(np.percentile(err[m], q)) for q in (50, 90, 99)}
         for name, m in {"all": np.ones_like(touch), "apart": ~touch, "touching": touch}.items()
     }
+    if "z_frame" in arcs[0] and np.isfinite(arcs[0]["z_frame"]).any():
+        out["leave_out_check"] = leave_out_figures(arcs, numbers)
+    return out
+
+
+def leave_out_figures(arcs: list[dict[str, np.ndarray]], numbers: list[int]) -> dict:
+    """Per dose: the leave-frame-out prediction's error and sd (px, larger of col and row; median),
+    the ends beyond 3 and 4 sd of it and of their cavity (``z_frame``, ``z_end``), and of the
+    ends beyond 3 px how many each z puts beyond 3 and 4."""
+    out = {}
+    for dose, parity in (("demo_dose", 0), ("quarter_dose", 1)):
+        sel = [a for a, n in zip(arcs, numbers) if n % 2 == parity]
+        if not sel:
+            continue
+        cat = {k: np.concatenate([a[k].ravel() for a in sel]) for k in ("frame_err", "frame_sd", "z_frame", "z_end")}
+        gross = np.concatenate([(np.abs(np.nan_to_num(a["second"] - a["truth"], nan=99)).max(axis=-1) > 3).ravel()
+                                for a in sel])  # fmt: skip
+        row: dict = {"frame_prediction_error_px_median": float(np.nanmedian(cat["frame_err"])),
+                     "frame_prediction_sd_px_median": float(np.nanmedian(cat["frame_sd"]))}  # fmt: skip
+        with np.errstate(invalid="ignore"):
+            for z in ("z_frame", "z_end"):
+                for cap in (3, 4):
+                    row[f"{z}_above_{cap}"] = int(np.sum(cat[z] > cap))
+                    row[f"{z}_above_{cap}_of_beyond_3px"] = int(np.sum((cat[z] > cap) & gross))
+        row["beyond_3px"] = int(gross.sum())
+        out[dose] = row
     return out
 
 
 def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
-    """Milliseconds per projection of the fourth and fifth rounds' second pass and the default
-    one, run alternately on the same first tuning arc (``repeat`` times each; median per projection of
+    """Milliseconds per projection of the fourth, fifth and sixth rounds' second pass and the
+    default one, run alternately on the same first tuning arc (``repeat`` times each; median per projection of
     the best run, the reconstructions' share included), and the share of the predictions."""
     import time
 
@@ -379,7 +417,8 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
     geometry = Geometry()
     a = arcs[0]
     n = len(a["images"])
-    variants = {"fourth": fourth_round_settings(), "fifth": fifth_round_settings(), "default": ReidentifySettings()}
+    variants = {"fourth": fourth_round_settings(), "fifth": fifth_round_settings(), "sixth": sixth_round_settings(),
+                "default": ReidentifySettings()}  # fmt: skip
     out: dict = {name: {"ms_median": np.inf} for name in variants}
     for _ in range(repeat):
         for name, settings in variants.items():
@@ -392,6 +431,7 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
             ms = 1000 * float(np.median(r.seconds))
             if ms < out[name]["ms_median"]:
                 out[name] = {"ms_median": ms, "prediction_ms_per_projection": share, "rounds": settings.iterations}
+    out["ratio_default_to_sixth"] = out["default"]["ms_median"] / out["sixth"]["ms_median"]
     out["ratio_default_to_fifth"] = out["default"]["ms_median"] / out["fifth"]["ms_median"]
     out["ratio_default_to_fourth"] = out["default"]["ms_median"] / out["fourth"]["ms_median"]
     out["load_average"] = os.getloadavg()[0]
@@ -432,7 +472,7 @@ def main() -> None:
         type=int,
         default=0,
         metavar="REPEAT",
-        help="instead: time the fourth and fifth rounds' and the default second pass alternately",
+        help="instead: time the fourth, fifth and sixth rounds' and the default second pass alternately",
     )
     parser.add_argument("--end-to-end", action="store_true",
                         help="with --second-set: also the statistical model's 3D and rotation errors from the "

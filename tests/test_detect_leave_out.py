@@ -137,3 +137,15 @@ def test_the_trajectory_prediction_needs_poses_and_the_settings_are_checked(rend
             ReidentifySettings(**bad)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="frame_prediction"):
         leave_out_check(GEOMETRY, X, arc.pixels, arc.sd_px, p.time_s, p.gantry_deg, frame_prediction="x")
+
+
+def test_detect_can_leave_the_check_out_and_says_so(capsys):
+    from pm3opt.cli import main
+    from pm3opt.commands.detect import _second_settings
+
+    assert _second_settings("statistical", False) == sixth_round_settings()
+    assert _second_settings("statistical").leave_out
+    with pytest.raises(SystemExit):
+        main(["detect", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--no-leave-out-check" in text and "sixth round" in text

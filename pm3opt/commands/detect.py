@@ -75,16 +75,24 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "frames is not predictable to a pixel); 'paper' the fourth round's second pass (the paper's "
         "objective with temporal weight 0.01, fixed windows, one round, its confidence coefficients)",
     )  # fmt: skip
+    p.add_argument(
+        "--no-leave-out-check", action="store_true",
+        help="with --second-pass (statistical prediction), skip the leave-out check of the final ends: by default "
+        "each end is compared with the final reconstruction fitted without it (its cavity) and flagged "
+        "beyond 4 sd, and a frame that its neighbours' trajectory contradicts as a whole (beyond 3 sd) is "
+        "identified once more around that prediction, the new ends kept where they agree with the neighbours "
+        "and the image better; without the check the output is the sixth round's",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
-def _second_settings(prediction: str) -> ReidentifySettings:
-    """The second pass's settings for ``--prediction``."""
+def _second_settings(prediction: str, leave_out: bool = True) -> ReidentifySettings:
+    """The second pass's settings for ``--prediction`` (and ``--no-leave-out-check``)."""
     from ..detect.tracking import ReidentifySettings, fourth_round_settings
 
     if prediction == "paper":
         return fourth_round_settings()
-    return ReidentifySettings(prediction=prediction)
+    return ReidentifySettings(prediction=prediction, leave_out=leave_out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and args.out.is_dir():
         raise InputError(f"{args.out}: is a folder, expected the detections.csv file to write")
     settings = DetectorSettings(motion_range_mm=args.motion_range_mm, refine=not args.no_refine)
-    second_settings = _second_settings(args.prediction)
+    second_settings = _second_settings(args.prediction, not args.no_leave_out_check)
     with console.status("identifying marker endpoints"):
         run_ = detect_images(
             args.images, geometry, reference.points_mm, settings,
