@@ -48,13 +48,16 @@ def _planted(sim, arc):  # type: ignore[no-untyped-def]
     planted = arc.pixels.copy()
     planted[K] += SHIFT
     final = predict_with_sd(GEOMETRY, X, planted, p.time_s, p.gantry_deg, p.kv_source_deg)
-    check = leave_out_check(GEOMETRY, X, planted, arc.sd_px, p.time_s, p.gantry_deg, p.kv_source_deg, final=final)
+    check = leave_out_check(GEOMETRY, X, planted, arc.sd_px, p.time_s, p.gantry_deg, p.kv_source_deg, final=final,
+                            frame_prediction="trajectory")  # fmt: skip
     return planted, final, check
 
 
 def test_a_frame_shifted_as_a_whole_is_flagged_by_its_neighbours_where_the_final_fit_follows_it(rendered):
     sim, _, _, arc = rendered
-    settings = ReidentifySettings(frame_z_cap=4.0)  # the frame cap is off by default (tuning scenes)
+    # the neighbours' trajectory (the default refit's prediction is 2-3 px wide even 0.2 s apart);
+    # the frame cap is off by default (tuning scenes)
+    settings = ReidentifySettings(frame_prediction="trajectory", frame_z_cap=4.0)
     assert np.all(np.abs(arc.pixels - sim.pixels_exact) <= 1.0)  # the arc itself is clean
     planted, final, check = _planted(sim, arc)
     z_final = normalised_distance(planted, final.pixels, final.sd_px, arc.sd_px)
@@ -70,7 +73,7 @@ def test_a_frame_shifted_as_a_whole_is_flagged_by_its_neighbours_where_the_final
 def test_the_mend_places_a_planted_misplaced_frame_back_within_1_px(rendered):
     sim, images, _, arc = rendered
     planted, _, check = _planted(sim, arc)
-    settings = ReidentifySettings()
+    settings = ReidentifySettings(frame_prediction="trajectory")
     assert check.contradicted(settings)[K]
     pixels, sd, _, _, mended = mend_frames(lambda k: images[k], planted, arc.sd_px, arc.ridge_sd_px, arc.snr, check,
                                            None, settings)  # fmt: skip

@@ -155,10 +155,11 @@ class ReidentifySettings:
     leave_out, frame_prediction, leave_out_folds : bool, str, int
         The leave-out check of the final ends (:func:`leave_out_check`, seventh round): each
         frame predicted without its own ends (``frame_prediction``, :data:`FRAME_PREDICTIONS`:
-        ``"trajectory"``, its translation from the neighbouring frames' fitted trajectory,
-        :func:`trajectory_prediction`; ``"refit"``, ``leave_out_folds`` refits of the
-        statistical model, every ``leave_out_folds``-th frame left out of each) and each end
-        by the final fit's cavity without that end (:func:`leave_end_out`).
+        ``"refit"``, the default, ``leave_out_folds`` refits of the statistical model, every
+        ``leave_out_folds``-th frame left out of each; ``"trajectory"``, its translation from
+        the neighbouring frames' fitted trajectory, :func:`trajectory_prediction`, tighter
+        where the motion between frames is predictable) and each end by the final fit's
+        cavity without that end (:func:`leave_end_out`).
     frame_z_cap, end_z_cap, end_floor_px : float
         An end more than ``frame_z_cap`` (resp. ``end_z_cap``) sd from its frame's (resp. its
         own) leave-out prediction is flagged (``frame_z_cap`` is off, inf, by default: on the
@@ -204,7 +205,7 @@ class ReidentifySettings:
     prior_max_move_px: float = 8.0
     prior_together_px: float = 6.0
     leave_out: bool = True
-    frame_prediction: str = "trajectory"
+    frame_prediction: str = "refit"
     leave_out_folds: int = 5
     frame_z_cap: float = float("inf")
     end_z_cap: float = 4.0
@@ -288,7 +289,7 @@ def fourth_round_settings() -> ReidentifySettings:
 PREDICTIONS = ("statistical", "statistical-loo", "paper")
 
 #: Leave-frame-out predictions of the check (:func:`leave_out_check`); the first is the default.
-FRAME_PREDICTIONS = ("trajectory", "refit")
+FRAME_PREDICTIONS = ("refit", "trajectory")
 
 
 @dataclass(frozen=True)
@@ -1029,17 +1030,17 @@ def leave_out_check(
     kv_source_deg: ArrayLike | None = None,
     *,
     final: Prediction | None = None,
-    frame_prediction: str = "trajectory",
+    frame_prediction: str = "refit",
     folds: int = 5,
     exclude_z: float = 3.0,
     floor_px: float = 0.15,
 ) -> LeaveOutCheck:
     """The leave-out check of final ends ``pixels`` (N, 4, 2; ``sd_px`` their sd): each frame
     against a prediction without its own ends (a frame misplaced as a whole is contradicted
-    by its neighbours even where the final fit follows it): ``"trajectory"``
+    by its neighbours even where the final fit follows it): ``"refit"`` (``folds`` exact
+    refits, :func:`predict_with_sd` ``"statistical-loo"``) or ``"trajectory"``
     (:func:`trajectory_prediction`, the frames with an end beyond ``exclude_z`` left out of the
-    neighbours' trajectory and every frame predicted again) or ``"refit"`` (``folds`` exact
-    refits, :func:`predict_with_sd` ``"statistical-loo"``); and each end against the final
+    neighbours' trajectory and every frame predicted again); and each end against the final
     fit's cavity without it (:func:`leave_end_out` with ``floor_px``). ``final``: the final
     fit's reprojection (fitted here when not given)."""
     from .confidence import normalised_distance
