@@ -379,7 +379,38 @@ def score_second(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshol
     }
     if "z_frame" in arcs[0] and np.isfinite(arcs[0]["z_frame"]).any():
         out["leave_out_check"] = leave_out_figures(arcs, numbers)
+    out["unflagged_beyond_3px_frames"] = unflagged_frames(arcs, threshold)
+    out["reliability"] = reliability_bins(arcs)
     return out
+
+
+def reliability_bins(arcs: list[dict[str, np.ndarray]]) -> list[dict]:
+    """The second pass's confidence in bins of 0.1: the ends in each, their fraction within 1 px
+    and that minus the bin's mean confidence (0: calibrated)."""
+    conf = np.concatenate([a["conf2"].ravel() for a in arcs])
+    ok = np.concatenate([within(np.nan_to_num(a["second"] - a["truth"], nan=99.0), 1.0).ravel() for a in arcs])
+    found = np.isfinite(conf)
+    out = []
+    for lo in np.round(np.arange(0.0, 1.0, 0.1), 1):
+        m = found & (conf >= lo) & ((conf < lo + 0.1) | (lo >= 0.9))
+        share = float(ok[m].mean()) if m.any() else float("nan")
+        out.append({"bin": f"{lo:.1f}-{lo + 0.1:.1f}", "ends": int(m.sum()), "within_1px": share,
+                    "minus_confidence": share - float(conf[m].mean()) if m.any() else float("nan")})  # fmt: skip
+    return out
+
+
+def unflagged_frames(arcs: list[dict[str, np.ndarray]], threshold: float) -> dict:
+    """The frames with an end beyond 3 px not flagged, by how many of their four ends are beyond
+    3 px (is the tail whole frames misplaced together, or single ends?), and those ends' errors."""
+    counts = {str(m): 0 for m in range(1, 5)}
+    errors = []
+    for a in arcs:
+        err = np.abs(np.nan_to_num(a["second"] - a["truth"], nan=99.0)).max(axis=-1)
+        unflagged = (err > 3.0) & (np.nan_to_num(a["conf2"]) >= threshold)
+        for k in np.flatnonzero(unflagged.any(axis=1)):
+            counts[str(int(np.sum(err[k] > 3.0)))] += 1
+        errors += err[unflagged].tolist()
+    return {"frames_by_ends_beyond_3px": counts, "ends_px": sorted(round(e, 1) for e in errors)}
 
 
 def leave_out_figures(arcs: list[dict[str, np.ndarray]], numbers: list[int]) -> dict:

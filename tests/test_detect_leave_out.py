@@ -55,8 +55,8 @@ def _planted(sim, arc):  # type: ignore[no-untyped-def]
 
 def test_a_frame_shifted_as_a_whole_is_flagged_by_its_neighbours_where_the_final_fit_follows_it(rendered):
     sim, _, _, arc = rendered
-    # the neighbours' trajectory (the default refit's prediction is 2-3 px wide even 0.2 s apart);
-    # the frame cap is off by default (tuning scenes)
+    # the neighbours' trajectory (the default refit's prediction is wider, below); the frame cap
+    # is off by default (tuning scenes)
     settings = ReidentifySettings(frame_prediction="trajectory", frame_z_cap=4.0)
     assert np.all(np.abs(arc.pixels - sim.pixels_exact) <= 1.0)  # the arc itself is clean
     planted, final, check = _planted(sim, arc)
@@ -65,6 +65,9 @@ def test_a_frame_shifted_as_a_whole_is_flagged_by_its_neighbours_where_the_final
     assert np.all(check.z_frame[K] > settings.frame_z_cap)  # its neighbours contradict it
     others = np.delete(check.z_frame, K, axis=0)
     assert np.mean(others > settings.frame_z_cap) < 0.05
+    p = sim.problem
+    refit = leave_out_check(GEOMETRY, X, planted, arc.sd_px, p.time_s, p.gantry_deg, p.kv_source_deg, final=final)
+    assert np.all(refit.z_frame[K] < check.z_frame[K])  # the default refit's prediction is wider here
     flagged = cap_above(np.full((N, 4), 0.9), check.z_frame, settings.frame_z_cap)
     assert np.all(flagged[K] < FLAG_THRESHOLD)
     assert np.all(cap_above(np.full((N, 4), 0.9), z_final, FINAL_Z_CAP)[K] >= FLAG_THRESHOLD)
