@@ -276,6 +276,27 @@ def summary(arcs: list[dict[str, np.ndarray]], generator: str, threshold: float,
     }  # fmt: skip
 
 
+def mended_against(after: Path, before: Path) -> dict:
+    """The frames mended in the study saved in ``after`` (per arc) and, over their ends, how many
+    are within 1 px and beyond 3 px there and in the same frames of the study saved in ``before``."""
+    out: dict = {"frames": 0, "ends": 0, "before": {"within_1px": 0, "beyond_3px": 0},
+                 "after": {"within_1px": 0, "beyond_3px": 0}, "per_frame": []}  # fmt: skip
+    for path in sorted(after.glob("arc_*.npz")):
+        a, b = np.load(path), np.load(before / path.name)
+        mended = a["mended"] if "mended" in a else np.zeros(a["truth"].shape[0], bool)
+        for key, arrays in (("before", b), ("after", a)):
+            err = np.abs(np.nan_to_num(arrays["second"][mended] - a["truth"][mended], nan=99.0)).max(axis=-1)
+            out[key]["within_1px"] += int(np.sum(err <= 1.0))
+            out[key]["beyond_3px"] += int(np.sum(err > 3.0))
+        for k in np.flatnonzero(mended):
+            out["per_frame"].append({"arc": path.stem, "frame": int(k), **{
+                key: np.round(np.abs(arrays["second"][k] - a["truth"][k]).max(axis=-1), 1).tolist()
+                for key, arrays in (("before_px", b), ("after_px", a))}})  # fmt: skip
+        out["frames"] += int(mended.sum())
+    out["ends"] = 4 * out["frames"]
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--generator", choices=("project", "independent"), default="project")
@@ -290,6 +311,10 @@ def main() -> None:
                         help="a DetectorSettings field of the first pass (e.g. raw_fit=False)")  # fmt: skip
     parser.add_argument("--second-set", action="append", default=[], metavar="NAME=VALUE",
                         help="a ReidentifySettings field of the second pass (e.g. raw_fit=False)")  # fmt: skip
+    parser.add_argument("--mended-against", type=Path, default=None, metavar="DIR",
+                        help="with --summary-only: the frames mended in --out against the same frames of the "
+                        "study saved in DIR (run with --second-set leave_out=False): their ends within 1 px "
+                        "and beyond 3 px in each")  # fmt: skip
     parser.add_argument(
         "--compare-fourth",
         action="store_true",
@@ -307,6 +332,9 @@ def main() -> None:
             ok = within(np.nan_to_num(data["second"] - data["truth"], nan=99), 1.0).mean()
             ok1 = within(np.nan_to_num(data["first"] - data["truth"], nan=99), 1.0).mean()
             print(f"arc {arc}: within 1 px, second pass {100 * ok:.1f}%, first pass {100 * ok1:.1f}%", flush=True)
+    if args.mended_against is not None:
+        print(json.dumps(mended_against(args.out, args.mended_against), indent=1))
+        return
     saved = sorted(args.out.glob("arc_*.npz"))
     numbers = [int(f.stem.split("_")[1]) for f in saved]
     info = summary([dict(np.load(f)) for f in saved], args.generator, args.threshold, numbers)

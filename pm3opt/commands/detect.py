@@ -79,9 +79,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--no-leave-out-check", action="store_true",
         help="with --second-pass (statistical prediction), skip the leave-out check of the final ends: by default "
         "each end is compared with the final reconstruction fitted without it (its cavity) and flagged "
-        "beyond 4 sd, and a frame that its neighbours' trajectory contradicts as a whole (beyond 3 sd) is "
-        "identified once more around that prediction, the new ends kept where they agree with the neighbours "
-        "and the image better; without the check the output is the sixth round's",
+        "beyond 4 sd, and a frame that the reconstruction refitted without it contradicts (an end beyond 3 sd) "
+        "is identified once more around that prediction, the new ends kept where they agree with it and the "
+        "image better; without the check the output is the sixth round's",
     )  # fmt: skip
     p.set_defaults(func=run)
 
