@@ -34,7 +34,13 @@ from hard_detection_study import arc_images, parse_value, settings_from, within
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.confidence import FLAG_THRESHOLD
-from pm3opt.detect.tracking import ReidentifySettings, fifth_round_settings, fourth_round_settings, reidentify_arc
+from pm3opt.detect.tracking import (
+    ReidentifySettings,
+    fifth_round_settings,
+    fourth_round_settings,
+    reidentify_arc,
+    sixth_round_settings,
+)
 from pm3opt.geometry import Geometry
 from pm3opt.simulate import simulate
 from pm3opt.simulate.images import marker_separation_px, random_marker_pair
@@ -59,7 +65,8 @@ def tuning_arcs(cache: Path, arcs: int, seed: int = 7) -> list[dict[str, np.ndar
             rng.uniform(0, 0.4)  # the bend drawn by arc_images
         out.append({"images": np.load(path)["images"], "ref": ref, "phi": sim.problem.kv_source_deg,
                     "truth": sim.pixels_exact, "number": arc + 50, "time_s": sim.problem.time_s,
-                    "gantry_deg": sim.problem.gantry_deg})  # fmt: skip
+                    "gantry_deg": sim.problem.gantry_deg, "truth_mm": sim.truth_points_mm,
+                    "truth_rot": sim.truth_rotations})  # fmt: skip
     return out
 
 
@@ -306,7 +313,52 @@ def second_pass_arcs(arcs: list[dict[str, np.ndarray]], settings: ReidentifySett
                                 final_sd_px=r.final_sd_px)  # fmt: skip
         out.append({"first": a["first"], "conf1": a["conf1"], "second": r.pixels, "conf2": r.confidence,
                     "truth": a["truth"], "t_second": r.seconds, "features": features,
-                    "predicted": r.predicted})  # fmt: skip
+                    "predicted": r.predicted, "mended": 0 if r.check is None else int(r.check.mended.sum()),
+                    "z_frame": np.full(r.confidence.shape, np.nan) if r.check is None else r.check.z_frame,
+                    "z_end": np.full(r.confidence.shape, np.nan) if r.check is None else r.check.z_end,
+                    "frame_err": np.full(r.confidence.shape, np.nan) if r.check is None
+                    else np.abs(r.check.frame_px - a["truth"]).max(axis=-1),
+                    "frame_sd": np.full(r.confidence.shape, np.nan) if r.check is None
+                    else r.check.frame_sd_px.max(axis=-1),
+                    **{k: a[k] for k in _ARC_KEYS}})  # fmt: skip
+    return out
+
+
+_ARC_KEYS = ("ref", "phi", "time_s", "gantry_deg", "number", "truth_mm", "truth_rot")
+
+
+def end_to_end(arcs: list[dict[str, np.ndarray]], thresholds: tuple[float, ...] = (0.3, 0.5)) -> dict:
+    """The statistical model's 3D RMS (mm) and mean rotation error (deg) on the tuning arcs from the
+    second pass's ends: all of them, those at or above each confidence threshold only (the flagged
+    ends left out, as ``pm3opt reconstruct --min-confidence``), and the exact ends with 0.3 px of
+    Gaussian noise (the reference; the same noise draws as the study's). (The statistical model
+    estimates its own data weights, so an sd column or confidence weights do not reach it; leaving
+    ends out does.)"""
+    from pm3opt.metrics import rotation_errors, trajectory_errors
+    from pm3opt.problem import Problem
+    from pm3opt.statistical import fit_model
+
+    geometry = Geometry()
+    inputs: dict[str, list[np.ndarray]] = {"all": [], **{f"conf>={t:g}": [] for t in thresholds}, "exact+0.3px": []}
+    for a in arcs:
+        inputs["all"].append(a["second"])
+        for t in thresholds:
+            inputs[f"conf>={t:g}"].append(np.where((np.nan_to_num(a["conf2"]) >= t)[..., None], a["second"], np.nan))
+        noise = np.random.default_rng([7, int(a["number"]), 99]).normal(0, 0.3, a["truth"].shape)
+        inputs["exact+0.3px"].append(a["truth"] + noise)
+    out = {}
+    for name, pixels in inputs.items():
+        points, rots = [], []
+        for a, px in zip(arcs, pixels):
+            problem = Problem.from_detections(geometry, a["ref"], px, a["time_s"], a["gantry_deg"], a["phi"])
+            res = fit_model(problem, "statistical").result
+            points.append(res.points_mm)
+            rots.append(res.rotations)
+        truth_mm = np.concatenate([a["truth_mm"] for a in arcs])
+        truth_rot = np.concatenate([a["truth_rot"] for a in arcs])
+        rot = rotation_errors(np.concatenate(rots), truth_rot)["rot_total_mean_deg"]
+        rms = trajectory_errors(np.concatenate(points), truth_mm)["rms_3d_mm"]
+        out[name] = {"rms_3d_mm": rms, "rot_total_mean_deg": rot}
     return out
 
 
@@ -325,12 +377,69 @@ def score_second(arcs: list[dict[str, np.ndarray]], numbers: list[int], threshol
         name: {f"p{q}": float(np.percentile(err[m], q)) for q in (50, 90, 99)}
         for name, m in {"all": np.ones_like(touch), "apart": ~touch, "touching": touch}.items()
     }
+    if "z_frame" in arcs[0] and np.isfinite(arcs[0]["z_frame"]).any():
+        out["leave_out_check"] = leave_out_figures(arcs, numbers)
+    out["unflagged_beyond_3px_frames"] = unflagged_frames(arcs, threshold)
+    out["reliability"] = reliability_bins(arcs)
+    return out
+
+
+def reliability_bins(arcs: list[dict[str, np.ndarray]]) -> list[dict]:
+    """The second pass's confidence in bins of 0.1: the ends in each, their fraction within 1 px
+    and that minus the bin's mean confidence (0: calibrated)."""
+    conf = np.concatenate([a["conf2"].ravel() for a in arcs])
+    ok = np.concatenate([within(np.nan_to_num(a["second"] - a["truth"], nan=99.0), 1.0).ravel() for a in arcs])
+    found = np.isfinite(conf)
+    out = []
+    for lo in np.round(np.arange(0.0, 1.0, 0.1), 1):
+        m = found & (conf >= lo) & ((conf < lo + 0.1) | (lo >= 0.9))
+        share = float(ok[m].mean()) if m.any() else float("nan")
+        out.append({"bin": f"{lo:.1f}-{lo + 0.1:.1f}", "ends": int(m.sum()), "within_1px": share,
+                    "minus_confidence": share - float(conf[m].mean()) if m.any() else float("nan")})  # fmt: skip
+    return out
+
+
+def unflagged_frames(arcs: list[dict[str, np.ndarray]], threshold: float) -> dict:
+    """The frames with an end beyond 3 px not flagged, by how many of their four ends are beyond
+    3 px (is the tail whole frames misplaced together, or single ends?), and those ends' errors."""
+    counts = {str(m): 0 for m in range(1, 5)}
+    errors = []
+    for a in arcs:
+        err = np.abs(np.nan_to_num(a["second"] - a["truth"], nan=99.0)).max(axis=-1)
+        unflagged = (err > 3.0) & (np.nan_to_num(a["conf2"]) >= threshold)
+        for k in np.flatnonzero(unflagged.any(axis=1)):
+            counts[str(int(np.sum(err[k] > 3.0)))] += 1
+        errors += err[unflagged].tolist()
+    return {"frames_by_ends_beyond_3px": counts, "ends_px": sorted(round(e, 1) for e in errors)}
+
+
+def leave_out_figures(arcs: list[dict[str, np.ndarray]], numbers: list[int]) -> dict:
+    """Per dose: the leave-frame-out prediction's error and sd (px, larger of col and row; median),
+    the ends beyond 3 and 4 sd of it and of their cavity (``z_frame``, ``z_end``), and of the
+    ends beyond 3 px how many each z puts beyond 3 and 4."""
+    out = {}
+    for dose, parity in (("demo_dose", 0), ("quarter_dose", 1)):
+        sel = [a for a, n in zip(arcs, numbers) if n % 2 == parity]
+        if not sel:
+            continue
+        cat = {k: np.concatenate([a[k].ravel() for a in sel]) for k in ("frame_err", "frame_sd", "z_frame", "z_end")}
+        gross = np.concatenate([(np.abs(np.nan_to_num(a["second"] - a["truth"], nan=99)).max(axis=-1) > 3).ravel()
+                                for a in sel])  # fmt: skip
+        row: dict = {"frame_prediction_error_px_median": float(np.nanmedian(cat["frame_err"])),
+                     "frame_prediction_sd_px_median": float(np.nanmedian(cat["frame_sd"]))}  # fmt: skip
+        with np.errstate(invalid="ignore"):
+            for z in ("z_frame", "z_end"):
+                for cap in (3, 4):
+                    row[f"{z}_above_{cap}"] = int(np.sum(cat[z] > cap))
+                    row[f"{z}_above_{cap}_of_beyond_3px"] = int(np.sum((cat[z] > cap) & gross))
+        row["beyond_3px"] = int(gross.sum())
+        out[dose] = row
     return out
 
 
 def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
-    """Milliseconds per projection of the fourth and fifth rounds' second pass and the default
-    one, run alternately on the same first tuning arc (``repeat`` times each; median per projection of
+    """Milliseconds per projection of the fourth, fifth and sixth rounds' second pass and the
+    default one, run alternately on the same first tuning arc (``repeat`` times each; median per projection of
     the best run, the reconstructions' share included), and the share of the predictions."""
     import time
 
@@ -339,7 +448,8 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
     geometry = Geometry()
     a = arcs[0]
     n = len(a["images"])
-    variants = {"fourth": fourth_round_settings(), "fifth": fifth_round_settings(), "default": ReidentifySettings()}
+    variants = {"fourth": fourth_round_settings(), "fifth": fifth_round_settings(), "sixth": sixth_round_settings(),
+                "default": ReidentifySettings()}  # fmt: skip
     out: dict = {name: {"ms_median": np.inf} for name in variants}
     for _ in range(repeat):
         for name, settings in variants.items():
@@ -352,6 +462,7 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
             ms = 1000 * float(np.median(r.seconds))
             if ms < out[name]["ms_median"]:
                 out[name] = {"ms_median": ms, "prediction_ms_per_projection": share, "rounds": settings.iterations}
+    out["ratio_default_to_sixth"] = out["default"]["ms_median"] / out["sixth"]["ms_median"]
     out["ratio_default_to_fifth"] = out["default"]["ms_median"] / out["fifth"]["ms_median"]
     out["ratio_default_to_fourth"] = out["default"]["ms_median"] / out["fourth"]["ms_median"]
     out["load_average"] = os.getloadavg()[0]
@@ -392,8 +503,11 @@ def main() -> None:
         type=int,
         default=0,
         metavar="REPEAT",
-        help="instead: time the fourth and fifth rounds' and the default second pass alternately",
+        help="instead: time the fourth, fifth and sixth rounds' and the default second pass alternately",
     )
+    parser.add_argument("--end-to-end", action="store_true",
+                        help="with --second-set: also the statistical model's 3D and rotation errors from the "
+                        "second pass's ends (all, flagged ends left out) and from the exact ends + 0.3 px")  # fmt: skip
     parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
                         help="instead: the second pass's prediction error of these methods (statistical, "
                         "statistical-loo, paper) from the default first pass")  # fmt: skip
@@ -427,6 +541,9 @@ def main() -> None:
         second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
         done = second_pass_arcs(first_pass(args.cache, arcs), second)
         info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
+        info["frames_mended"] = int(sum(a["mended"] for a in done))
+        if args.end_to_end:
+            info["end_to_end_statistical"] = end_to_end(done)
         print(json.dumps({"second_settings": items, "fourth": fourth, "fifth": fifth, **info}, indent=1, default=float))
         return
     if args.predictions:
