@@ -50,7 +50,14 @@ from .groups import find_groups
 from .joint import _point_segment_px
 from .roi import marker_roi, roi_radius_px
 
-__all__ = ["DetectorSettings", "FrameDetection", "detect_images", "identify_endpoints", "write_detections"]
+__all__ = [
+    "DetectorSettings",
+    "FrameDetection",
+    "detect_images",
+    "identify_endpoints",
+    "sixth_round_detector",
+    "write_detections",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -120,6 +127,10 @@ class DetectorSettings:
     raw_fit_iterations, raw_fit_solver : int, str
         Its largest number of model evaluations and its solver (``"normal"`` or
         ``"scipy"``, :func:`~.rawfit.refine_raw`).
+    raw_fit_scan_px, raw_fit_blur_px, raw_fit_bend : float, float, bool
+        That fit's scan of each lone marker's ends along its axis before it starts (within
+        this many px; 0: none), its blur held at this value (0: fitted) and whether it
+        fits a bend (:func:`~.rawfit.refine_raw`; seventh round).
     line_search_min_z : float
         Where steps 4-5 leave a marker missing, it is looked for by a matched filter of a
         bar of its planned projected length (:func:`~.filters.line_responses`, directions
@@ -136,6 +147,12 @@ class DetectorSettings:
         Smallest contrast-to-noise ratio of the profile refinement's plateau
         (:func:`~.endpoints.refine_endpoints_profile`) for a marker found by that search
         (0: no such check; docs/identification.md, sixth round, gives what 3 and 4 do).
+    line_search_max_blur_px, line_search_min_amplitude : float
+        The test that a line found by that search is a marker (seventh round): the
+        raw-image fit of it (:func:`~.rawfit.refine_raw`) must be accepted with a blur (the
+        bar's width) of at most ``line_search_max_blur_px`` and an amplitude (the bar's
+        contrast in ``-log I``) of at least ``line_search_min_amplitude`` (0: off; either
+        one on asks for the accepted fit).
     """
 
     motion_range_mm: float = 30.0
@@ -169,12 +186,17 @@ class DetectorSettings:
     raw_fit_reach_px: float = 6.0
     raw_fit_degree: int = 2
     raw_fit_weighted: bool = True
-    raw_fit_iterations: int = 20
+    raw_fit_iterations: int = 60
     raw_fit_solver: str = "normal"
+    raw_fit_scan_px: float = 4.0
+    raw_fit_blur_px: float = 0.0
+    raw_fit_bend: bool = True
     line_search_min_z: float = 4.0
     line_search_alone_min_z: float = 6.0
     line_search_step_deg: float = 5.0
     line_search_min_cnr: float = 0.0
+    line_search_max_blur_px: float = 1.4
+    line_search_min_amplitude: float = 0.05
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -183,11 +205,21 @@ class DetectorSettings:
             raise InputError(f"motion_range_mm must be >= 0, got {self.motion_range_mm}")
         if not 1 <= self.min_groups <= self.max_groups:
             raise InputError(f"need 1 <= min_groups <= max_groups, got {self.min_groups}, {self.max_groups}")
-        for name in ("line_search_min_z", "line_search_alone_min_z", "line_search_min_cnr"):
+        for name in ("line_search_min_z", "line_search_alone_min_z", "line_search_min_cnr", "raw_fit_scan_px",
+                     "raw_fit_blur_px", "line_search_max_blur_px", "line_search_min_amplitude"):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.line_search_step_deg <= 45:
             raise InputError(f"line_search_step_deg must be in (0, 45], got {self.line_search_step_deg}")
+
+
+def sixth_round_detector(**changes: Any) -> DetectorSettings:
+    """The first pass as it was before the seventh round (docs/identification.md): 20
+    evaluations of the raw-image fit, no scan of the ends along the axis, no marker test of
+    the lines the line search finds; ``changes`` as further fields."""
+    old = {"raw_fit_iterations": 20, "raw_fit_scan_px": 0.0, "line_search_max_blur_px": 0.0,
+           "line_search_min_amplitude": 0.0}  # fmt: skip
+    return DetectorSettings(**(old | changes))
 
 
 @dataclass(frozen=True)
@@ -355,12 +387,12 @@ def identify_endpoints(
     mismatch_px = settings.max_pair_mismatch_mm * geometry.sid_mm / geometry.sad_mm / geometry.pixel_mm
     if settings.line_search_min_z > 0 and settings.refine and settings.profile_ends:
         search = _LineSearch(ridges, fine, lap, score, mask, roi, origin, radius, mismatch_px,
-                             (planned_px, full_px, max_length_px), settings)  # fmt: skip
+                             (planned_px, full_px, max_length_px), settings, raw, box)  # fmt: skip
         fits = search.complete(fits, profile_args)
     if len(fits) == 2 and settings.joint_refinement_px > 0 and all(f.group_id in profile_args for f in fits):
         fits = _refine_touching(fits, fine, lap, origin, profile_args, settings.joint_refinement_px)
     if settings.raw_fit and settings.refine and fits:
-        fits = _refine_raw(fits, raw, box, origin, settings)
+        fits = _refine_raw(fits, raw, box, origin, settings, profile_args)
     # Step 6: correspondence.
     assigned = assign_markers(fits, roi.centres_px, mismatch_px)
     pixels = np.full((n_points, 2), np.nan)
@@ -460,6 +492,7 @@ def _refine_raw(
     box: NDArray[Any],
     origin: FloatArray,
     settings: DetectorSettings,
+    profile_args: dict[int, tuple[Any, ...]],
 ) -> list[MarkerFit]:
     """The found markers' ends from the raw-image model (:func:`~.rawfit.refine_markers`):
     the two together where they come within ``joint_refinement_px``, else each alone. Where
@@ -468,7 +501,9 @@ def _refine_raw(
 
     ends = np.stack([f.endpoints_px - origin for f in fits])
     intensity = box if settings.raw_fit_weighted else None
+    lengths = np.array([profile_args[f.group_id][4:6] if f.group_id in profile_args else (0.0, np.inf) for f in fits])
     new, _, ok = refine_markers(raw, intensity, ends, together_px=settings.joint_refinement_px,
+                                length_range_px=lengths, scan_px=settings.raw_fit_scan_px,
                                 **raw_fit_options(settings))  # fmt: skip
     return [
         replace(f, endpoints_px=new[j] + origin) if ok[j] else replace(f, refined=False) for j, f in enumerate(fits)
@@ -476,9 +511,16 @@ def _refine_raw(
 
 
 def raw_fit_options(settings: DetectorSettings) -> dict[str, Any]:
-    """The keyword options of :func:`~.rawfit.refine_raw` given by ``settings``."""
+    """The keyword options of :func:`~.rawfit.refine_raw` given by ``settings`` (the second
+    pass's too; the first pass adds the scan, ``raw_fit_scan_px``, of its own)."""
     return {"reach_px": settings.raw_fit_reach_px, "background_degree": settings.raw_fit_degree,
-            "max_nfev": settings.raw_fit_iterations, "solver": settings.raw_fit_solver}  # fmt: skip
+            "max_nfev": settings.raw_fit_iterations, "solver": settings.raw_fit_solver,
+            "fit_bend": settings.raw_fit_bend,
+            "fixed_blur_px": settings.raw_fit_blur_px if settings.raw_fit_blur_px > 0 else None}  # fmt: skip
+
+
+#: How far the marker test's raw-image fit may move an end of a line found by the search (px).
+MARKER_TEST_MAX_MOVE_PX = 5.0
 
 
 @dataclass(frozen=True)
@@ -500,6 +542,8 @@ class _LineSearch:
     mismatch_px: float
     lengths: tuple[FloatArray, float, float]  # planned_px (2,), full_px, max_length_px
     settings: DetectorSettings
+    raw: NDArray[np.float32] | None = None  # the unsmoothed attenuation and the intensities (the marker test)
+    box: NDArray[Any] | None = None
 
     def complete(self, fits: list[MarkerFit], profile_args: dict[int, tuple[Any, ...]]) -> list[MarkerFit]:
         """``fits`` with a marker added for each one the correspondence would leave missing
@@ -520,9 +564,30 @@ class _LineSearch:
                 centre, reach = self.roi.centres_px[j], self.radius_px
             min_z = self.settings.line_search_min_z if other is not None else self.settings.line_search_alone_min_z
             found = self._search(j, centre - self.origin, reach, profile_args, out, min_z)
+            if found is not None and not self._marker_like(found):
+                profile_args.pop(found.group_id, None)
+                found = None
             if found is not None and not any(_same_marker(found.endpoints_px, f.endpoints_px) for f in out):
                 out.append(found)
         return out if len(out) > len(kept) else fits  # nothing found: as the correspondence would have it
+
+    def _marker_like(self, found: MarkerFit) -> bool:
+        """The marker test of a line found (``line_search_max_blur_px``,
+        ``line_search_min_amplitude``): its raw-image fit accepted, with a marker's width
+        and contrast."""
+        max_blur, min_amplitude = self.settings.line_search_max_blur_px, self.settings.line_search_min_amplitude
+        if (max_blur <= 0 and min_amplitude <= 0) or self.raw is None:
+            return True
+        from .rawfit import refine_raw
+
+        intensity = self.box if self.settings.raw_fit_weighted else None
+        options = raw_fit_options(self.settings) | {
+            "max_move_px": MARKER_TEST_MAX_MOVE_PX,
+            "scan_px": self.settings.raw_fit_scan_px,
+        }
+        fit = refine_raw(self.raw, (found.endpoints_px - self.origin)[None], intensity=intensity, **options)
+        blur, amplitude = float(fit.blur_px[0]), float(fit.amplitude[0])
+        return fit.ok and (max_blur <= 0 or blur <= max_blur) and amplitude >= min_amplitude
 
     def _n_angles(self) -> int:
         return max(round(180.0 / self.settings.line_search_step_deg), 4)

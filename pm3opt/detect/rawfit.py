@@ -248,6 +248,10 @@ def refine_raw(
     ftol: float = 1e-5,
     solver: str = "normal",
     prior: LayoutPrior | None = None,
+    fixed_blur_px: float | None = None,
+    fit_bend: bool = True,
+    scan_px: float = 0.0,
+    scan_length_px: tuple[float, float] | None = None,
 ) -> RawFit:
     """Fit the raw-image model (module notes) to one or two markers, ``ends_px`` shape
     (m, 2, 2) in box pixels ``(col, row)``; ``intensity`` (the same box of the raw image)
@@ -255,27 +259,33 @@ def refine_raw(
     on the normal equations (:func:`levenberg_marquardt`, the default: about 3 times
     faster), ``"scipy"`` :func:`scipy.optimize.least_squares` (MINPACK), the cross-check.
     ``prior``: the layout prior (:class:`LayoutPrior`) of the markers fitted, its terms
-    scaled by the robust level of the starting residuals (MAP); None: maximum likelihood."""
-    from scipy.optimize import least_squares
-
+    scaled by the robust level of the starting residuals (MAP); None: maximum likelihood.
+    ``fixed_blur_px``: the bars' blur held at this value (the marker's known width and the
+    imager's blur; None: fitted, from ``blur_px``); ``fit_bend``: False holds the bend at 0
+    (a straight bar). Held parameters are left out of the fit and of its covariance.
+    ``scan_px``: one marker's ends are first moved along its axis to the best pair of
+    shifts within ``+-scan_px`` (:func:`scan_ends`, the likelihood profiled over the
+    amplitude and background on a 0.5 px grid, over the pixels near the given segment; the
+    lengths within ``scan_length_px`` where given), and the
+    fit starts there; the move check is then from the scanned ends (0: no scan)."""
     ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
     m = ends.shape[0]
     nan = np.full((m, 2, 2), np.nan)
     keep = RawFit(ends, nan, np.full(m, np.nan), np.full(m, np.nan), False)
+    scanning = scan_px > 0 and m == 1 and float(np.linalg.norm(ends[0, 1] - ends[0, 0])) >= 2.0
     x, y = _pixels_near(ends, attenuation.shape, reach_px)
     basis = _background_basis(x, y, background_degree) if x.size else np.zeros((0, 1))
     n_par = m * _N_BAR + basis.shape[1]
     if x.size < 2 * n_par or np.any(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=-1) < 2.0):
         return keep
-    ix, iy = x.astype(int), y.astype(int)
-    data = np.asarray(attenuation[iy, ix], dtype=float)
-    if intensity is None:
-        weight = np.ones(x.size)
-    else:
-        counts = np.maximum(np.asarray(intensity[iy, ix], dtype=float), 1.0)
-        weight = np.sqrt(counts / median(counts))
+    data, weight = _pixel_data(attenuation, intensity, x, y)
     xy = np.stack([x, y])
-    p0 = _start(ends, data, xy, basis, weight, blur_px)
+    start_blur = blur_px if fixed_blur_px is None else fixed_blur_px
+    if scanning:
+        ends = scan_ends(ends[0], data, xy, basis, weight, start_blur, scan_px, length_px=scan_length_px)[None]
+        keep = RawFit(ends, nan, np.full(m, np.nan), np.full(m, np.nan), False)
+    p0 = _start(ends, data, xy, basis, weight, start_blur)
+    free = _free_params(m, n_par, fixed_blur_px is None, fit_bend)
 
     cache: dict[bytes, tuple[FloatArray, FloatArray]] = {}
     basis_t = np.ascontiguousarray(basis.T)
@@ -293,24 +303,121 @@ def refine_raw(
 
     add_prior = _prior_terms(prior, m, n_par, image_model(p0)[0]) if prior is not None else None
 
-    def model(p: FloatArray) -> tuple[FloatArray, FloatArray]:
-        key = p.tobytes()
+    def model(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = q.tobytes()
         if key in cache:
             return cache[key]
+        p = q if free is None else _expand(p0, free, q)
         r, jac = image_model(p)
         if add_prior is not None:
             r, jac = add_prior(p, r, jac)
         cache.clear()
-        cache[key] = (r, jac)
+        cache[key] = (r, jac if free is None else jac[:, free])
         return cache[key]
 
+    solution = _solve(model, p0 if free is None else p0[free], solver, max_nfev=max_nfev, xtol=xtol, ftol=ftol)
+    if free is not None:
+        solution = _full_solution(solution, p0, free)
+    return _accept(solution, ends, m, x.size - (n_par if free is None else free.size), max_move_px, keep, x.size)
+
+
+def _pixel_data(
+    attenuation: NDArray[np.floating], intensity: NDArray[np.generic] | None, x: FloatArray, y: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The attenuation at the window's pixels and their Poisson weights ``sqrt(I / median I)``
+    (ones without ``intensity``)."""
+    ix, iy = x.astype(int), y.astype(int)
+    data = np.asarray(attenuation[iy, ix], dtype=float)
+    if intensity is None:
+        return data, np.ones(x.size)
+    counts = np.maximum(np.asarray(intensity[iy, ix], dtype=float), 1.0)
+    return data, np.sqrt(counts / median(counts))
+
+
+def _solve(
+    model: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
+    q0: FloatArray,
+    solver: str,
+    **tolerances: Any,
+) -> Solution:
+    """The least squares of ``model`` from ``q0`` by ``solver`` (:func:`refine_raw`)."""
     if solver == "scipy":
-        res = least_squares(lambda p: model(p)[0], p0, jac=lambda p: model(p)[1], method="lm",
-                            max_nfev=max_nfev, xtol=xtol, ftol=ftol)  # fmt: skip
-        solution = Solution(res.x, res.fun, res.jac, int(res.status) > 0)
-    else:
-        solution = levenberg_marquardt(model, p0, max_nfev=max_nfev, xtol=xtol, ftol=ftol)
-    return _accept(solution, ends, m, x.size - n_par, max_move_px, keep, x.size)
+        from scipy.optimize import least_squares
+
+        res = least_squares(lambda p: model(p)[0], q0, jac=lambda p: model(p)[1], method="lm", **tolerances)
+        return Solution(res.x, res.fun, res.jac, int(res.status) > 0)
+    return levenberg_marquardt(model, q0, **tolerances)
+
+
+def _free_params(m: int, n_par: int, fit_blur: bool, fit_bend: bool) -> NDArray[np.intp] | None:
+    """The indices of the fitted params (None: all) when the blur or the bend is held."""
+    if fit_blur and fit_bend:
+        return None
+    held = [j * _N_BAR + k for j in range(m) for k, fitted in ((5, fit_blur), (6, fit_bend)) if not fitted]
+    return np.setdiff1d(np.arange(n_par), held)
+
+
+def _expand(p0: FloatArray, free: NDArray[np.intp], q: FloatArray) -> FloatArray:
+    """The full params: ``p0`` with the free ones replaced by ``q``."""
+    p = p0.copy()
+    p[free] = q
+    return p
+
+
+def _full_solution(solution: Solution, p0: FloatArray, free: NDArray[np.intp]) -> Solution:
+    """A solution over the free params as one over all (held params at ``p0``'s values; their
+    Jacobian columns zero, so the covariance of :func:`_accept` is the free params')."""
+    jac = np.zeros((solution.jac.shape[0], p0.size))
+    jac[:, free] = solution.jac
+    return Solution(_expand(p0, free, solution.x), solution.fun, jac, solution.converged, free)
+
+
+def scan_ends(
+    ends: FloatArray,
+    data: FloatArray,
+    xy: FloatArray,
+    basis: FloatArray,
+    weight: FloatArray,
+    blur_px: float,
+    scan_px: float,
+    step_px: float = 0.5,
+    length_px: tuple[float, float] | None = None,
+) -> FloatArray:
+    """One straight marker's ends ``(2, 2)`` moved along its axis by the pair of shifts
+    ``(d0, d1)`` (outward, ``-scan_px..scan_px`` every ``step_px``) that maximises the
+    weighted least-squares fit of the bar (:func:`_bar`, blur ``blur_px``, amplitude > 0)
+    plus the background ``basis`` to ``data``: the likelihood of the module's model profiled
+    over the linear params. Moving an end along the axis leaves the across profile as it is,
+    so the bar's column is ``g (F0[d0] - F1[d1])`` and every pair's fit follows from the two
+    sets of edge columns projected off the background (a few small matrix products).
+    ``length_px``: only pairs giving a length in this range (the ends kept where none does)."""
+    p0, p1 = ends
+    length = float(np.hypot(*(p1 - p0)))
+    if length < 2.0:
+        return ends
+    u = (p1 - p0) / length
+    t = u @ (xy - p0[:, None])
+    o = np.array([-u[1], u[0]]) @ (xy - p0[:, None])
+    shifts = np.arange(-scan_px, scan_px + 1e-9, step_px)
+    across = np.exp(-0.5 * (o / blur_px) ** 2) * weight
+    first = across * ndtr((t[None, :] + shifts[:, None]) / blur_px)  # (S, n): the edge at end 0 moved out by d0
+    second = across * ndtr((t[None, :] - length - shifts[:, None]) / blur_px)
+    q, _ = np.linalg.qr(basis * weight[:, None])
+    target = data * weight
+    target = target - q @ (q.T @ target)
+    first -= (first @ q) @ q.T
+    second -= (second @ q) @ q.T
+    fit = (first @ target)[:, None] - (second @ target)[None, :]
+    norm = np.einsum("ij,ij->i", first, first)[:, None] + np.einsum("ij,ij->i", second, second)[None, :]
+    norm = norm - 2.0 * (first @ second.T)
+    lengths = length + shifts[:, None] + shifts[None, :]
+    lo, hi = (2.0, np.inf) if length_px is None else (max(length_px[0], 2.0), length_px[1])
+    ok = (fit > 0) & (norm > 1e-12) & (lengths >= lo) & (lengths <= hi)
+    gain = np.where(ok, fit * fit / np.where(ok, norm, 1.0), -np.inf)
+    a, b = np.unravel_index(int(np.argmax(gain)), gain.shape)
+    if not np.isfinite(gain[a, b]):
+        return ends
+    return np.stack([p0 - shifts[a] * u, p1 + shifts[b] * u])
 
 
 #: The end coordinates' places among a marker's bar params (``x0, y0, x1, y1``).
@@ -343,6 +450,7 @@ def refine_markers(
     together_px: float,
     prior_sd_px: FloatArray | None = None,
     predicted_px: FloatArray | None = None,
+    length_range_px: FloatArray | None = None,
     **options: Any,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """:func:`refine_raw` of the markers ``ends_px`` (m, 2, 2; NaN where not found): two
@@ -350,7 +458,8 @@ def refine_markers(
     Returns the ends (the given ones where the fit was not accepted), their sd (NaN there)
     and which markers' fits were accepted. With ``predicted_px`` (m, 2, 2) and
     ``prior_sd_px`` (m + 1: each marker's layout sd, then the offset's) each fit is the MAP
-    fit under the layout prior (:class:`LayoutPrior`)."""
+    fit under the layout prior (:class:`LayoutPrior`). ``length_range_px`` (m, 2): each
+    marker's plausible length, for the scan of a lone marker's ends (``scan_px``)."""
     from ..geometry import segment_distance_px
 
     ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
@@ -362,6 +471,8 @@ def refine_markers(
         if predicted_px is not None and prior_sd_px is not None:
             layout_sd = np.asarray(prior_sd_px, dtype=float)
             prior = LayoutPrior(np.asarray(predicted_px, dtype=float)[group], layout_sd[group], float(layout_sd[-1]))
+        if length_range_px is not None and len(group) == 1:
+            options["scan_length_px"] = tuple(float(v) for v in np.asarray(length_range_px)[group[0]])
         fit = refine_raw(attenuation, ends[group], intensity=intensity, prior=prior, **options)
         if fit.ok:
             out[group], sd[group], ok[group] = fit.ends_px, fit.sd_px, True
@@ -370,12 +481,15 @@ def refine_markers(
 
 @dataclass(frozen=True)
 class Solution:
-    """A least-squares solution: params, weighted residuals and Jacobian there, converged."""
+    """A least-squares solution: params, weighted residuals and Jacobian there, converged;
+    ``free`` the indices of the fitted params where some were held (None: all fitted; the
+    Jacobian's columns of the held ones are zero)."""
 
     x: FloatArray
     fun: FloatArray
     jac: FloatArray
     converged: bool
+    free: NDArray[np.intp] | None = None
 
 
 def levenberg_marquardt(
@@ -454,9 +568,12 @@ def _accept(res: Solution, ends: FloatArray, m: int, dof: int, max_move_px: floa
     jac = np.asarray(res.jac, dtype=float)
     fun = np.asarray(res.fun, dtype=float)[:n_data]
     sigma2 = float(fun @ fun) / max(dof, 1)
-    diagonal = _inverse_diagonal(jac.T @ jac)
-    if diagonal is None:
+    fitted = np.arange(jac.shape[1]) if res.free is None else res.free
+    block = _inverse_diagonal(jac[:, fitted].T @ jac[:, fitted])
+    if block is None:
         return keep
+    diagonal = np.zeros(jac.shape[1])
+    diagonal[fitted] = block
     idx = (np.arange(m)[:, None] * _N_BAR + np.arange(4)[None, :]).ravel()
     sd = np.sqrt(np.maximum(diagonal[idx] * sigma2, 0.0)).reshape(m, 2, 2)
     return RawFit(new, sd, amp, s, True)
