@@ -241,6 +241,79 @@ def false_markers(cache: Path, settings: DetectorSettings) -> dict:
             "demo_dose": int(found[~quarter].sum()), "quarter_dose": int(found[quarter].sum())}  # fmt: skip
 
 
+def placement_stages(arcs: list[dict[str, np.ndarray]], settings: DetectorSettings, dose: str) -> dict:
+    """Where the first pass's ends lose at ``dose`` (markers apart): per end, the error
+    along (positive outward) and across the true axis of the profile refinement alone
+    (``raw_fit=False``), of the final first pass (``settings``), and of the raw-image fit
+    started at the true ends (its own spread, no search); for markers longer than 15 px and
+    for end-on ones (shorter). Bias: median, spread: 1.4826 MAD, of the ends within 3 px."""
+    from pm3opt.detect.filters import attenuation_image
+    from pm3opt.detect.pipeline import raw_fit_options
+    from pm3opt.detect.rawfit import refine_raw
+
+    geometry, rows = Geometry(), []
+    profile_only = replace(settings, raw_fit=False)
+    for a in arcs:
+        if (a["number"] % 2 == 1) != (dose == "quarter"):
+            continue
+        for k, image in enumerate(a["images"]):
+            truth = a["truth"][k]
+            if marker_separation_px(truth[None])[0] < 3.0:
+                continue
+            stages = {name: identify_endpoints(image, geometry, a["ref"], a["phi"][k], s).pixels
+                      for name, s in (("profile", profile_only), ("final", settings))}  # fmt: skip
+            lo = np.maximum(np.floor(truth.min(axis=0) - 20).astype(int), 0)
+            box = image[lo[1] : int(truth[:, 1].max()) + 20, lo[0] : int(truth[:, 0].max()) + 20]
+            raw = attenuation_image(box, 0.0)
+            for j in range(2):
+                fit = refine_raw(raw, (truth[2 * j : 2 * j + 2] - lo)[None], intensity=box, **raw_fit_options(settings))
+                stages["ml_from_truth"] = np.full((4, 2), np.nan)
+                if fit.ok:
+                    stages["ml_from_truth"][2 * j : 2 * j + 2] = fit.ends_px[0] + lo
+                rows += _end_errors(truth, j, stages)
+    out = {}
+    for kind in ("longer than 15 px", "end-on"):
+        mine = [r for r in rows if r["end_on"] == (kind == "end-on")]
+        out[kind] = {name: _error_summary(np.array([r[name] for r in mine])) for name in mine[0] if name != "end_on"}
+    return out
+
+
+def _end_errors(truth: np.ndarray, j: int, stages: dict[str, np.ndarray]) -> list[dict]:
+    """``(along, across, max |du|, |dv|)`` of marker j's two ends for each stage."""
+    a, b = truth[2 * j], truth[2 * j + 1]
+    length = float(np.linalg.norm(b - a))
+    axis = (b - a) / max(length, 1e-9)
+    out = []
+    for e, outward in ((0, -axis), (1, axis)):
+        normal = np.array([-outward[1], outward[0]])
+        row: dict = {"end_on": length < 15.0}
+        for name, px in stages.items():
+            err = px[2 * j + e] - truth[2 * j + e]
+            row[name] = (float(err @ outward), float(err @ normal), float(np.max(np.abs(err))))
+        out.append(row)
+    return out
+
+
+def _error_summary(errors: np.ndarray) -> dict:
+    """Found, within 1 px, beyond 3 px (% of the ends) and the bias and spread along and
+    across of those within 3 px, from ``(along, across, max abs)`` rows."""
+    found = np.isfinite(errors[:, 2])
+    near = found & (errors[:, 2] <= 3.0)
+
+    def spread(x: np.ndarray) -> float:
+        return 1.4826 * float(np.median(np.abs(x - np.median(x)))) if x.size else float("nan")
+
+    return {
+        "ends": len(errors), "found_pct": 100 * float(found.mean()),
+        "within_1px_pct": 100 * float(np.mean(found & (errors[:, 2] <= 1.0))),
+        "beyond_3px_pct": 100 * float(np.mean(found & ~near)),
+        "along_bias_px": float(np.median(errors[near, 0])) if near.any() else float("nan"),
+        "along_sd_px": spread(errors[near, 0]),
+        "across_bias_px": float(np.median(errors[near, 1])) if near.any() else float("nan"),
+        "across_sd_px": spread(errors[near, 1]),
+    }  # fmt: skip
+
+
 def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
     """The tuning arcs with the default first pass's ``first`` and ``conf1`` (saved in
     ``cache`` on first use)."""
@@ -368,6 +441,9 @@ def main() -> None:
     parser.add_argument("--noise-free", type=int, default=0, metavar="STEP",
                         help="score every STEP-th frame of the same arcs rendered without noise instead")  # fmt: skip
     parser.add_argument("--misses", action="store_true", help="also: why markers apart go missing at a quarter dose")
+    parser.add_argument("--placement", choices=("quarter", "demo"), default=None,
+                        help="instead: where the ends lose at this dose (profile refinement, final first pass, "
+                        "the raw-image fit started at the true ends)")  # fmt: skip
     parser.add_argument(
         "--separate",
         action="store_true",
@@ -428,6 +504,9 @@ def main() -> None:
         done = second_pass_arcs(first_pass(args.cache, arcs), second)
         info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
         print(json.dumps({"second_settings": items, "fourth": fourth, "fifth": fifth, **info}, indent=1, default=float))
+        return
+    if args.placement:
+        print(json.dumps({"settings": changes, **placement_stages(arcs, settings, args.placement)}, indent=1))
         return
     if args.predictions:
         print(json.dumps(prediction_errors(first_pass(args.cache, arcs), args.predictions), indent=1))
