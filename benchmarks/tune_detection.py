@@ -248,7 +248,7 @@ def placement_stages(arcs: list[dict[str, np.ndarray]], settings: DetectorSettin
     started at the true ends (its own spread, no search); for markers longer than 15 px and
     for end-on ones (shorter). Bias: median, spread: 1.4826 MAD, of the ends within 3 px."""
     from pm3opt.detect.filters import attenuation_image
-    from pm3opt.detect.pipeline import raw_fit_options
+    from pm3opt.detect.pipeline import first_pass_raw_fit_options
     from pm3opt.detect.rawfit import refine_raw
 
     geometry, rows = Geometry(), []
@@ -266,7 +266,8 @@ def placement_stages(arcs: list[dict[str, np.ndarray]], settings: DetectorSettin
             box = image[lo[1] : int(truth[:, 1].max()) + 20, lo[0] : int(truth[:, 0].max()) + 20]
             raw = attenuation_image(box, 0.0)
             for j in range(2):
-                fit = refine_raw(raw, (truth[2 * j : 2 * j + 2] - lo)[None], intensity=box, **raw_fit_options(settings))
+                options = first_pass_raw_fit_options(settings) | {"scan_px": 0.0}  # from the truth: no scan
+                fit = refine_raw(raw, (truth[2 * j : 2 * j + 2] - lo)[None], intensity=box, **options)
                 stages["ml_from_truth"] = np.full((4, 2), np.nan)
                 if fit.ok:
                     stages["ml_from_truth"][2 * j : 2 * j + 2] = fit.ends_px[0] + lo

@@ -125,8 +125,13 @@ class DetectorSettings:
         That fit's window (pixels within this distance of the segments), the degree of its
         polynomial background, and whether pixels carry Poisson weights.
     raw_fit_iterations, raw_fit_solver : int, str
-        Its largest number of model evaluations and its solver (``"normal"`` or
-        ``"scipy"``, :func:`~.rawfit.refine_raw`).
+        Its largest number of model evaluations where the second pass refines its ends
+        (:mod:`.tracking`) and its solver (``"normal"`` or ``"scipy"``,
+        :func:`~.rawfit.refine_raw`).
+    raw_fit_first_iterations : int
+        The same number in the first pass (seventh round: 20 stopped the fit short of
+        convergence on about a third of the quarter-dose markers, whose ends were then the
+        profile's).
     raw_fit_scan_px, raw_fit_blur_px, raw_fit_bend : float, float, bool
         That fit's scan of each lone marker's ends along its axis before it starts (within
         this many px; 0: none), its blur held at this value (0: fitted) and whether it
@@ -186,7 +191,8 @@ class DetectorSettings:
     raw_fit_reach_px: float = 6.0
     raw_fit_degree: int = 2
     raw_fit_weighted: bool = True
-    raw_fit_iterations: int = 60
+    raw_fit_iterations: int = 20
+    raw_fit_first_iterations: int = 60
     raw_fit_solver: str = "normal"
     raw_fit_scan_px: float = 4.0
     raw_fit_blur_px: float = 0.0
@@ -217,7 +223,7 @@ def sixth_round_detector(**changes: Any) -> DetectorSettings:
     """The first pass as it was before the seventh round (docs/identification.md): 20
     evaluations of the raw-image fit, no scan of the ends along the axis, no marker test of
     the lines the line search finds; ``changes`` as further fields."""
-    old = {"raw_fit_iterations": 20, "raw_fit_scan_px": 0.0, "line_search_max_blur_px": 0.0,
+    old = {"raw_fit_first_iterations": 20, "raw_fit_scan_px": 0.0, "line_search_max_blur_px": 0.0,
            "line_search_min_amplitude": 0.0}  # fmt: skip
     return DetectorSettings(**(old | changes))
 
@@ -503,8 +509,7 @@ def _refine_raw(
     intensity = box if settings.raw_fit_weighted else None
     lengths = np.array([profile_args[f.group_id][4:6] if f.group_id in profile_args else (0.0, np.inf) for f in fits])
     new, _, ok = refine_markers(raw, intensity, ends, together_px=settings.joint_refinement_px,
-                                length_range_px=lengths, scan_px=settings.raw_fit_scan_px,
-                                **raw_fit_options(settings))  # fmt: skip
+                                length_range_px=lengths, **first_pass_raw_fit_options(settings))  # fmt: skip
     return [
         replace(f, endpoints_px=new[j] + origin) if ok[j] else replace(f, refined=False) for j, f in enumerate(fits)
     ]
@@ -512,11 +517,18 @@ def _refine_raw(
 
 def raw_fit_options(settings: DetectorSettings) -> dict[str, Any]:
     """The keyword options of :func:`~.rawfit.refine_raw` given by ``settings`` (the second
-    pass's too; the first pass adds the scan, ``raw_fit_scan_px``, of its own)."""
+    pass's; the first pass's are :func:`first_pass_raw_fit_options`)."""
     return {"reach_px": settings.raw_fit_reach_px, "background_degree": settings.raw_fit_degree,
             "max_nfev": settings.raw_fit_iterations, "solver": settings.raw_fit_solver,
             "fit_bend": settings.raw_fit_bend,
             "fixed_blur_px": settings.raw_fit_blur_px if settings.raw_fit_blur_px > 0 else None}  # fmt: skip
+
+
+def first_pass_raw_fit_options(settings: DetectorSettings) -> dict[str, Any]:
+    """:func:`raw_fit_options` with the first pass's own: ``raw_fit_first_iterations``
+    evaluations and the scan of a lone marker's ends (``raw_fit_scan_px``)."""
+    own = {"max_nfev": settings.raw_fit_first_iterations, "scan_px": settings.raw_fit_scan_px}
+    return raw_fit_options(settings) | own
 
 
 #: How far the marker test's raw-image fit may move an end of a line found by the search (px).
@@ -581,10 +593,7 @@ class _LineSearch:
         from .rawfit import refine_raw
 
         intensity = self.box if self.settings.raw_fit_weighted else None
-        options = raw_fit_options(self.settings) | {
-            "max_move_px": MARKER_TEST_MAX_MOVE_PX,
-            "scan_px": self.settings.raw_fit_scan_px,
-        }
+        options = first_pass_raw_fit_options(self.settings) | {"max_move_px": MARKER_TEST_MAX_MOVE_PX}
         fit = refine_raw(self.raw, (found.endpoints_px - self.origin)[None], intensity=intensity, **options)
         blur, amplitude = float(fit.blur_px[0]), float(fit.amplitude[0])
         return fit.ok and (max_blur <= 0 or blur <= max_blur) and amplitude >= min_amplitude
