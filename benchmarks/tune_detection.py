@@ -296,10 +296,13 @@ def _end_errors(truth: np.ndarray, j: int, stages: dict[str, np.ndarray]) -> lis
 
 
 def _error_summary(errors: np.ndarray) -> dict:
-    """Found, within 1 px, beyond 3 px (% of the ends) and the bias and spread along and
-    across of those within 3 px, from ``(along, across, max abs)`` rows."""
+    """Found, within 1 px, beyond 3 px (% of the ends), the bias and spread along and across
+    of those within 3 px, and the ends beyond 3 px along the axis (across within 1.5 px: cut
+    short or run on; % and the quartiles of their along error, positive outward), from
+    ``(along, across, max abs)`` rows."""
     found = np.isfinite(errors[:, 2])
     near = found & (errors[:, 2] <= 3.0)
+    gross = found & ~near & (np.abs(np.nan_to_num(errors[:, 1], nan=99.0)) <= 1.5)  # cut short or run on
 
     def spread(x: np.ndarray) -> float:
         return 1.4826 * float(np.median(np.abs(x - np.median(x)))) if x.size else float("nan")
@@ -312,6 +315,8 @@ def _error_summary(errors: np.ndarray) -> dict:
         "along_sd_px": spread(errors[near, 0]),
         "across_bias_px": float(np.median(errors[near, 1])) if near.any() else float("nan"),
         "across_sd_px": spread(errors[near, 1]),
+        "gross_along_pct": 100 * float(np.mean(gross)),
+        "gross_along_quartiles_px": np.percentile(errors[gross, 0], [25, 50, 75]).tolist() if gross.any() else [],
     }  # fmt: skip
 
 
