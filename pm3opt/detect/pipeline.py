@@ -136,6 +136,10 @@ class DetectorSettings:
         That fit's scan of each lone marker's ends along its axis before it starts (within
         this many px; 0: none), its blur held at this value (0: fitted) and whether it
         fits a bend (:func:`~.rawfit.refine_raw`; seventh round).
+    raw_fit_scan_max_cnr : float
+        The scan only for markers whose profile CNR is below this (inf: all; 8 gave the
+        tuning scenes' and the separate simulation's ends of inf, at less cost: a marker
+        that bright is placed by the profile to well within the scan's grid).
     line_search_min_z : float
         Where steps 4-5 leave a marker missing, it is looked for by a matched filter of a
         bar of its planned projected length (:func:`~.filters.line_responses`, directions
@@ -195,6 +199,7 @@ class DetectorSettings:
     raw_fit_first_iterations: int = 60
     raw_fit_solver: str = "normal"
     raw_fit_scan_px: float = 4.0
+    raw_fit_scan_max_cnr: float = 8.0
     raw_fit_blur_px: float = 0.0
     raw_fit_bend: bool = True
     line_search_min_z: float = 4.0
@@ -508,8 +513,10 @@ def _refine_raw(
     ends = np.stack([f.endpoints_px - origin for f in fits])
     intensity = box if settings.raw_fit_weighted else None
     lengths = np.array([profile_args[f.group_id][4:6] if f.group_id in profile_args else (0.0, np.inf) for f in fits])
+    options = first_pass_raw_fit_options(settings)
+    options["scan_px"] = np.array([options["scan_px"] if f.cnr < settings.raw_fit_scan_max_cnr else 0.0 for f in fits])
     new, _, ok = refine_markers(raw, intensity, ends, together_px=settings.joint_refinement_px,
-                                length_range_px=lengths, **first_pass_raw_fit_options(settings))  # fmt: skip
+                                length_range_px=lengths, **options)  # fmt: skip
     return [
         replace(f, endpoints_px=new[j] + origin) if ok[j] else replace(f, refined=False) for j, f in enumerate(fits)
     ]

@@ -400,13 +400,24 @@ def scan_ends(
     o = np.array([-u[1], u[0]]) @ (xy - p0[:, None])
     shifts = np.arange(-scan_px, scan_px + 1e-9, step_px)
     across = np.exp(-0.5 * (o / blur_px) ** 2) * weight
-    first = across * ndtr((t[None, :] + shifts[:, None]) / blur_px)  # (S, n): the edge at end 0 moved out by d0
-    second = across * ndtr((t[None, :] - length - shifts[:, None]) / blur_px)
-    q, _ = np.linalg.qr(basis * weight[:, None])
+    # (S, n): the edge at end 0 moved out by d0, and at end 1 by d1; computed only within 7
+    # blurs of the shifted ends (beyond, Phi is 1 or 0 to 1e-11)
+    reach = scan_px + 7.0 * blur_px
+    first, second = np.ones((shifts.size, t.size)), np.zeros((shifts.size, t.size))
+    near0, near1 = t < reach, t > length - reach
+    first[:, near0] = ndtr((t[None, near0] + shifts[:, None]) / blur_px)
+    second[:, near1] = ndtr((t[None, near1] - length - shifts[:, None]) / blur_px)
+    first *= across
+    second *= across
+    # projected off the weighted background: x - B (B^T B)^-1 B^T x
+    weighted = basis * weight[:, None]
+    gram = weighted.T @ weighted
     target = data * weight
-    target = target - q @ (q.T @ target)
-    first -= (first @ q) @ q.T
-    second -= (second @ q) @ q.T
+    for rows in (target[None, :], first, second):
+        coef = _solve_positive(gram, (rows @ weighted).T)
+        if coef is None:
+            return ends
+        rows -= coef.T @ weighted.T
     fit = (first @ target)[:, None] - (second @ target)[None, :]
     norm = np.einsum("ij,ij->i", first, first)[:, None] + np.einsum("ij,ij->i", second, second)[None, :]
     norm = norm - 2.0 * (first @ second.T)
@@ -459,20 +470,24 @@ def refine_markers(
     and which markers' fits were accepted. With ``predicted_px`` (m, 2, 2) and
     ``prior_sd_px`` (m + 1: each marker's layout sd, then the offset's) each fit is the MAP
     fit under the layout prior (:class:`LayoutPrior`). ``length_range_px`` (m, 2): each
-    marker's plausible length, for the scan of a lone marker's ends (``scan_px``)."""
+    marker's plausible length, for the scan of a lone marker's ends (``scan_px``, a float or
+    one per marker)."""
     from ..geometry import segment_distance_px
 
     ends = np.asarray(ends_px, dtype=float).reshape(-1, 2, 2)
     found = [j for j in range(ends.shape[0]) if np.all(np.isfinite(ends[j]))]
     together = len(found) == 2 and float(segment_distance_px(ends[found[0]], ends[found[1]])) <= together_px
     out, sd, ok = ends.copy(), np.full(ends.shape, np.nan), np.zeros(ends.shape[0], dtype=bool)
+    scan = np.broadcast_to(np.asarray(options.pop("scan_px", 0.0), dtype=float), (ends.shape[0],))
     for group in [found] if together else [[j] for j in found]:
         prior = None
         if predicted_px is not None and prior_sd_px is not None:
             layout_sd = np.asarray(prior_sd_px, dtype=float)
             prior = LayoutPrior(np.asarray(predicted_px, dtype=float)[group], layout_sd[group], float(layout_sd[-1]))
-        if length_range_px is not None and len(group) == 1:
-            options["scan_length_px"] = tuple(float(v) for v in np.asarray(length_range_px)[group[0]])
+        if len(group) == 1:
+            options["scan_px"] = float(scan[group[0]])
+            if length_range_px is not None:
+                options["scan_length_px"] = tuple(float(v) for v in np.asarray(length_range_px)[group[0]])
         fit = refine_raw(attenuation, ends[group], intensity=intensity, prior=prior, **options)
         if fit.ok:
             out[group], sd[group], ok[group] = fit.ends_px, fit.sd_px, True
