@@ -9,7 +9,7 @@ import pytest
 from test_detect_linesearch import _separate_frame
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
-from pm3opt.detect.pipeline import sixth_round_detector
+from pm3opt.detect.pipeline import placement_detector, sixth_round_detector
 from pm3opt.errors import InputError
 from pm3opt.geometry import Geometry
 from pm3opt.simulate.images import TWO_MARKER_REFERENCE_MM, Anatomy, ImageSettings, render_projection
@@ -52,7 +52,7 @@ def test_at_a_quarter_dose_the_new_end_fit_places_a_lone_marker_better_on_averag
     errors = {"old": [], "new": []}
     for seed in range(12):
         image, phi, truth = _single_marker(seed)
-        for name, settings in (("old", sixth_round_detector()), ("new", DetectorSettings())):
+        for name, settings in (("old", sixth_round_detector()), ("new", placement_detector())):
             det = identify_endpoints(image, GEOMETRY, TWO_MARKER_REFERENCE_MM, phi, settings)
             error = np.linalg.norm(det.pixels[:2] - truth, axis=1)
             errors[name].extend(np.minimum(np.nan_to_num(error, nan=10.0), 10.0).tolist())  # missing: 10 px
@@ -80,9 +80,9 @@ def _planted_line_frame() -> tuple[np.ndarray, float]:
 
 def test_a_planted_anatomy_line_without_a_marker_is_rejected_by_the_marker_test():
     image, phi = _planted_line_frame()
-    off = DetectorSettings(line_search_max_blur_px=0.0, line_search_min_amplitude=0.0)
+    off = placement_detector(line_search_max_blur_px=0.0, line_search_min_amplitude=0.0)
     untested = identify_endpoints(image, GEOMETRY, TWO_MARKER_REFERENCE_MM, phi, off)
-    tested = identify_endpoints(image, GEOMETRY, TWO_MARKER_REFERENCE_MM, phi)
+    tested = identify_endpoints(image, GEOMETRY, TWO_MARKER_REFERENCE_MM, phi, placement_detector())
     assert untested.found.tolist() == [True, True]  # without the test the line is reported as marker B
     assert tested.found.tolist() == [True, False]
     np.testing.assert_array_equal(tested.pixels[:2], untested.pixels[:2])

@@ -51,10 +51,12 @@ from .joint import _point_segment_px
 from .roi import marker_roi, roi_radius_px
 
 __all__ = [
+    "PLACEMENT_SETTINGS",
     "DetectorSettings",
     "FrameDetection",
     "detect_images",
     "identify_endpoints",
+    "placement_detector",
     "sixth_round_detector",
     "write_detections",
 ]
@@ -129,9 +131,9 @@ class DetectorSettings:
         (:mod:`.tracking`) and its solver (``"normal"`` or ``"scipy"``,
         :func:`~.rawfit.refine_raw`).
     raw_fit_first_iterations : int
-        The same number in the first pass (seventh round: 20 stopped the fit short of
-        convergence on about a third of the quarter-dose markers, whose ends were then the
-        profile's).
+        The same number in the first pass (20; :data:`PLACEMENT_SETTINGS` use 60: 20 stopped
+        the fit short of convergence on about a third of the quarter-dose markers, whose ends
+        were then the profile's).
     raw_fit_scan_px, raw_fit_blur_px, raw_fit_bend : float, float, bool
         That fit's scan of each lone marker's ends along its axis before it starts (within
         this many px; 0: none), its blur held at this value (0: fitted) and whether it
@@ -196,9 +198,9 @@ class DetectorSettings:
     raw_fit_degree: int = 2
     raw_fit_weighted: bool = True
     raw_fit_iterations: int = 20
-    raw_fit_first_iterations: int = 60
+    raw_fit_first_iterations: int = 20
     raw_fit_solver: str = "normal"
-    raw_fit_scan_px: float = 4.0
+    raw_fit_scan_px: float = 0.0
     raw_fit_scan_max_cnr: float = 8.0
     raw_fit_blur_px: float = 0.0
     raw_fit_bend: bool = True
@@ -206,8 +208,8 @@ class DetectorSettings:
     line_search_alone_min_z: float = 6.0
     line_search_step_deg: float = 5.0
     line_search_min_cnr: float = 0.0
-    line_search_max_blur_px: float = 1.4
-    line_search_min_amplitude: float = 0.05
+    line_search_max_blur_px: float = 0.0
+    line_search_min_amplitude: float = 0.0
 
     def __post_init__(self) -> None:
         if self.template_px < 5 or self.template_px % 2 == 0:
@@ -224,13 +226,26 @@ class DetectorSettings:
             raise InputError(f"line_search_step_deg must be in (0, 45], got {self.line_search_step_deg}")
 
 
+#: The seventh round's placement settings (docs/identification.md, "Seventh round: placing the
+#: ends"): a better first pass alone on the tuning scenes, but through the second pass (whose
+#: confidence was fitted on the sixth round's first-pass ends) more unflagged gross ends and a
+#: worse end-to-end error there, so not the default ("The seventh round on the merged code").
+PLACEMENT_SETTINGS: dict[str, Any] = {"raw_fit_first_iterations": 60, "raw_fit_scan_px": 4.0,
+                                      "line_search_max_blur_px": 1.4, "line_search_min_amplitude": 0.05}  # fmt: skip
+
+
+def placement_detector(**changes: Any) -> DetectorSettings:
+    """The first pass with the seventh round's placement (:data:`PLACEMENT_SETTINGS`: the
+    raw-image fit run to 60 evaluations, the scan of a lone marker's ends along its axis, the
+    marker test of the lines the line search finds); ``changes`` as further fields."""
+    return DetectorSettings(**(PLACEMENT_SETTINGS | changes))
+
+
 def sixth_round_detector(**changes: Any) -> DetectorSettings:
-    """The first pass as it was before the seventh round (docs/identification.md): 20
-    evaluations of the raw-image fit, no scan of the ends along the axis, no marker test of
-    the lines the line search finds; ``changes`` as further fields."""
-    old = {"raw_fit_first_iterations": 20, "raw_fit_scan_px": 0.0, "line_search_max_blur_px": 0.0,
-           "line_search_min_amplitude": 0.0}  # fmt: skip
-    return DetectorSettings(**(old | changes))
+    """The first pass as it was before the seventh round (20 evaluations of the raw-image fit,
+    no scan of the ends along the axis, no marker test of the lines the line search finds):
+    today's default, kept by this name; ``changes`` as further fields."""
+    return DetectorSettings(**changes)
 
 
 @dataclass(frozen=True)
