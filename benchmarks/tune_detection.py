@@ -548,7 +548,7 @@ def compare_speed(arcs: list[dict[str, np.ndarray]], repeat: int) -> dict:
     return out
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, required=True, help="folder for the rendered tuning images")
     parser.add_argument("--arcs", type=int, default=4)
@@ -593,14 +593,42 @@ def main() -> None:
     parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
                         help="instead: the second pass's prediction error of these methods (statistical, "
                         "statistical-loo, paper) from the default first pass")  # fmt: skip
-    args = parser.parse_args()
+    return parser
+
+
+def _second(args: argparse.Namespace, arcs: list[dict[str, np.ndarray]], parser: argparse.ArgumentParser) -> dict:
+    """``--second-set``: the second pass's scores from the default first pass."""
+    items = [i for i in args.second_set if i and i != "="]
+    fourth, fifth = "fourth=True" in items, "fifth=True" in items
+    items = [i for i in items if i not in ("fourth=True", "fifth=True")]
+    base = fourth_round_settings() if fourth else fifth_round_settings() if fifth else ReidentifySettings()
+    second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
+    done = second_pass_arcs(first_pass(args.cache, arcs), second)
+    info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
+    info["frames_mended"] = int(sum(a["mended"] for a in done))
+    if args.end_to_end:
+        info["end_to_end_statistical"] = end_to_end(done)
+    return {"second_settings": items, "fourth": fourth, "fifth": fifth, **info}
+
+
+def _check_and_set_constants(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """Refuse ``--set`` where it would not apply; set the ``--constant`` values."""
     import pm3opt.detect.endpoints as endpoints
 
+    if args.set and (args.second_set is not None or args.compare_speed or args.predictions):
+        parser.error("--set changes the first pass scored here, not the default first pass that "
+                     "--second-set, --compare-speed and --predictions start from (cached in --cache)")  # fmt: skip
     for item in args.constant:
         name, _, text = item.partition("=")
         if not hasattr(endpoints, name):
             parser.error(f"--constant: no constant {name!r} in pm3opt.detect.endpoints")
         setattr(endpoints, name, parse_value(text))
+
+
+def main() -> None:
+    parser = _parser()
+    args = parser.parse_args()
+    _check_and_set_constants(args, parser)
     changes = settings_from(args.set, DetectorSettings, parser)
     if args.separate or args.no_markers:
         fixed = DetectorSettings(**changes)  # type: ignore[arg-type]
@@ -616,17 +644,7 @@ def main() -> None:
         print(json.dumps(compare_speed(first_pass(args.cache, arcs), args.compare_speed), indent=1))
         return
     if args.second_set is not None:
-        items = [i for i in args.second_set if i and i != "="]
-        fourth, fifth = "fourth=True" in items, "fifth=True" in items
-        items = [i for i in items if i not in ("fourth=True", "fifth=True")]
-        base = fourth_round_settings() if fourth else fifth_round_settings() if fifth else ReidentifySettings()
-        second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
-        done = second_pass_arcs(first_pass(args.cache, arcs), second)
-        info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
-        info["frames_mended"] = int(sum(a["mended"] for a in done))
-        if args.end_to_end:
-            info["end_to_end_statistical"] = end_to_end(done)
-        print(json.dumps({"second_settings": items, "fourth": fourth, "fifth": fifth, **info}, indent=1, default=float))
+        print(json.dumps(_second(args, arcs, parser), indent=1, default=float))
         return
     if args.placement:
         print(json.dumps({"settings": changes, **placement_stages(arcs, settings, args.placement)}, indent=1))
