@@ -2,7 +2,8 @@
 
 On the tuning scenes only (those of ``tune_detection.py``: the project's simulator, seed 7,
 arc numbers 50-53, rendered once into ``--cache``; none of them is used by the reported
-studies, which use seeds 0 and 1 and arcs from 0): the default first pass, the second pass
+studies, which use seeds 0 and 1 and arcs from 0): the default first pass (or ``--first
+placement``, :func:`~pm3opt.detect.pipeline.placement_detector`), the second pass
 with the default :class:`~pm3opt.detect.tracking.ReidentifySettings` (or ``--second-set``
 changes), and the logistic model of "within 1 px in u and v" fitted by maximum
 likelihood on all features (or the first ``--features``; ``--with-check`` adds the
@@ -14,7 +15,8 @@ the final reconstruction's cap (``FINAL_Z_CAP`` on ``z_final``) flags besides. W
 re-fitted coefficients in sample, and of each arc scored by the coefficients fitted on the
 other three (out of sample).
 
-Run: ``nice -n 10 python benchmarks/calibrate_confidence.py --cache tuning-cache [--with-check --leave-arc-out]``
+Run: ``nice -n 10 python benchmarks/calibrate_confidence.py --cache tuning-cache [--with-check --leave-arc-out]
+[--first placement]``
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 from hard_detection_study import settings_from, within
-from tune_detection import first_pass, second_pass_arcs, tuning_arcs
+from tune_detection import FIRST_PASSES, first_pass, second_pass_arcs, tuning_arcs
 
 from pm3opt.detect.confidence import (
     FEATURES,
@@ -57,9 +59,12 @@ def main() -> None:
     parser.add_argument("--leave-arc-out", action="store_true", help="also score each arc by a fit to the others")
     parser.add_argument("--second-set", action="append", default=[], metavar="NAME=VALUE",
                         help="a ReidentifySettings field of the second pass")  # fmt: skip
+    parser.add_argument("--first", choices=tuple(FIRST_PASSES), default="default",
+                        help="the first pass the second starts from ('placement': placement_detector(), "
+                        "cached as tuning_first_placement_NNN.npz)")  # fmt: skip
     args = parser.parse_args()
     settings = ReidentifySettings(**settings_from(args.second_set, ReidentifySettings, parser))  # type: ignore[arg-type]
-    done = second_pass_arcs(first_pass(args.cache, tuning_arcs(args.cache, args.arcs)), settings)
+    done = second_pass_arcs(first_pass(args.cache, tuning_arcs(args.cache, args.arcs), args.first), settings)
     base = np.concatenate([a["features"].reshape(-1, len(FEATURES)) for a in done])
     f = base[:, : args.features]
     names = list(FEATURES[: args.features])

@@ -34,6 +34,7 @@ from hard_detection_study import arc_images, parse_value, settings_from, within
 
 from pm3opt.detect import DetectorSettings, identify_endpoints
 from pm3opt.detect.confidence import FLAG_THRESHOLD
+from pm3opt.detect.pipeline import placement_detector
 from pm3opt.detect.tracking import (
     ReidentifySettings,
     fifth_round_settings,
@@ -327,15 +328,23 @@ def _error_summary(errors: np.ndarray) -> dict:
     }  # fmt: skip
 
 
-def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
-    """The tuning arcs with the default first pass's ``first`` and ``conf1`` (saved in
-    ``cache`` on first use)."""
+#: The first passes the second pass may start from (``--first``): the default and the seventh
+#: round's placement (:func:`~pm3opt.detect.pipeline.placement_detector`).
+FIRST_PASSES = {"default": DetectorSettings, "placement": placement_detector}
+
+
+def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]], name: str = "default") -> list[dict[str, np.ndarray]]:
+    """The tuning arcs with the first pass's ``first`` and ``conf1`` (saved in ``cache`` on
+    first use): the default first pass (``tuning_first_NNN.npz``) or another of
+    :data:`FIRST_PASSES` by name (``tuning_first_NAME_NNN.npz``)."""
     geometry = Geometry()
+    settings = FIRST_PASSES[name]()
     out = []
     for a in arcs:
-        path = cache / f"tuning_first_{a['number']:03d}.npz"
+        key = "" if name == "default" else f"{name}_"
+        path = cache / f"tuning_first_{key}{a['number']:03d}.npz"
         if not path.exists():
-            det = [identify_endpoints(im, geometry, a["ref"], a["phi"][k]) for k, im in enumerate(a["images"])]
+            det = [identify_endpoints(im, geometry, a["ref"], phi, settings) for im, phi in zip(a["images"], a["phi"])]
             np.savez_compressed(
                 path, first=np.stack([d.pixels for d in det]), conf1=np.stack([d.confidence for d in det])
             )
@@ -590,6 +599,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--end-to-end", action="store_true",
                         help="with --second-set: also the statistical model's 3D and rotation errors from the "
                         "second pass's ends (all, flagged ends left out) and from the exact ends + 0.3 px")  # fmt: skip
+    parser.add_argument("--first", choices=tuple(FIRST_PASSES), default="default",
+                        help="with --second-set: the first pass the second starts from (default: the default "
+                        "first pass; 'placement': placement_detector(), cached as "
+                        "tuning_first_placement_NNN.npz)")  # fmt: skip
     parser.add_argument("--predictions", nargs="+", metavar="METHOD", default=None,
                         help="instead: the second pass's prediction error of these methods (statistical, "
                         "statistical-loo, paper) from the default first pass")  # fmt: skip
@@ -597,18 +610,18 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _second(args: argparse.Namespace, arcs: list[dict[str, np.ndarray]], parser: argparse.ArgumentParser) -> dict:
-    """``--second-set``: the second pass's scores from the default first pass."""
+    """``--second-set``: the second pass's scores from the ``--first`` first pass."""
     items = [i for i in args.second_set if i and i != "="]
     fourth, fifth = "fourth=True" in items, "fifth=True" in items
     items = [i for i in items if i not in ("fourth=True", "fifth=True")]
     base = fourth_round_settings() if fourth else fifth_round_settings() if fifth else ReidentifySettings()
     second = replace(base, **settings_from(items, ReidentifySettings, parser))  # type: ignore[arg-type]
-    done = second_pass_arcs(first_pass(args.cache, arcs), second)
+    done = second_pass_arcs(first_pass(args.cache, arcs, args.first), second)
     info = score_second(done, [a["number"] for a in arcs], FLAG_THRESHOLD)
     info["frames_mended"] = int(sum(a["mended"] for a in done))
     if args.end_to_end:
         info["end_to_end_statistical"] = end_to_end(done)
-    return {"second_settings": items, "fourth": fourth, "fifth": fifth, **info}
+    return {"first": args.first, "second_settings": items, "fourth": fourth, "fifth": fifth, **info}
 
 
 def _check_and_set_constants(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
@@ -618,6 +631,8 @@ def _check_and_set_constants(args: argparse.Namespace, parser: argparse.Argument
     if args.set and (args.second_set is not None or args.compare_speed or args.predictions):
         parser.error("--set changes the first pass scored here, not the default first pass that "
                      "--second-set, --compare-speed and --predictions start from (cached in --cache)")  # fmt: skip
+    if args.first != "default" and args.second_set is None:
+        parser.error("--first chooses the first pass that --second-set starts from; give --second-set too")
     for item in args.constant:
         name, _, text = item.partition("=")
         if not hasattr(endpoints, name):

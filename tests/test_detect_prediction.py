@@ -145,3 +145,16 @@ def test_the_final_reconstruction_flags_a_gross_end_that_the_prediction_and_firs
     wrong[k, e, FEATURES.index("z_final")] = np.median(z_final)  # as if the reconstruction agreed with it
     assert cap_by_final(calibrated_confidence(wrong), wrong)[k, e] >= 0.5  # only z_final sees it
     assert np.all(unknown[..., FEATURES.index("z_final")] == 10.0)
+
+
+def test_the_placement_rounds_coefficients_are_a_named_set_that_the_second_pass_selects():
+    from pm3opt.detect.confidence import COEFFICIENTS_SEVENTH_PLACEMENT, CONFIDENCE_MODELS, uses_final
+
+    assert "seventh-placement" in CONFIDENCE_MODELS
+    assert COEFFICIENTS_SEVENTH_PLACEMENT.size == len(FEATURES) + 1 and uses_final("seventh-placement")
+    features = np.random.default_rng(3).uniform(0, 3, (50, len(FEATURES)))
+    chosen = calibrated_confidence(features, model="seventh-placement")
+    assert np.array_equal(chosen, calibrated_confidence(features, COEFFICIENTS_SEVENTH_PLACEMENT))
+    assert not np.allclose(chosen, calibrated_confidence(features, model="fifth"))
+    assert ReidentifySettings(confidence_model="seventh-placement").confidence_model == "seventh-placement"
+    assert ReidentifySettings().confidence_model == "fifth"  # not a default

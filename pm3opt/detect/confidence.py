@@ -41,14 +41,18 @@ from its reprojection is also flagged (:func:`cap_by_final`): the logistic model
 keep such an end when everything else about it looks clean (a sharp, high-contrast end
 that the prediction and the first pass agreed on).
 
-There are four sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
+There are five sets of coefficients (:data:`CONFIDENCE_MODELS`): ``"fifth"``
 (:data:`COEFFICIENTS`, all thirteen features, the default), ``"fifth-12"``
 (:data:`COEFFICIENTS_FIFTH_12`, the first twelve, the fifth round's before its addendum),
 ``"selection"``
 (:data:`COEFFICIENTS_SELECTION`, fitted first, for the fifth round's second pass without
 its selection of the ends the second round's prediction is made from, which it now makes)
-and ``"fourth"`` (:data:`COEFFICIENTS_FOURTH`, the first nine, fitted for the fourth round's
-second pass with the paper's prediction). The coefficients were fitted (``benchmarks/calibrate_confidence.py``,
+``"fourth"`` (:data:`COEFFICIENTS_FOURTH`, the first nine, fitted for the fourth round's
+second pass with the paper's prediction) and ``"seventh-placement"``
+(:data:`COEFFICIENTS_SEVENTH_PLACEMENT`, all thirteen, fitted for the second pass started
+from the placement round's first pass, :func:`~pm3opt.detect.pipeline.placement_detector`;
+the caller selects it with ``ReidentifySettings(confidence_model="seventh-placement")``).
+The coefficients were fitted (``benchmarks/calibrate_confidence.py``,
 maximum likelihood) on scenes of the project's own simulator with seeds not used in the
 reported studies; the studies report on the project's simulator and the independent
 generator how well they hold (reliability plot). The documented flag threshold is
@@ -68,6 +72,7 @@ __all__ = [
     "COEFFICIENTS_FIFTH_12",
     "COEFFICIENTS_FOURTH",
     "COEFFICIENTS_SELECTION",
+    "COEFFICIENTS_SEVENTH_PLACEMENT",
     "CONFIDENCE_MODELS",
     "FEATURES",
     "FINAL_Z_CAP",
@@ -101,8 +106,15 @@ COEFFICIENTS_FIFTH_12 = np.array([0.1140, 0.1982, -0.5872, -0.0092, 0.0233, -0.0
 COEFFICIENTS_SELECTION = np.array([-0.6474, 0.1238, -0.2425, 0.0580, 0.0474, -0.0208, 1.2055, -0.3402, 0.1078, 0.6347,
                                    -0.3526, -1.3501, -0.6706])  # fmt: skip
 
+#: The seventh round's coefficients (all thirteen features) for the second pass started from the
+#: placement round's first pass (:func:`~pm3opt.detect.pipeline.placement_detector`), fitted on
+#: its ends on the tuning scenes (``calibrate_confidence.py --first placement``); not a default.
+COEFFICIENTS_SEVENTH_PLACEMENT = np.array([-1.0757, 0.1471, 0.4927, -0.0109, 0.0422, 0.0169, 0.3988, -0.1111, 0.0851,
+                                           0.7207, -1.9958, -0.7636, -0.8514, -0.5558])  # fmt: skip
+
 _COEFFICIENT_SETS = {"fifth": COEFFICIENTS, "fifth-12": COEFFICIENTS_FIFTH_12, "fourth": COEFFICIENTS_FOURTH,
-                     "selection": COEFFICIENTS_SELECTION}  # fmt: skip
+                     "selection": COEFFICIENTS_SELECTION,
+                     "seventh-placement": COEFFICIENTS_SEVENTH_PLACEMENT}  # fmt: skip
 
 #: Named coefficient sets.
 CONFIDENCE_MODELS = tuple(_COEFFICIENT_SETS)
