@@ -15,6 +15,7 @@ Run::
     nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --set refine_smoothing_px=0.5
     nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --constant BACKGROUND_SMOOTHING_PX=0
     nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --noise-free 4 --set raw_fit=True
+    nice -n 10 python benchmarks/tune_detection.py --cache tuning-cache --first placement --second-set = --end-to-end
 
 With ``--noise-free STEP`` the same arcs are rendered without noise (every STEP-th frame)
 and scored instead: the part of the error that is not photon noise.
