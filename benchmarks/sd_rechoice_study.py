@@ -244,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     for part, cases in (("ray", lambda: ray_cases(range(100, 100 + args.seeds))),
                         ("images", lambda: tuning_image_cases(args.arcs, args.work, args.identified))):  # fmt: skip
         size = args.seeds if part == "ray" else args.arcs
-        saved = None if args.cache is None else args.cache.with_name(f"{args.cache.name}-{part}-{size}.pkl")
+        robust = "-robust" if args.robust else ""
+        saved = None if args.cache is None else args.cache.with_name(f"{args.cache.name}-{part}-{size}{robust}.pkl")
         if saved is not None and saved.exists():
             fits += pickle.loads(saved.read_bytes())
             continue

@@ -24,6 +24,7 @@ and scored instead: the part of the error that is not photon noise.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 from dataclasses import replace
@@ -337,13 +338,14 @@ FIRST_PASSES = {"default": DetectorSettings, "placement": placement_detector}
 def first_pass(cache: Path, arcs: list[dict[str, np.ndarray]], name: str = "default") -> list[dict[str, np.ndarray]]:
     """The tuning arcs with the first pass's ``first`` and ``conf1`` (saved in ``cache`` on
     first use): the default first pass (``tuning_first_NNN.npz``) or another of
-    :data:`FIRST_PASSES` by name (``tuning_first_NAME_NNN.npz``)."""
+    :data:`FIRST_PASSES` by name and by a hash of its settings (``tuning_first_NAME_HASH_NNN.npz``)."""
     geometry = Geometry()
     settings = FIRST_PASSES[name]()
     out = []
     for a in arcs:
         key = "" if name == "default" else f"{name}_"
-        path = cache / f"tuning_first_{key}{a['number']:03d}.npz"
+        tag = hashlib.sha1(repr(settings).encode()).hexdigest()[:8]  # a changed default is not reused
+        path = cache / f"tuning_first_{key}{tag}_{a['number']:03d}.npz"
         if not path.exists():
             det = [identify_endpoints(im, geometry, a["ref"], phi, settings) for im, phi in zip(a["images"], a["phi"])]
             np.savez_compressed(

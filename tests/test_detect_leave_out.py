@@ -87,6 +87,21 @@ def test_the_mend_places_a_planted_misplaced_frame_back_within_1_px(rendered):
     np.testing.assert_array_equal(sd[untouched], arc.sd_px[untouched])
 
 
+def test_the_mend_handles_a_frame_whose_old_ends_lack_a_marker(rendered):
+    sim, images, _, arc = rendered
+    planted, _, _ = _planted(sim, arc)
+    planted[K, 2:] = np.nan  # marker B of the shifted frame not found
+    p = sim.problem
+    final = predict_with_sd(GEOMETRY, X, planted, p.time_s, p.gantry_deg, p.kv_source_deg)
+    check = leave_out_check(GEOMETRY, X, planted, arc.sd_px, p.time_s, p.gantry_deg, p.kv_source_deg, final=final,
+                            frame_prediction="trajectory")  # fmt: skip
+    settings = ReidentifySettings(frame_prediction="trajectory")
+    pixels, _, _, _, mended = mend_frames(lambda k: images[k], planted, arc.sd_px, arc.ridge_sd_px, arc.snr, check,
+                                          None, settings)  # fmt: skip
+    assert not mended[K]  # left as it is: the image test cannot compare it (and no crash)
+    np.testing.assert_array_equal(pixels, planted)
+
+
 def test_with_the_check_off_the_output_is_the_sixth_rounds_and_the_check_only_caps(rendered):
     sim, images, first, arc = rendered
     p = sim.problem

@@ -91,7 +91,8 @@ def test_a_planted_anatomy_line_without_a_marker_is_rejected_by_the_marker_test(
 @pytest.mark.parametrize(
     "field",
     [{"raw_fit_scan_px": -1.0}, {"raw_fit_blur_px": -0.5}, {"line_search_max_blur_px": -1.0},
-     {"line_search_min_amplitude": float("nan")}],
+     {"line_search_min_amplitude": float("nan")}, {"raw_fit_first_iterations": 0}, {"raw_fit_iterations": 2.5},
+     {"raw_fit_scan_px": float("inf")}, {"raw_fit_scan_max_cnr": float("nan")}],
 )  # fmt: skip
 def test_bad_placement_settings_are_input_errors(field):
     with pytest.raises(InputError, match=next(iter(field))):

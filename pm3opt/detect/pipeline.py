@@ -17,6 +17,7 @@ layout put it (else in its ROI circle); what it finds passes the same checks
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -128,8 +129,8 @@ class DetectorSettings:
         polynomial background, and whether pixels carry Poisson weights.
     raw_fit_iterations, raw_fit_solver : int, str
         Its largest number of model evaluations where the second pass refines its ends
-        (:mod:`.tracking`) and its solver (``"normal"`` or ``"scipy"``,
-        :func:`~.rawfit.refine_raw`).
+        (:mod:`.tracking`, which reads the default settings' value, not a caller's) and its
+        solver (``"normal"`` or ``"scipy"``, :func:`~.rawfit.refine_raw`).
     raw_fit_first_iterations : int
         The same number in the first pass (20; :data:`PLACEMENT_SETTINGS` use 60: 20 stopped
         the fit short of convergence on about a third of the quarter-dose markers, whose ends
@@ -222,6 +223,17 @@ class DetectorSettings:
                      "raw_fit_blur_px", "line_search_max_blur_px", "line_search_min_amplitude"):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("raw_fit_iterations", "raw_fit_first_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"{name} must be a whole number >= 1, got {value!r}")
+        for name in ("raw_fit_scan_px", "raw_fit_blur_px"):
+            if not math.isfinite(getattr(self, name)):
+                raise InputError(f"{name} must be finite, got {getattr(self, name)}")
+        if not self.raw_fit_scan_max_cnr > 0:
+            raise InputError(
+                f"raw_fit_scan_max_cnr must be > 0 (inf: scan every marker), got {self.raw_fit_scan_max_cnr}"
+            )
         if not 0 < self.line_search_step_deg <= 45:
             raise InputError(f"line_search_step_deg must be in (0, 45], got {self.line_search_step_deg}")
 

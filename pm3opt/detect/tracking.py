@@ -765,9 +765,10 @@ def _raw_fit(
     prior_max_move_px: float = 2.5,
 ) -> tuple[FloatArray, FloatArray]:
     """The found markers' ends (4, 2) and sd from the raw-image fit (:func:`~.rawfit.refine_markers`,
-    the first pass's default options), both together where they come within ``reach_px``;
-    the given sd where a fit is not accepted. ``prior``: the layout prior's predicted ends
-    and sd (:func:`_layout_prior`), the fit then MAP and accepted within ``prior_max_move_px``."""
+    :func:`~.pipeline.raw_fit_options` of the default :class:`~.pipeline.DetectorSettings`),
+    both together where they come within ``reach_px``; the given sd where a fit is not
+    accepted. ``prior``: the layout prior's predicted ends and sd (:func:`_layout_prior`), the
+    fit then MAP and accepted within ``prior_max_move_px``."""
     from .pipeline import raw_fit_options
     from .rawfit import refine_markers
 
@@ -1136,8 +1137,9 @@ def mend_frames(
     ends are found again, the others may keep their ends. The new ends are kept when (1) their
     largest distance from that prediction over the combined sd is smaller than the old
     ends' and (2) the two-marker model fits them on the ridge image at least as well
-    (:func:`~.joint.model_residuals` on the same pixels). Returns the arrays, the mended ones
-    replaced, and which frames were mended."""
+    (:func:`~.joint.model_residuals` on the same pixels). A frame with a marker missing is
+    left as it is (the two cannot be compared). Returns the arrays, the mended ones replaced,
+    and which frames were mended."""
     from .confidence import normalised_distance
 
     pixels, sd, ridge_sd, snr = pixels.copy(), sd.copy(), ridge_sd.copy(), snr.copy()
@@ -1150,6 +1152,8 @@ def mend_frames(
         else:
             pred = np.where(bad[:, None], check.end_px[k], pixels[k])
             pred_sd = np.where(bad[:, None], check.end_sd_px[k], sd[k])
+        if not np.all(np.isfinite(pixels[k])):
+            continue  # a marker missing: the image test cannot compare the old ends with new ones
         shift = np.zeros(2) if shifts is None or shifts[k] is None else np.asarray(shifts[k], float)
         image = load(k)
         with np.errstate(invalid="ignore"):
