@@ -24,7 +24,7 @@ setting on that case, and the cases where a setting is worse than paper-temporal
 Usage (from the repository root)::
 
     python benchmarks/accuracy_harness.py [--groups sim1,sim2,images,kim] [--seeds 20]
-        [--data ../shared/data/kim-qa] [--work /tmp/pm3opt-harness] [--json results.json]
+        [--data ../shared/data/kim-qa] [--work DIR] [--json results.json]
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,6 +47,9 @@ from pm3opt.metrics import angle_differences_deg
 from pm3opt.pm3 import solve_pm3
 from pm3opt.problem import Problem
 from pm3opt.statistical import LAYOUT_SD_MM, ModelFit, StatisticalSettings, fit_model
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 #: Settings of the table, by label: a function problem -> ModelFit.
 SETTINGS: dict[str, Callable[[Problem], ModelFit]] = {
@@ -382,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
         help="the KIM data folder (kim-qa) the kim group reads; default: shared/data/kim-qa beside the repository "
         "(../shared/data/kim-qa from the repository root)",
     )  # fmt: skip
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-harness"), help="cache of rendered images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-harness", help="cache of rendered images")
     parser.add_argument("--json", type=Path, help="also write every figure here")
     parser.add_argument(
         "--second-pass",

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import pickle
 import sys
+import tempfile
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -47,6 +48,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import rms_3d_mm
 from harness_arc_frames import frame_angles_deg
 from image_arc_study import TUNING_SEEDS, seeded_motion, true_points
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 PAPER_NOISE_MM = (0.22, 0.388, 0.44, 0.776)
 
@@ -101,7 +105,7 @@ def ray_level_arc(
 Row = tuple[str, int, Problem, Geometry, np.ndarray, np.ndarray]
 
 
-def tuning_cases(seeds: int, arcs: int, images: int = 0, work: Path = Path("/tmp/pm3opt-image-arcs"),
+def tuning_cases(seeds: int, arcs: int, images: int = 0, work: Path = SCRATCH / "pm3opt-image-arcs",
                  cache: Path | None = None) -> Iterator[Row]:  # fmt: skip
     """(family, seed, problem, geometry, true rotations, true translations) of the tuning material."""
     for seed in range(100, 100 + seeds):
@@ -121,9 +125,8 @@ def tuning_image_arcs(arcs: int, work: Path, cache: Path | None) -> Iterator[Row
     identified by the first and the second pass; identified once into ``cache`` (a pickle) when given."""
     from image_arc_study import SPACINGS, arc_cases
 
-    if cache is not None and cache.exists():
-        rows = pickle.loads(cache.read_bytes())
-    else:
+    rows = pickle.loads(cache.read_bytes()) if cache is not None and cache.exists() else []
+    if len({seed for _, seed, *_ in rows}) < arcs * len(SPACINGS):  # fewer arcs cached than asked for
         rows = []
         for n_frames, interval, offset in SPACINGS:
             for seed in range(300 + offset, 300 + offset + arcs):
@@ -202,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=20, help="Simulation II tuning seeds 100, 101, ... (default 20)")
     parser.add_argument("--arcs", type=int, default=20, help="ray-level tuning arcs per spacing (default 20)")
     parser.add_argument("--images", type=int, default=0, help="rendered tuning image arcs per spacing (default 0)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-image-arcs", help="cache of rendered images")
     parser.add_argument("--cache", type=Path, help="keep the identified image arcs in this pickle (re-used if present)")
     parser.add_argument("--compare", action="store_true", help="also fit as before and with the reliable frames alone")
     parser.add_argument("--timing", action="store_true", help="only time the whole model, default and robust")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -37,6 +38,9 @@ from pm3opt.statistical import ModelFit, fit_model
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import image_arc_truth, pose_errors, rendered_arc
 from rotation_model_tuning import ray_arc
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 COMPONENTS = ("t_lr", "t_ap", "t_si", "rot_lr", "rot_ap", "rot_si")
 
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=10, help="tuning seeds 100, 101, ... (default 10; at most 100)")
     parser.add_argument("--first-seed", type=int, default=100, help="first tuning seed (default 100)")
     parser.add_argument("--images", type=int, default=0, help="rendered image arcs per spacing (default 0)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-calibration"), help="cache of images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-calibration", help="cache of images")
     parser.add_argument(
         "--diagnose", action="store_true",
         help="also the candidates tried: the Laplace sd alone and with the axis-spread term (widening only, and "

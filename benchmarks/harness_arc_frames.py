@@ -9,13 +9,14 @@ number of rays the robust loss down-weighted.
 
 Usage (from the repository root)::
 
-    python benchmarks/harness_arc_frames.py [--second-pass] [--drop 3] [--work /tmp/pm3opt-harness]
+    python benchmarks/harness_arc_frames.py [--second-pass] [--drop 3] [--work DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,9 @@ from pm3opt.statistical import fit_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import image_cases
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 
 def frame_angles_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -37,7 +41,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--second-pass", action="store_true", help="identify as `pm3opt detect --second-pass`")
     parser.add_argument("--drop", type=int, default=3, help="worst frames left out of the second RMS (default 3)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-harness"), help="cache of rendered images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-harness", help="cache of rendered images")
     args = parser.parse_args()
     if args.drop < 0:
         parser.error(f"--drop must be >= 0, got {args.drop}")

@@ -29,7 +29,7 @@ and the RMS of err / sd. The figures are on the detector as it is in the code ru
 Usage (from the repository root; about 2 minutes per arc pair on a shared 2-core machine)::
 
     nice -n 10 python benchmarks/image_arc_study.py [--arcs 10] [--first-seed 5000] [--tuning]
-        [--work /tmp/pm3opt-image-arcs] [--figure docs/studies/image-arcs-heldout.png] [--json out.json]
+        [--work DIR] [--figure docs/studies/image-arcs-heldout.png] [--json out.json]
 
 ``--tuning`` runs tuning arcs instead, with the same generator at the seeds reserved for
 choices (0.5 s at 300, 301, ...; 3 s at 400, 401, ...; only 300-499 allowed, never the
@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import SETTINGS, Case, bound_rms_deg, evaluate, identified_case, pose_errors, rotation_rms_deg
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 #: The 6-DoF settings of the harness (the translation-only ones have no rotation to judge).
 STUDY_SETTINGS = ("paper-temporal", "paper-rigid [fast]", "real-data-6dof", "statistical", "statistical+layout")
@@ -389,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         help="tuning arcs: seeds only within the reserved tuning range 300-499 (0.5 s at 300+, 3 s at 400+), "
         "never the harness's or the held-out ones; for choices, not for reports",
     )  # fmt: skip
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-image-arcs", help="cache of rendered images")
     parser.add_argument("--figure", type=Path, help="draw error against true rotation RMS to this PNG")
     parser.add_argument("--json", type=Path, help="also write every figure here")
     args = parser.parse_args(argv)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from functools import partial
 from pathlib import Path
 from unittest import mock
@@ -29,6 +30,9 @@ from pm3opt.statistical import ROBUST_SETTINGS, StatisticalSettings, fit_model
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import Case, rms_3d_mm, rotation_rms_deg
 from image_arc_study import SPACINGS, arc_cases, seeded_motion
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 
 def identify(folder: Path, seed: int, n_frames: int, interval: float, settings: StatisticalSettings) -> dict:
@@ -49,7 +53,7 @@ def scores(case: Case, settings: StatisticalSettings) -> tuple[float, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--arcs", type=int, default=10, help="tuning arcs per spacing (default 10)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-image-arcs", help="cache of rendered images")
     args = parser.parse_args(argv)
     if not 1 <= args.arcs <= 100:
         parser.error("--arcs must lie in 1-100 (tuning seeds 300-399 and 400-499)")

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import pickle
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -67,6 +68,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy_harness import pose_errors
 from calibration_study import COMPONENTS, plot_coverage, ray_cases
 from image_arc_study import TUNING_SEEDS
+
+#: Where rendered images are cached by default (the system's temporary folder).
+SCRATCH = Path(tempfile.gettempdir())
 
 CANDIDATES = ("laplace", "birge weighted", "birge raw", "birge weighted q95", "birge raw q95", "curvature",
               "curvature, birge weighted", "curvature, birge raw", "curvature, birge weighted q95",
@@ -222,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=50, help="ray-level tuning seeds 100, 101, ... (default 50)")
     parser.add_argument("--arcs", type=int, default=10, help="tuning image arcs per spacing (default 10)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/pm3opt-image-arcs"), help="cache of rendered images")
+    parser.add_argument("--work", type=Path, default=SCRATCH / "pm3opt-image-arcs", help="cache of rendered images")
     parser.add_argument("--figure", type=Path, help="draw the coverage before and as reported now to this PNG")
     parser.add_argument("--identified", type=Path, help="keep the identified tuning image arcs in this pickle")
     parser.add_argument("--robust", action="store_true", help="fit the robust model (ROBUST_SETTINGS) instead")

@@ -1224,7 +1224,9 @@ def _rescaled_weights(
     than :data:`MAX_OUTLIER_SHARE` of the detected rays: there the residuals are the model's
     bias, not gross errors (exact rays, where round 1's shrunk rotations miss every ray). The
     result is kept only when the scale fell below :data:`SCALE_CHANGE` of the EM's: else the
-    arc shows no gross errors worth the change, and round 2 goes on as before.
+    arc shows no gross errors worth the change, and round 2 goes on as before. The consistency
+    factor sets the weights' scale only: the returned Gaussian carries the EM's own ``sigma_d``
+    (the option's figures in docs/accuracy.md were measured so).
     """
     real = result.points_mm[:, : problem.n_points]
     kappa = cauchy_consistency(settings.robust_threshold)
