@@ -312,21 +312,17 @@ def data_only_poses(
     I]``; the data-only covariance is ``sigma_d^2 J_k^{-1}``). Started near the optimum (a
     model's solution) a few steps reach it to second order in the distance.
     """
+    from .bound import _pose_jacobian
+    from .model import ray_projectors
     from .so3 import exp
 
     rot, trans = np.array(rotations, dtype=float), np.array(translations_mm, dtype=float)
-    weights = np.where(problem.mask, problem.data_weights, 0.0)
-    proj = np.eye(3) - np.einsum("kia,kib->kiab", problem.directions, problem.directions)
-    proj = proj * weights[:, :, None, None]
+    proj = ray_projectors(problem)
     ridge = 1e-12 * np.eye(6)
     info = np.zeros((problem.n_frames, 6, 6))
     for _ in range(iterations + 1):
         moved = np.einsum("kab,ib->kia", rot, problem.reference_mm)
-        jac = np.zeros((*moved.shape[:2], 3, 6))
-        jac[..., 0, 1], jac[..., 0, 2] = moved[..., 2], -moved[..., 1]
-        jac[..., 1, 0], jac[..., 1, 2] = -moved[..., 2], moved[..., 0]
-        jac[..., 2, 0], jac[..., 2, 1] = moved[..., 1], -moved[..., 0]
-        jac[..., 3:] = np.eye(3)
+        jac = _pose_jacobian(problem.reference_mm, rot)
         resid = moved + trans[:, None, :] - problem.sources_mm[:, None, :]
         info = np.einsum("kiax,kiab,kiby->kxy", jac, proj, jac)
         if _ == iterations:
